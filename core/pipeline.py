@@ -1,0 +1,255 @@
+"""One tick of the gateway (DESIGN.md "One tick of the pipeline").
+
+``Pipeline.step(inputs, t_ns) -> outputs`` is a plain object: the core process drives it
+from the real-time loop, tests drive it with simulated time.  It never reads a clock; the
+time of each tick is given, and the measured period is the difference of successive times.
+
+Steps: forward kinematics -> each visual source mapped into ``base`` through its
+extrinsics -> availability per source (fresh, valid, plausible; METHODS.md §2) -> mode
+-> controller -> valve commands (zero in HALT).
+
+Until the fusion issue lands, two available sources do not fuse: the mode logic uses the
+single best available source (``preferred`` order) and no fused pose is produced.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from core.kinematics import DHChain
+from core.se3 import matrix_from_quat, quat_from_matrix, transform_inverse
+
+# Mode names and HALT reason bits are the public vocabulary of ``health``.
+HALT, SLAM_ONLY, MARKER_ONLY, FUSED = "HALT", "SLAM_ONLY", "MARKER_ONLY", "FUSED"
+SINGLE_SOURCE_MODE = {"slam": SLAM_ONLY, "marker": MARKER_ONLY}
+
+HALT_NO_VISUAL = 1 << 0
+HALT_ENCODERS = 1 << 1
+HALT_OUTPUT_PATH = 1 << 2
+HALT_SUPERVISOR = 1 << 3
+
+IDLE, HOLD, JOINT_GOTO = "idle", "hold", "joint_goto"
+
+
+@dataclass(frozen=True)
+class SourceParams:
+    """One visual source: its sensor pose ``T_world_sensor`` arrives in its own world frame."""
+
+    name: str
+    timeout_ns: int
+    max_deviation_m: float
+    T_base_world: np.ndarray
+    T_tcp_sensor: np.ndarray
+    max_quality: float | None = None  # e.g. the marker's mean error [m]; None = not checked
+
+
+@dataclass(frozen=True)
+class ControllerParams:
+    kp: float = 2.0  # valve fraction per rad (or per m) of joint error
+    max_command: float = 0.6
+    deadband_compensation: float = 0.05
+    goto_tolerance: float = 0.002
+
+
+@dataclass(frozen=True)
+class PipelineParams:
+    chain: DHChain
+    encoder_timeout_ns: int
+    sources: tuple[SourceParams, ...]
+    preferred: tuple[str, ...] = ("marker", "slam")
+    controller: ControllerParams = ControllerParams()
+
+
+@dataclass
+class SourceSample:
+    """The latest sample of one visual source, as its mailbox holds it."""
+
+    t_ns: int = 0
+    position: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    quaternion: np.ndarray = field(default_factory=lambda: np.array([1.0, 0.0, 0.0, 0.0]))
+    valid: bool = False
+    quality: float = 0.0
+
+
+@dataclass
+class PipelineInputs:
+    joints_t_ns: int
+    joint_positions: np.ndarray
+    joint_valid: np.ndarray
+    sources: dict[str, SourceSample]
+    output_path_ok: bool = True
+    external_halt: bool = False
+
+    @classmethod
+    def empty(cls, params: PipelineParams) -> "PipelineInputs":
+        n = params.chain.n_joints
+        return cls(0, np.zeros(n), np.zeros(n, bool), {s.name: SourceSample() for s in params.sources})
+
+
+@dataclass
+class SourceEstimate:
+    T_base_tcp: np.ndarray = field(default_factory=lambda: np.eye(4))
+    available: bool = False
+    t_ns: int = 0
+    why: str = "no sample yet"
+
+
+@dataclass
+class PipelineOutputs:
+    t_ns: int = 0
+    dt_ns: int = 0
+    mode: str = HALT
+    halt_mask: int = HALT_ENCODERS | HALT_NO_VISUAL
+    kinematic: SourceEstimate = field(default_factory=SourceEstimate)
+    sources: dict[str, SourceEstimate] = field(default_factory=dict)
+    selected: str | None = None
+    controller: str = IDLE
+    valves: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    valves_enabled: bool = False
+
+
+class ControlRequestError(ValueError):
+    pass
+
+
+class Pipeline:
+    def __init__(self, params: PipelineParams) -> None:
+        self.params = params
+        self.n = params.chain.n_joints
+        unknown = set(params.preferred) - {s.name for s in params.sources} - set(SINGLE_SOURCE_MODE)
+        if unknown:
+            raise ValueError(f"preferred sources {sorted(unknown)} are not known sources")
+        self._T_sensor_tcp = {s.name: transform_inverse(s.T_tcp_sensor) for s in params.sources}
+        self._T_world_sensor = np.eye(4)
+        self.outputs = PipelineOutputs(valves=np.zeros(self.n))
+        self.outputs.sources = {s.name: SourceEstimate() for s in params.sources}
+        self._controller = IDLE
+        self._target = np.zeros(self.n)
+        self._last_t_ns: int | None = None
+
+    # -- commands from outside (applied between ticks) ----------------------------------
+    def request_controller(self, controller: str, target: np.ndarray | None = None) -> None:
+        """Switch controller.  ``hold`` holds the joints where they are on the next tick."""
+        if controller not in (IDLE, HOLD, JOINT_GOTO):
+            raise ControlRequestError(f"unknown controller {controller!r}; expected idle, hold or joint_goto")
+        if controller == JOINT_GOTO:
+            if target is None:
+                raise ControlRequestError("joint_goto needs a target with one value per joint")
+            target = np.asarray(target, dtype=float)
+            if target.shape != (self.n,) or not np.all(np.isfinite(target)):
+                raise ControlRequestError(f"joint_goto target must be {self.n} finite values, got {target.tolist()}")
+            if not self.params.chain.within_limits(target):
+                raise ControlRequestError(f"joint_goto target {target.tolist()} is outside the joint limits")
+            self._target[:] = target
+        self._controller = controller
+        self._hold_pending = controller == HOLD
+
+    # -- one tick ---------------------------------------------------------------------
+    def step(self, inputs: PipelineInputs, t_ns: int) -> PipelineOutputs:
+        p = self.params
+        out = self.outputs
+        out.dt_ns = 0 if self._last_t_ns is None else t_ns - self._last_t_ns
+        self._last_t_ns = t_ns
+        out.t_ns = t_ns
+        halt = 0
+
+        # Forward kinematics.
+        kin = out.kinematic
+        q = inputs.joint_positions
+        fresh = 0 <= t_ns - inputs.joints_t_ns <= p.encoder_timeout_ns
+        if fresh and bool(inputs.joint_valid.all()) and math.isfinite(float(q.sum())):
+            kin.T_base_tcp = p.chain.forward(q)
+            kin.available, kin.t_ns, kin.why = True, inputs.joints_t_ns, ""
+        else:
+            kin.available = False
+            kin.why = "stale" if not fresh else "joint invalid"
+            halt |= HALT_ENCODERS
+
+        # Visual sources into base, availability.
+        for s in p.sources:
+            est = out.sources[s.name]
+            sample = inputs.sources[s.name]
+            est.t_ns = sample.t_ns
+            est.available = False
+            if not sample.valid:
+                est.why = "sensor reports invalid"
+                continue
+            if not (0 <= t_ns - sample.t_ns <= s.timeout_ns):
+                est.why = "stale"
+                continue
+            if s.max_quality is not None and not (sample.quality <= s.max_quality):
+                est.why = f"quality {sample.quality:.4g} above {s.max_quality:.4g}"
+                continue
+            pos = sample.position
+            if not (math.isfinite(pos[0]) and math.isfinite(pos[1]) and math.isfinite(pos[2])):
+                est.why = "non-finite position"
+                continue
+            try:
+                R = matrix_from_quat(sample.quaternion)
+            except ValueError:
+                est.why = "invalid quaternion"
+                continue
+            Tws = self._T_world_sensor
+            Tws[:3, :3] = R
+            Tws[:3, 3] = pos
+            est.T_base_tcp = s.T_base_world @ Tws @ self._T_sensor_tcp[s.name]
+            if kin.available:
+                dev = est.T_base_tcp[:3, 3] - kin.T_base_tcp[:3, 3]
+                dist = math.sqrt(float(dev @ dev))
+                if dist > s.max_deviation_m:
+                    est.why = f"implausible: {dist:.3f} m from the kinematic TCP"
+                    continue
+            est.available, est.why = True, ""
+
+        # Mode (METHODS.md §2): the best available source, HALT when none.
+        out.selected = None
+        for name in p.preferred:
+            est = out.sources.get(name)
+            if est is not None and est.available:
+                out.selected = name
+                break
+        if out.selected is None:
+            halt |= HALT_NO_VISUAL
+        if not inputs.output_path_ok:
+            halt |= HALT_OUTPUT_PATH
+        if inputs.external_halt:
+            halt |= HALT_SUPERVISOR
+        out.halt_mask = halt
+        out.mode = HALT if halt else SINGLE_SOURCE_MODE[out.selected]  # type: ignore[index]
+
+        self._control(out, q)
+        return out
+
+    def _control(self, out: PipelineOutputs, q: np.ndarray) -> None:
+        valves = out.valves
+        if out.mode == HALT:
+            # Safety: a HALT drops any motion request; the operator commands again.
+            self._controller = IDLE
+        if self._controller == IDLE:
+            valves[:] = 0.0
+            out.valves_enabled = False
+            out.controller = IDLE
+            return
+        if self._controller == HOLD and getattr(self, "_hold_pending", False):
+            self._target[:] = q
+            self._hold_pending = False
+        c = self.params.controller
+        err = self._target - q
+        u = np.clip(c.kp * err, -c.max_command, c.max_command)
+        outside = np.abs(err) > c.goto_tolerance
+        u += np.where(outside, np.sign(u) * c.deadband_compensation, 0.0)
+        valves[:] = np.where(outside, u, 0.0)
+        out.valves_enabled = True
+        out.controller = self._controller
+
+    @property
+    def controller_target(self) -> np.ndarray:
+        return self._target.copy()
+
+
+def pose_of(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(position, quaternion w-x-y-z) of a transform, for telemetry."""
+    return T[:3, 3], quat_from_matrix(T[:3, :3])
