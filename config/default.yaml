@@ -1,0 +1,99 @@
+# hdlr-gateway: embedded simulation of a HIAB033-like crane with a 3-DOF wrist
+# (METHODS.md §1), about 5 m reach.  `hdlr-gateway run` uses this file when no --config
+# is given.  Every key is documented in README.md ("Configuration").
+machine: sim
+boom: boom1
+
+loop:
+  rate_hz: 1000               # 1000 or 500
+  sched_fifo_priority: 80     # null: do not ask for SCHED_FIFO
+  lock_memory: true           # mlockall(MCL_CURRENT | MCL_FUTURE)
+  cpu_affinity: null          # e.g. [1] to pin the core process
+  telemetry_ring: 4096        # core -> io records (4 s at 1 kHz)
+
+processes:
+  restart_children: true
+  max_restarts: 5
+  heartbeat_timeout_ms: 100
+  camera_process: true
+
+zenoh:
+  mode: peer
+  listen: ["tcp/127.0.0.1:7447"]
+  connect: []
+  multicast_scouting: false
+  rates_hz: {joints: 50, tcp/kinematic: 50, tcp/slam: 50, tcp/marker: 50, health: 2}
+
+kinematics:                  # standard DH: Rz(theta) Tz(d) Tx(a) Rx(alpha); rad, m
+  joints:
+    - {name: rotation, type: revolute, alpha: 1.5707963267948966, a: 0.2, d: 1.0, lower: -2.8, upper: 2.8}
+    - {name: lift,     type: revolute, alpha: 0.0,                a: 2.5,         lower: -0.35, upper: 1.3}
+    - {name: tilt,     type: revolute, alpha: 1.5707963267948966, a: 0.3, offset: 1.5707963267948966, lower: -2.4, upper: 0.6}
+    - {name: wrist1,   type: revolute, alpha: 1.5707963267948966, d: 2.0, lower: -3.14159, upper: 3.14159}
+    - {name: wrist2,   type: revolute, alpha: -1.5707963267948966,         lower: -2.0, upper: 2.0}
+    - {name: wrist3,   type: revolute, alpha: 0.0,                d: 0.15, lower: -3.14159, upper: 3.14159}
+
+encoders:
+  timeout_ms: 50
+  driver: {type: sim_encoders, rate_hz: 250, counts_per_rev: 65536}
+
+sources:
+  slam:                       # eye-in-hand stereo VO: camera pose in the VO start frame
+    timeout_ms: 200
+    max_deviation_m: 0.25
+    driver: {type: sim_camera, rate_hz: 40, position_noise_m: 0.003, orientation_noise_deg: 0.3, latency_ms: 25, seed: 1}
+    extrinsics:
+      T_base_world: {position: [4.58256, -0.069544, 0.888479], quaternion: [0.20450822, -0.67825219, 0.67802177, -0.19605313]}
+      T_tcp_sensor: {position: [0.0, 0.05, 0.02], quaternion: [0.70707806, 0.00883872, 0.00176774, 0.70707806]}
+      epsilon_calib: 0.03
+  marker:                     # eye-to-hand tracker: rigid-body pose in the mocap frame
+    timeout_ms: 100
+    max_deviation_m: 0.25
+    max_quality: 0.005        # Motive mean marker error [m]
+    driver: {type: sim_marker, rate_hz: 120, position_noise_m: 0.0005, orientation_noise_deg: 0.05, latency_ms: 5, seed: 2}
+    extrinsics:
+      T_base_world: {position: [6.0, -3.0, 0.0], quaternion: [0.70710678, 0.70710678, 0.0, 0.0]}
+      T_tcp_sensor: {position: [0.1, 0.0, 0.0], quaternion: [0.98877108, 0.0, 0.0, 0.14943813]}
+      epsilon_calib: 0.01
+
+valves:
+  rate_hz: 200
+  command_timeout_ms: 50
+  driver: {type: sim_valves, rate_hz: 200}
+
+pipeline:
+  preferred_source: marker
+  controller: {kp: 2.0, max_command: 0.6, deadband_compensation: 0.06, goto_tolerance: 0.002}
+
+sim:
+  embedded: true
+  shm_name: hdlr-sim-boom1
+  rate_hz: 500
+  truth_rate_hz: 50
+  seed: 0
+  T_base_vo: {position: [4.58256, -0.069544, 0.888479], quaternion: [0.20450822, -0.67825219, 0.67802177, -0.19605313]}
+  T_base_mocap: {position: [6.0, -3.0, 0.0], quaternion: [0.70710678, 0.70710678, 0.0, 0.0]}  # OptiTrack is y-up
+  plant:                      # the truth differs from the kinematics above (sim_drivers/plant.py)
+    dh_errors:
+      - {alpha: 0.002, a: 0.004, theta: -0.003, d: 0.006}
+      - {alpha: 0.0015, a: 0.008, theta: 0.005, d: -0.003}
+      - {alpha: -0.004, a: -0.003, theta: -0.006, d: 0.005}
+      - {alpha: 0.003, a: 0.002, theta: 0.004, d: -0.002}
+      - {alpha: -0.002, a: -0.001, theta: 0.003, d: 0.002}
+      - {alpha: 0.001, a: 0.001, theta: -0.005, d: 0.003}
+    actuators:
+      - {max_speed: 0.25, deadband: 0.06, time_constant_s: 0.2, backlash: 0.003}
+      - {max_speed: 0.2, deadband: 0.05, time_constant_s: 0.2}
+      - {max_speed: 0.25, deadband: 0.05, time_constant_s: 0.15, backlash: 0.001}
+      - {max_speed: 0.5, deadband: 0.08, time_constant_s: 0.1, backlash: 0.002}
+      - {max_speed: 0.5, deadband: 0.08, time_constant_s: 0.1, backlash: 0.002}
+      - {max_speed: 0.5, deadband: 0.08, time_constant_s: 0.1, backlash: 0.002}
+    bending: {compliance_lift: 4.0e-07, compliance_tilt: 4.0e-07, boom_mass_kg: 400.0, payload_kg: 100.0}
+    q_initial: [0.0, 0.3, -0.8, 0.0, 0.5, 0.0]
+    T_tcp_cam: {position: [0.0, 0.05, 0.02], quaternion: [0.70707806, 0.00883872, 0.00176774, 0.70707806]}
+    T_tcp_rb: {position: [0.1, 0.0, 0.0], quaternion: [0.98877108, 0.0, 0.0, 0.14943813]}
+    T_tcp_tool: {position: [0.0, 0.0, 0.25], quaternion: [1.0, 0.0, 0.0, 0.0]}
+    script:
+      centre: [0.0, 0.3, -0.8, 0.0, 0.5, 0.0]
+      amplitude: [0.6, 0.25, 0.4, 0.5, 0.4, 0.6]
+      period_s: [40.0, 25.0, 30.0, 20.0, 18.0, 15.0]

@@ -1,0 +1,110 @@
+"""The driver contract (DESIGN.md "Drivers", STYLE.md: ros2_control, python-can).
+
+A driver is one class in one module, chosen by the ``type:`` string of its config block.
+It has a lifecycle (``start`` / ``stop``), reports ``health()``, and meets the real-time
+loop only through mailboxes that the gateway hands it: a *source* gets a sample writer, a
+*sink* gets a command reader.  Drivers never own the clock or the loop, and no exception
+leaves a driver: faults become health states the pipeline acts on.
+"""
+
+from __future__ import annotations
+
+import abc
+import enum
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, ClassVar, Protocol
+
+from pydantic import BaseModel, ConfigDict
+
+
+class HealthState(enum.IntEnum):
+    """Ordered by severity, so the worst of several states is ``max``."""
+
+    OK = 0
+    STARTING = 1
+    DEGRADED = 2
+    FAULT = 3
+    STOPPED = 4
+
+
+@dataclass
+class Health:
+    state: HealthState
+    detail: str = ""
+    last_sample_ns: int | None = None
+    errors: int = 0
+    counters: dict[str, int] = field(default_factory=dict)
+
+    def age_ms(self, now_ns: int) -> float | None:
+        if self.last_sample_ns is None:
+            return None
+        return (now_ns - self.last_sample_ns) / 1e6
+
+
+class DriverConfig(BaseModel):
+    """Base of every driver's own config model: unknown keys are rejected."""
+
+    model_config = ConfigDict(extra="forbid")
+    type: str
+
+
+class SampleWriter(Protocol):
+    """What a source writes into: a latest-value mailbox slot."""
+
+    def write(self, t_ns: int, valid: bool, **fields: Any) -> None: ...
+
+
+class CommandReader(Protocol):
+    """What a sink reads from: the core's latest valve command."""
+
+    def read(self) -> Any: ...
+
+
+@dataclass
+class DriverContext:
+    """Everything the gateway hands a driver; drivers import nothing from ``gateway``."""
+
+    name: str
+    output: SampleWriter | None = None
+    commands: CommandReader | None = None
+    clock_ns: Callable[[], int] = time.monotonic_ns
+    logger: logging.Logger = field(default_factory=lambda: logging.getLogger("hdlr.driver"))
+    # Joint names / valve channel names of the boom, for drivers that map per joint.
+    joint_names: tuple[str, ...] = ()
+    # Extra attachments wired by the gateway (e.g. the simulation's shared memory).
+    extras: dict[str, Any] = field(default_factory=dict)
+
+
+class Driver(abc.ABC):
+    """One device.  Subclasses set ``role`` and ``Config``."""
+
+    role: ClassVar[str] = "source"  # "source" or "sink"
+    Config: ClassVar[type[DriverConfig]] = DriverConfig
+
+    def __init__(self, config: DriverConfig, ctx: DriverContext) -> None:
+        self.config = config
+        self.ctx = ctx
+        self._health = Health(HealthState.STARTING, "not started")
+
+    @property
+    def name(self) -> str:
+        return self.ctx.name
+
+    @abc.abstractmethod
+    async def start(self) -> None:
+        """Open, configure, activate.  Raise a clear error if the device is wrong."""
+
+    @abc.abstractmethod
+    async def stop(self) -> None:
+        """Outputs to their safe state first, then release the device."""
+
+    def health(self) -> Health:
+        return self._health
+
+    def set_health(self, state: HealthState, detail: str = "", **kw: Any) -> None:
+        self._health.state = state
+        self._health.detail = detail
+        for key, value in kw.items():
+            setattr(self._health, key, value)

@@ -1,0 +1,57 @@
+"""The camera process (DESIGN.md "Processes" 3): the eye-in-hand source.
+
+Capture, rectification, visual odometry and marker detection are heavy OpenCV work; they
+run here so they never hold the io process's event loop or the core loop.  This process
+runs the ``sources.slam`` driver, writes its health and a heartbeat.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import os
+import signal
+import time
+
+from gateway.config import parse_config
+from gateway.driver_host import DriverHost, make_driver
+from gateway.links import SimLink
+from gateway.mailbox import SharedSegment
+from gateway.records import layout_for
+
+
+def camera_main(config_json: str, segment_name: str) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    cfg = parse_config(json.loads(config_json), "<camera>")
+    logging.basicConfig(level=cfg.log_level, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
+    segment = SharedSegment(layout_for(cfg), segment_name)
+    sim = SimLink(cfg.sim.shm_name, len(cfg.kinematics.joints)) if cfg.sim is not None else None
+    drivers = {}
+    if "slam" in cfg.sources:
+        drivers["slam"] = make_driver("slam", cfg.sources["slam"].driver, cfg, segment, sim)
+    host = DriverHost(drivers, segment.slot("camera_health"))
+    status = segment.slot("camera_status")
+    supervisor = segment.slot("supervisor")
+    stop = asyncio.Event()
+
+    async def main() -> None:
+        asyncio.get_running_loop().add_signal_handler(signal.SIGTERM, stop.set)
+        await host.start_all()
+        heartbeat = 0
+        try:
+            while not stop.is_set() and not supervisor.read()[0]["shutdown"]:
+                heartbeat += 1
+                now = time.monotonic_ns()
+                status.write(heartbeat=heartbeat, t_ns=now, pid=os.getpid(), ready=host.all_up(),
+                             output_path_ok=True, valves_safe=True)
+                host.write_health(now)
+                await host.retry_failed()
+                await asyncio.sleep(0.01)
+        finally:
+            await host.stop()
+            if sim is not None:
+                sim.close()
+
+    asyncio.run(main())
+    segment.close()

@@ -1,0 +1,367 @@
+"""Configuration schema and loader.
+
+The YAML is validated by pydantic models that reject unknown keys.  Driver blocks are
+validated by the ``Config`` model of the driver their ``type:`` names, so a typo inside a
+driver block is caught at load time too.  Every error names the file, the key path, the
+value found and what was expected.
+"""
+
+from __future__ import annotations
+
+import importlib.resources
+import math
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from core.kinematics import DHChain, DHJoint, JointType
+from core.se3 import transform_from_pose
+from drivers.base import DriverConfig
+
+
+class ConfigError(ValueError):
+    """A configuration file is wrong; the message lists every problem found."""
+
+    def __init__(self, path: str, problems: list[str]) -> None:
+        self.path = path
+        self.problems = problems
+        super().__init__(f"{path}: invalid configuration:\n" + "\n".join(f"  - {p}" for p in problems))
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+
+
+class PoseConfig(Strict):
+    """A rigid transform: position [m] and unit quaternion [w, x, y, z]."""
+
+    position: tuple[FiniteFloat, FiniteFloat, FiniteFloat] = (0.0, 0.0, 0.0)
+    quaternion: tuple[FiniteFloat, FiniteFloat, FiniteFloat, FiniteFloat] = (1.0, 0.0, 0.0, 0.0)
+
+    @field_validator("quaternion")
+    @classmethod
+    def _unit(cls, q: tuple[float, ...]) -> tuple[float, ...]:
+        norm = math.sqrt(sum(c * c for c in q))
+        if abs(norm - 1.0) > 1e-3:
+            raise ValueError(f"quaternion [w, x, y, z] must have unit norm (got norm {norm:.6f})")
+        return tuple(c / norm for c in q)
+
+    def matrix(self) -> np.ndarray:
+        return transform_from_pose(np.array(self.position), np.array(self.quaternion))
+
+
+class JointConfig(Strict):
+    name: str
+    type: JointType = JointType.REVOLUTE
+    alpha: FiniteFloat = 0.0
+    a: FiniteFloat = 0.0
+    theta: FiniteFloat = 0.0
+    d: FiniteFloat = 0.0
+    offset: FiniteFloat = 0.0
+    lower: FiniteFloat = -math.pi
+    upper: FiniteFloat = math.pi
+
+    @model_validator(mode="after")
+    def _limits(self) -> "JointConfig":
+        if self.lower >= self.upper:
+            raise ValueError(f"joint {self.name!r}: lower limit {self.lower} must be below upper {self.upper}")
+        return self
+
+
+class KinematicsConfig(Strict):
+    joints: list[JointConfig] = Field(min_length=1, max_length=8)
+    T_base_root: PoseConfig = PoseConfig()
+    T_last_tcp: PoseConfig = PoseConfig()
+
+    @field_validator("joints")
+    @classmethod
+    def _unique(cls, joints: list[JointConfig]) -> list[JointConfig]:
+        names = [j.name for j in joints]
+        if len(set(names)) != len(names):
+            raise ValueError(f"joint names must be unique, got {names}")
+        return joints
+
+    def chain(self) -> DHChain:
+        return DHChain(
+            [DHJoint(**j.model_dump()) for j in self.joints],
+            T_base_root=self.T_base_root.matrix(),
+            T_last_tcp=self.T_last_tcp.matrix(),
+        )
+
+
+class LoopConfig(Strict):
+    rate_hz: Literal[500, 1000] = 1000
+    sched_fifo_priority: int | None = Field(default=80, ge=1, le=99)
+    lock_memory: bool = True
+    cpu_affinity: list[Annotated[int, Field(ge=0)]] | None = None
+    telemetry_ring: int = Field(default=4096, ge=64, le=1 << 20)
+
+
+class ProcessesConfig(Strict):
+    restart_children: bool = True
+    max_restarts: int = Field(default=5, ge=0)
+    heartbeat_timeout_ms: float = Field(default=100.0, gt=0)
+    camera_process: bool = True
+
+
+class ZenohConfig(Strict):
+    mode: Literal["peer", "client"] = "peer"
+    listen: list[str] = []
+    connect: list[str] = []
+    multicast_scouting: bool = False
+    rates_hz: dict[str, Annotated[float, Field(gt=0, le=1000)]] = {}
+
+    @field_validator("listen", "connect")
+    @classmethod
+    def _endpoints(cls, endpoints: list[str]) -> list[str]:
+        for e in endpoints:
+            proto, sep, rest = e.partition("/")
+            if not sep or proto not in {"tcp", "udp", "tls", "quic", "unixsock-stream", "ws"} or not rest:
+                raise ValueError(f"endpoint {e!r} is not a Zenoh locator like 'tcp/127.0.0.1:7447'")
+        return endpoints
+
+
+PUBLISHED_KEYS = ("joints", "tcp/kinematic", "tcp/slam", "tcp/marker", "tcp/fused", "fusion", "health", "target")
+DEFAULT_RATES_HZ = {"joints": 50.0, "tcp/kinematic": 50.0, "tcp/slam": 50.0, "tcp/marker": 50.0,
+                    "tcp/fused": 50.0, "fusion": 10.0, "health": 2.0, "target": 10.0}
+
+
+class ExtrinsicsConfig(Strict):
+    """How a visual source's sensor is tied to the manipulator (DESIGN.md frames).
+
+    ``T_base_world`` maps the sensor's world frame (``vo`` or ``mocap``) into ``base``;
+    ``T_tcp_sensor`` is the sensor mount (``cam`` or ``rb``) on the TCP.  Either inline or
+    from a calibration YAML (``file``, relative to the config file) written by calibration.
+    """
+
+    file: str | None = None
+    T_base_world: PoseConfig = PoseConfig()
+    T_tcp_sensor: PoseConfig = PoseConfig()
+    epsilon_calib: FiniteFloat = Field(default=0.01, ge=0)
+
+
+class SourceConfig(Strict):
+    driver: dict[str, Any]
+    timeout_ms: float = Field(default=100.0, gt=0)
+    max_deviation_m: float = Field(default=0.5, gt=0)
+    max_quality: float | None = Field(default=None, gt=0)
+    extrinsics: ExtrinsicsConfig = ExtrinsicsConfig()
+
+
+class EncodersConfig(Strict):
+    driver: dict[str, Any]
+    timeout_ms: float = Field(default=50.0, gt=0)
+
+
+class ValvesConfig(Strict):
+    driver: dict[str, Any]
+    rate_hz: float = Field(default=100.0, gt=0, le=1000)
+    command_timeout_ms: float = Field(default=50.0, gt=0)
+
+
+class ControllerConfig(Strict):
+    kp: FiniteFloat = Field(default=2.0, gt=0)
+    max_command: FiniteFloat = Field(default=0.6, gt=0, le=1.0)
+    deadband_compensation: FiniteFloat = Field(default=0.05, ge=0, lt=1.0)
+    goto_tolerance: FiniteFloat = Field(default=0.002, gt=0)
+
+
+class PipelineConfig(Strict):
+    preferred_source: Literal["marker", "slam"] = "marker"
+    controller: ControllerConfig = ControllerConfig()
+
+
+class SimConfig(Strict):
+    """The embedded simulation: the plant and its devices, started by ``run``."""
+
+    embedded: bool = True
+    shm_name: str = Field(default="hdlr-sim", pattern=r"^[A-Za-z0-9_.-]{1,64}$")
+    rate_hz: float = Field(default=500.0, gt=0, le=2000)
+    truth_rate_hz: float = Field(default=50.0, gt=0, le=1000)
+    seed: int = 0
+    plant: dict[str, Any] = {}
+    T_base_vo: PoseConfig = PoseConfig()
+    T_base_mocap: PoseConfig = PoseConfig()
+
+
+class GatewayConfig(Strict):
+    machine: str = Field(pattern=r"^[A-Za-z0-9_-]+$")
+    boom: str = Field(pattern=r"^[A-Za-z0-9_-]+$")
+    loop: LoopConfig = LoopConfig()
+    processes: ProcessesConfig = ProcessesConfig()
+    zenoh: ZenohConfig = ZenohConfig()
+    kinematics: KinematicsConfig
+    encoders: EncodersConfig
+    sources: dict[Literal["slam", "marker"], SourceConfig]
+    valves: ValvesConfig
+    pipeline: PipelineConfig = PipelineConfig()
+    sim: SimConfig | None = None
+    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
+
+    @property
+    def key_root(self) -> str:
+        return f"hdlr/{self.machine}/{self.boom}"
+
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        return tuple(j.name for j in self.kinematics.joints)
+
+    def rate_hz(self, key: str) -> float:
+        return self.zenoh.rates_hz.get(key, DEFAULT_RATES_HZ[key])
+
+    @field_validator("sources")
+    @classmethod
+    def _at_least_one(cls, sources: dict) -> dict:
+        if not sources:
+            raise ValueError("at least one visual source (slam or marker) is required")
+        return sources
+
+    @model_validator(mode="after")
+    def _rates(self) -> "GatewayConfig":
+        unknown = set(self.zenoh.rates_hz) - set(PUBLISHED_KEYS)
+        if unknown:
+            raise ValueError(f"zenoh.rates_hz: unknown keys {sorted(unknown)}; expected some of {list(PUBLISHED_KEYS)}")
+        return self
+
+    def driver_blocks(self) -> dict[str, dict[str, Any]]:
+        """Driver name -> its raw config block."""
+        blocks = {"encoders": self.encoders.driver, "valves": self.valves.driver}
+        for name, src in self.sources.items():
+            blocks[name] = src.driver
+        return blocks
+
+
+# -- loading -------------------------------------------------------------------------
+
+
+def _loc(loc: tuple[Any, ...]) -> str:
+    return ".".join(str(p) for p in loc) or "(top level)"
+
+
+def _format_pydantic(err: ValidationError, prefix: tuple[Any, ...] = ()) -> list[str]:
+    problems = []
+    for e in err.errors():
+        loc = prefix + tuple(e["loc"])
+        value = e.get("input")
+        shown = repr(value)
+        if len(shown) > 80:
+            shown = shown[:77] + "..."
+        if e["type"] == "missing":
+            problems.append(f"{_loc(loc)}: required key is missing")
+        elif e["type"] == "extra_forbidden":
+            problems.append(f"{_loc(loc)}: unknown key (value {shown}); check the spelling against the README")
+        else:
+            problems.append(f"{_loc(loc)} = {shown}: {e['msg']}")
+    return problems
+
+
+def validate_driver_block(where: tuple[Any, ...], block: Any) -> tuple[DriverConfig | None, list[str]]:
+    from gateway.registry import UnknownDriverError, driver_class
+
+    if not isinstance(block, dict) or "type" not in block:
+        return None, [f"{_loc(where)}: a driver block needs a 'type' key naming the driver"]
+    try:
+        cls = driver_class(block["type"])
+    except UnknownDriverError as exc:
+        return None, [f"{_loc(where + ('type',))} = {block['type']!r}: {exc}"]
+    try:
+        return cls.Config.model_validate(block), []
+    except ValidationError as exc:
+        return None, _format_pydantic(exc, where)
+
+
+def parse_config(data: Any, path: str = "<config>") -> GatewayConfig:
+    if not isinstance(data, dict):
+        raise ConfigError(path, [f"(top level) = {type(data).__name__}: expected a mapping of keys"])
+    try:
+        cfg = GatewayConfig.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(path, _format_pydantic(exc)) from None
+    problems: list[str] = []
+    where = {"encoders": ("encoders", "driver"), "valves": ("valves", "driver")}
+    for name, block in cfg.driver_blocks().items():
+        _, errs = validate_driver_block(where.get(name, ("sources", name, "driver")), block)
+        problems += errs
+    try:
+        cfg.kinematics.chain()
+    except ValueError as exc:
+        problems.append(f"kinematics: {exc}")
+    if cfg.sim is not None and cfg.sim.embedded and cfg.sim.plant:
+        from sim_drivers.plant import plant_params_from_dict
+
+        try:
+            plant_params_from_dict(cfg.sim.plant, cfg.kinematics.chain())
+        except ValueError as exc:
+            problems.append(f"sim.plant: {exc}")
+    if problems:
+        raise ConfigError(path, problems)
+    return cfg
+
+
+def _load_extrinsics_files(cfg: GatewayConfig, base_dir: Path, path: str) -> None:
+    for name, src in cfg.sources.items():
+        ext = src.extrinsics
+        if ext.file is None:
+            continue
+        file = (base_dir / ext.file) if not Path(ext.file).is_absolute() else Path(ext.file)
+        where = f"sources.{name}.extrinsics.file"
+        try:
+            doc = yaml.safe_load(file.read_text())
+        except OSError as exc:
+            raise ConfigError(path, [f"{where} = {ext.file!r}: cannot read {file}: {exc.strerror}"]) from None
+        except yaml.YAMLError as exc:
+            raise ConfigError(path, [f"{where} = {ext.file!r}: {file} is not valid YAML: {exc}"]) from None
+        try:
+            src.extrinsics = ExtrinsicsConfig.model_validate(extrinsics_from_calibration(doc) | {"file": ext.file})
+        except (ValidationError, ValueError, TypeError) as exc:
+            msg = "; ".join(_format_pydantic(exc)) if isinstance(exc, ValidationError) else str(exc)
+            raise ConfigError(path, [f"{where} = {ext.file!r}: {file}: {msg}"]) from None
+
+
+def extrinsics_from_calibration(doc: Any) -> dict[str, Any]:
+    """Read the calibration YAML (4x4 ``T_tcp_sensor``, ``T_base_world``, ``epsilon_calib``)."""
+    from core.se3 import pose_from_transform
+
+    if not isinstance(doc, dict):
+        raise ValueError("expected a mapping with T_tcp_sensor and T_base_world")
+    out: dict[str, Any] = {}
+    for key in ("T_tcp_sensor", "T_base_world"):
+        if key not in doc:
+            raise ValueError(f"missing key {key!r}")
+        T = np.asarray(doc[key], dtype=float)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise ValueError(f"{key} must be a finite 4x4 matrix, got shape {T.shape}")
+        p, q = pose_from_transform(T)
+        out[key] = {"position": p.tolist(), "quaternion": q.tolist()}
+    if "epsilon_calib" in doc:
+        out["epsilon_calib"] = float(doc["epsilon_calib"])
+    return out
+
+
+def load_config(path: str | Path) -> GatewayConfig:
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(str(path), [f"cannot read the file: {exc.strerror}"]) from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ConfigError(str(path), [f"not valid YAML: {exc}"]) from None
+    cfg = parse_config(data, str(path))
+    _load_extrinsics_files(cfg, path.parent, str(path))
+    return cfg
+
+
+def default_config_path() -> Path:
+    return Path(str(importlib.resources.files("gateway.config_files") / "default.yaml"))
+
+
+def bundled_config_path(name: str) -> Path:
+    return Path(str(importlib.resources.files("gateway.config_files") / name))

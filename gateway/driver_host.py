@@ -1,0 +1,134 @@
+"""Runs a process's drivers: builds them from config, starts them, keeps their health.
+
+Used by the io process and the camera process.  A driver whose ``start`` raises is not
+fatal: it is FAULT in health, retried with backoff, and the pipeline acts on the missing
+samples.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from typing import Any
+
+import numpy as np
+
+from drivers.base import Driver, DriverContext, Health, HealthState
+from gateway.config import GatewayConfig, validate_driver_block
+from gateway.links import SimLink, SlotReader, SlotWriter
+from gateway.mailbox import SharedSegment, Slot
+from gateway.records import MAX_DRIVERS_PER_PROCESS
+from gateway.registry import driver_class
+
+log = logging.getLogger("hdlr.drivers")
+
+# Which mailbox each configured driver writes (sources) or reads (sinks).
+MAILBOX_OF = {"encoders": "joints", "slam": "slam", "marker": "marker", "valves": "command"}
+
+
+def make_driver(name: str, block: dict[str, Any], cfg: GatewayConfig, segment: SharedSegment,
+                sim: SimLink | None) -> Driver:
+    where = ("encoders", "driver") if name == "encoders" else ("valves", "driver") if name == "valves" \
+        else ("sources", name, "driver")
+    dcfg, problems = validate_driver_block(where, block)
+    if dcfg is None:
+        raise ValueError("; ".join(problems))
+    cls = driver_class(block["type"])
+    slot = segment.slot(MAILBOX_OF[name])
+    extras: dict[str, Any] = {"command_timeout_ms": cfg.valves.command_timeout_ms,
+                              "prismatic": np.array([j.type.value == "prismatic" for j in cfg.kinematics.joints])}
+    if sim is not None:
+        extras["sim"] = sim
+    ctx = DriverContext(
+        name=name,
+        output=SlotWriter(slot) if cls.role == "source" else None,
+        commands=SlotReader(slot) if cls.role == "sink" else None,
+        logger=logging.getLogger(f"hdlr.driver.{name}"),
+        joint_names=cfg.joint_names,
+        extras=extras,
+    )
+    return cls(dcfg, ctx)
+
+
+class DriverHost:
+    def __init__(self, drivers: dict[str, Driver], health_slot: Slot) -> None:
+        if len(drivers) > MAX_DRIVERS_PER_PROCESS:
+            raise ValueError(f"at most {MAX_DRIVERS_PER_PROCESS} drivers per process")
+        self.drivers = drivers
+        self.health_slot = health_slot
+        self.started: set[str] = set()
+        self._retry_at: dict[str, float] = {}
+        self._backoff: dict[str, float] = {}
+
+    async def start_all(self) -> None:
+        await asyncio.gather(*(self._start(name) for name in self.drivers))
+
+    async def _start(self, name: str) -> None:
+        drv = self.drivers[name]
+        try:
+            await drv.start()
+            self.started.add(name)
+            self._backoff.pop(name, None)
+        except Exception as exc:  # a driver that cannot start is a health state, not a crash
+            delay = min(self._backoff.get(name, 0.5) * 2, 10.0)
+            self._backoff[name] = delay
+            self._retry_at[name] = time.monotonic() + delay
+            drv.set_health(HealthState.FAULT, f"start failed: {type(exc).__name__}: {exc}; retry in {delay:.1f} s")
+            drv._health.errors += 1
+            log.error("driver %s failed to start: %s", name, exc)
+
+    async def retry_failed(self) -> None:
+        now = time.monotonic()
+        for name in self.drivers:
+            if name not in self.started and now >= self._retry_at.get(name, 0.0):
+                await self._start(name)
+
+    def all_up(self) -> bool:
+        return all(self.drivers[n].health().state in (HealthState.OK, HealthState.DEGRADED)
+                   for n in self.drivers)
+
+    def write_health(self, now_ns: int) -> None:
+        rec = self.health_slot.begin()
+        rec["t_ns"] = now_ns
+        rec["count"] = len(self.drivers)
+        for i, (name, drv) in enumerate(self.drivers.items()):
+            h = self._safe_health(drv)
+            d = rec["drivers"][i]
+            d["name"] = name.encode()[:32]
+            d["state"] = int(h.state)
+            d["last_sample_ns"] = h.last_sample_ns or 0
+            d["errors"] = h.errors
+            d["detail"] = h.detail.encode("utf-8", "replace")[:120]
+        self.health_slot.commit()
+
+    @staticmethod
+    def _safe_health(drv: Driver) -> Health:
+        try:
+            return drv.health()
+        except Exception as exc:
+            return Health(HealthState.FAULT, f"health() raised {type(exc).__name__}: {exc}")
+
+    async def stop(self, names: list[str] | None = None) -> None:
+        for name in names or list(self.drivers):
+            drv = self.drivers[name]
+            try:
+                await asyncio.wait_for(drv.stop(), timeout=2.0)
+            except Exception as exc:
+                log.error("driver %s did not stop cleanly: %s", name, exc)
+            self.started.discard(name)
+
+
+def read_health_table(slot: Slot, now_ns: int) -> dict[str, dict[str, Any]]:
+    rec = slot.read()[0]
+    out: dict[str, dict[str, Any]] = {}
+    for i in range(int(rec["count"])):
+        d = rec["drivers"][i]
+        last = int(d["last_sample_ns"])
+        out[d["name"].decode()] = {
+            "state": HealthState(int(d["state"])).name,
+            "detail": d["detail"].decode("utf-8", "replace"),
+            "last_sample_age_ms": round((now_ns - last) / 1e6, 3) if last else None,
+            "errors": int(d["errors"]),
+        }
+    return out

@@ -1,0 +1,277 @@
+"""The io process (DESIGN.md "Processes" 2): drivers, the Zenoh bus, commands.
+
+asyncio throughout.  It drains the core's telemetry ring, publishes each key at its own
+rate, publishes ``health``, answers the ``cmd/`` queryables, and owns the valve sink: when
+the supervisor reports the core dead, or on shutdown, the valves go to their safe state
+before anything else happens.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import os
+import signal
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from core.pipeline import ControlRequestError, Pipeline
+from gateway.config import ConfigError, GatewayConfig, load_config, parse_config
+from gateway.driver_host import DriverHost, make_driver, read_health_table
+from gateway.links import SimLink
+from gateway.mailbox import SharedSegment
+from gateway.messages import SOURCE_OF_CODE, health_message, joints_message, loop_stats, mode_name, pose_message
+from gateway.records import CONFIG_BLOB_BYTES, CONTROLLERS, PROCESS_NAMES, layout_for
+from gateway.wiring import pipeline_params, restart_only_changes
+from gateway.zenoh_bus import CommandError, RateGate, ZenohBus
+
+log = logging.getLogger("hdlr.io")
+
+POSE_KEYS = {"tcp/kinematic": "kinematic", "tcp/slam": "slam", "tcp/marker": "marker"}
+STATS_WINDOW = 2000  # ticks of lateness/compute kept for the health percentiles
+
+
+def io_driver_names(cfg: GatewayConfig) -> list[str]:
+    names = ["valves", "encoders"]
+    names += [n for n in cfg.sources if not (n == "slam" and cfg.processes.camera_process)]
+    return names
+
+
+class IoService:
+    def __init__(self, cfg: GatewayConfig, config_path: str | None, segment_name: str) -> None:
+        self.cfg = cfg
+        self.config_path = config_path
+        self.segment = SharedSegment(layout_for(cfg), segment_name)
+        self.sim = SimLink(cfg.sim.shm_name, len(cfg.kinematics.joints)) if cfg.sim is not None else None
+        blocks = cfg.driver_blocks()
+        drivers = {name: make_driver(name, blocks[name], cfg, self.segment, self.sim)
+                   for name in io_driver_names(cfg)}
+        self.valves = drivers["valves"]
+        self.host = DriverHost(drivers, self.segment.slot("io_health"))
+        self.valves.ctx.extras["force_safe"] = self._core_dead
+        self.bus = ZenohBus(cfg.zenoh, cfg.key_root)
+        self.telemetry = self.segment.ring("telemetry")
+        self.status_slot = self.segment.slot("io_status")
+        self.supervisor_slot = self.segment.slot("supervisor")
+        self.core_status_slot = self.segment.slot("core_status")
+        self.request_slot = self.segment.slot("control_request")
+        self.config_slot = self.segment.slot("config_blob")
+        self.heartbeat = 0
+        self.gates = self._make_gates(cfg)
+        self.lateness = np.zeros(STATS_WINDOW, np.int64)
+        self.compute = np.zeros(STATS_WINDOW, np.int64)
+        self.stats_filled = 0
+        self.stats_pos = 0
+        self.last_rec: np.ndarray | None = None
+        self.stop_event = asyncio.Event()
+        self.config_generation = 0
+        self.request_counter = 0
+        self._validator = Pipeline(pipeline_params(cfg))
+
+    @staticmethod
+    def _make_gates(cfg: GatewayConfig) -> dict[str, RateGate]:
+        keys = ["joints", *POSE_KEYS]
+        return {k: RateGate(cfg.rate_hz(k)) for k in keys}
+
+    def _core_dead(self) -> bool:
+        return bool(self.supervisor_slot.read()[0]["core_dead"])
+
+    # -- publishing ---------------------------------------------------------------------
+    def drain_telemetry(self) -> None:
+        recs = self.telemetry.pop_all()
+        if len(recs) == 0:
+            return
+        k = len(recs)
+        lat, comp = recs["lateness_ns"], recs["compute_ns"]
+        if k >= STATS_WINDOW:
+            self.lateness[:] = lat[-STATS_WINDOW:]
+            self.compute[:] = comp[-STATS_WINDOW:]
+            self.stats_pos, self.stats_filled = 0, STATS_WINDOW
+        else:
+            idx = (self.stats_pos + np.arange(k)) % STATS_WINDOW
+            self.lateness[idx] = lat
+            self.compute[idx] = comp
+            self.stats_pos = (self.stats_pos + k) % STATS_WINDOW
+            self.stats_filled = min(STATS_WINDOW, self.stats_filled + k)
+        names = self.cfg.joint_names
+        for rec in recs:
+            t = int(rec["t_ns"])
+            if self.gates["joints"].due(t):
+                self.bus.put("joints", joints_message(rec, names))
+            for key, src in POSE_KEYS.items():
+                if src != "kinematic" and src not in self.cfg.sources:
+                    continue
+                if self.gates[key].due(t):
+                    self.bus.put(key, pose_message(rec[src], src))
+        self.last_rec = recs[-1:].copy()
+
+    def health(self) -> dict[str, Any]:
+        now = time.monotonic_ns()
+        drivers = read_health_table(self.segment.slot("io_health"), now)
+        if self.cfg.processes.camera_process and "slam" in self.cfg.sources:
+            drivers.update(read_health_table(self.segment.slot("camera_health"), now))
+        core = self.core_status_slot.read()[0]
+        sup = self.supervisor_slot.read()[0]
+        n = self.stats_filled
+        stats = loop_stats(self.lateness[:n], self.compute[:n], float(self.cfg.loop.rate_hz),
+                           int(core["overruns"]), int(core["ticks"]), bool(core["sched_fifo"]),
+                           bool(core["memory_locked"]))
+        processes = {name: {"alive": bool(sup["alive"][i]), "restarts": int(sup["restarts"][i])}
+                     for i, name in enumerate(PROCESS_NAMES)}
+        if self.last_rec is not None:
+            rec = self.last_rec[0]
+            mode_code, halt_mask = int(rec["mode"]), int(rec["halt_mask"])
+            controller = CONTROLLERS[int(rec["controller"])]
+            selected = SOURCE_OF_CODE[int(rec["selected"])]
+        else:
+            mode_code, halt_mask, controller, selected = 0, int(core["halt_mask"]), "idle", None
+        msg = health_message(now, mode_code, halt_mask, drivers, stats, processes, controller)
+        msg["selected_source"] = selected
+        msg["config_generation"] = self.config_generation
+        return msg
+
+    # -- commands -----------------------------------------------------------------------
+    def cmd_status(self, args: dict[str, Any]) -> dict[str, Any]:
+        h = self.health()
+        h["config_path"] = self.config_path
+        h["key_root"] = self.cfg.key_root
+        h["published"] = dict(self.bus.published)
+        return h
+
+    def cmd_reload(self, args: dict[str, Any]) -> dict[str, Any]:
+        path = args.get("path", self.config_path)
+        if not path:
+            raise CommandError("no config path: the gateway was started on the bundled default; pass {\"path\": ...}")
+        try:
+            new = load_config(path)
+        except ConfigError as exc:
+            raise CommandError(f"config refused, the running one is kept: {exc}") from None
+        changed = restart_only_changes(self.cfg, new)
+        if changed:
+            raise CommandError(f"config refused, the running one is kept: these keys need a restart: {', '.join(changed)}")
+        blob = json.dumps(new.model_dump(mode="json")).encode()
+        if len(blob) > CONFIG_BLOB_BYTES:
+            raise CommandError(f"config too large to hand to the core ({len(blob)} bytes > {CONFIG_BLOB_BYTES})")
+        self.config_generation += 1
+        rec = self.config_slot.begin()
+        rec["generation"] = self.config_generation
+        rec["length"] = len(blob)
+        rec["data"][: len(blob)] = np.frombuffer(blob, np.uint8)
+        self.config_slot.commit()
+        self.cfg = new
+        self.config_path = str(path)
+        self.gates = self._make_gates(new)
+        self._validator = Pipeline(pipeline_params(new))
+        return {"generation": self.config_generation, "path": str(path)}
+
+    def _request(self, controller: str, target: np.ndarray | None = None) -> dict[str, Any]:
+        try:
+            self._validator.request_controller(controller, target)
+        except ControlRequestError as exc:
+            raise CommandError(str(exc)) from None
+        mode = mode_name(int(self.last_rec[0]["mode"])) if self.last_rec is not None else "HALT"
+        if controller != "idle" and mode == "HALT":
+            raise CommandError(f"refused: the gateway is in HALT ({', '.join(self.health()['halt_reasons'])})")
+        self.request_counter += 1
+        rec = self.request_slot.begin()
+        rec["request"] = self.request_counter
+        rec["controller"] = CONTROLLERS.index(controller)
+        if target is not None:
+            rec["target"] = target
+        self.request_slot.commit()
+        return {"controller": controller, "request": self.request_counter}
+
+    def cmd_goto(self, args: dict[str, Any]) -> dict[str, Any]:
+        if "joints" not in args:
+            raise CommandError('goto needs {"joints": [one value per joint]}')
+        try:
+            target = np.asarray(args["joints"], dtype=float)
+        except (TypeError, ValueError):
+            raise CommandError(f"joints must be numbers, got {args['joints']!r}") from None
+        return self._request("joint_goto", target)
+
+    def cmd_abort(self, args: dict[str, Any]) -> dict[str, Any]:
+        return self._request("idle")
+
+    def cmd_mode(self, args: dict[str, Any]) -> dict[str, Any]:
+        controller = args.get("controller")
+        if controller not in ("idle", "hold"):
+            raise CommandError(f"controller must be 'idle' or 'hold', got {controller!r}")
+        return self._request(controller)
+
+    # -- main loop ----------------------------------------------------------------------
+    async def run(self) -> None:
+        await self.host.start_all()
+        self.bus.open()
+        self.bus.command("status", self.cmd_status)
+        self.bus.command("config/reload", self.cmd_reload)
+        self.bus.command("positioning/goto", self.cmd_goto)
+        self.bus.command("positioning/abort", self.cmd_abort)
+        self.bus.command("mode", self.cmd_mode)
+        self.telemetry.start_at_head()
+        health_gate_period = 1.0 / self.cfg.rate_hz("health")
+        next_health = time.monotonic()
+        ready = False
+        try:
+            while not self.stop_event.is_set():
+                now_ns = time.monotonic_ns()
+                sup = self.supervisor_slot.read()[0]
+                if sup["core_dead"] and not getattr(self.valves, "outputs_safe", True):
+                    await self._valves_safe()
+                if sup["shutdown"]:
+                    break
+                self.heartbeat += 1
+                ready = ready or self.host.all_up()
+                self.status_slot.write(heartbeat=self.heartbeat, t_ns=now_ns, pid=os.getpid(), ready=ready,
+                                       output_path_ok=bool(getattr(self.valves, "output_path_ok", False)),
+                                       valves_safe=bool(getattr(self.valves, "outputs_safe", True)))
+                with self.bus.lock:
+                    self.drain_telemetry()
+                    self.host.write_health(now_ns)
+                    if time.monotonic() >= next_health:
+                        next_health += health_gate_period
+                        if next_health < time.monotonic():
+                            next_health = time.monotonic() + health_gate_period
+                        self.bus.put("health", self.health())
+                await self.host.retry_failed()
+                await asyncio.sleep(0.005)
+        finally:
+            await self.shutdown()
+
+    async def _valves_safe(self) -> None:
+        safe = getattr(self.valves, "safe_state", None)
+        if safe is not None:
+            try:
+                await safe()
+            except Exception as exc:
+                log.error("valves did not reach their safe state: %s", exc)
+
+    async def shutdown(self) -> None:
+        # Valves first: outputs to their safe state before anything else stops.
+        await self._valves_safe()
+        await self.host.stop(["valves"])
+        self.status_slot.write(heartbeat=self.heartbeat + 1, t_ns=time.monotonic_ns(), pid=os.getpid(),
+                               ready=False, output_path_ok=False, valves_safe=True)
+        await self.host.stop([n for n in self.host.drivers if n != "valves"])
+        self.bus.close()
+        if self.sim is not None:
+            self.sim.close()
+
+
+def io_main(config_json: str, config_path: str | None, segment_name: str) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    cfg = parse_config(json.loads(config_json), config_path or "<io>")
+    logging.basicConfig(level=cfg.log_level, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
+    service = IoService(cfg, config_path, segment_name)
+
+    async def main() -> None:
+        loop = asyncio.get_running_loop()
+        loop.add_signal_handler(signal.SIGTERM, service.stop_event.set)
+        await service.run()
+
+    asyncio.run(main())
+    service.segment.close()

@@ -1,0 +1,104 @@
+"""Adapters that hand mailboxes to drivers without drivers importing the gateway."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from gateway.mailbox import SharedSegment, Slot
+from gateway.records import sim_layout
+
+
+class SlotWriter:
+    """``drivers.base.SampleWriter`` over a latest-value slot."""
+
+    def __init__(self, slot: Slot) -> None:
+        self.slot = slot
+
+    def write(self, t_ns: int, valid: Any, **fields: Any) -> None:
+        """``valid``: a bool, or one per element for per-joint records."""
+        rec = self.slot.begin()
+        try:
+            rec["t_ns"] = t_ns
+            rec["valid"] = valid
+            for key, value in fields.items():
+                rec[key] = value
+        finally:
+            self.slot.commit()
+
+
+class SlotReader:
+    """``drivers.base.CommandReader`` over a latest-value slot."""
+
+    def __init__(self, slot: Slot) -> None:
+        self.slot = slot
+        self._out = np.zeros(1, slot.dtype)
+
+    def read(self) -> Any:
+        return self.slot.read(self._out)[0]
+
+
+class SimLink:
+    """The io/camera side of the simulation's shared memory.
+
+    Attaches lazily and re-attaches after the simulator restarts, so a gateway can be
+    started before ``hdlr-gateway sim`` and survive its restart.
+    """
+
+    def __init__(self, shm_name: str, n_joints: int, stale_after_ms: float = 200.0) -> None:
+        self.shm_name = shm_name
+        self.layout = sim_layout(n_joints)
+        self.stale_after_ns = int(stale_after_ms * 1e6)
+        self.segment: SharedSegment | None = None
+        self._truth = np.zeros(1, self.layout.entries["truth"].dtype)
+        self._faults = np.zeros(1, self.layout.entries["faults"].dtype)
+        self._status = np.zeros(1, self.layout.entries["status"].dtype)
+        self._next_attach = 0.0
+
+    def _attach(self) -> bool:
+        if self.segment is not None:
+            return True
+        now = time.monotonic()
+        if now < self._next_attach:
+            return False
+        self._next_attach = now + 0.5
+        try:
+            self.segment = SharedSegment(self.layout, self.shm_name)
+        except (FileNotFoundError, ValueError):
+            self.segment = None
+        return self.segment is not None
+
+    def _alive(self) -> bool:
+        if not self._attach():
+            return False
+        assert self.segment is not None
+        st = self.segment.slot("status").read(self._status)[0]
+        if time.monotonic_ns() - int(st["t_ns"]) > self.stale_after_ns:
+            # The simulator stopped or restarted with a new segment: attach again later.
+            self.segment.close()
+            self.segment = None
+            return False
+        return True
+
+    def truth(self) -> Any:
+        if not self._alive():
+            return None
+        assert self.segment is not None
+        return self.segment.slot("truth").read(self._truth)[0]
+
+    def faults(self) -> Any:
+        if self.segment is None:
+            return np.zeros(1, self._faults.dtype)[0]
+        return self.segment.slot("faults").read(self._faults)[0]
+
+    def write_valves(self, t_ns: int, valves: np.ndarray, enabled: bool) -> None:
+        if self.segment is None:
+            return
+        self.segment.slot("valves").write(t_ns=t_ns, valves=valves, enabled=enabled)
+
+    def close(self) -> None:
+        if self.segment is not None:
+            self.segment.close()
+            self.segment = None

@@ -1,0 +1,75 @@
+"""JSON messages of the Zenoh contract (DESIGN.md "Zenoh interface"; README documents them)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from core.se3 import quat_from_matrix
+from gateway.records import MODES, halt_reason_names
+
+SOURCE_OF_CODE = {0: None, 1: "slam", 2: "marker", 3: "fused"}
+
+
+def _floats(a: np.ndarray) -> list[float]:
+    return [float(x) for x in a]
+
+
+def pose_message(field: Any, source: str, frame: str = "base") -> dict[str, Any]:
+    """A telemetry pose (4x4 ``T``, ``valid``, ``t_ns``) as the contract's pose message."""
+    T = np.asarray(field["T"])
+    return {
+        "t_ns": int(field["t_ns"]),
+        "frame": frame,
+        "position": _floats(T[:3, 3]),
+        "quaternion": _floats(quat_from_matrix(T[:3, :3])),
+        "valid": bool(field["valid"]),
+        "source": source,
+    }
+
+
+def joints_message(rec: Any, names: tuple[str, ...]) -> dict[str, Any]:
+    return {
+        "t_ns": int(rec["joints_t_ns"]),
+        "names": list(names),
+        "positions": _floats(rec["joint_positions"]),
+        "valid": [bool(v) for v in rec["joint_valid"]],
+        "valves": _floats(rec["valves"]),
+        "valves_enabled": bool(rec["valves_enabled"]),
+    }
+
+
+def loop_stats(lateness_ns: np.ndarray, compute_ns: np.ndarray, rate_hz: float, overruns: int,
+               ticks: int, sched_fifo: bool, memory_locked: bool) -> dict[str, Any]:
+    def pct(a: np.ndarray, q: float) -> float | None:
+        return float(np.percentile(a, q)) / 1e3 if len(a) else None
+
+    return {
+        "rate_hz": rate_hz,
+        "lateness_us": {"p50": pct(lateness_ns, 50), "p99": pct(lateness_ns, 99),
+                        "max": float(lateness_ns.max()) / 1e3 if len(lateness_ns) else None},
+        "overruns": int(overruns),
+        "compute_us": {"p50": pct(compute_ns, 50), "p99": pct(compute_ns, 99)},
+        "ticks": int(ticks),
+        "window_ticks": int(len(lateness_ns)),
+        "sched_fifo": bool(sched_fifo),
+        "memory_locked": bool(memory_locked),
+    }
+
+
+def mode_name(code: int) -> str:
+    return MODES[int(code)]
+
+
+def health_message(t_ns: int, mode_code: int, halt_mask: int, drivers: dict[str, dict[str, Any]],
+                   loop: dict[str, Any], processes: dict[str, Any], controller: str) -> dict[str, Any]:
+    return {
+        "t_ns": int(t_ns),
+        "mode": mode_name(mode_code),
+        "halt_reasons": halt_reason_names(int(halt_mask)),
+        "controller": controller,
+        "drivers": drivers,
+        "loop": loop,
+        "processes": processes,
+    }

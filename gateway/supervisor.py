@@ -1,0 +1,272 @@
+"""The supervisor: the gateway's main process (what systemd starts).
+
+It creates the shared-memory segment, spawns the core, io and camera processes (and the
+embedded simulation), watches them, and orchestrates shutdown:
+
+* a child that dies is seen at once through its process sentinel (and a hung one through
+  its stale heartbeat): the core is told to HALT, health reports it, and the child is
+  restarted (``processes.restart_children``, at most ``processes.max_restarts`` times);
+* if the core process dies, the io process zeroes the valves and the gateway exits with
+  ``EXIT_CORE_DIED`` so that systemd restarts it;
+* on SIGTERM/SIGINT: valves to their safe state first (io), then drivers, then processes
+  joined, then the segment unlinked.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import multiprocessing as mp
+import multiprocessing.connection
+import signal
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+from gateway.camera_process import camera_main
+from gateway.config import GatewayConfig
+from gateway.core_process import core_main
+from gateway.io_process import io_main
+from gateway.mailbox import SharedSegment, unlink_segment
+from gateway.records import MODES, PROCESS_NAMES, layout_for
+from gateway.sim_process import sim_main
+from gateway.systemd_notify import SystemdNotifier, WatchdogFeeder
+
+log = logging.getLogger("hdlr.supervisor")
+
+EXIT_OK = 0
+EXIT_CORE_DIED = 3
+EXIT_START_FAILED = 4
+SPAWN = mp.get_context("spawn")  # fork after zenoh.open hangs (DESIGN.md)
+STARTUP_GRACE_S = 15.0  # first heartbeat of a freshly spawned child (imports take seconds)
+
+
+@dataclass
+class Child:
+    name: str
+    target: Callable
+    args: tuple
+    process: mp.Process | None = None
+    restarts: int = 0
+    started_at: float = 0.0
+    last_beat: int = -1
+    last_beat_at: float = 0.0
+
+    def start(self) -> None:
+        self.process = SPAWN.Process(target=self.target, args=self.args, name=f"hdlr-{self.name}", daemon=False)
+        self.process.start()
+        self.started_at = time.monotonic()
+        self.last_beat, self.last_beat_at = -1, self.started_at
+
+
+@dataclass
+class Event:
+    t: float
+    text: str
+
+
+class Gateway:
+    def __init__(self, cfg: GatewayConfig, config_path: str | None = None) -> None:
+        self.cfg = cfg
+        self.config_path = config_path
+        self.segment: SharedSegment | None = None
+        self.children: dict[str, Child] = {}
+        self.stop_requested = False
+        self.exit_code = EXIT_OK
+        self.events: list[Event] = []
+        self.notifier = SystemdNotifier()
+        self.feeder: WatchdogFeeder | None = None
+        self.ready_sent = False
+        self._last_status = 0.0
+        self._halt_children: set[str] = set()
+
+    # -- start --------------------------------------------------------------------------
+    def start(self) -> None:
+        cfg = self.cfg
+        config_json = json.dumps(cfg.model_dump(mode="json"))
+        self.segment = SharedSegment(layout_for(cfg), create=True)
+        name = self.segment.name
+        if cfg.sim is not None and cfg.sim.embedded:
+            self.children["sim"] = Child("sim", sim_main, (config_json, None, True))
+        self.children["core"] = Child("core", core_main, (config_json, name))
+        self.children["io"] = Child("io", io_main, (config_json, self.config_path, name))
+        if cfg.processes.camera_process and "slam" in cfg.sources:
+            self.children["camera"] = Child("camera", camera_main, (config_json, name))
+        for child in self.children.values():
+            child.start()
+        self.feeder = WatchdogFeeder(self.notifier, self._core_heartbeat)
+        self._write_supervisor()
+
+    def _core_heartbeat(self) -> int:
+        assert self.segment is not None
+        return int(self.segment.slot("core_status").read()[0]["heartbeat"])
+
+    def _write_supervisor(self, shutdown: bool = False, core_dead: bool = False) -> None:
+        assert self.segment is not None
+        alive = [bool(c.process is not None and c.process.is_alive()) if (c := self.children.get(n)) else False
+                 for n in PROCESS_NAMES]
+        restarts = [self.children[n].restarts if n in self.children else 0 for n in PROCESS_NAMES]
+        self.segment.slot("supervisor").write(
+            t_ns=time.monotonic_ns(), shutdown=shutdown, halt_mask=1 if self._halt_children else 0,
+            core_dead=core_dead, restarts=restarts, alive=alive)
+
+    # -- watch --------------------------------------------------------------------------
+    def run(self, duration_s: float | None = None) -> int:
+        """Run until a signal, ``duration_s``, or the core's death; return the exit code."""
+        self._install_signals()
+        start = time.monotonic()
+        try:
+            while not self.stop_requested:
+                if duration_s is not None and time.monotonic() - start >= duration_s:
+                    break
+                self.poll(timeout_s=0.02)
+        finally:
+            self.shutdown()
+        return self.exit_code
+
+    def poll(self, timeout_s: float = 0.02) -> None:
+        sentinels = {c.process.sentinel: c for c in self.children.values() if c.process is not None}
+        ready = mp.connection.wait(list(sentinels), timeout=timeout_s)
+        for sentinel in ready:
+            self._child_died(sentinels[sentinel], "exited")
+        self._check_heartbeats()
+        self._notify()
+
+    def _heartbeat_of(self, name: str) -> int:
+        assert self.segment is not None
+        slot = {"core": "core_status", "io": "io_status", "camera": "camera_status"}.get(name)
+        if slot is None:
+            return -2  # the simulation is watched by its sentinel only
+        return int(self.segment.slot(slot).read()[0]["heartbeat"])
+
+    def _check_heartbeats(self) -> None:
+        now = time.monotonic()
+        timeout = self.cfg.processes.heartbeat_timeout_ms / 1e3
+        for child in list(self.children.values()):
+            beat = self._heartbeat_of(child.name)
+            if child.process is None:
+                continue
+            if beat == -2:
+                if child.name in self._halt_children and child.process.is_alive() and now - child.started_at > 1.0:
+                    self._halt_children.discard(child.name)
+                    self._write_supervisor()
+                continue
+            if beat != child.last_beat:
+                if child.last_beat != -1 or beat > 0:
+                    child.last_beat_at = now
+                child.last_beat = beat
+                if child.name in self._halt_children and beat > 0 and child.last_beat_at > child.started_at:
+                    self._halt_children.discard(child.name)
+                    self._write_supervisor()
+                continue
+            grace = STARTUP_GRACE_S if child.last_beat_at <= child.started_at else timeout
+            if now - child.last_beat_at > grace:
+                self._child_died(child, f"hung (no heartbeat for {now - child.last_beat_at:.3f} s)")
+
+    def _child_died(self, child: Child, how: str) -> None:
+        assert child.process is not None
+        if child.process.is_alive():
+            child.process.kill()
+        child.process.join(timeout=2.0)
+        code = child.process.exitcode
+        self._event(f"{child.name} process {how} (exit code {code})")
+        if child.name == "core":
+            self._core_died()
+            return
+        self._halt_children.add(child.name)
+        self._write_supervisor()
+        if child.name == "sim":
+            assert self.cfg.sim is not None
+            unlink_segment(self.cfg.sim.shm_name, registered_here=True)
+        if self.cfg.processes.restart_children and child.restarts < self.cfg.processes.max_restarts:
+            child.restarts += 1
+            child.start()
+            self._event(f"{child.name} process restarted ({child.restarts}/{self.cfg.processes.max_restarts})")
+        else:
+            self._event(f"{child.name} process not restarted: the gateway stops")
+            self.exit_code = EXIT_CORE_DIED
+            self.stop_requested = True
+        self._write_supervisor()
+
+    def _core_died(self) -> None:
+        # The valves must not keep the last command: io zeroes them on core_dead, and its
+        # valve sink also zeroes any command older than valves.command_timeout_ms.
+        self._halt_children.add("core")
+        self._write_supervisor(core_dead=True)
+        assert self.segment is not None
+        deadline = time.monotonic() + 1.0
+        io = self.segment.slot("io_status")
+        while time.monotonic() < deadline and not bool(io.read()[0]["valves_safe"]):
+            time.sleep(0.005)
+        self.exit_code = EXIT_CORE_DIED
+        self.stop_requested = True
+
+    def _event(self, text: str) -> None:
+        self.events.append(Event(time.monotonic(), text))
+        log.warning(text)
+
+    # -- systemd ------------------------------------------------------------------------
+    def all_ready(self) -> bool:
+        assert self.segment is not None
+        if self._core_heartbeat() <= 0 or not bool(self.segment.slot("io_status").read()[0]["ready"]):
+            return False
+        if "camera" in self.children and not bool(self.segment.slot("camera_status").read()[0]["ready"]):
+            return False
+        return True
+
+    def status_text(self) -> str:
+        assert self.segment is not None
+        st = self.segment.slot("core_status").read()[0]
+        return (f"mode {MODES[int(st['mode'])]}, {int(st['ticks'])} ticks at {self.cfg.loop.rate_hz} Hz, "
+                f"{int(st['overruns'])} overruns, SCHED_FIFO {'on' if st['sched_fifo'] else 'off'}")
+
+    def _notify(self) -> None:
+        now = time.monotonic()
+        if not self.ready_sent and self.all_ready():
+            self.ready_sent = True
+            self.notifier.ready(self.status_text())
+            self._event("all drivers up: READY")
+        if self.feeder is not None:
+            self.feeder.poll(now)
+        if self.notifier.enabled and now - self._last_status >= 1.0:
+            self._last_status = now
+            self.notifier.status(self.status_text())
+
+    # -- stop ---------------------------------------------------------------------------
+    def _install_signals(self) -> None:
+        def on_signal(signum, frame) -> None:
+            self.stop_requested = True
+
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            try:
+                signal.signal(sig, on_signal)
+            except ValueError:
+                pass  # not the main thread (tests driving a Gateway from a thread)
+
+    def shutdown(self) -> None:
+        if self.segment is None:
+            return
+        self.notifier.stopping("stopping: valves to safe state")
+        self._write_supervisor(shutdown=True, core_dead=self.exit_code == EXIT_CORE_DIED)
+        # io stops its valves first, then the other drivers; the core writes a zero command.
+        order = ["io", "camera", "core", "sim"]
+        for name in order:
+            child = self.children.get(name)
+            if child is None or child.process is None:
+                continue
+            if name == "sim":
+                child.process.terminate()  # the simulator is not a gateway process: told last
+            child.process.join(timeout=5.0)
+            if child.process.is_alive():
+                self._event(f"{name} process did not stop in 5 s: terminated")
+                child.process.terminate()
+                child.process.join(timeout=2.0)
+                if child.process.is_alive():
+                    child.process.kill()
+                    child.process.join(timeout=2.0)
+        if self.cfg.sim is not None and self.cfg.sim.embedded:
+            unlink_segment(self.cfg.sim.shm_name, registered_here=True)
+        self.segment.close()
+        self.segment.unlink()
+        self.segment = None
+        self.notifier.close()

@@ -1,0 +1,62 @@
+"""From the validated config to the objects of ``core`` (which know nothing of YAML)."""
+
+from __future__ import annotations
+
+from gateway.config import GatewayConfig
+from core.pipeline import ControllerParams, PipelineParams, SourceParams
+
+SOURCE_ORDER = ("slam", "marker")
+
+
+def source_names(cfg: GatewayConfig) -> tuple[str, ...]:
+    return tuple(name for name in SOURCE_ORDER if name in cfg.sources)
+
+
+def pipeline_params(cfg: GatewayConfig) -> PipelineParams:
+    sources = []
+    for name in source_names(cfg):
+        src = cfg.sources[name]
+        sources.append(SourceParams(
+            name=name,
+            timeout_ns=int(src.timeout_ms * 1e6),
+            max_deviation_m=src.max_deviation_m,
+            T_base_world=src.extrinsics.T_base_world.matrix(),
+            T_tcp_sensor=src.extrinsics.T_tcp_sensor.matrix(),
+            max_quality=src.max_quality,
+        ))
+    preferred = (cfg.pipeline.preferred_source,) + tuple(
+        n for n in SOURCE_ORDER if n != cfg.pipeline.preferred_source and n in cfg.sources)
+    c = cfg.pipeline.controller
+    return PipelineParams(
+        chain=cfg.kinematics.chain(),
+        encoder_timeout_ns=int(cfg.encoders.timeout_ms * 1e6),
+        sources=tuple(sources),
+        preferred=tuple(n for n in preferred if n in cfg.sources),
+        controller=ControllerParams(kp=c.kp, max_command=c.max_command,
+                                    deadband_compensation=c.deadband_compensation,
+                                    goto_tolerance=c.goto_tolerance),
+    )
+
+
+RESTART_ONLY_KEYS = ("machine", "boom", "loop", "processes", "kinematics", "sim", "zenoh.mode", "zenoh.listen",
+                     "zenoh.connect", "zenoh.multicast_scouting", "encoders.driver", "valves.driver")
+
+
+def restart_only_changes(old: GatewayConfig, new: GatewayConfig) -> list[str]:
+    """Keys whose change needs a restart; a live reload refuses them rather than half-apply."""
+    changed = []
+    a, b = old.model_dump(mode="json"), new.model_dump(mode="json")
+    for key in RESTART_ONLY_KEYS:
+        va, vb = a, b
+        for part in key.split("."):
+            va = va.get(part) if isinstance(va, dict) else None
+            vb = vb.get(part) if isinstance(vb, dict) else None
+        if va != vb:
+            changed.append(key)
+    if set(a["sources"]) != set(b["sources"]):
+        changed.append("sources (set of sources)")
+    else:
+        for name in a["sources"]:
+            if a["sources"][name]["driver"] != b["sources"][name]["driver"]:
+                changed.append(f"sources.{name}.driver")
+    return changed

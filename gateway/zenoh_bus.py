@@ -1,0 +1,130 @@
+"""The Zenoh side of the io process: publishers at per-key rates, liveliness, queryables.
+
+Queryable callbacks run on Zenoh's own threads; they only validate, read shared memory
+and write request slots under a lock, and reply at once.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+from typing import Any, Callable
+
+import zenoh
+
+from gateway.config import ZenohConfig
+
+log = logging.getLogger("hdlr.zenoh")
+
+
+def zenoh_config(z: ZenohConfig) -> zenoh.Config:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(z.mode))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(z.multicast_scouting)))
+    if z.listen:
+        conf.insert_json5("listen/endpoints", json.dumps(z.listen))
+    if z.connect:
+        conf.insert_json5("connect/endpoints", json.dumps(z.connect))
+    return conf
+
+
+class CommandError(Exception):
+    """A command was refused; the message is sent back to the client."""
+
+
+Handler = Callable[[dict[str, Any]], dict[str, Any]]
+
+
+class ZenohBus:
+    def __init__(self, z: ZenohConfig, key_root: str) -> None:
+        self.zcfg = z
+        self.root = key_root
+        self.session: zenoh.Session | None = None
+        self._publishers: dict[str, Any] = {}
+        self._queryables: list[Any] = []
+        self._token = None
+        self.lock = threading.Lock()
+        self.published: dict[str, int] = {}
+
+    def open(self) -> None:
+        self.session = zenoh.open(zenoh_config(self.zcfg))
+        self._token = self.session.liveliness().declare_token(f"{self.root}/alive")
+
+    def publisher(self, key: str):
+        pub = self._publishers.get(key)
+        if pub is None:
+            assert self.session is not None
+            pub = self.session.declare_publisher(f"{self.root}/{key}", encoding=zenoh.Encoding.APPLICATION_JSON)
+            self._publishers[key] = pub
+        return pub
+
+    def put(self, key: str, message: dict[str, Any]) -> None:
+        self.publisher(key).put(json.dumps(message, separators=(",", ":")))
+        self.published[key] = self.published.get(key, 0) + 1
+
+    def command(self, name: str, handler: Handler) -> None:
+        """Declare ``<root>/cmd/<name>``; the handler gets the JSON payload (or {})."""
+        assert self.session is not None
+        key = f"{self.root}/cmd/{name}"
+
+        def on_query(query: zenoh.Query) -> None:
+            try:
+                raw = query.payload.to_string() if query.payload is not None else ""
+                try:
+                    args = json.loads(raw) if raw.strip() else {}
+                except json.JSONDecodeError as exc:
+                    raise CommandError(f"payload is not JSON: {exc}") from None
+                if not isinstance(args, dict):
+                    raise CommandError("payload must be a JSON object")
+                with self.lock:
+                    result = handler(args)
+                query.reply(key, json.dumps({"ok": True, **result}), encoding=zenoh.Encoding.APPLICATION_JSON)
+            except CommandError as exc:
+                query.reply_err(json.dumps({"ok": False, "error": str(exc)}))
+            except Exception as exc:  # a handler bug answers the client instead of killing io
+                log.exception("command %s failed", name)
+                query.reply_err(json.dumps({"ok": False, "error": f"internal error: {type(exc).__name__}: {exc}"}))
+
+        self._queryables.append(self.session.declare_queryable(key, on_query))
+
+    def close(self) -> None:
+        for q in self._queryables:
+            try:
+                q.undeclare()
+            except Exception:
+                pass
+        self._queryables.clear()
+        if self._token is not None:
+            try:
+                self._token.undeclare()
+            except Exception:
+                pass
+        for pub in self._publishers.values():
+            try:
+                pub.undeclare()
+            except Exception:
+                pass
+        self._publishers.clear()
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+
+
+class RateGate:
+    """Decimates a stream of records to a rate, in the records' own time.
+
+    A record at time t is published when t has reached the key's next due time; the due
+    time then advances by one period (re-anchored if the stream paused), so a 50 Hz key
+    carries 50 messages per second of loop time however the io process batches them.
+    """
+
+    def __init__(self, rate_hz: float) -> None:
+        self.period_ns = int(round(1e9 / rate_hz))
+        self.next_due = 0
+
+    def due(self, t_ns: int) -> bool:
+        if t_ns < self.next_due:
+            return False
+        self.next_due = self.next_due + self.period_ns if t_ns - self.next_due < self.period_ns else t_ns + self.period_ns
+        return True
