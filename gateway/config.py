@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import importlib.resources
 import math
+import types
+import typing
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -110,6 +112,11 @@ class ProcessesConfig(Strict):
     camera_process: bool = True
 
 
+PUBLISHED_KEYS = ("joints", "tcp/kinematic", "tcp/slam", "tcp/marker", "tcp/fused", "fusion", "health", "target")
+DEFAULT_RATES_HZ = {"joints": 50.0, "tcp/kinematic": 50.0, "tcp/slam": 50.0, "tcp/marker": 50.0,
+                    "tcp/fused": 50.0, "fusion": 10.0, "health": 2.0, "target": 10.0}
+
+
 class ZenohConfig(Strict):
     mode: Literal["peer", "client"] = "peer"
     listen: list[str] = []
@@ -126,10 +133,13 @@ class ZenohConfig(Strict):
                 raise ValueError(f"endpoint {e!r} is not a Zenoh locator like 'tcp/127.0.0.1:7447'")
         return endpoints
 
-
-PUBLISHED_KEYS = ("joints", "tcp/kinematic", "tcp/slam", "tcp/marker", "tcp/fused", "fusion", "health", "target")
-DEFAULT_RATES_HZ = {"joints": 50.0, "tcp/kinematic": 50.0, "tcp/slam": 50.0, "tcp/marker": 50.0,
-                    "tcp/fused": 50.0, "fusion": 10.0, "health": 2.0, "target": 10.0}
+    @field_validator("rates_hz")
+    @classmethod
+    def _published(cls, rates: dict[str, float]) -> dict[str, float]:
+        unknown = sorted(set(rates) - set(PUBLISHED_KEYS))
+        if unknown:
+            raise ValueError(f"unknown keys {unknown}; expected some of {list(PUBLISHED_KEYS)}")
+        return rates
 
 
 class ExtrinsicsConfig(Strict):
@@ -222,13 +232,6 @@ class GatewayConfig(Strict):
             raise ValueError("at least one visual source (slam or marker) is required")
         return sources
 
-    @model_validator(mode="after")
-    def _rates(self) -> "GatewayConfig":
-        unknown = set(self.zenoh.rates_hz) - set(PUBLISHED_KEYS)
-        if unknown:
-            raise ValueError(f"zenoh.rates_hz: unknown keys {sorted(unknown)}; expected some of {list(PUBLISHED_KEYS)}")
-        return self
-
     def driver_blocks(self) -> dict[str, dict[str, Any]]:
         """Driver name -> its raw config block."""
         blocks = {"encoders": self.encoders.driver, "valves": self.valves.driver}
@@ -241,31 +244,83 @@ class GatewayConfig(Strict):
 
 
 def _loc(loc: tuple[Any, ...]) -> str:
-    return ".".join(str(p) for p in loc) or "(top level)"
+    out = ""
+    for p in loc:
+        if p == "[key]":  # pydantic's marker for "the key itself" of a dict entry
+            continue
+        out += f"[{p}]" if isinstance(p, int) else (f".{p}" if out else str(p))
+    return out or "(top level)"
 
 
-def _format_pydantic(err: ValidationError, prefix: tuple[Any, ...] = ()) -> list[str]:
+def _model_at(model: Any, path: tuple[Any, ...]) -> type[BaseModel] | None:
+    """The pydantic model found at ``path`` below ``model``, or None."""
+    def unwrap(t: Any) -> Any:
+        while True:
+            origin = typing.get_origin(t)
+            if origin is Annotated:
+                t = typing.get_args(t)[0]
+            elif origin in (typing.Union, types.UnionType):
+                models = [a for a in typing.get_args(t) if isinstance(a, type) and issubclass(a, BaseModel)]
+                return models[0] if len(models) == 1 else None
+            else:
+                return t
+
+    t: Any = model
+    for part in path:
+        t = unwrap(t)
+        origin, args = typing.get_origin(t), typing.get_args(t)
+        if isinstance(t, type) and issubclass(t, BaseModel):
+            field = t.model_fields.get(part) if isinstance(part, str) else None
+            if field is None:
+                return None
+            t = field.annotation
+        elif origin is list and args:
+            t = args[0]
+        elif origin is tuple and args and isinstance(part, int):
+            t = args[0] if args[-1] is Ellipsis else args[min(part, len(args) - 1)]
+        elif origin is dict and len(args) == 2:
+            t = args[1]
+        else:
+            return None
+    t = unwrap(t)
+    return t if isinstance(t, type) and issubclass(t, BaseModel) else None
+
+
+def _format_pydantic(err: ValidationError, prefix: tuple[Any, ...] = (),
+                     model: type[BaseModel] | None = None) -> list[str]:
+    """One line per pydantic error: key path, value, expectation.  ``model`` is the model
+    validated at ``prefix``, used to list the allowed keys when a key is unknown."""
     problems = []
     for e in err.errors():
-        loc = prefix + tuple(e["loc"])
+        rel = tuple(e["loc"])
+        loc = prefix + rel
         value = e.get("input")
         shown = repr(value)
         if len(shown) > 80:
             shown = shown[:77] + "..."
-        if e["type"] == "missing":
+        msg = e["msg"].removeprefix("Value error, ")
+        if e["type"] == "missing" and rel and isinstance(rel[-1], int):
+            problems.append(f"{_loc(loc[:-1])}: too few items, item {rel[-1]} is missing")
+        elif e["type"] == "missing":
             problems.append(f"{_loc(loc)}: required key is missing")
         elif e["type"] == "extra_forbidden":
-            problems.append(f"{_loc(loc)}: unknown key (value {shown}); check the spelling against the README")
+            parent = _model_at(model, rel[:-1]) if model is not None else None
+            expected = (f"expected one of: {', '.join(parent.model_fields)}" if parent is not None
+                        else "check the spelling against the README")
+            problems.append(f"{_loc(loc)}: unknown key (value {shown}); {expected}")
         else:
-            problems.append(f"{_loc(loc)} = {shown}: {e['msg']}")
+            problems.append(f"{_loc(loc)} = {shown}: {msg}")
     return problems
 
 
 def validate_driver_block(where: tuple[Any, ...], block: Any) -> tuple[DriverConfig | None, list[str]]:
-    from gateway.registry import UnknownDriverError, driver_class
+    from gateway.registry import UnknownDriverError, available_types, driver_class
 
     if not isinstance(block, dict) or "type" not in block:
         return None, [f"{_loc(where)}: a driver block needs a 'type' key naming the driver"]
+    if not isinstance(block["type"], str):
+        return None, [f"{_loc(where + ('type',))} = {block['type']!r}: expected a driver type name; "
+                      f"known types: {', '.join(available_types())}"]
     try:
         cls = driver_class(block["type"])
     except UnknownDriverError as exc:
@@ -273,21 +328,39 @@ def validate_driver_block(where: tuple[Any, ...], block: Any) -> tuple[DriverCon
     try:
         return cls.Config.model_validate(block), []
     except ValidationError as exc:
-        return None, _format_pydantic(exc, where)
+        return None, _format_pydantic(exc, where, cls.Config)
+
+
+def _raw_driver_blocks(data: dict[str, Any]) -> list[tuple[tuple[str, ...], Any]]:
+    """(key path, block) of every driver mapping in the unvalidated YAML data (a driver
+    block that is not a mapping is reported by the schema)."""
+    found = []
+    for section in ("encoders", "valves"):
+        if isinstance(data.get(section), dict) and isinstance(data[section].get("driver"), dict):
+            found.append(((section, "driver"), data[section]["driver"]))
+    sources = data.get("sources")
+    if isinstance(sources, dict):
+        for name, src in sources.items():
+            if isinstance(src, dict) and isinstance(src.get("driver"), dict):
+                found.append((("sources", str(name), "driver"), src["driver"]))
+    return found
 
 
 def parse_config(data: Any, path: str = "<config>") -> GatewayConfig:
+    if data is None:
+        raise ConfigError(path, ["(top level): the file is empty; expected a mapping of keys "
+                                 "(machine, boom, kinematics, encoders, sources, valves, ...)"])
     if not isinstance(data, dict):
         raise ConfigError(path, [f"(top level) = {type(data).__name__}: expected a mapping of keys"])
+    # Driver blocks are checked by their driver's own model, also when the schema fails,
+    # so that every problem of the file is reported at once.
+    problems: list[str] = []
+    for where, block in _raw_driver_blocks(data):
+        problems += validate_driver_block(where, block)[1]
     try:
         cfg = GatewayConfig.model_validate(data)
     except ValidationError as exc:
-        raise ConfigError(path, _format_pydantic(exc)) from None
-    problems: list[str] = []
-    where = {"encoders": ("encoders", "driver"), "valves": ("valves", "driver")}
-    for name, block in cfg.driver_blocks().items():
-        _, errs = validate_driver_block(where.get(name, ("sources", name, "driver")), block)
-        problems += errs
+        raise ConfigError(path, _format_pydantic(exc, (), GatewayConfig) + problems) from None
     try:
         cfg.kinematics.chain()
     except ValueError as exc:
@@ -305,6 +378,7 @@ def parse_config(data: Any, path: str = "<config>") -> GatewayConfig:
 
 
 def _load_extrinsics_files(cfg: GatewayConfig, base_dir: Path, path: str) -> None:
+    problems: list[str] = []
     for name, src in cfg.sources.items():
         ext = src.extrinsics
         if ext.file is None:
@@ -314,14 +388,25 @@ def _load_extrinsics_files(cfg: GatewayConfig, base_dir: Path, path: str) -> Non
         try:
             doc = yaml.safe_load(file.read_text())
         except OSError as exc:
-            raise ConfigError(path, [f"{where} = {ext.file!r}: cannot read {file}: {exc.strerror}"]) from None
+            problems.append(f"{where} = {ext.file!r}: cannot read {file}: {exc.strerror}")
+            continue
+        except UnicodeDecodeError as exc:
+            problems.append(f"{where} = {ext.file!r}: {file} is not UTF-8 text: {exc.reason}")
+            continue
         except yaml.YAMLError as exc:
-            raise ConfigError(path, [f"{where} = {ext.file!r}: {file} is not valid YAML: {exc}"]) from None
+            problems.append(f"{where} = {ext.file!r}: {file} is not valid YAML: {exc}")
+            continue
         try:
-            src.extrinsics = ExtrinsicsConfig.model_validate(extrinsics_from_calibration(doc) | {"file": ext.file})
+            fields = {"epsilon_calib": ext.epsilon_calib} | extrinsics_from_calibration(doc) | {"file": ext.file}
+            src.extrinsics = ExtrinsicsConfig.model_validate(fields)
         except (ValidationError, ValueError, TypeError) as exc:
             msg = "; ".join(_format_pydantic(exc)) if isinstance(exc, ValidationError) else str(exc)
-            raise ConfigError(path, [f"{where} = {ext.file!r}: {file}: {msg}"]) from None
+            problems.append(f"{where} = {ext.file!r}: {file}: {msg}")
+    if problems:
+        raise ConfigError(path, problems)
+
+
+_CALIB_ROTATION_TOL = 1e-4  # orthonormality of a calibration file's rotation (written rounded)
 
 
 def extrinsics_from_calibration(doc: Any) -> dict[str, Any]:
@@ -334,9 +419,19 @@ def extrinsics_from_calibration(doc: Any) -> dict[str, Any]:
     for key in ("T_tcp_sensor", "T_base_world"):
         if key not in doc:
             raise ValueError(f"missing key {key!r}")
-        T = np.asarray(doc[key], dtype=float)
-        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        try:
+            T = np.asarray(doc[key], dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError(f"{key} must be a finite 4x4 matrix of numbers, got {doc[key]!r}"[:200]) from None
+        if T.shape != (4, 4):
             raise ValueError(f"{key} must be a finite 4x4 matrix, got shape {T.shape}")
+        if not np.all(np.isfinite(T)):
+            raise ValueError(f"{key} must be a finite 4x4 matrix, got NaN or infinite entries")
+        R = T[:3, :3]
+        ortho = float(np.abs(R.T @ R - np.eye(3)).max())
+        if np.abs(T[3] - (0.0, 0.0, 0.0, 1.0)).max() > 1e-9 or ortho > _CALIB_ROTATION_TOL or np.linalg.det(R) < 0:
+            raise ValueError(f"{key} must be a rigid transform [R p; 0 0 0 1] with R a rotation "
+                             f"(last row {T[3].tolist()}, |RᵀR − I| = {ortho:.2e}, det R = {np.linalg.det(R):.3f})")
         p, q = pose_from_transform(T)
         out[key] = {"position": p.tolist(), "quaternion": q.tolist()}
     if "epsilon_calib" in doc:
@@ -350,6 +445,8 @@ def load_config(path: str | Path) -> GatewayConfig:
         text = path.read_text()
     except OSError as exc:
         raise ConfigError(str(path), [f"cannot read the file: {exc.strerror}"]) from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(str(path), [f"not UTF-8 text: {exc.reason} at byte {exc.start}"]) from None
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:

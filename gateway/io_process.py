@@ -120,7 +120,8 @@ class IoService:
         stats = loop_stats(self.lateness[:n], self.compute[:n], float(self.cfg.loop.rate_hz),
                            int(core["overruns"]), int(core["ticks"]), bool(core["sched_fifo"]),
                            bool(core["memory_locked"]))
-        processes = {name: {"alive": bool(sup["alive"][i]), "restarts": int(sup["restarts"][i])}
+        processes = {name: {"alive": bool(sup["alive"][i]), "restarts": int(sup["restarts"][i]),
+                            "pid": int(sup["pids"][i]) or None}
                      for i, name in enumerate(PROCESS_NAMES)}
         if self.last_rec is not None:
             rec = self.last_rec[0]

@@ -153,8 +153,10 @@ class Slot:
 
     def write_record(self, record: np.ndarray) -> None:
         self._seq[0] += 1
-        self._rec[0] = record
-        self._seq[0] += 1
+        try:
+            self._rec[0] = record
+        finally:
+            self._seq[0] += 1  # as in write(): a failed assignment must not leave it odd
 
     # -- reader side --------------------------------------------------------------
     @property
@@ -239,8 +241,9 @@ class Ring:
         self._head[0] = idx + 1
 
     def push(self, record: np.ndarray | np.void) -> None:
-        rec_view = self.push_begin()
-        rec_view[...] = record
+        self.push_begin()
+        # Assign through the array: the np.void that push_begin returns has no ``[...]``.
+        self._recs[self._pending[1]] = record
         self.push_commit()
 
     def start_at_head(self) -> None:

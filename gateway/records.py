@@ -77,7 +77,8 @@ DRIVER_HEALTH = np.dtype([("name", f"S32"), ("state", "i4"), ("last_sample_ns", 
 HEALTH_TABLE = np.dtype([("t_ns", "i8"), ("count", "i4"),
                          ("drivers", DRIVER_HEALTH, (MAX_DRIVERS_PER_PROCESS,))])
 SUPERVISOR = np.dtype([("t_ns", "i8"), ("shutdown", "?"), ("halt_mask", "u4"), ("core_dead", "?"),
-                       ("restarts", "u4", (4,)), ("alive", "?", (4,))])
+                       ("restarts", "u4", (4,)), ("alive", "?", (4,)), ("pids", "i8", (4,)),
+                       ("supervisor_pid", "i8")])
 PROCESS_NAMES = ("core", "io", "camera", "sim")
 CONFIG_BLOB = np.dtype([("generation", "u8"), ("length", "u4"), ("data", "u1", (CONFIG_BLOB_BYTES,))])
 

@@ -135,7 +135,9 @@ class Simulation:
         self._pubs["tool"].put(json.dumps(_pose_msg(p.T_base_tool(), now_ns, "truth")))
         self._pubs["joints"].put(json.dumps({"t_ns": now_ns, "names": list(self.cfg.joint_names),
                                              "positions": [float(x) for x in p.q_link],
-                                             "valid": [True] * len(p.q_link)}))
+                                             "valid": [True] * len(p.q_link),
+                                             "valves_enabled": bool(self.truth.record["valves_enabled"]),
+                                             "valves": [float(x) for x in self.valves.record["valves"]]}))
 
     def run(self, duration_s: float | None = None) -> None:
         period_ns = int(1e9 / self.sim.rate_hz)
@@ -155,9 +157,14 @@ class Simulation:
                 time.sleep(remaining * 1e-9)
             elif remaining < -10 * period_ns:
                 deadline = time.monotonic_ns()  # fell far behind: the plant keeps its own dt
+        # A last state, so that observers see the valves as the plant had them at the end.
+        now = time.monotonic_ns()
+        self.step(period_ns * 1e-9, now)
+        self.publish_truth(now)
 
     def close(self) -> None:
         if self.session is not None:
+            time.sleep(0.05)  # let the last truth messages leave before the session closes
             try:
                 self._fault_q.undeclare()
                 for pub in self._pubs.values():

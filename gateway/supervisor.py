@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import multiprocessing as mp
 import multiprocessing.connection
 import signal
@@ -93,9 +94,14 @@ class Gateway:
         if cfg.processes.camera_process and "slam" in cfg.sources:
             self.children["camera"] = Child("camera", camera_main, (config_json, name))
         for child in self.children.values():
-            child.start()
+            self._start_child(child)
         self.feeder = WatchdogFeeder(self.notifier, self._core_heartbeat)
         self._write_supervisor()
+
+    def _start_child(self, child: Child) -> None:
+        child.start()
+        baseline = self._heartbeat_of(child.name)
+        child.last_beat = baseline if baseline != -2 else -1
 
     def _core_heartbeat(self) -> int:
         assert self.segment is not None
@@ -106,9 +112,11 @@ class Gateway:
         alive = [bool(c.process is not None and c.process.is_alive()) if (c := self.children.get(n)) else False
                  for n in PROCESS_NAMES]
         restarts = [self.children[n].restarts if n in self.children else 0 for n in PROCESS_NAMES]
+        pids = [(c.process.pid or 0) if (c := self.children.get(n)) and c.process is not None else 0
+                for n in PROCESS_NAMES]
         self.segment.slot("supervisor").write(
             t_ns=time.monotonic_ns(), shutdown=shutdown, halt_mask=1 if self._halt_children else 0,
-            core_dead=core_dead, restarts=restarts, alive=alive)
+            core_dead=core_dead, restarts=restarts, alive=alive, pids=pids, supervisor_pid=os.getpid())
 
     # -- watch --------------------------------------------------------------------------
     def run(self, duration_s: float | None = None) -> int:
@@ -143,23 +151,22 @@ class Gateway:
         now = time.monotonic()
         timeout = self.cfg.processes.heartbeat_timeout_ms / 1e3
         for child in list(self.children.values()):
-            beat = self._heartbeat_of(child.name)
             if child.process is None:
                 continue
+            beat = self._heartbeat_of(child.name)
             if beat == -2:
                 if child.name in self._halt_children and child.process.is_alive() and now - child.started_at > 1.0:
                     self._halt_children.discard(child.name)
                     self._write_supervisor()
                 continue
-            if beat != child.last_beat:
-                if child.last_beat != -1 or beat > 0:
-                    child.last_beat_at = now
-                child.last_beat = beat
-                if child.name in self._halt_children and beat > 0 and child.last_beat_at > child.started_at:
+            if beat != child.last_beat:  # the slot still holds a dead predecessor's count until then
+                child.last_beat, child.last_beat_at = beat, now
+                if child.name in self._halt_children:
                     self._halt_children.discard(child.name)
                     self._write_supervisor()
                 continue
-            grace = STARTUP_GRACE_S if child.last_beat_at <= child.started_at else timeout
+            first_beat_pending = child.last_beat_at == child.started_at
+            grace = STARTUP_GRACE_S if first_beat_pending else timeout
             if now - child.last_beat_at > grace:
                 self._child_died(child, f"hung (no heartbeat for {now - child.last_beat_at:.3f} s)")
 
@@ -180,7 +187,7 @@ class Gateway:
             unlink_segment(self.cfg.sim.shm_name, registered_here=True)
         if self.cfg.processes.restart_children and child.restarts < self.cfg.processes.max_restarts:
             child.restarts += 1
-            child.start()
+            self._start_child(child)
             self._event(f"{child.name} process restarted ({child.restarts}/{self.cfg.processes.max_restarts})")
         else:
             self._event(f"{child.name} process not restarted: the gateway stops")

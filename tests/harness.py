@@ -1,0 +1,200 @@
+"""Start a real gateway (its own processes, loopback Zenoh) and watch it like a client would."""
+
+from __future__ import annotations
+
+import collections
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import yaml
+import zenoh
+
+REPO = Path(__file__).resolve().parent.parent
+DEFAULT_YAML = REPO / "config" / "default.yaml"
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def make_config(tmp_path: Path, mutate: Callable[[dict], None] | None = None, name: str = "gw.yaml") -> tuple[Path, dict]:
+    """default.yaml on a free loopback port, with its own simulation segment name."""
+    data = yaml.safe_load(DEFAULT_YAML.read_text())
+    port = free_port()
+    data["zenoh"]["listen"] = [f"tcp/127.0.0.1:{port}"]
+    data["zenoh"]["multicast_scouting"] = False
+    data["sim"]["shm_name"] = f"hdlr-test-{os.getpid()}-{port}"
+    data["machine"] = "test"
+    if mutate:
+        mutate(data)
+    path = tmp_path / name
+    path.write_text(yaml.safe_dump(data))
+    return path, data
+
+
+def shm_entries(prefix: str = "hdlr") -> set[str]:
+    return {p for p in os.listdir("/dev/shm") if p.startswith(prefix)}
+
+
+def wait_for_port(endpoint: str, timeout: float) -> None:
+    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            with socket.create_connection((host, int(port)), timeout=0.5):
+                return
+        except OSError:
+            if time.monotonic() > deadline:
+                raise AssertionError(f"nothing listens on {endpoint} after {timeout} s")
+            time.sleep(0.1)
+
+
+class Probe:
+    """A separate Zenoh client session on loopback collecting everything under a root."""
+
+    def __init__(self, endpoint: str, root: str, wait_s: float = 60.0) -> None:
+        wait_for_port(endpoint, wait_s)
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"client"')
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+        self.root = root
+        self.session = zenoh.open(conf)
+        self.lock = threading.Lock()
+        self.messages: dict[str, list[tuple[float, dict]]] = collections.defaultdict(list)
+        self._sub = self.session.declare_subscriber(f"{root}/**", self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)[len(self.root) + 1:]
+        try:
+            msg = json.loads(sample.payload.to_string())
+        except ValueError:
+            msg = {"_raw": sample.payload.to_bytes()}
+        with self.lock:
+            self.messages[key].append((time.monotonic(), msg))
+
+    def latest(self, key: str) -> dict | None:
+        with self.lock:
+            items = self.messages.get(key)
+            return items[-1][1] if items else None
+
+    def count(self, key: str) -> int:
+        with self.lock:
+            return len(self.messages.get(key, ()))
+
+    def since(self, key: str, t: float) -> list[dict]:
+        with self.lock:
+            return [m for (rt, m) in self.messages.get(key, ()) if rt >= t]
+
+    def clear(self) -> None:
+        with self.lock:
+            self.messages.clear()
+
+    def wait_for(self, predicate: Callable[[], Any], timeout: float, what: str) -> Any:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            value = predicate()
+            if value:
+                return value
+            time.sleep(0.02)
+        raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+    def query(self, key: str, payload: dict | None = None, timeout: float = 5.0) -> tuple[bool, dict]:
+        kwargs = {"timeout": timeout}
+        if payload is not None:
+            kwargs["payload"] = json.dumps(payload)
+        for reply in self.session.get(f"{self.root}/{key}", **kwargs):
+            if reply.ok is not None:
+                return True, json.loads(reply.ok.payload.to_string())
+            return False, json.loads(reply.err.payload.to_string())
+        raise AssertionError(f"no reply to {key}")
+
+    def close(self) -> None:
+        try:
+            self._sub.undeclare()
+        finally:
+            self.session.close()
+
+
+class GatewayProcess:
+    """``hdlr-gateway run`` as a subprocess (the real console entry point)."""
+
+    def __init__(self, config: Path, duration: float | None = None, env: dict | None = None,
+                 log_dir: Path | None = None) -> None:
+        args = [sys.executable, "-m", "gateway.cli", "run", "--config", str(config)]
+        if duration is not None:
+            args += ["--duration", str(duration)]
+        log_dir = log_dir or config.parent
+        self.log_path = log_dir / f"{config.stem}.log"
+        self._log = open(self.log_path, "wb")
+        self.proc = subprocess.Popen(args, stdout=self._log, stderr=subprocess.STDOUT, cwd=REPO,
+                                     env={**os.environ, **(env or {})})
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    def log(self) -> str:
+        self._log.flush()
+        return self.log_path.read_text(errors="replace")
+
+    def stop(self, sig: int = signal.SIGTERM, timeout: float = 20.0) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+        try:
+            return self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.kill_all()
+            raise AssertionError(f"gateway did not stop within {timeout} s after signal {sig}:\n{self.log()[-3000:]}")
+
+    def kill_all(self) -> None:
+        for pid in children_of(self.proc.pid):
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.proc.wait(timeout=10)
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            try:
+                self.stop()
+            except AssertionError:
+                pass
+        self._log.close()
+
+
+def children_of(pid: int) -> list[int]:
+    out = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+            if int(fields[1]) == pid:
+                out.append(int(entry))
+        except (OSError, IndexError, ValueError):
+            continue
+    return out
+
+
+def pid_alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            state = f.read().rsplit(")", 1)[1].split()[0]
+        return state != "Z"
+    except OSError:
+        return False

@@ -1,0 +1,313 @@
+"""The gateway as deployed: real processes, loopback Zenoh, the embedded simulation."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import statistics
+import time
+
+import numpy as np
+import pytest
+
+from harness import GatewayProcess, Probe, children_of, make_config, pid_alive, shm_entries
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(180)]
+
+POSE_FIELDS = {"t_ns": int, "frame": str, "position": list, "quaternion": list, "valid": bool, "source": str}
+STARTUP_S = 60.0  # five Python processes importing numpy/scipy/zenoh on a loaded 2-core CI machine
+
+
+def _endpoint(data: dict) -> str:
+    return data["zenoh"]["listen"][0]
+
+
+def _root(data: dict) -> str:
+    return f"hdlr/{data['machine']}/{data['boom']}"
+
+
+def _wait_mode(probe: Probe, modes: set[str], timeout: float) -> dict:
+    def check():
+        h = probe.latest("health")
+        return h if h and h["mode"] in modes else None
+    return probe.wait_for(check, timeout, f"health.mode in {modes} (last: {probe.latest('health')})")
+
+
+@pytest.fixture(scope="module")
+def running(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("gw")
+    path, data = make_config(tmp, lambda d: d["zenoh"]["rates_hz"].update({"joints": 50, "tcp/marker": 100,
+                                                                            "health": 5}))
+    before = shm_entries()
+    gw = GatewayProcess(path)
+    probe = None
+    try:
+        probe = Probe(_endpoint(data), _root(data))
+        _wait_mode(probe, {"MARKER_ONLY"}, STARTUP_S)
+        yield gw, probe, data, path, before
+    finally:
+        if probe is not None:
+            probe.close()
+        gw.close()
+
+
+def test_publishes_every_state_key_with_the_documented_fields(running):
+    gw, probe, data, _, _ = running
+    keys = ("joints", "tcp/kinematic", "tcp/slam", "tcp/marker")
+    probe.wait_for(lambda: all(probe.count(k) > 5 and (probe.latest(k).get("valid") is not False) for k in keys),
+                   20, "all state keys, valid")
+    for key, source in (("tcp/kinematic", "kinematic"), ("tcp/slam", "slam"), ("tcp/marker", "marker")):
+        msg = probe.latest(key)
+        for field, kind in POSE_FIELDS.items():
+            assert isinstance(msg[field], kind), (key, field, msg)
+        assert msg["frame"] == "base" and msg["source"] == source and msg["valid"] is True
+        assert len(msg["position"]) == 3 and len(msg["quaternion"]) == 4
+        assert abs(np.linalg.norm(msg["quaternion"]) - 1.0) < 1e-9
+    joints = probe.latest("joints")
+    assert joints["names"] == ["rotation", "lift", "tilt", "wrist1", "wrist2", "wrist3"]
+    assert len(joints["positions"]) == 6 and joints["valid"] == [True] * 6
+    health = probe.wait_for(lambda: (h := probe.latest("health")) and all(
+        d["state"] == "OK" for d in h["drivers"].values()) and h, 20, "every driver OK")
+    assert health["mode"] == "MARKER_ONLY" and health["halt_reasons"] == []
+    assert set(health["drivers"]) == {"encoders", "slam", "marker", "valves"}
+    for d in health["drivers"].values():
+        assert set(d) >= {"state", "detail", "last_sample_age_ms"} and d["state"] == "OK"
+    loop = health["loop"]
+    assert loop["rate_hz"] == 1000.0
+    assert set(loop["lateness_us"]) == {"p50", "p99", "max"} and set(loop["compute_us"]) == {"p50", "p99"}
+    assert loop["lateness_us"]["p50"] <= loop["lateness_us"]["p99"] <= loop["lateness_us"]["max"]
+    assert isinstance(loop["overruns"], int) and loop["ticks"] > 100
+    assert "fused" not in str(probe.messages.keys()), "tcp/fused is published only once fusion lands"
+
+
+def test_visual_estimates_agree_with_the_simulated_truth(running):
+    _, probe, _, _, _ = running
+    probe.wait_for(lambda: probe.latest("sim/truth/tcp") and probe.latest("tcp/marker"), 10, "truth and marker")
+    truth, marker = probe.latest("sim/truth/tcp"), probe.latest("tcp/marker")
+    kin = probe.latest("tcp/kinematic")
+    # The crane moves at < 1 m/s; messages are within ~50 ms of each other.
+    assert np.linalg.norm(np.subtract(marker["position"], truth["position"])) < 0.06
+    # The kinematic model is off by DH errors and bending: centimetres, not metres.
+    assert 0.001 < np.linalg.norm(np.subtract(kin["position"], truth["position"])) < 0.15
+
+
+def test_keys_arrive_at_their_configured_rates(running):
+    _, probe, data, _, _ = running
+    t0 = time.monotonic()
+    time.sleep(3.0)
+    for key, rate in (("joints", 50), ("tcp/marker", 100), ("tcp/kinematic", 50), ("health", 5)):
+        msgs = probe.since(key, t0)
+        stamps = [m["t_ns"] for m in msgs]
+        assert len(stamps) > 5, key
+        # Rates are in the loop's own time (t_ns of the records), so batching by io does not change them.
+        if key == "health":
+            assert 0.5 * rate * 3 <= len(msgs) <= 1.5 * rate * 3 + 2, (key, len(msgs))
+            continue
+        loop_stamps = [m["t_ns"] for m in msgs] if key != "joints" else None
+        n = len(msgs)
+        assert 0.8 * rate * 3 <= n <= 1.2 * rate * 3 + 2, (key, n)
+
+
+def test_liveliness_token_and_status_query(running):
+    _, probe, data, _, _ = running
+    tokens = [str(r.ok.key_expr) for r in probe.session.liveliness().get(f"{_root(data)}/alive", timeout=5) if r.ok]
+    assert tokens == [f"{_root(data)}/alive"]
+    ok, status = probe.query("cmd/status")
+    assert ok and status["ok"] is True and status["key_root"] == _root(data)
+    assert status["processes"]["core"]["alive"] and status["processes"]["core"]["pid"]
+
+
+def test_commands_refuse_bad_input_with_a_message(running):
+    _, probe, _, _, _ = running
+    ok, reply = probe.query("cmd/positioning/goto", {"joints": [0.0, 0.1]})
+    assert not ok and "6 finite values" in reply["error"]
+    ok, reply = probe.query("cmd/positioning/goto", {"joints": [0, 0.3, -0.8, 0, 9.0, 0]})
+    assert not ok and "outside the joint limits" in reply["error"]
+    ok, reply = probe.query("cmd/mode", {"controller": "dance"})
+    assert not ok and "'dance'" in reply["error"]
+
+
+def test_config_reload_validates_before_applying(running, tmp_path):
+    gw, probe, data, path, _ = running
+    import yaml
+
+    bad = tmp_path / "bad.yaml"
+    broken = yaml.safe_load(path.read_text())
+    broken["sources"]["marker"]["timeout_ms"] = -5
+    bad.write_text(yaml.safe_dump(broken))
+    ok, reply = probe.query("cmd/config/reload", {"path": str(bad)})
+    assert not ok and "sources.marker.timeout_ms" in reply["error"] and "running one is kept" in reply["error"]
+
+    restart = yaml.safe_load(path.read_text())
+    restart["loop"]["rate_hz"] = 500
+    (tmp_path / "restart.yaml").write_text(yaml.safe_dump(restart))
+    ok, reply = probe.query("cmd/config/reload", {"path": str(tmp_path / "restart.yaml")})
+    assert not ok and "loop" in reply["error"]
+
+    good = yaml.safe_load(path.read_text())
+    good["sources"]["marker"]["timeout_ms"] = 150
+    (tmp_path / "good.yaml").write_text(yaml.safe_dump(good))
+    ok, reply = probe.query("cmd/config/reload", {"path": str(tmp_path / "good.yaml")})
+    assert ok and reply["generation"] == 1
+    probe.wait_for(lambda: (probe.latest("health") or {}).get("config_generation") == 1, 10, "generation 1")
+    _wait_mode(probe, {"MARKER_ONLY"}, 10)
+
+
+def test_halt_path_zeroes_the_valves(running):
+    """Drive the crane, then lose every visual source and the encoders: HALT and zero valves."""
+    _, probe, data, _, _ = running
+    _wait_mode(probe, {"MARKER_ONLY"}, 10)
+    target = [0.3, 0.5, -0.6, 0.2, 0.4, 0.1]
+    ok, reply = probe.query("cmd/positioning/goto", {"joints": target})
+    assert ok, reply
+
+    def driving():
+        j = probe.latest("joints")
+        return j if j["valves_enabled"] and any(abs(v) > 0.05 for v in j["valves"]) else None
+    probe.wait_for(driving, 5, "valves driving towards the goto target")
+    probe.wait_for(lambda: (probe.latest("sim/truth/joints") or {}).get("valves_enabled"), 5,
+                   "the simulated valve controller enabled")
+
+    ok, reply = probe.query("sim/fault", {"stop_encoders": True, "stop_marker": True, "stop_camera": True})
+    assert ok, reply
+    t_fault = time.monotonic()
+    _wait_mode(probe, {"HALT"}, 3)
+    # Encoders time out after 50 ms, the marker after 100 ms and the camera after 200 ms.
+    both = {"joint encoders invalid or stale", "no visual TCP source available"}
+    probe.wait_for(lambda: set(probe.latest("health")["halt_reasons"]) == both, 3, f"halt reasons {both}")
+    probe.wait_for(lambda: not probe.latest("sim/truth/joints")["valves_enabled"], 3, "valves disabled at the device")
+    time.sleep(0.3)
+    # Every joints message since the HALT has zero valves, and the device saw zero.
+    after = [m for m in probe.since("joints", t_fault + 0.5)]
+    assert after and all(m["valves"] == [0.0] * 6 and not m["valves_enabled"] for m in after)
+    assert probe.latest("sim/truth/joints")["valves"] == [0.0] * 6
+
+    ok, _ = probe.query("sim/fault", {"stop_encoders": False, "stop_marker": False, "stop_camera": False})
+    assert ok
+    _wait_mode(probe, {"MARKER_ONLY"}, 10)
+    # Recovery does not resume the motion by itself: the operator must command again.
+    assert probe.latest("health")["controller"] == "idle"
+    assert not probe.latest("joints")["valves_enabled"]
+
+
+def test_losing_the_preferred_source_falls_back_then_halts(running):
+    _, probe, _, _, _ = running
+    _wait_mode(probe, {"MARKER_ONLY"}, 10)
+    try:
+        probe.query("sim/fault", {"invalid_marker": True})
+        _wait_mode(probe, {"SLAM_ONLY"}, 3)
+        assert probe.latest("tcp/marker")["valid"] is False or probe.wait_for(
+            lambda: probe.latest("tcp/marker")["valid"] is False, 2, "marker invalid")
+        probe.query("sim/fault", {"stop_camera": True})
+        h = _wait_mode(probe, {"HALT"}, 3)
+        assert h["halt_reasons"] == ["no visual TCP source available"]
+    finally:
+        probe.query("sim/fault", {"invalid_marker": False, "stop_camera": False})
+    _wait_mode(probe, {"MARKER_ONLY"}, 10)
+
+
+def test_a_crashed_child_is_detected_halted_and_restarted(running):
+    _, probe, _, _, _ = running
+    _wait_mode(probe, {"MARKER_ONLY"}, 10)
+    ok, status = probe.query("cmd/status")
+    camera_pid = status["processes"]["camera"]["pid"]
+    probe.clear()
+    os.kill(camera_pid, signal.SIGKILL)
+    h = _wait_mode(probe, {"HALT"}, 3)
+    assert "a gateway process is down" in h["halt_reasons"]
+
+    def restarted():
+        h = probe.latest("health")
+        return h if h["processes"]["camera"]["restarts"] == 1 and h["processes"]["camera"]["pid"] != camera_pid else None
+    probe.wait_for(restarted, STARTUP_S, "camera restarted")
+    _wait_mode(probe, {"MARKER_ONLY"}, STARTUP_S)
+    assert not pid_alive(camera_pid)
+
+
+def test_sigterm_stops_everything_and_leaves_no_shared_memory(tmp_path):
+    path, data = make_config(tmp_path)
+    before = shm_entries()
+    gw = GatewayProcess(path)
+    probe = None
+    try:
+        probe = Probe(_endpoint(data), _root(data))
+        _wait_mode(probe, {"MARKER_ONLY"}, STARTUP_S)
+        children = children_of(gw.pid)
+        assert len(children) >= 4, children  # core, io, camera, sim (+ the resource tracker)
+        assert {f for f in shm_entries() if f.startswith(f"hdlr-{gw.pid}-")}, "the gateway's segment exists"
+        assert data["sim"]["shm_name"] in shm_entries()
+        code = gw.stop(signal.SIGTERM)
+        assert code == 0, gw.log()[-3000:]
+        # The resource tracker exits when it sees its pipe close, a moment after the supervisor.
+        probe.wait_for(lambda: not [p for p in children if pid_alive(p)], 5, f"children {children} gone")
+        ours = {e for e in shm_entries() - before if e.startswith(f"hdlr-{gw.pid}-") or e == data["sim"]["shm_name"]}
+        assert ours == set(), ours
+        log = gw.log()
+        assert "Traceback" not in log, log[-3000:]
+    finally:
+        if probe is not None:
+            probe.close()
+        gw.close()
+
+
+def test_core_death_zeroes_valves_and_exits_nonzero(tmp_path):
+    path, data = make_config(tmp_path, lambda d: d["processes"].update({"restart_children": True}))
+    before = shm_entries()
+    gw = GatewayProcess(path)
+    probe = None
+    try:
+        probe = Probe(_endpoint(data), _root(data))
+        _wait_mode(probe, {"MARKER_ONLY"}, STARTUP_S)
+        ok, _ = probe.query("cmd/positioning/goto", {"joints": [0.3, 0.5, -0.6, 0.2, 0.4, 0.1]})
+        assert ok
+        probe.wait_for(lambda: (probe.latest("sim/truth/joints") or {}).get("valves_enabled"), 5, "valves enabled")
+        core_pid = probe.query("cmd/status")[1]["processes"]["core"]["pid"]
+        sim_pid = probe.query("cmd/status")[1]["processes"]["sim"]["pid"]
+        os.kill(core_pid, signal.SIGKILL)
+        code = gw.proc.wait(timeout=30)
+        assert code == 3, gw.log()[-3000:]
+        assert "core process exited" in gw.log()
+        # The simulated valve controller saw the valves zeroed and disabled before the end.
+        last = probe.wait_for(lambda: (m := probe.latest("sim/truth/joints")) and not m["valves_enabled"] and m,
+                              3, "the device's last state: valves disabled")
+        assert last["valves"] == [0.0] * 6
+        assert not pid_alive(sim_pid)
+        assert not {e for e in shm_entries() - before
+                    if e.startswith(f"hdlr-{gw.pid}-") or e == data["sim"]["shm_name"]}
+    finally:
+        if probe is not None:
+            probe.close()
+        gw.close()
+
+
+def test_systemd_ready_and_heartbeat_watchdog(tmp_path):
+    path, data = make_config(tmp_path)
+    sock_path = str(tmp_path / "notify.sock")
+    server = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    server.bind(sock_path)
+    server.settimeout(0.5)
+    gw = GatewayProcess(path, env={"NOTIFY_SOCKET": sock_path, "WATCHDOG_USEC": "400000"})
+    received: list[str] = []
+    try:
+        deadline = time.monotonic() + STARTUP_S
+        while time.monotonic() < deadline and not (any("READY=1" in m for m in received)
+                                                    and sum("WATCHDOG=1" in m for m in received) >= 3):
+            try:
+                received.append(server.recv(4096).decode())
+            except socket.timeout:
+                pass
+        ready = [m for m in received if "READY=1" in m]
+        assert ready, received
+        assert "STATUS=mode " in ready[0]
+        assert sum("WATCHDOG=1" in m for m in received) >= 3
+        assert gw.stop() == 0
+        try:
+            while True:
+                received.append(server.recv(4096).decode())
+        except socket.timeout:
+            pass
+        assert any("STOPPING=1" in m for m in received)
+    finally:
+        server.close()
+        gw.close()
