@@ -238,9 +238,11 @@ class Pipeline:
             self._hold_pending = False
         c = self.params.controller
         err = self._target - q
-        u = np.clip(c.kp * err, -c.max_command, c.max_command)
+        u = c.kp * err
         outside = np.abs(err) > c.goto_tolerance
         u += np.where(outside, np.sign(u) * c.deadband_compensation, 0.0)
+        # saturate after the deadband compensation: |valve| never exceeds max_command
+        np.clip(u, -c.max_command, c.max_command, out=u)
         valves[:] = np.where(outside, u, 0.0)
         out.valves_enabled = True
         out.controller = self._controller

@@ -1,0 +1,107 @@
+# hdlr-gateway: the HIAB033 lab crane with its 3-DOF wrist (METHODS.md §1) on real hardware.
+# It is the crane of default.yaml with the same kinematics, extrinsics, loop and pipeline
+# and the same key layout (hdlr/<machine>/<boom>/...); there is no sim: section.
+#
+# The drivers named here are not implemented yet; each comes with its own issue:
+#   encoders  canopen_encoders  - the field-bus issue (CANopen encoders over python-can)
+#   valves    modbus_valves     - the field-bus issue (Modbus TCP valve controller, pymodbus)
+#   marker    natnet            - the NatNet issue (OptiTrack Motive, unicast NatNet)
+#   slam      stereo_vo         - the stereo camera issue (eye-in-hand stereo visual odometry)
+# Until they are registered, `hdlr-gateway check-config config/hiab033.yaml` reports
+# exactly one "unknown driver type" error per driver block and nothing else
+# (tests/test_cli_check_config.py holds it to that); the keys inside each driver block are
+# checked by the driver's own schema once it exists.
+# The addresses are those of the lab LAN (192.168.1.0/24); change them for another site.
+machine: hiab033
+boom: boom1
+
+loop:
+  rate_hz: 1000               # 1000 or 500
+  sched_fifo_priority: 80     # null: do not ask for SCHED_FIFO
+  lock_memory: true           # mlockall(MCL_CURRENT | MCL_FUTURE)
+  cpu_affinity: null          # e.g. [1] to pin the core process
+  telemetry_ring: 4096        # core -> io records (4 s at 1 kHz)
+
+processes:
+  restart_children: true
+  max_restarts: 5
+  heartbeat_timeout_ms: 100
+  camera_process: true
+
+zenoh:
+  mode: peer
+  # Listens on every interface so the cabin UI on the machine LAN can connect.  Anyone on
+  # that network reaches the gateway: commands (cmd/**) must be limited by Zenoh access
+  # control (DESIGN.md "Zenoh interface"); use "tcp/127.0.0.1:7447" for a bench setup.
+  listen: ["tcp/0.0.0.0:7447"]
+  connect: []                 # e.g. ["tcp/<router>:7447"] for a site router
+  multicast_scouting: false   # off on the machine network; peers connect explicitly
+  rates_hz: {joints: 50, tcp/kinematic: 50, tcp/slam: 50, tcp/marker: 50, health: 2}
+
+kinematics:                  # standard DH: Rz(theta) Tz(d) Tx(a) Rx(alpha); rad, m
+  joints:
+    - {name: rotation, type: revolute, alpha: 1.5707963267948966, a: 0.2, d: 1.0, lower: -2.8, upper: 2.8}
+    - {name: lift,     type: revolute, alpha: 0.0,                a: 2.5,         lower: -0.35, upper: 1.3}
+    - {name: tilt,     type: revolute, alpha: 1.5707963267948966, a: 0.3, offset: 1.5707963267948966, lower: -2.4, upper: 0.6}
+    - {name: wrist1,   type: revolute, alpha: 1.5707963267948966, d: 2.0, lower: -3.14159, upper: 3.14159}
+    - {name: wrist2,   type: revolute, alpha: -1.5707963267948966,         lower: -2.0, upper: 2.0}
+    - {name: wrist3,   type: revolute, alpha: 0.0,                d: 0.15, lower: -3.14159, upper: 3.14159}
+
+encoders:                     # absolute encoders, CANopen CiA 406, one node per joint
+  timeout_ms: 50
+  driver:
+    type: canopen_encoders
+    interface: socketcan      # python-can interface
+    channel: can0
+    bitrate: 500000
+    node_ids: {rotation: 1, lift: 2, tilt: 3, wrist1: 4, wrist2: 5, wrist3: 6}
+    eds: null                 # null: the built-in CiA 406 object dictionary
+    counts_per_rev: 65536
+    sync_period_ms: 4         # SYNC producer period: 250 Hz position PDOs
+
+sources:
+  slam:                       # eye-in-hand stereo VO: camera pose in the VO start frame
+    timeout_ms: 200
+    max_deviation_m: 0.25
+    driver:
+      type: stereo_vo
+      camera: zed
+      device: /dev/video0
+      resolution: 672x376     # per eye
+      backend: opencv
+    extrinsics:               # replace by `file: <calibration>.yaml` after calibrating
+      T_base_world: {position: [4.58256, -0.069544, 0.888479], quaternion: [0.20450822, -0.67825219, 0.67802177, -0.19605313]}
+      T_tcp_sensor: {position: [0.0, 0.05, 0.02], quaternion: [0.70707806, 0.00883872, 0.00176774, 0.70707806]}
+      epsilon_calib: 0.03
+  marker:                     # eye-to-hand tracker: rigid-body pose in the mocap frame
+    timeout_ms: 100
+    max_deviation_m: 0.25
+    max_quality: 0.005        # Motive mean marker error [m]
+    driver:
+      type: natnet
+      server_address: 192.168.1.10   # the Motive PC on the lab LAN
+      local_address: 192.168.1.2     # this machine's address on that LAN
+      command_port: 1510
+      data_port: 1511
+      rigid_body: boom_tip           # Motive's name of the rigid body on the boom tip
+      multicast: false               # unicast, as Motive is set up in the lab
+    extrinsics:
+      T_base_world: {position: [6.0, -3.0, 0.0], quaternion: [0.70710678, 0.70710678, 0.0, 0.0]}
+      T_tcp_sensor: {position: [0.1, 0.0, 0.0], quaternion: [0.98877108, 0.0, 0.0, 0.14943813]}
+      epsilon_calib: 0.01
+
+valves:                       # proportional valve controller on Modbus TCP
+  rate_hz: 200
+  command_timeout_ms: 50
+  driver:
+    type: modbus_valves
+    host: 192.168.1.20
+    port: 502
+    unit_id: 1
+    first_register: 0         # holding registers, one per joint in kinematics order
+    full_scale: 10000         # register value for a command of +1.0 (-1.0 -> -full_scale)
+    timeout_s: 0.05
+
+pipeline:
+  preferred_source: marker
+  controller: {kp: 2.0, max_command: 0.6, deadband_compensation: 0.06, goto_tolerance: 0.002}
