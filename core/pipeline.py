@@ -124,9 +124,11 @@ class Pipeline:
             raise ValueError(f"preferred sources {sorted(unknown)} are not known sources")
         self._T_sensor_tcp = {s.name: transform_inverse(s.T_tcp_sensor) for s in params.sources}
         self._T_world_sensor = np.eye(4)
+        self._tmp = np.eye(4)
         self.outputs = PipelineOutputs(valves=np.zeros(self.n))
         self.outputs.sources = {s.name: SourceEstimate() for s in params.sources}
         self._controller = IDLE
+        self._hold_pending = False
         self._target = np.zeros(self.n)
         self._last_t_ns: int | None = None
 
@@ -183,22 +185,31 @@ class Pipeline:
             if s.max_quality is not None and not (sample.quality <= s.max_quality):
                 est.why = f"quality {sample.quality:.4g} above {s.max_quality:.4g}"
                 continue
-            pos = sample.position
-            if not (math.isfinite(pos[0]) and math.isfinite(pos[1]) and math.isfinite(pos[2])):
+            # Plain floats: this runs every tick, and per-element numpy access costs more.
+            px, py, pz = sample.position.tolist()
+            if not (math.isfinite(px) and math.isfinite(py) and math.isfinite(pz)):
                 est.why = "non-finite position"
                 continue
-            try:
-                R = matrix_from_quat(sample.quaternion)
-            except ValueError:
+            qw, qx, qy, qz = sample.quaternion.tolist()
+            n2 = qw * qw + qx * qx + qy * qy + qz * qz
+            if not (n2 > 1e-12 and math.isfinite(n2)):
                 est.why = "invalid quaternion"
                 continue
+            k = 2.0 / n2
+            xx, yy, zz = k * qx * qx, k * qy * qy, k * qz * qz
+            xy, xz, yz = k * qx * qy, k * qx * qz, k * qy * qz
+            wx, wy, wz = k * qw * qx, k * qw * qy, k * qw * qz
             Tws = self._T_world_sensor
-            Tws[:3, :3] = R
-            Tws[:3, 3] = pos
-            est.T_base_tcp = s.T_base_world @ Tws @ self._T_sensor_tcp[s.name]
+            Tws[:3] = ((1.0 - yy - zz, xy - wz, xz + wy, px),
+                       (xy + wz, 1.0 - xx - zz, yz - wx, py),
+                       (xz - wy, yz + wx, 1.0 - xx - yy, pz))
+            T_out = est.T_base_tcp
+            np.matmul(s.T_base_world, Tws, out=self._tmp)
+            np.matmul(self._tmp, self._T_sensor_tcp[s.name], out=T_out)
             if kin.available:
-                dev = est.T_base_tcp[:3, 3] - kin.T_base_tcp[:3, 3]
-                dist = math.sqrt(float(dev @ dev))
+                K = kin.T_base_tcp
+                dx, dy, dz = T_out[0, 3] - K[0, 3], T_out[1, 3] - K[1, 3], T_out[2, 3] - K[2, 3]
+                dist = math.sqrt(dx * dx + dy * dy + dz * dz)
                 if dist > s.max_deviation_m:
                     est.why = f"implausible: {dist:.3f} m from the kinematic TCP"
                     continue
@@ -233,7 +244,7 @@ class Pipeline:
             out.valves_enabled = False
             out.controller = IDLE
             return
-        if self._controller == HOLD and getattr(self, "_hold_pending", False):
+        if self._controller == HOLD and self._hold_pending:
             self._target[:] = q
             self._hold_pending = False
         c = self.params.controller

@@ -63,6 +63,8 @@ def cmd_bench_loop(args: argparse.Namespace) -> int:
     from gateway.bench import bench_loop
 
     cfg, path = _load(args.config)
+    if args.cpu is not None:
+        cfg.loop.cpu_affinity = [args.cpu]
     result = bench_loop(cfg, path, args.seconds, warmup_s=args.warmup)
     if args.json:
         print(json.dumps(result, indent=2))
@@ -98,6 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
     bl.add_argument("--warmup", type=float, default=3.0)
     bl.add_argument("--config")
     bl.add_argument("--json", action="store_true")
+    bl.add_argument("--cpu", type=int, help="pin the core process to this CPU and keep the rest off it")
     bl.set_defaults(func=cmd_bench_loop)
     return p
 

@@ -106,7 +106,7 @@ class IoService:
                 if src != "kinematic" and src not in self.cfg.sources:
                     continue
                 if self.gates[key].due(t):
-                    self.bus.put(key, pose_message(rec[src], src))
+                    self.bus.put(key, pose_message(rec[src], src, t))
         self.last_rec = recs[-1:].copy()
 
     def health(self) -> dict[str, Any]:

@@ -16,11 +16,16 @@ def _floats(a: np.ndarray) -> list[float]:
     return [float(x) for x in a]
 
 
-def pose_message(field: Any, source: str, frame: str = "base") -> dict[str, Any]:
-    """A telemetry pose (4x4 ``T``, ``valid``, ``t_ns``) as the contract's pose message."""
+def pose_message(field: Any, source: str, loop_t_ns: int, frame: str = "base") -> dict[str, Any]:
+    """A telemetry pose (4x4 ``T``, ``valid``, ``t_ns``) as the contract's pose message.
+
+    ``t_ns`` is the acquisition time of the sample behind the pose; ``loop_t_ns`` the time
+    of the core tick that produced the message (the clock the per-key rates follow).
+    """
     T = np.asarray(field["T"])
     return {
         "t_ns": int(field["t_ns"]),
+        "loop_t_ns": int(loop_t_ns),
         "frame": frame,
         "position": _floats(T[:3, 3]),
         "quaternion": _floats(quat_from_matrix(T[:3, :3])),
@@ -32,6 +37,7 @@ def pose_message(field: Any, source: str, frame: str = "base") -> dict[str, Any]
 def joints_message(rec: Any, names: tuple[str, ...]) -> dict[str, Any]:
     return {
         "t_ns": int(rec["joints_t_ns"]),
+        "loop_t_ns": int(rec["t_ns"]),
         "names": list(names),
         "positions": _floats(rec["joint_positions"]),
         "valid": [bool(v) for v in rec["joint_valid"]],

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from core.pipeline import HALT_ENCODERS, HALT_NO_VISUAL, HALT_OUTPUT_PATH, HALT_SUPERVISOR
 from gateway.mailbox import SegmentLayout
 
 MAX_DRIVERS_PER_PROCESS = 16
@@ -15,11 +16,7 @@ DETAIL_BYTES = 120
 CONFIG_BLOB_BYTES = 1 << 16
 LATENCY_HIST_BINS = 20001  # 1 µs bins up to 20 ms; the last bin collects the overflow
 
-# HALT reasons: a bit mask so health can list all of them at once.
-HALT_NO_VISUAL = 1 << 0
-HALT_ENCODERS = 1 << 1
-HALT_OUTPUT_PATH = 1 << 2
-HALT_SUPERVISOR = 1 << 3  # a child process is down
+# HALT reasons: a bit mask (defined by the pipeline) so health can list all at once.
 HALT_REASONS = {
     HALT_NO_VISUAL: "no visual TCP source available",
     HALT_ENCODERS: "joint encoders invalid or stale",

@@ -87,6 +87,10 @@ class Gateway:
         config_json = json.dumps(cfg.model_dump(mode="json"))
         self.segment = SharedSegment(layout_for(cfg), create=True)
         name = self.segment.name
+        core_cpus = set(cfg.loop.cpu_affinity or ())
+        if core_cpus and set(os.sched_getaffinity(0)) - core_cpus:
+            # The supervisor, and the Zenoh/resource-tracker helpers it starts, stay off them too.
+            os.sched_setaffinity(0, set(os.sched_getaffinity(0)) - core_cpus)
         if cfg.sim is not None and cfg.sim.embedded:
             self.children["sim"] = Child("sim", sim_main, (config_json, None, True))
         self.children["core"] = Child("core", core_main, (config_json, name))
@@ -100,8 +104,21 @@ class Gateway:
 
     def _start_child(self, child: Child) -> None:
         child.start()
+        self._keep_off_core_cpus(child)
         baseline = self._heartbeat_of(child.name)
         child.last_beat = baseline if baseline != -2 else -1
+
+    def _keep_off_core_cpus(self, child: Child) -> None:
+        """With ``loop.cpu_affinity`` the core owns those CPUs: everything else runs elsewhere."""
+        core_cpus = set(self.cfg.loop.cpu_affinity or ())
+        if not core_cpus or child.name == "core" or child.process is None or child.process.pid is None:
+            return
+        others = set(os.sched_getaffinity(0)) - core_cpus
+        if others:
+            try:
+                os.sched_setaffinity(child.process.pid, others)
+            except OSError as exc:
+                self._event(f"could not keep {child.name} off the core's CPUs {sorted(core_cpus)}: {exc}")
 
     def _core_heartbeat(self) -> int:
         assert self.segment is not None
@@ -205,6 +222,9 @@ class Gateway:
         io = self.segment.slot("io_status")
         while time.monotonic() < deadline and not bool(io.read()[0]["valves_safe"]):
             time.sleep(0.005)
+        # A moment for the zero command to reach the device and for io to publish the HALT
+        # health, so that the cabin sees why the gateway goes away.
+        time.sleep(0.3)
         self.exit_code = EXIT_CORE_DIED
         self.stop_requested = True
 

@@ -96,17 +96,18 @@ def test_keys_arrive_at_their_configured_rates(running):
     _, probe, data, _, _ = running
     t0 = time.monotonic()
     time.sleep(3.0)
-    for key, rate in (("joints", 50), ("tcp/marker", 100), ("tcp/kinematic", 50), ("health", 5)):
-        msgs = probe.since(key, t0)
-        stamps = [m["t_ns"] for m in msgs]
-        assert len(stamps) > 5, key
-        # Rates are in the loop's own time (t_ns of the records), so batching by io does not change them.
-        if key == "health":
-            assert 0.5 * rate * 3 <= len(msgs) <= 1.5 * rate * 3 + 2, (key, len(msgs))
-            continue
-        loop_stamps = [m["t_ns"] for m in msgs] if key != "joints" else None
-        n = len(msgs)
-        assert 0.8 * rate * 3 <= n <= 1.2 * rate * 3 + 2, (key, n)
+    for key, rate in (("joints", 50), ("tcp/marker", 100), ("tcp/kinematic", 50), ("tcp/slam", 50)):
+        # Rates hold in the loop's own time (loop_t_ns of the tick): the io process may batch
+        # its sends, so arrival times jitter while the stream's own clock does not.
+        stamps = np.array([m["loop_t_ns"] for m in probe.since(key, t0)])
+        assert len(stamps) > 20, (key, len(stamps))
+        assert np.all(np.diff(stamps) > 0), key
+        measured = (len(stamps) - 1) / ((stamps[-1] - stamps[0]) / 1e9)
+        assert 0.9 * rate <= measured <= 1.1 * rate, (key, measured)
+        median_ms = float(np.median(np.diff(stamps))) / 1e6
+        assert abs(median_ms - 1000 / rate) <= 1.5, (key, median_ms)
+    health = probe.since("health", t0)
+    assert 0.5 * 5 * 3 <= len(health) <= 1.5 * 5 * 3 + 2, len(health)
 
 
 def test_liveliness_token_and_status_query(running):
@@ -265,13 +266,13 @@ def test_core_death_zeroes_valves_and_exits_nonzero(tmp_path):
         core_pid = probe.query("cmd/status")[1]["processes"]["core"]["pid"]
         sim_pid = probe.query("cmd/status")[1]["processes"]["sim"]["pid"]
         os.kill(core_pid, signal.SIGKILL)
-        code = gw.proc.wait(timeout=30)
-        assert code == 3, gw.log()[-3000:]
-        assert "core process exited" in gw.log()
-        # The simulated valve controller saw the valves zeroed and disabled before the end.
+        # The simulated valve controller sees the valves zeroed and disabled before the end.
         last = probe.wait_for(lambda: (m := probe.latest("sim/truth/joints")) and not m["valves_enabled"] and m,
                               3, "the device's last state: valves disabled")
         assert last["valves"] == [0.0] * 6
+        code = gw.proc.wait(timeout=30)
+        assert code == 3, gw.log()[-3000:]
+        assert "core process exited" in gw.log()
         assert not pid_alive(sim_pid)
         assert not {e for e in shm_entries() - before
                     if e.startswith(f"hdlr-{gw.pid}-") or e == data["sim"]["shm_name"]}

@@ -1,0 +1,140 @@
+"""``hdlr-gateway bench loop``: the core loop as deployed, measured.
+
+The whole gateway runs (supervisor, core, io, camera and the embedded simulation), on a
+free loopback port so it cannot disturb a gateway already running.  After a warm-up the
+core's own lateness/compute histograms (1 µs bins, in shared memory) are snapshotted at
+the start and end of the window; where ``cyclictest`` (Debian ``rt-tests``) is installed
+it runs in the same window at the same period and priority, and its figures are printed
+as the floor this machine allows.
+"""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+from gateway.config import GatewayConfig
+from gateway.cyclictest import cyclictest_available, percentiles_from_histogram, run_cyclictest_with_reason
+from gateway.records import LATENCY_HIST_BINS
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _stats(hist: np.ndarray) -> dict[str, float | None]:
+    """Percentiles of a 1 µs histogram whose last bin collects the overflow."""
+    counts = hist[:-1].astype(np.int64)
+    overflow = int(hist[-1])
+    total = int(counts.sum()) + overflow
+    if total == 0:
+        return {"p50": None, "p99": None, "p99.9": None, "max": None, "samples": 0}
+    p50, p99, p999 = percentiles_from_histogram(counts, overflow, [50, 99, 99.9],
+                                                 overflow_value=float(LATENCY_HIST_BINS - 1))
+    nonzero = np.nonzero(hist)[0]
+    return {"p50": p50, "p99": p99, "p99.9": p999, "max": float(nonzero[-1]), "samples": total,
+            "overflow": overflow}
+
+
+def bench_loop(cfg: GatewayConfig, config_path: str | None, seconds: float, warmup_s: float = 3.0) -> dict[str, Any]:
+    from gateway.supervisor import Gateway
+
+    data = cfg.model_dump(mode="json")
+    data["zenoh"]["listen"] = [f"tcp/127.0.0.1:{_free_port()}"]
+    data["zenoh"]["connect"] = []
+    if data.get("sim"):
+        data["sim"]["shm_name"] = f"hdlr-bench-{_free_port()}"
+    cfg = GatewayConfig.model_validate(data)
+    gw = Gateway(cfg, config_path)
+    gw.start()
+    try:
+        deadline = time.monotonic() + 90.0
+        while not gw.all_ready():
+            if time.monotonic() > deadline:
+                raise RuntimeError("the gateway did not come up within 90 s; see its log")
+            gw.poll(0.02)
+        end_warmup = time.monotonic() + warmup_s
+        while time.monotonic() < end_warmup:
+            gw.poll(0.02)
+        seg = gw.segment
+        assert seg is not None
+        hist_slot = seg.slot("core_hist")
+        status = seg.slot("core_status")
+        st0 = status.read()[0].copy()
+        h0 = hist_slot.read()[0].copy()
+
+        cyclic: dict[str, Any] = {}
+        thread = None
+        interval_us = int(round(1e6 / cfg.loop.rate_hz))
+        if cyclictest_available():
+            def run() -> None:
+                result, reason = run_cyclictest_with_reason(seconds, interval_us, cfg.loop.sched_fifo_priority)
+                cyclic["result"], cyclic["reason"] = result, reason
+            thread = threading.Thread(target=run, name="cyclictest", daemon=True)
+            thread.start()
+        else:
+            cyclic["reason"] = "cyclictest not installed (Debian package rt-tests)"
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < seconds:
+            gw.poll(0.02)
+        h1 = hist_slot.read()[0].copy()
+        st1 = status.read()[0].copy()
+        if thread is not None:
+            while thread.is_alive():
+                gw.poll(0.05)
+        lateness = h1["lateness_us"].astype(np.int64) - h0["lateness_us"].astype(np.int64)
+        compute = h1["compute_us"].astype(np.int64) - h0["compute_us"].astype(np.int64)
+        period_us = interval_us
+        result: dict[str, Any] = {
+            "config": config_path,
+            "seconds": seconds,
+            "rate_hz": cfg.loop.rate_hz,
+            "joints": len(cfg.kinematics.joints),
+            "visual_sources": len(cfg.sources),
+            "ticks": int(st1["ticks"] - st0["ticks"]),
+            "overruns": int(st1["overruns"] - st0["overruns"]),
+            "misses": int(lateness[period_us:].sum()),
+            "sched_fifo": bool(st1["sched_fifo"]),
+            "memory_locked": bool(st1["memory_locked"]),
+            "lateness_us": _stats(lateness),
+            "compute_us": _stats(compute),
+        }
+        cr = cyclic.get("result")
+        if cr is not None:
+            result["cyclictest"] = {"p50": cr.p50_us, "p99": cr.p99_us, "p99.9": cr.p999_us, "max": cr.max_us,
+                                    "samples": cr.samples, "command": " ".join(cr.command)}
+            if cr.p99_us:
+                result["lateness_p99_ratio_to_cyclictest"] = result["lateness_us"]["p99"] / cr.p99_us
+        else:
+            result["cyclictest"] = {"unavailable": cyclic.get("reason")}
+        return result
+    finally:
+        gw.shutdown()
+
+
+def format_loop_result(r: dict[str, Any]) -> str:
+    def row(name: str, s: dict) -> str:
+        if "unavailable" in s:
+            return f"  {name:<22} unavailable: {s['unavailable']}"
+        return (f"  {name:<22} p50 {s['p50']:>7.0f}  p99 {s['p99']:>7.0f}  p99.9 {s['p99.9']:>7.0f}  "
+                f"max {s['max']:>7.0f}  µs  ({s['samples']} samples)")
+
+    lines = [
+        f"hdlr-gateway bench loop: {r['seconds']:.0f} s at {r['rate_hz']} Hz, {r['joints']} joints, "
+        f"{r['visual_sources']} visual sources, SCHED_FIFO {'on' if r['sched_fifo'] else 'off'}, "
+        f"mlockall {'on' if r['memory_locked'] else 'off'}",
+        row("core loop lateness", r["lateness_us"]),
+        row("cyclictest (floor)", r["cyclictest"]),
+        row("per-tick compute", r["compute_us"]),
+        f"  ticks {r['ticks']}, deadline misses (late ≥ 1 period) {r['misses']}, overruns (periods skipped) {r['overruns']}",
+    ]
+    if "lateness_p99_ratio_to_cyclictest" in r:
+        lines.append(f"  lateness p99 / cyclictest p99 = {r['lateness_p99_ratio_to_cyclictest']:.2f} (target ≤ 1.5)")
+    lines.append(f"  compute p99 {r['compute_us']['p99']:.0f} µs (target ≤ 100 µs)")
+    return "\n".join(lines)
