@@ -26,6 +26,11 @@ def zenoh_config(z: ZenohConfig) -> zenoh.Config:
         conf.insert_json5("listen/endpoints", json.dumps(z.listen))
     if z.connect:
         conf.insert_json5("connect/endpoints", json.dumps(z.connect))
+    for path, value in z.settings.items():
+        try:
+            conf.insert_json5(path, json.dumps(value))
+        except Exception as exc:  # zenoh raises its own error type; name the key
+            raise ValueError(f"zenoh.settings.{path} = {value!r}: rejected by Zenoh: {exc}") from None
     return conf
 
 
@@ -85,6 +90,10 @@ class ZenohBus:
             except Exception as exc:  # a handler bug answers the client instead of killing io
                 log.exception("command %s failed", name)
                 query.reply_err(json.dumps({"ok": False, "error": f"internal error: {type(exc).__name__}: {exc}"}))
+            finally:
+                # Finalise now: a traceback holding the query would keep the client waiting
+                # for its timeout.
+                query.drop()
 
         self._queryables.append(self.session.declare_queryable(key, on_query))
 
