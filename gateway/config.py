@@ -122,7 +122,25 @@ class ZenohConfig(Strict):
     listen: list[str] = []
     connect: list[str] = []
     multicast_scouting: bool = False
+    # Further Zenoh settings by their path in Zenoh's own config (e.g. "access_control",
+    # "transport/auth/usrpwd"), for access control and authentication on site.
+    settings: dict[str, Any] = {}
     rates_hz: dict[str, Annotated[float, Field(gt=0, le=1000)]] = {}
+
+    @field_validator("settings")
+    @classmethod
+    def _zenoh_accepts(cls, settings: dict[str, Any]) -> dict[str, Any]:
+        import json
+
+        import zenoh
+
+        conf = zenoh.Config()
+        for path, value in settings.items():
+            try:
+                conf.insert_json5(path, json.dumps(value))
+            except Exception as exc:
+                raise ValueError(f"Zenoh rejects setting {path!r} = {value!r}: {exc}") from None
+        return settings
 
     @field_validator("listen", "connect")
     @classmethod
