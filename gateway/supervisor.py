@@ -264,11 +264,13 @@ class Gateway:
         def on_signal(signum, frame) -> None:
             self.stop_requested = True
 
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            try:
+        try:
+            for sig in (signal.SIGTERM, signal.SIGINT):
                 signal.signal(sig, on_signal)
-            except ValueError:
-                pass  # not the main thread (tests driving a Gateway from a thread)
+            # Reload is the Zenoh command cmd/config/reload; a stray SIGHUP must not kill us.
+            signal.signal(signal.SIGHUP, signal.SIG_IGN)
+        except ValueError:
+            pass  # not the main thread (tests driving a Gateway from a thread)
 
     def shutdown(self) -> None:
         if self.segment is None:
