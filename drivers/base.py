@@ -108,3 +108,44 @@ class Driver(abc.ABC):
         self._health.detail = detail
         for key, value in kw.items():
             setattr(self._health, key, value)
+
+
+class ValveSink(Driver):
+    """A sink that drives valves from the core's command mailbox.
+
+    The io process relies on three things of every valve sink:
+
+    * ``output_path_ok`` -- the device takes our writes (connection up, writes accepted);
+      False is a HALT reason for the pipeline;
+    * ``outputs_safe`` -- the device's outputs are known to be zero and disabled;
+    * ``async safe_state()`` -- zero and disable now (core lost, shutdown), before anything
+      else.  ``stop()`` must also leave the outputs safe.
+
+    And it must write zero, disabled outputs whenever the command is older than
+    ``ctx.extras["command_timeout_ms"]``, not enabled, or ``ctx.extras["force_safe"]()``
+    is true -- "on any doubt the outputs go to zero".
+    """
+
+    role: ClassVar[str] = "sink"
+
+    def __init__(self, config: DriverConfig, ctx: DriverContext) -> None:
+        super().__init__(config, ctx)
+        self.output_path_ok = False
+        self.outputs_safe = True
+
+    def command_timeout_ns(self) -> int:
+        return int(float(self.ctx.extras.get("command_timeout_ms", 50.0)) * 1e6)
+
+    def must_be_safe(self, command: Any, now_ns: int) -> str | None:
+        """Why the outputs must be zero now (None: drive the command)."""
+        if not (0 <= now_ns - int(command["t_ns"]) <= self.command_timeout_ns()):
+            return "core command stale"
+        if self.ctx.extras.get("force_safe", lambda: False)():
+            return "core process lost"
+        if not bool(command["enabled"]):
+            return "disabled"
+        return None
+
+    @abc.abstractmethod
+    async def safe_state(self) -> None:
+        """Zero and disable the outputs now."""

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 from pydantic import Field
 
-from drivers.base import Driver, DriverConfig, HealthState
+from drivers.base import Driver, DriverConfig, HealthState, ValveSink
 
 
 class _PeriodicSource(Driver):
@@ -189,18 +189,15 @@ class SimValvesConfig(DriverConfig):
     rate_hz: float = Field(default=200.0, gt=0, le=1000)
 
 
-class SimValves(Driver):
+class SimValves(ValveSink):
     """Valve controller of the simulated plant: a sink of the core's commands."""
 
-    role = "sink"
     Config = SimValvesConfig
 
     def __init__(self, config: DriverConfig, ctx) -> None:
         super().__init__(config, ctx)
         self._task: asyncio.Task | None = None
         self.writes = 0
-        self.output_path_ok = False
-        self.outputs_safe = True
 
     async def start(self) -> None:
         sim = self.ctx.extras.get("sim")
@@ -210,17 +207,16 @@ class SimValves(Driver):
 
     async def _run(self) -> None:
         period = 1.0 / self.config.rate_hz
-        command_timeout_ns = int(self.ctx.extras.get("command_timeout_ms", 50.0) * 1e6)
         while True:
             try:
-                self._write_once(command_timeout_ns)
+                self._write_once()
             except Exception as exc:
                 self._health.errors += 1
                 self.output_path_ok = False
                 self.set_health(HealthState.FAULT, f"{type(exc).__name__}: {exc}")
             await asyncio.sleep(period)
 
-    def _write_once(self, command_timeout_ns: int) -> None:
+    def _write_once(self) -> None:
         sim = self.ctx.extras["sim"]
         now = self.ctx.clock_ns()
         if sim.truth() is None:
@@ -232,11 +228,11 @@ class SimValves(Driver):
             self.set_health(HealthState.FAULT, "valve controller rejects writes (injected fault)")
             return
         cmd = self.ctx.commands.read()
-        stale = not (0 <= now - int(cmd["t_ns"]) <= command_timeout_ns)
-        if stale or not bool(cmd["enabled"]) or self.ctx.extras.get("force_safe", lambda: False)():
+        why = self.must_be_safe(cmd, now)
+        if why is not None:
             sim.write_valves(now, np.zeros(len(cmd["valves"])), False)
             self.outputs_safe = True
-            detail = "outputs zero: core command stale" if stale else "outputs zero, disabled"
+            detail = f"outputs zero: {why}"
         else:
             sim.write_valves(now, np.asarray(cmd["valves"], dtype=float), True)
             self.outputs_safe = False
