@@ -81,6 +81,7 @@ class CoreLoop:
         self.io_heartbeat_seen = (0, 0)
         self.heartbeat_timeout_ns = int(cfg.processes.heartbeat_timeout_ms * 1e6)
         self.rt_report = None
+        self.rejected_generation = 0
 
     def _bind_inputs(self) -> None:
         """Pipeline inputs whose arrays are views on the local records: no copies per tick."""
@@ -127,17 +128,27 @@ class CoreLoop:
                                                  self.request["target"].copy())
             except (ControlRequestError, IndexError):
                 pass  # the io process validated it already; a bad one is dropped, never applied
-        if self.config_slot.sequence != 0 and int(self.config_slot.record["generation"]) != self.config_generation:
+        pending = int(self.config_slot.record["generation"])
+        if self.config_slot.sequence != 0 and pending not in (self.config_generation, self.rejected_generation):
             self._reload_config()
 
     def _reload_config(self) -> None:
         # Takes a few ms: this tick is late and the skipped periods are counted as overruns.
-        blob = self.config_slot.read()[0]
-        self.config_generation = int(blob["generation"])
-        data = json.loads(bytes(blob["data"][: int(blob["length"])]).decode())
-        cfg = parse_config(data, "<reload>")
+        blob = np.zeros(1, self.config_slot.dtype)
+        if not self.config_slot.try_read(blob):
+            return  # io is writing it: next slow tick
+        generation = int(blob[0]["generation"])
+        try:
+            data = json.loads(bytes(blob[0]["data"][: int(blob[0]["length"])]).decode())
+            cfg = parse_config(data, "<reload>")
+            pipeline = Pipeline(pipeline_params(cfg))
+        except (ValueError, UnicodeDecodeError):
+            # io validated this config before handing it over; if it still does not build,
+            # the running one stays (the generation is not acknowledged in core_status).
+            self.rejected_generation = generation
+            return
+        self.config_generation = generation
         self.cfg = cfg
-        pipeline = Pipeline(pipeline_params(cfg))
         self.pipeline = pipeline
         self._bind_inputs()
 
