@@ -26,10 +26,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     print(f"hdlr-gateway: {path}: key root {cfg.key_root}, zenoh {cfg.zenoh.mode} "
           f"listen {cfg.zenoh.listen or '-'} connect {cfg.zenoh.connect or '-'}", file=sys.stderr, flush=True)
     gw.start()
-    code = gw.run(args.duration)
-    for ev in gw.events:
-        print(f"hdlr-gateway: {ev.text}", file=sys.stderr)
-    return code
+    return gw.run(args.duration)  # events were logged as they happened
 
 
 def cmd_sim(args: argparse.Namespace) -> int:

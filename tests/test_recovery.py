@@ -1,0 +1,52 @@
+"""A crashed io or simulation process is restarted and the gateway carries on."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import pytest
+
+from harness import GatewayProcess, Probe, make_config, pid_alive
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
+
+
+def _mode(probe: Probe, mode: str, timeout: float, **processes_restarts: int) -> dict:
+    def check():
+        h = probe.latest("health")
+        if not h or h["mode"] != mode:
+            return None
+        if any(h["processes"][name]["restarts"] != n for name, n in processes_restarts.items()):
+            return None
+        return h
+    return probe.wait_for(check, timeout, f"mode {mode} with restarts {processes_restarts}")
+
+
+def test_io_and_sim_crashes_are_survived(tmp_path):
+    path, data = make_config(tmp_path)
+    gw = GatewayProcess(path)
+    probe = None
+    try:
+        probe = Probe(data["zenoh"]["listen"][0], f"hdlr/{data['machine']}/{data['boom']}")
+        _mode(probe, "MARKER_ONLY", 60)
+        pids = {k: v["pid"] for k, v in probe.query("cmd/status")[1]["processes"].items()}
+
+        # io carries the Zenoh session: the client reconnects to the restarted one by itself.
+        os.kill(pids["io"], signal.SIGKILL)
+        t_kill = time.monotonic()
+        h = _mode(probe, "MARKER_ONLY", 60, io=1)
+        assert h["processes"]["io"]["pid"] != pids["io"] and not pid_alive(pids["io"])
+        assert probe.since("tcp/marker", t_kill), "state keys flow again after the io restart"
+
+        # The simulation (the devices) dies: HALT while it is gone, then back.
+        os.kill(pids["sim"], signal.SIGKILL)
+        _mode(probe, "MARKER_ONLY", 60, io=1, sim=1)
+        assert probe.query("cmd/status")[1]["processes"]["core"]["pid"] == pids["core"], "the core never restarted"
+        assert gw.stop() == 0
+        assert "Traceback" not in gw.log()
+    finally:
+        if probe is not None:
+            probe.close()
+        gw.close()
