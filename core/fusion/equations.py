@@ -1,0 +1,69 @@
+"""The equations of confidence-weighted fusion, one function each (METHODS.md §3–5).
+
+Array functions for analysis and tests; the per-tick filter (:mod:`core.fusion.fusion`)
+uses the same formulas on Python floats.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["inverse_variance_weights", "fused_variance", "window_length", "gma_filter", "smoothing_step"]
+
+
+def inverse_variance_weights(variances, axis: int = 0) -> np.ndarray:
+    """Weights ``w_i = (1/σ_i²) / Σ_j (1/σ_j²)`` along ``axis`` (P-IV eq. 4, as corrected in
+    METHODS.md §3: the printed eq. 4 lacks the division, which the minimiser of eq. 3 under
+    ``Σ w_i = 1`` has).  Non-negative and summing to 1.  A zero variance takes all the
+    weight (shared equally among the zero-variance inputs)."""
+    var = np.asarray(variances, dtype=float)
+    if np.any(var < 0) or not np.all(np.isfinite(var)):
+        raise ValueError("variances must be finite and non-negative")
+    zero = var == 0
+    any_zero = np.any(zero, axis=axis, keepdims=True)
+    inv = np.where(any_zero, zero.astype(float), 1.0 / np.where(zero, 1.0, var))
+    return inv / inv.sum(axis=axis, keepdims=True)
+
+
+def fused_variance(weights, variances, axis: int = 0) -> np.ndarray:
+    """``σ_F² = Σ w_i² σ_i²`` (P-IV eq. 3, the variance of the weighted sum of independent
+    inputs; METHODS.md §3).  With the weights of eq. 4 this is ``1 / Σ 1/σ_i²`` ≤ min σ_i²."""
+    w = np.asarray(weights, dtype=float)
+    return np.sum(w * w * np.asarray(variances, dtype=float), axis=axis)
+
+
+def window_length(means, k_N: float, N_min: int, N_max: int) -> np.ndarray | int:
+    """Next sliding-window length ``N = round(k_N · max_j |μ_1 − μ_j|)`` clamped to
+    ``[N_min, N_max]`` (P-IV eq. 7).  ``means`` (n, ...): the window means of the n ≥ 2
+    sources, the first being the reference μ_1; one N per trailing element."""
+    mu = np.asarray(means, dtype=float)
+    if mu.shape[0] < 2:
+        raise ValueError("eq. 7 needs the window means of at least two sources")
+    d = np.max(np.abs(mu[0] - mu[1:]), axis=0)
+    N = np.clip(np.rint(k_N * d), N_min, N_max).astype(int)
+    return int(N) if N.ndim == 0 else N
+
+
+def gma_filter(x, alpha: float, axis: int = 0) -> np.ndarray:
+    """Geometric moving average ``X_i = (1 − α) X_{i−1} + α x_i`` with ``X_0 = x_0``
+    (P-II eq. 5, P-IV eq. 12), along ``axis``."""
+    if not 0.0 < alpha <= 1.0:
+        raise ValueError(f"GMA filter gain alpha must be in (0, 1], got {alpha}")
+    from scipy.signal import lfilter  # offline analysis only: kept out of the core process's imports
+
+    x = np.asarray(x, dtype=float)
+    x = np.moveaxis(x, axis, 0)
+    zi = ((1.0 - alpha) * x[0])[None]
+    y, _ = lfilter([alpha], [1.0, -(1.0 - alpha)], x, axis=0, zi=zi)
+    return np.moveaxis(y, 0, axis)
+
+
+def smoothing_step(x_hat: float, x_F: float, epsilon: float, Ts: float, t1: float, t2: float) -> float:
+    """One tick of transition smoothing (P-IV eq. 8–11, reading of METHODS.md §5): ``x_F``
+    when ``|x̂ − x_F| < ε``, else the line through ``(t1, x̂)`` and ``(t2, x_F)`` at
+    ``t1 + Ts``, i.e. ``x̂ + (x_F − x̂)·Ts/(t2 − t1)``."""
+    if abs(x_hat - x_F) < epsilon:
+        return x_F
+    p1 = (x_F - x_hat) / (t2 - t1)          # eq. 10: slope …
+    p2 = x_hat - p1 * t1                    # … and offset of the line
+    return p1 * (t1 + Ts) + p2              # eq. 11

@@ -1,0 +1,486 @@
+"""Redundant pose fusion, one tick at a time (P-II eq. 3–4, P-IV §2; METHODS.md §2–5).
+
+:class:`PoseFusion` takes, each tick, every source's availability, the acquisition time of
+its latest sample and its pose in the common frame (samples are held between arrivals, as on
+the real loop), and returns one fused pose with its weights, variances and window lengths.
+
+Two ways to treat orientation and variance (``FusionParams.orientation``):
+
+``paper``
+    The thesis: x, y, z and the XYZ Euler angles a, b, c are fused one by one, each with
+    the sliding-window sample variance of the (held) signal itself over the last N ticks
+    (P-IV eq. 5–6); Euler angles are unwrapped per source so a ±π wrap is not averaged.
+``so3`` (default)
+    Positions per axis, orientation as Markley's weighted quaternion average; the variance
+    of each source is its *noise* variance, estimated from its high-frequency residual (the
+    deviation of each new sample from the constant-velocity prediction through its two
+    previous samples) over the samples of the last N ticks, so that motion is not mistaken
+    for noise.  A χ² gate on that innovation (3 dof each for position and rotation, against
+    the source's noise variance over N_max ticks plus a floor) rejects gross outliers before
+    fusion: a rejected sample is dropped and the source's last value held; after
+    ``gate_max_consecutive`` rejections in a row the change is taken as real and the
+    prediction restarts from it.  (With two sources their difference cannot say which one
+    is noisy; each source's own residual can.)  The window length of eq. 7 uses the means of
+    each source's difference from the first available one, held on the loop clock.
+    Per-tick cost: a new sample is gated and fused on its tick; its residual goes into the
+    noise window, and its difference into the eq. 7 means, on the next tick.
+
+Common to both: weights ``w_i ∝ 1/σ_i²`` (eq. 4 as corrected), ``σ_F² = Σ w_i² σ_i²``
+(eq. 3); variances have a small floor so a noise-free signal keeps a finite weight; each
+variable's window length N starts at N_max and is updated after each window by eq. 7 (the
+reference μ_1 is the first contributing source; with n > 2 the max over the others; the
+window ends once two sources take part); the optional geometric moving average (eq. 12)
+acts on each new sample of a source (in so3 its weight then uses α/(2 − α) of its noise
+variance, what the filter leaves of white noise); a
+source takes part once it has been available for N_max ticks the first time (P-IV: the
+initialisation phase, weights zero until then) and N_min ticks after a loss; the output
+passes through transition smoothing (eq. 8–11, METHODS.md §5 reading) with
+``ε = k_ε · max_i ε_calib,i`` for positions and ``k_ε · ε_calib_orientation`` for angles.
+
+States (``FusionOutput.state``): ``none`` (no source available; output invalid), ``warmup``
+(sources available, none taking part yet: the output passes the first available source
+through, weights are zero), ``single`` (one source takes part) and ``fused`` (two or more).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import numpy as np
+
+from core.fusion.params import PAPER, FusionParams, FusionSource
+from core.fusion.rotations import (euler_xyz_rows, nlerp, quat_average2, quat_average_iter,
+                                   rows_from_euler_xyz, unwrap_to)
+from core.fusion.track import Track, pair_diff
+from core.se3 import _quat_from_rows, _rows_from_quat
+
+__all__ = ["PoseFusion", "FusionOutput", "STATES"]
+
+STATE_NONE, STATE_WARMUP, STATE_SINGLE, STATE_FUSED = "none", "warmup", "single", "fused"
+STATES = (STATE_NONE, STATE_WARMUP, STATE_SINGLE, STATE_FUSED)
+NAN = math.nan
+
+
+class FusionOutput:
+    """What one tick of :class:`PoseFusion` produced (reused between ticks: copy to keep)."""
+
+    def __init__(self, names: tuple[str, ...], variables: tuple[str, ...]) -> None:
+        n, V = len(names), len(variables)
+        self.names = names
+        self.variables = variables
+        self.valid = False
+        self.t_ns = 0
+        self.seq = 0  # counts the ticks on which weights / variances / state were recomputed
+        self.state = STATE_NONE
+        self.position = [0.0, 0.0, 0.0]
+        self.quaternion = (1.0, 0.0, 0.0, 0.0)
+        self.T = np.eye(4)
+        self.contributing: list[int] = []
+        self.passthrough: int | None = None
+        self.weights = [[0.0] * V for _ in range(n)]
+        self.variances = [[NAN] * V for _ in range(n)]
+        self.fused_variance = [NAN] * V
+        self.window = [0] * V
+        self.rejections = [0] * n
+        self.smoothing = [False] * V
+
+    @property
+    def contributing_names(self) -> list[str]:
+        return [self.names[i] for i in self.contributing]
+
+
+class PoseFusion:
+    def __init__(self, params: FusionParams, sources: Sequence[FusionSource]) -> None:
+        if not sources:
+            raise ValueError("PoseFusion needs at least one source")
+        names = tuple(s.name for s in sources)
+        if len(set(names)) != len(names):
+            raise ValueError(f"source names must be unique, got {names}")
+        self.params = params
+        self.sources = tuple(sources)
+        self.names = names
+        self.paper = params.orientation == PAPER
+        self.variables = params.variables
+        V = len(self.variables)
+        self.V = V
+        eps_p = params.k_epsilon * max(s.epsilon_calib for s in sources)
+        eps_q = params.k_epsilon * params.epsilon_calib_orientation
+        self.epsilon = [eps_p] * 3 + [eps_q] * (V - 3)
+        self._eps_p2 = eps_p * eps_p
+        self._cos_half_eps_q = math.cos(min(eps_q, math.pi) / 2.0)  # |q̂·q_F| ≤ this ⇔ angle ≥ ε
+        self.tracks = [Track(i, s, params) for i, s in enumerate(sources)]
+        self.out = FusionOutput(names, self.variables)
+        self._T12 = self.out.T.reshape(16)[:12]  # a view: the first three rows, written flat
+        self._floors = [params.variance_floor_position] * 3 + [params.variance_floor_orientation] * (V - 3)
+        self._nans = [NAN] * V
+        self._zeros = [0.0] * V
+        self._ones = [1.0] * V
+        self._zeros6 = [0.0] * 6
+        self._falses = [False] * V
+        self.reset()
+
+    def reset(self) -> None:
+        p = self.params
+        for tr in self.tracks:
+            tr.deactivate()
+            tr.joined_before = False
+            tr.rejections = tr.reseeds = 0
+        self.N = [p.N_max] * self.V          # P-IV Fig. 6: start at N_max
+        self.tick = 0
+        self._last_t: int | None = None
+        self._has_output = False
+        self._xhat = [0.0] * 6               # paper: last output x y z a b c
+        self._phat = [0.0, 0.0, 0.0]         # so3: last output position …
+        self._qhat = (1.0, 0.0, 0.0, 0.0)    # … and orientation
+        self._target = None
+        self._mask = 0
+        self._smoothing_active = False
+        self._window_end = [self.N[v] for v in range(self.V)]
+        self._next_window_end = min(self._window_end)
+        self.out.contributing = []
+        self.out.window[:] = self.N
+
+    # -- one tick -------------------------------------------------------------------------
+    def step(self, t_ns: int, available: Sequence[bool], sample_t_ns: Sequence[int],
+             poses: Sequence) -> FusionOutput:
+        """Fuse one tick.  ``poses[i]``: source i's pose in the common frame, a 4x4 transform
+        or ``(px, py, pz, qw, qx, qy, qz)``; read only when ``sample_t_ns[i]`` is new."""
+        prm = self.params
+        last = self._last_t
+        dt = prm.Ts if last is None or t_ns <= last else (t_ns - last) * 1e-9
+        self._last_t = t_ns
+        self.tick += 1
+        tick = self.tick
+        N = self.N
+        paper = self.paper
+        dirty = paper  # paper: the windows slide every tick, so the weights change every tick
+        contributing: list[Track] = []
+        mask = 0
+        first: Track | None = None
+        N_min, N_max = prm.N_min, prm.N_max
+        for tr in self.tracks:
+            i = tr.index
+            if not available[i]:
+                if tr.active:
+                    tr.deactivate()
+                    dirty = True
+                continue
+            tr.active = True
+            st = sample_t_ns[i]
+            if paper:
+                if st != tr.last_sample_t:
+                    tr.last_sample_t = tr.value_t = st
+                    tr.changed = dirty = True
+                    tr.sample_paper(poses[i], self._xhat[3:] if self._has_output else None)
+                else:
+                    tr.changed = False
+            else:
+                if tr.pending is not None:
+                    # new noise variances; they weight the next new value (a sample, a loss, a
+                    # window change) rather than recomputing the output for them alone
+                    tr.flush_noise(tick, N)
+                if st != tr.last_sample_t:
+                    tr.last_sample_t = st
+                    if tr.sample_so3(st, poses[i], tick):
+                        tr.value_t = st
+                    tr.changed = dirty = True  # a new value, or a rejection (the count changed)
+                else:
+                    tr.changed = False
+            tr.count += 1
+            if paper:
+                tr.stats.push(tr.value)
+            if not tr.have_value:
+                continue
+            if first is None:
+                first = tr
+            if not tr.joined and tr.count >= (N_min if tr.joined_before else N_max) and (paper or tr.noise_ready):
+                tr.joined = tr.joined_before = dirty = True
+            if tr.joined:
+                contributing.append(tr)
+                mask |= 1 << i
+
+        if not paper and first is not None:
+            # eq. 7 in so3: each available source's difference from the first one, held on the
+            # loop clock (the window means μ_1 − μ_j are the means of these differences).
+            # A change is booked on the next tick, stamped with its own (the values are kept
+            # as they were), to keep the tick of a new sample short.
+            first.pair_ref = None  # the reference's own difference is zero
+            for tr in self.tracks:
+                if tr is first or not tr.active or not tr.have_value:
+                    continue
+                due = tr.pair_due
+                if due is not None and due[0] < tick:
+                    tr.pair.update(due[0], pair_diff(due[1], due[2], due[3], due[4]))
+                    tr.pair_due = None
+                if tr.pair_ref is not first:
+                    tr.pair.reset()
+                    tr.pair_ref = first
+                    tr.pair_due = (tick, first.p, first.q, tr.p, tr.q)
+                elif first.changed or tr.changed:
+                    tr.pair_due = (tick, first.p, first.q, tr.p, tr.q)
+        if tick >= self._next_window_end:
+            dirty = self._update_windows(contributing, tick) or dirty
+        out = self.out
+        if not contributing and first is None:
+            return self._invalid(out)
+        if mask != self._mask:
+            dirty = True
+            self._mask = mask
+            out.contributing = [tr.index for tr in contributing]
+        if dirty or self._target is None:
+            out.seq += 1
+            if paper:
+                for tr in contributing:
+                    tr.stats.mean_var_all(N, tr.mean, tr.var, self._floors)
+            if contributing:
+                self._target = self._weighted(contributing, out)
+                out.state = STATE_FUSED if len(contributing) > 1 else STATE_SINGLE
+                out.passthrough = None
+            else:
+                self._zero_weights(out)
+                self._target = (tuple(first.value),) if paper else (first.p, first.q)
+                out.state = STATE_WARMUP
+                out.passthrough = first.index
+            for tr in self.tracks:
+                if paper or tr.var_seq != tr.var_seq_out:  # new variances, or the source lost
+                    tr.var_seq_out = tr.var_seq
+                    out.variances[tr.index][:] = tr.var if tr.active else self._nans
+                out.rejections[tr.index] = tr.rejections
+            t_src = 0
+            for tr in contributing or (first,):
+                if tr.value_t > t_src:
+                    t_src = tr.value_t
+            out.t_ns = t_src
+            self._emit(out, self._target, dt)
+        elif self._smoothing_active:
+            self._emit(out, self._target, dt)
+        out.valid = True
+        return out
+
+    # -- pieces ---------------------------------------------------------------------------
+    def _invalid(self, out: FusionOutput) -> FusionOutput:
+        if out.state != STATE_NONE or out.seq == 0:
+            out.seq += 1
+        out.valid = False
+        out.state = STATE_NONE
+        out.passthrough = None
+        out.contributing = []
+        self._zero_weights(out)
+        self._has_output = False
+        self._smoothing_active = False
+        self._target = None
+        self._mask = 0
+        for v in range(self.V):
+            out.smoothing[v] = False
+        for tr in self.tracks:
+            out.rejections[tr.index] = tr.rejections
+            out.variances[tr.index][:] = self._nans
+        return out
+
+    def _zero_weights(self, out: FusionOutput) -> None:
+        zeros = self._zeros
+        for ws in out.weights:
+            ws[:] = zeros
+        out.fused_variance[:] = self._nans
+
+    def _weighted(self, contributing: list[Track], out: FusionOutput):
+        """Inverse-variance weights per variable (eq. 4 corrected), fused values (eq. 1) and
+        fused variances (eq. 3).  Returns the fused target: (values,) or (position, q)."""
+        V = self.V
+        paper = self.paper
+        n = len(contributing)
+        fv = out.fused_variance
+        if n == 1:
+            tr = contributing[0]
+            self._zero_weights(out)
+            out.weights[tr.index][:] = self._ones
+            fv[:] = tr.var
+            return (tuple(tr.value),) if paper else (tr.p, tr.q)
+        if not paper and n == 2:
+            return self._weighted_so3_pair(contributing[0], contributing[1], out)
+        for ws in out.weights:
+            ws[:] = self._zeros
+        vals = [tr.value if paper else tr.p for tr in contributing]
+        fused = [0.0] * V
+        if n == 2:
+            a, b = contributing
+            va, vb = a.var, b.var
+            wa_out, wb_out = out.weights[a.index], out.weights[b.index]
+            xa, xb = vals
+            for v in range(V):
+                x, y = va[v], vb[v]
+                wa = y / (x + y)          # (1/x) / (1/x + 1/y)
+                wb = 1.0 - wa
+                wa_out[v] = wa
+                wb_out[v] = wb
+                fv[v] = wa * wa * x + wb * wb * y
+                if v < 3 or paper:
+                    fused[v] = wa * xa[v] + wb * xb[v]
+        else:
+            for v in range(V):
+                s = 0.0
+                for tr in contributing:
+                    s += 1.0 / tr.var[v]
+                x = f = 0.0
+                for tr, val in zip(contributing, vals):
+                    w = (1.0 / tr.var[v]) / s
+                    out.weights[tr.index][v] = w
+                    f += w * w * tr.var[v]
+                    if v < 3 or paper:
+                        x += w * val[v]
+                fused[v] = x
+                fv[v] = f
+        if paper:
+            return (fused,)
+        if n == 2:
+            a, b = contributing
+            q = quat_average2(a.q, b.q, out.weights[a.index][3], out.weights[b.index][3])
+        else:
+            start = self._qhat if self._has_output else contributing[0].q
+            q = quat_average_iter([tr.q for tr in contributing],
+                                  [out.weights[tr.index][3] for tr in contributing], start)
+        return (fused[:3], q)
+
+    def _weighted_so3_pair(self, a: Track, b: Track, out: FusionOutput):
+        """:meth:`_weighted` for two sources in so3 mode, unrolled (the common case, per sample)."""
+        if len(self.tracks) > 2:
+            for ws in out.weights:
+                ws[:] = self._zeros
+        va, vb = a.var, b.var
+        pa, pb = a.p, b.p
+        fv = out.fused_variance
+        wo_a, wo_b = out.weights[a.index], out.weights[b.index]
+        x, y = va[0], vb[0]
+        w0 = y / (x + y)              # (1/x) / (1/x + 1/y), eq. 4
+        x, y = va[1], vb[1]
+        w1 = y / (x + y)
+        x, y = va[2], vb[2]
+        w2 = y / (x + y)
+        x, y = va[3], vb[3]
+        w3 = y / (x + y)
+        u0, u1, u2, u3 = 1.0 - w0, 1.0 - w1, 1.0 - w2, 1.0 - w3
+        wo_a[:] = (w0, w1, w2, w3)
+        wo_b[:] = (u0, u1, u2, u3)
+        fv[:] = (w0 * w0 * va[0] + u0 * u0 * vb[0], w1 * w1 * va[1] + u1 * u1 * vb[1],
+                 w2 * w2 * va[2] + u2 * u2 * vb[2], w3 * w3 * va[3] + u3 * u3 * vb[3])
+        p = [w0 * pa[0] + u0 * pb[0], w1 * pa[1] + u1 * pb[1], w2 * pa[2] + u2 * pb[2]]
+        return (p, quat_average2(a.q, b.q, w3, u3))
+
+    def _update_windows(self, contributing: list[Track], tick: int) -> bool:
+        """After each window, N = round(k_N · max_j |μ_1 − μ_j|) clamped (P-IV eq. 7).
+        Returns whether a window length changed."""
+        prm = self.params
+        N = self.N
+        changed = False
+        if len(contributing) < 2:
+            return False  # eq. 7 needs two sources: the window ends once they are there
+        for v in range(self.V):
+            if tick < self._window_end[v]:
+                continue
+            if self.paper:
+                # the means of this tick's windows (mean_var_all below uses the same N)
+                mus = [tr.stats.mean(v, N[v]) for tr in contributing]
+                d = max(abs(mus[0] - mu) for mu in mus[1:])
+            else:
+                # μ_1 − μ_j from the differences to the reference source (its own is zero)
+                means = [tr.pair.mean(tick, N[v]) if tr.pair_ref is not None else self._zeros6
+                         for tr in contributing]
+                m1 = means[0]
+                d = 0.0
+                for mu in means[1:]:
+                    if v < 3:
+                        dj = abs(mu[v] - m1[v])
+                    else:
+                        dx, dy, dz = mu[3] - m1[3], mu[4] - m1[4], mu[5] - m1[5]
+                        dj = math.sqrt(dx * dx + dy * dy + dz * dz)
+                    d = dj if dj > d else d
+            new = int(round(prm.k_N * d))
+            new = prm.N_min if new < prm.N_min else prm.N_max if new > prm.N_max else new
+            if new != N[v]:
+                N[v] = new
+                changed = True
+                if not self.paper:
+                    for tr in self.tracks:
+                        if tr.active:
+                            tr.noise.respan(v)
+            self._window_end[v] = tick + N[v]
+        if changed and not self.paper:
+            for tr in self.tracks:
+                if tr.active:
+                    tr.update_noise(tick, N)
+        self._next_window_end = min(self._window_end)
+        if changed:
+            self.out.window[:] = N
+        return changed
+
+    def _emit(self, out: FusionOutput, target, dt: float) -> None:
+        """Transition smoothing (eq. 8–11) and the output pose."""
+        prm = self.params
+        frac = dt / (prm.t2 - prm.t1)
+        if frac > 1.0:
+            frac = 1.0
+        smooth = prm.smoothing and self._has_output
+        eps = self.epsilon
+        active = False
+        if self.paper:
+            (values,) = target
+            xh = self._xhat
+            for v in range(6):
+                x = values[v]
+                if v >= 3 and self._has_output:
+                    x = unwrap_to(x, xh[v])
+                if smooth and abs(xh[v] - x) >= eps[v]:
+                    xh[v] = xh[v] + (x - xh[v]) * frac
+                    out.smoothing[v] = active = True
+                else:
+                    xh[v] = x
+                    out.smoothing[v] = False
+            r = rows_from_euler_xyz(xh[3], xh[4], xh[5])
+            q = _quat_from_rows(*r)
+            if self._has_output:
+                q0 = out.quaternion
+                if q[0] * q0[0] + q[1] * q0[1] + q[2] * q0[2] + q[3] * q0[3] < 0.0:
+                    q = (-q[0], -q[1], -q[2], -q[3])
+            p = xh[:3]
+        else:
+            p_t, q_t = target
+            if smooth:
+                ph = self._phat
+                qh = self._qhat
+                dx, dy, dz = p_t[0] - ph[0], p_t[1] - ph[1], p_t[2] - ph[2]
+                if dx * dx + dy * dy + dz * dz >= self._eps_p2:
+                    p = [ph[0] + dx * frac, ph[1] + dy * frac, ph[2] + dz * frac]
+                    sp = active = True
+                else:
+                    p, sp = p_t, False
+                dot = qh[0] * q_t[0] + qh[1] * q_t[1] + qh[2] * q_t[2] + qh[3] * q_t[3]
+                if -self._cos_half_eps_q <= dot <= self._cos_half_eps_q:  # angle >= ε
+                    q = nlerp(qh, q_t, frac)
+                    sq = active = True
+                else:
+                    q, sq = q_t, False
+                sm = out.smoothing
+                if sm[0] != sp or sm[3] != sq:
+                    sm[:] = (sp, sp, sp, sq)
+            else:
+                p, q = p_t, q_t
+                qh = self._qhat if self._has_output else (1.0, 0.0, 0.0, 0.0)
+                if out.smoothing[0] or out.smoothing[3]:
+                    out.smoothing[:] = self._falses
+            if qh[0] * q[0] + qh[1] * q[1] + qh[2] * q[2] + qh[3] * q[3] < 0.0:
+                q = (-q[0], -q[1], -q[2], -q[3])
+            self._phat, self._qhat = p, q
+            r = _rows_from_quat(*q)
+        self._has_output = True
+        self._smoothing_active = active
+        out.position = p          # a new list each time (never changed in place)
+        out.quaternion = q
+        self._T12[:] = (r[0], r[1], r[2], p[0], r[3], r[4], r[5], p[1], r[6], r[7], r[8], p[2])
+
+    # -- introspection --------------------------------------------------------------------
+    def euler(self) -> list[float]:
+        """Output orientation as XYZ Euler angles (paper mode: unwrapped, continuous)."""
+        if self.paper:
+            return self._xhat[3:]
+        return list(euler_xyz_rows(*_rows_from_quat(*self.out.quaternion)))
