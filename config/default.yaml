@@ -14,7 +14,7 @@ loop:
 processes:
   restart_children: true
   max_restarts: 5
-  heartbeat_timeout_ms: 100
+  heartbeat_timeout_ms: 500
   camera_process: true
 
 zenoh:
@@ -33,9 +33,22 @@ kinematics:                  # standard DH: Rz(theta) Tz(d) Tx(a) Rx(alpha); rad
     - {name: wrist2,   type: revolute, alpha: -1.5707963267948966,         lower: -2.0, upper: 2.0}
     - {name: wrist3,   type: revolute, alpha: 0.0,                d: 0.15, lower: -3.14159, upper: 3.14159}
 
-encoders:
+encoders:                     # CiA 406 encoders over CANopen (python-can socketcand -> the simulated bus)
   timeout_ms: 50
-  driver: {type: sim_encoders, rate_hz: 250, counts_per_rev: 65536}
+  driver:
+    type: canopen_encoders
+    bus: {interface: socketcand, channel: can0, host: 127.0.0.1, port: 29536}
+    tpdo: {mode: event_timer, event_timer_ms: 4}
+    heartbeat_ms: 100
+    heartbeat_timeout_ms: 300
+    pdo_timeout_ms: 30
+    nodes: &can_nodes
+      - {joint: rotation, node_id: 1, counts_per_rev: 16384, revolutions: 4096, gear_ratio: 4.0}
+      - {joint: lift, node_id: 2, counts_per_metre: 100000, offset: -1.0, cylinder: {a: 0.6, b: 1.2, length_at_zero: 0.7}}
+      - {joint: tilt, node_id: 3, counts_per_rev: 16384, revolutions: 4096, direction: -1}
+      - {joint: wrist1, node_id: 4, counts_per_rev: 16384, revolutions: 4096}
+      - {joint: wrist2, node_id: 5, counts_per_rev: 16384, revolutions: 4096}
+      - {joint: wrist3, node_id: 6, counts_per_rev: 16384, wrap: continuous}
 
 sources:
   slam:                       # eye-in-hand stereo VO: camera pose in the VO start frame
@@ -50,16 +63,41 @@ sources:
     timeout_ms: 100
     max_deviation_m: 0.25
     max_quality: 0.005        # Motive mean marker error [m]
-    driver: {type: sim_marker, rate_hz: 120, position_noise_m: 0.0005, orientation_noise_deg: 0.05, latency_ms: 5, seed: 2}
+    driver:                   # OptiTrack Motive over NatNet: here the simulated Motive of sim.natnet
+      type: natnet
+      server_address: 127.0.0.1
+      local_address: 127.0.0.1
+      command_port: 1510      # = sim.natnet.command_port
+      data_port: 1511         # multicast only
+      rigid_body: boom_tip    # Motive's name (or its streaming id) = sim.natnet.rigid_body_name
+      multicast: false
+      frame_timeout_ms: 500   # FAULT when no frame arrives for this long; CONNECT again
     extrinsics:
       T_base_world: {position: [6.0, -3.0, 0.0], quaternion: [0.70710678, 0.70710678, 0.0, 0.0]}
       T_tcp_sensor: {position: [0.1, 0.0, 0.0], quaternion: [0.98877108, 0.0, 0.0, 0.14943813]}
       epsilon_calib: 0.01
 
-valves:
+valves:                       # Modbus TCP valve controller (pymodbus client -> the simulated controller)
   rate_hz: 200
   command_timeout_ms: 50
-  driver: {type: sim_valves, rate_hz: 200}
+  driver:
+    type: modbus_valves
+    host: 127.0.0.1
+    port: 1502
+    unit_id: 1
+    rate_hz: 200
+    request_timeout_ms: 50
+    heartbeat_address: 0
+    enable_address: 1
+    enable_value: 1
+    channels:
+      - {address: 2, full_scale: 10000, joint: rotation}
+      - {address: 3, full_scale: 10000, joint: lift}
+      - {address: 4, full_scale: 10000, joint: tilt}
+      - {address: 5, full_scale: 10000, joint: wrist1}
+      - {address: 6, full_scale: 10000, joint: wrist2}
+      - {address: 7, full_scale: 10000, joint: wrist3}
+    status: {address: 16, count: 3}
 
 pipeline:
   preferred_source: marker
@@ -70,9 +108,29 @@ sim:
   shm_name: hdlr-sim-boom1
   rate_hz: 500
   truth_rate_hz: 50
+  can: {port: 29536, channel: can0, nodes: *can_nodes}
+  valve_controller: {watchdog_timeout_ms: 100, apply_rate_hz: 500, latch_after_watchdog: true, reject_exception_code: 4}
   seed: 0
   T_base_vo: {position: [4.58256, -0.069544, 0.888479], quaternion: [0.20450822, -0.67825219, 0.67802177, -0.19605313]}
   T_base_mocap: {position: [6.0, -3.0, 0.0], quaternion: [0.70710678, 0.70710678, 0.0, 0.0]}  # OptiTrack is y-up
+  natnet:                     # the simulated OptiTrack Motive (sim_drivers/natnet_server.py)
+    address: 127.0.0.1
+    command_port: 1510
+    data_port: 1511
+    natnet_version: "4.1"     # "3.0" (Motive 2.x) or "4.1" (Motive 3.x)
+    rate_hz: 120
+    rigid_body_id: 1
+    rigid_body_name: boom_tip
+    position_noise_m: 0.0005
+    orientation_noise_deg: 0.05
+    mean_error_m: 0.0005      # Motive's mean marker error [m] reported per frame
+    latency_ms: 5             # camera exposure to transmit
+    occlusion_probability: 0.0
+    occlusion_frames: 3
+    invalid_probability: 0.0
+    drop_probability: 0.0
+    malformed_probability: 0.0
+    seed: 2
   plant:                      # the truth differs from the kinematics above (sim_drivers/plant.py)
     dh_errors:
       - {alpha: 0.002, a: 0.004, theta: -0.003, d: 0.006}

@@ -2,13 +2,11 @@
 # It is the crane of default.yaml with the same kinematics, extrinsics, loop and pipeline
 # and the same key layout (hdlr/<machine>/<boom>/...); there is no sim: section.
 #
-# The drivers named here are not implemented yet; each comes with its own issue:
-#   encoders  canopen_encoders  - the field-bus issue (CANopen encoders over python-can)
-#   valves    modbus_valves     - the field-bus issue (Modbus TCP valve controller, pymodbus)
-#   marker    natnet            - the NatNet issue (OptiTrack Motive, unicast NatNet)
-#   slam      stereo_vo         - the stereo camera issue (eye-in-hand stereo visual odometry)
-# Until they are registered, `hdlr-gateway check-config config/hiab033.yaml` reports
-# exactly one "unknown driver type" error per driver block and nothing else
+# Drivers: encoders canopen_encoders (drivers/canopen_encoders.py), valves modbus_valves
+# (drivers/modbus_valves.py; ads_valves for a Beckhoff PLC), marker natnet
+# (drivers/natnet.py). The slam driver `stereo_vo` comes with the stereo camera issue;
+# until it is registered, `hdlr-gateway check-config config/hiab033.yaml` reports exactly
+# that one "unknown driver type" error and nothing else
 # (tests/test_cli_check_config.py holds it to that); the keys inside each driver block are
 # checked by the driver's own schema once it exists.
 # The addresses are those of the lab LAN (192.168.1.0/24); change them for another site.
@@ -25,7 +23,7 @@ loop:
 processes:
   restart_children: true
   max_restarts: 5
-  heartbeat_timeout_ms: 100
+  heartbeat_timeout_ms: 500
   camera_process: true
 
 zenoh:
@@ -51,13 +49,19 @@ encoders:                     # absolute encoders, CANopen CiA 406, one node per
   timeout_ms: 50
   driver:
     type: canopen_encoders
-    interface: socketcan      # python-can interface
-    channel: can0
-    bitrate: 500000
-    node_ids: {rotation: 1, lift: 2, tilt: 3, wrist1: 4, wrist2: 5, wrist3: 6}
-    eds: null                 # null: the built-in CiA 406 object dictionary
-    counts_per_rev: 65536
-    sync_period_ms: 4         # SYNC producer period: 250 Hz position PDOs
+    bus: {interface: socketcan, channel: can0, bitrate: 500000}   # the link is brought up by the host (ip link / networkd)
+    tpdo: {mode: sync, sync_every: 1}
+    sync: {producer: true, period_ms: 4.0}    # 250 Hz position PDOs
+    heartbeat_ms: 100
+    heartbeat_timeout_ms: 300
+    pdo_timeout_ms: 30
+    nodes:                    # eds: null -> the built-in CiA 406 object dictionary
+      - {joint: rotation, node_id: 1, counts_per_rev: 65536, revolutions: 4096, gear_ratio: 4.0}
+      - {joint: lift, node_id: 2, counts_per_metre: 100000, cylinder: {a: 0.6, b: 1.2, length_at_zero: 0.7}}
+      - {joint: tilt, node_id: 3, counts_per_rev: 65536, revolutions: 4096, direction: -1}
+      - {joint: wrist1, node_id: 4, counts_per_rev: 65536, revolutions: 4096}
+      - {joint: wrist2, node_id: 5, counts_per_rev: 65536, revolutions: 4096}
+      - {joint: wrist3, node_id: 6, counts_per_rev: 65536, wrap: continuous}
 
 sources:
   slam:                       # eye-in-hand stereo VO: camera pose in the VO start frame
@@ -98,9 +102,19 @@ valves:                       # proportional valve controller on Modbus TCP
     host: 192.168.1.20
     port: 502
     unit_id: 1
-    first_register: 0         # holding registers, one per joint in kinematics order
-    full_scale: 10000         # register value for a command of +1.0 (-1.0 -> -full_scale)
-    timeout_s: 0.05
+    rate_hz: 200
+    request_timeout_ms: 50
+    heartbeat_address: 0      # comms watchdog register, incremented every cycle
+    enable_address: 1
+    enable_value: 1
+    channels:                 # holding registers, ±10000 = ±100 %
+      - {address: 2, full_scale: 10000, joint: rotation}
+      - {address: 3, full_scale: 10000, joint: lift}
+      - {address: 4, full_scale: 10000, joint: tilt}
+      - {address: 5, full_scale: 10000, joint: wrist1}
+      - {address: 6, full_scale: 10000, joint: wrist2}
+      - {address: 7, full_scale: 10000, joint: wrist3}
+    status: {address: 16, count: 3}
 
 pipeline:
   preferred_source: marker

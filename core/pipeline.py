@@ -5,11 +5,19 @@ from the real-time loop, tests drive it with simulated time.  It never reads a c
 time of each tick is given, and the measured period is the difference of successive times.
 
 Steps: forward kinematics -> each visual source mapped into ``base`` through its
-extrinsics -> availability per source (fresh, valid, plausible; METHODS.md §2) -> mode
--> controller -> valve commands (zero in HALT).
+extrinsics -> availability per source (fresh, valid, plausible; METHODS.md §2) -> fusion
+with transition smoothing (core.fusion; P-IV) -> mode -> controller -> valve commands
+(zero in HALT).
 
-Until the fusion issue lands, two available sources do not fuse: the mode logic uses the
-single best available source (``preferred`` order) and no fused pose is produced.
+Mode (METHODS.md §2, P-II Fig. 4): FUSED while two or more sources take part in the fusion,
+SLAM_ONLY / MARKER_ONLY while one does, HALT when none is available.  Only the sources in
+``preferred`` are used, in that order.  A source takes part once it has been available for
+N_max ticks (P-IV's initialisation phase: 4 s at 1 kHz with Table 1) and, after a loss,
+N_min ticks.  Until then -- at start-up, and whenever no source takes part yet -- the fused
+pose is the best available single source (the first of ``preferred``), passed through the
+transition smoothing, with the fusion weights zero, and the mode is that source's
+single-source mode.  ``outputs.fused`` is therefore valid whenever a visual source is
+available: it is the gateway's visual TCP estimate in every mode but HALT-for-no-source.
 """
 
 from __future__ import annotations
@@ -19,6 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from core.fusion import FusionOutput, FusionParams, FusionSource, PoseFusion, Prefilter
 from core.kinematics import DHChain
 from core.se3 import matrix_from_quat, quat_from_matrix, transform_inverse
 
@@ -44,6 +53,8 @@ class SourceParams:
     T_base_world: np.ndarray
     T_tcp_sensor: np.ndarray
     max_quality: float | None = None  # e.g. the marker's mean error [m]; None = not checked
+    epsilon_calib: float = 0.01  # largest residual of its extrinsic calibration [m] (P-IV §3.4)
+    prefilter: Prefilter | None = None  # geometric moving average before fusion (P-IV eq. 12)
 
 
 @dataclass(frozen=True)
@@ -61,6 +72,7 @@ class PipelineParams:
     sources: tuple[SourceParams, ...]
     preferred: tuple[str, ...] = ("marker", "slam")
     controller: ControllerParams = ControllerParams()
+    fusion: FusionParams = FusionParams()
 
 
 @dataclass
@@ -105,7 +117,9 @@ class PipelineOutputs:
     halt_mask: int = HALT_ENCODERS | HALT_NO_VISUAL
     kinematic: SourceEstimate = field(default_factory=SourceEstimate)
     sources: dict[str, SourceEstimate] = field(default_factory=dict)
-    selected: str | None = None
+    fused: SourceEstimate = field(default_factory=SourceEstimate)
+    fusion: FusionOutput | None = None  # weights, variances, window lengths of this tick
+    selected: str | None = None  # the source behind ``fused``: a source name, "fused", or None
     controller: str = IDLE
     valves: np.ndarray = field(default_factory=lambda: np.zeros(0))
     valves_enabled: bool = False
@@ -127,6 +141,19 @@ class Pipeline:
         self._tmp = np.eye(4)
         self.outputs = PipelineOutputs(valves=np.zeros(self.n))
         self.outputs.sources = {s.name: SourceEstimate() for s in params.sources}
+        by_name = {s.name: s for s in params.sources}
+        fused = [by_name[n] for n in params.preferred if n in by_name]
+        self.fused_names = tuple(s.name for s in fused)
+        self.fusion = PoseFusion(params.fusion, [FusionSource(s.name, s.epsilon_calib, s.prefilter) for s in fused]) \
+            if fused else None
+        self._f_available = [False] * len(fused)
+        self._f_t_ns = [0] * len(fused)
+        self._f_T = [self.outputs.sources[n].T_base_tcp for n in self.fused_names]
+        self._f_est = [self.outputs.sources[n] for n in self.fused_names]
+        if self.fusion is not None:
+            self.outputs.fusion = self.fusion.out
+            self.outputs.fused.T_base_tcp = self.fusion.out.T
+        self.outputs.fused.why = "no fused pose yet"
         self._controller = IDLE
         self._hold_pending = False
         self._target = np.zeros(self.n)
@@ -215,13 +242,27 @@ class Pipeline:
                     continue
             est.available, est.why = True, ""
 
-        # Mode (METHODS.md §2): the best available source, HALT when none.
+        # Fusion (P-IV) and mode (METHODS.md §2): FUSED with two or more sources taking part,
+        # the single-source mode with one (or, while none takes part yet, the best available),
+        # HALT when none is available.
         out.selected = None
-        for name in p.preferred:
-            est = out.sources.get(name)
-            if est is not None and est.available:
-                out.selected = name
-                break
+        fused = out.fused
+        if self.fusion is not None:
+            avail, ts = self._f_available, self._f_t_ns
+            for k, est in enumerate(self._f_est):
+                avail[k] = est.available
+                ts[k] = est.t_ns
+            fo = self.fusion.step(t_ns, avail, ts, self._f_T)
+            fused.available = fo.valid
+            fused.t_ns = fo.t_ns
+            fused.why = fo.state
+            if fo.valid:
+                if fo.state == "fused":
+                    out.selected = "fused"
+                elif fo.passthrough is not None:
+                    out.selected = self.fused_names[fo.passthrough]
+                else:
+                    out.selected = self.fused_names[fo.contributing[0]]
         if out.selected is None:
             halt |= HALT_NO_VISUAL
         if not inputs.output_path_ok:
@@ -229,7 +270,7 @@ class Pipeline:
         if inputs.external_halt:
             halt |= HALT_SUPERVISOR
         out.halt_mask = halt
-        out.mode = HALT if halt else SINGLE_SOURCE_MODE[out.selected]  # type: ignore[index]
+        out.mode = HALT if halt else FUSED if out.selected == "fused" else SINGLE_SOURCE_MODE[out.selected]  # type: ignore[index]
 
         self._control(out, q)
         return out

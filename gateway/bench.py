@@ -28,6 +28,12 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def _stats(hist: np.ndarray) -> dict[str, float | None]:
     """Percentiles of a 1 µs histogram whose last bin collects the overflow."""
     counts = hist[:-1].astype(np.int64)
@@ -50,6 +56,11 @@ def bench_loop(cfg: GatewayConfig, config_path: str | None, seconds: float, warm
     data["zenoh"]["connect"] = []
     if data.get("sim"):
         data["sim"]["shm_name"] = f"hdlr-bench-{_free_port()}"
+        natnet = data["sim"].get("natnet")
+        marker = data.get("sources", {}).get("marker", {}).get("driver", {})
+        if natnet is not None and marker.get("type") == "natnet":
+            natnet["command_port"], natnet["data_port"] = _free_udp_port(), _free_udp_port()
+            marker["command_port"], marker["data_port"] = natnet["command_port"], natnet["data_port"]
     cfg = GatewayConfig.model_validate(data)
     gw = Gateway(cfg, config_path)
     gw.start()

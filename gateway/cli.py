@@ -85,6 +85,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--config", help="YAML config with a sim: section (default: bundled default.yaml)")
     s.add_argument("--duration", type=float, help="stop after this many seconds")
     s.set_defaults(func=cmd_sim)
+    from gateway import fusion_scenarios
+
+    fusion_scenarios.register_scenario(s)
 
     c = sub.add_parser("check-config", help="validate a config file and say what is wrong")
     c.add_argument("path", nargs="?", help="YAML config (default: the bundled default.yaml)")
@@ -99,6 +102,11 @@ def build_parser() -> argparse.ArgumentParser:
     bl.add_argument("--json", action="store_true")
     bl.add_argument("--cpu", type=int, help="pin the core process to this CPU and keep the rest off it")
     bl.set_defaults(func=cmd_bench_loop)
+
+    from gateway import fuse_cli, natnet_cli
+
+    natnet_cli.register(sub)
+    fuse_cli.register(sub)
     return p
 
 

@@ -22,6 +22,9 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from core.kinematics import DHChain, DHJoint, JointType
 from core.se3 import transform_from_pose
 from drivers.base import DriverConfig
+from sim_drivers.natnet_server import NatNetServerConfig
+from sim_drivers.can_config import SimCanConfig
+from sim_drivers.modbus_valve_server import ModbusValveDeviceConfig
 
 
 class ConfigError(ValueError):
@@ -108,7 +111,9 @@ class LoopConfig(Strict):
 class ProcessesConfig(Strict):
     restart_children: bool = True
     max_restarts: int = Field(default=5, ge=0)
-    heartbeat_timeout_ms: float = Field(default=100.0, gt=0)
+    # A child that *dies* is seen at once through its process sentinel; this is for one that
+    # hangs, and is lenient so that a loaded io process is not mistaken for a hung one.
+    heartbeat_timeout_ms: float = Field(default=500.0, gt=0)
     camera_process: bool = True
 
 
@@ -200,9 +205,53 @@ class ControllerConfig(Strict):
     goto_tolerance: FiniteFloat = Field(default=0.002, gt=0)
 
 
+class PrefilterConfig(Strict):
+    """Geometric moving average on a source's samples before fusion (P-II eq. 5, P-IV eq. 12)."""
+
+    alpha: FiniteFloat = Field(gt=0, le=1.0)
+    position: bool = False
+    orientation: bool = True
+
+
+class GateConfig(Strict):
+    """χ² gate on each source's innovation (``so3`` mode only)."""
+
+    enabled: bool = True
+    probability: FiniteFloat = Field(default=0.99999, gt=0.5, lt=1.0)
+    max_consecutive: int = Field(default=5, ge=1)
+    floor_m: FiniteFloat = Field(default=0.001, ge=0)
+    floor_deg: FiniteFloat = Field(default=0.1, ge=0)
+
+
+class FusionConfig(Strict):
+    """Redundant TCP fusion (P-IV); defaults are the paper's Table 1 (Ts is the loop period)."""
+
+    orientation: Literal["so3", "paper"] = "so3"
+    N_min: int = Field(default=200, ge=2)
+    N_max: int = Field(default=4000, ge=2, le=100_000)
+    k_N: FiniteFloat = Field(default=30e4, ge=0)
+    k_epsilon: FiniteFloat = Field(default=1.0, ge=0)
+    t1: FiniteFloat = 0.0
+    t2: FiniteFloat = 0.5
+    smoothing: bool = True
+    epsilon_calib_orientation_deg: FiniteFloat = Field(default=2.0, ge=0)
+    prefilter: dict[Literal["slam", "marker"], PrefilterConfig] = {}
+    gate: GateConfig = GateConfig()
+    noise_min_samples: int = Field(default=30, ge=5)
+
+    @model_validator(mode="after")
+    def _ranges(self) -> "FusionConfig":
+        if self.N_min > self.N_max:
+            raise ValueError(f"N_min ({self.N_min}) must not exceed N_max ({self.N_max})")
+        if self.t2 <= self.t1:
+            raise ValueError(f"t2 ({self.t2} s) must be after t1 ({self.t1} s)")
+        return self
+
+
 class PipelineConfig(Strict):
     preferred_source: Literal["marker", "slam"] = "marker"
     controller: ControllerConfig = ControllerConfig()
+    fusion: FusionConfig = FusionConfig()
 
 
 class SimConfig(Strict):
@@ -216,6 +265,15 @@ class SimConfig(Strict):
     plant: dict[str, Any] = {}
     T_base_vo: PoseConfig = PoseConfig()
     T_base_mocap: PoseConfig = PoseConfig()
+    # The simulated OptiTrack Motive (sim_drivers/natnet_server.py), started when the
+    # marker source's driver is `natnet`; that driver's address and ports must match it.
+    natnet: NatNetServerConfig = NatNetServerConfig()
+    # The simulated CAN bus and CiA 406 encoder nodes, started when the encoders' driver is
+    # `canopen_encoders` (sim_drivers/can_devices.py); the driver's bus host/port match it.
+    can: SimCanConfig | None = None
+    # The simulated Modbus valve controller, started when the valves' driver is
+    # `modbus_valves`; its register map is the driver's own block.
+    valve_controller: ModbusValveDeviceConfig = ModbusValveDeviceConfig()
 
 
 class GatewayConfig(Strict):

@@ -22,7 +22,8 @@ import numpy as np
 from core.pipeline import HALT, ControlRequestError, Pipeline, PipelineInputs, SourceSample
 from gateway.config import GatewayConfig, parse_config
 from gateway.mailbox import LocalRecord, SharedSegment
-from gateway.records import CONTROLLERS, LATENCY_HIST_BINS, MODE_CODE, layout_for
+from gateway.records import (CONTROLLERS, FUSION_SOURCES, FUSION_STATE_CODE, LATENCY_HIST_BINS, MODE_CODE,
+                             ORIENTATION_MODES, layout_for)
 from gateway.wiring import pipeline_params
 
 SLOW_INPUT_EVERY = 8  # supervisor / io status / requests are read every n-th tick
@@ -96,6 +97,18 @@ class CoreLoop:
         t = self.tele
         self._tele_poses = {"kinematic": t.sub("kinematic")} | {n: t.sub(n) for n in self.source_names}
         self._tele_poses_order = [(self._tele_poses[n], n) for n in self.source_names]
+        self._tele_fused = t.sub("fused")
+        tf = self._tele_fusion = t.sub("fusion")
+        fusion = self.pipeline.fusion
+        self._fusion_seq = -1
+        # (fusion output index, telemetry slot) of each fused source
+        self._fusion_slots = [(k, FUSION_SOURCES.index(n)) for k, n in enumerate(self.pipeline.fused_names)]
+        for key in ("weights", "fused_variance"):
+            tf[key][...] = 0.0
+        tf["variances"][...] = np.nan
+        if fusion is not None:
+            tf["orientation"][0] = ORIENTATION_MODES.index(fusion.params.orientation)
+            tf["n_variables"][0] = fusion.V
 
     # -- inputs -------------------------------------------------------------------------
     def _read_fast_inputs(self) -> None:
@@ -184,9 +197,36 @@ class CoreLoop:
             tp["T"][:] = est.T_base_tcp
             tp["valid"][0] = est.available
             tp["t_ns"][0] = est.t_ns
+        fu, tp = out.fused, self._tele_fused
+        tp["T"][:] = fu.T_base_tcp
+        tp["valid"][0] = fu.available
+        tp["t_ns"][0] = fu.t_ns
+        fo = out.fusion
+        if fo is not None and fo.seq != self._fusion_seq:
+            self._write_fusion(fo)
         t["joint_positions"][:] = self.inputs.joint_positions
         t["joint_valid"][:] = self.inputs.joint_valid
         self.telemetry.push_local(self.tele)
+
+    def _write_fusion(self, fo) -> None:
+        """The fusion's weights, variances, windows (only on ticks where they changed)."""
+        self._fusion_seq = fo.seq
+        tf = self._tele_fusion
+        V = len(fo.variables)
+        tf["seq"][0] = fo.seq
+        tf["state"][0] = FUSION_STATE_CODE[fo.state]
+        mask = 0
+        for k in fo.contributing:
+            mask |= 1 << self._fusion_slots[k][1]
+        tf["contributing"][0] = mask
+        w, var, rej = tf["weights"], tf["variances"], tf["rejections"]
+        for k, slot in self._fusion_slots:
+            w[slot, :V] = fo.weights[k]
+            var[slot, :V] = fo.variances[k]
+            rej[slot] = fo.rejections[k]
+        tf["fused_variance"][:V] = fo.fused_variance
+        tf["window"][:V] = fo.window
+        tf["smoothing"][:V] = fo.smoothing
 
     def _write_status(self, now_ns: int, mode: str, halt_mask: int) -> None:
         st = self.status.fields

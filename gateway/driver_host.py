@@ -120,7 +120,12 @@ class DriverHost:
 
 
 def read_health_table(slot: Slot, now_ns: int) -> dict[str, dict[str, Any]]:
-    rec = slot.read()[0]
+    """The drivers' health as another process wrote it; empty while no whole copy can be had
+    (its writer is mid-write, or died mid-write and has not been restarted yet)."""
+    out_rec = np.zeros(1, slot.dtype)
+    if not slot.try_read(out_rec, retries=1000):
+        return {}
+    rec = out_rec[0]
     out: dict[str, dict[str, Any]] = {}
     for i in range(int(rec["count"])):
         d = rec["drivers"][i]

@@ -24,7 +24,8 @@ from gateway.config import ConfigError, GatewayConfig, load_config, parse_config
 from gateway.driver_host import DriverHost, make_driver, read_health_table
 from gateway.links import SimLink
 from gateway.mailbox import SharedSegment
-from gateway.messages import SOURCE_OF_CODE, health_message, joints_message, loop_stats, mode_name, pose_message
+from gateway.messages import (SOURCE_OF_CODE, fused_pose_message, fusion_message, health_message, joints_message,
+                               loop_stats, mode_name, pose_message)
 from gateway.records import CONFIG_BLOB_BYTES, CONTROLLERS, PROCESS_NAMES, layout_for
 from gateway.wiring import pipeline_params, restart_only_changes
 from gateway.zenoh_bus import CommandError, RateGate, ZenohBus
@@ -74,7 +75,7 @@ class IoService:
 
     @staticmethod
     def _make_gates(cfg: GatewayConfig) -> dict[str, RateGate]:
-        keys = ["joints", *POSE_KEYS]
+        keys = ["joints", *POSE_KEYS, "tcp/fused", "fusion"]
         return {k: RateGate(cfg.rate_hz(k)) for k in keys}
 
     def _core_dead(self) -> bool:
@@ -98,6 +99,7 @@ class IoService:
             self.stats_pos = (self.stats_pos + k) % STATS_WINDOW
             self.stats_filled = min(STATS_WINDOW, self.stats_filled + k)
         names = self.cfg.joint_names
+        fused_sources = self._validator.fused_names
         for rec in recs:
             t = int(rec["t_ns"])
             if self.gates["joints"].due(t):
@@ -107,6 +109,11 @@ class IoService:
                     continue
                 if self.gates[key].due(t):
                     self.bus.put(key, pose_message(rec[src], src, t))
+            if fused_sources:
+                if self.gates["tcp/fused"].due(t):
+                    self.bus.put("tcp/fused", fused_pose_message(rec))
+                if self.gates["fusion"].due(t):
+                    self.bus.put("fusion", fusion_message(rec, fused_sources))
         self.last_rec = recs[-1:].copy()
 
     def health(self) -> dict[str, Any]:

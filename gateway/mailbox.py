@@ -131,13 +131,20 @@ class Slot:
         return False
 
     def write_local(self, local: LocalRecord) -> None:
-        self._seq[0] += 1
+        self._enter_write()
         self._shared_bytes[:] = local.bytes
         self._seq[0] += 1
 
     # -- writer side --------------------------------------------------------------
+    def _enter_write(self) -> None:
+        # Odd: a write is in progress.  A writer killed mid-write (a child process that
+        # crashed) leaves the sequence odd; its successor goes on from there, so the slot
+        # heals with the first new write instead of staying "mid-write" forever.
+        seq = int(self._seq[0])
+        self._seq[0] = seq + 2 if seq & 1 else seq + 1
+
     def begin(self) -> np.void:
-        self._seq[0] += 1  # odd: a write is in progress
+        self._enter_write()
         return self.record
 
     def commit(self) -> None:
@@ -152,7 +159,7 @@ class Slot:
             self.commit()
 
     def write_record(self, record: np.ndarray) -> None:
-        self._seq[0] += 1
+        self._enter_write()
         try:
             self._rec[0] = record
         finally:

@@ -7,7 +7,8 @@ from typing import Any
 import numpy as np
 
 from core.se3 import quat_from_matrix
-from gateway.records import MODES, halt_reason_names
+from gateway.records import (FUSION_SOURCES, FUSION_STATES, FUSION_VARIABLES, MODES, ORIENTATION_MODES,
+                             halt_reason_names)
 
 SOURCE_OF_CODE = {0: None, 1: "slam", 2: "marker", 3: "fused"}
 
@@ -31,6 +32,53 @@ def pose_message(field: Any, source: str, loop_t_ns: int, frame: str = "base") -
         "quaternion": _floats(quat_from_matrix(T[:3, :3])),
         "valid": bool(field["valid"]),
         "source": source,
+    }
+
+
+def _contributing(fusion: Any) -> list[str]:
+    mask = int(fusion["contributing"])
+    return [name for slot, name in enumerate(FUSION_SOURCES) if mask & (1 << slot)]
+
+
+def _finite_or_none(a: np.ndarray) -> list[float | None]:
+    return [float(x) if np.isfinite(x) else None for x in a]
+
+
+def fused_pose_message(rec: Any) -> dict[str, Any]:
+    """``tcp/fused``: the pose message of the fused TCP, plus the fusion ``state`` and the
+    sources that took part (``contributing``)."""
+    msg = pose_message(rec["fused"], "fused", int(rec["t_ns"]))
+    msg["state"] = FUSION_STATES[int(rec["fusion"]["state"])]
+    msg["contributing"] = _contributing(rec["fusion"])
+    return msg
+
+
+def fusion_message(rec: Any, sources: tuple[str, ...]) -> dict[str, Any]:
+    """``fusion``: weights, variances, window lengths, mode and gate rejections of one tick.
+
+    ``sources``: the fused sources (in preference order).  Per-variable lists follow
+    ``variables``; variances are in m² for x, y, z and rad² for the orientation variables,
+    ``null`` where a source has no estimate (unavailable).
+    """
+    f = rec["fusion"]
+    orientation = ORIENTATION_MODES[int(f["orientation"])]
+    V = int(f["n_variables"])
+    slot = {name: FUSION_SOURCES.index(name) for name in sources}
+    return {
+        "t_ns": int(rec["t_ns"]),
+        "loop_t_ns": int(rec["t_ns"]),
+        "mode": MODES[int(rec["mode"])],
+        "state": FUSION_STATES[int(f["state"])],
+        "orientation": orientation,
+        "variables": list(FUSION_VARIABLES[orientation][:V]),
+        "sources": list(sources),
+        "contributing": _contributing(f),
+        "weights": {n: _floats(f["weights"][slot[n], :V]) for n in sources},
+        "variances": {n: _finite_or_none(f["variances"][slot[n], :V]) for n in sources},
+        "fused_variance": _finite_or_none(f["fused_variance"][:V]),
+        "window_lengths": [int(x) for x in f["window"][:V]],
+        "smoothing": [bool(x) for x in f["smoothing"][:V]],
+        "gate_rejections": {n: int(f["rejections"][slot[n]]) for n in sources},
     }
 
 

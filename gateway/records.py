@@ -30,6 +30,22 @@ SOURCES = ("kinematic", "slam", "marker", "fused")
 
 CONTROLLERS = ("idle", "hold", "joint_goto")
 
+# The fusion's per-tick state (core.fusion.FusionOutput).  Arrays are indexed by source slot
+# (FUSION_SOURCES) and by fused variable (so3: x y z orientation; paper: x y z a b c).
+FUSION_SOURCES = ("slam", "marker")
+FUSION_MAX_VARIABLES = 6
+FUSION_STATES = ("none", "warmup", "single", "fused")
+FUSION_STATE_CODE = {name: i for i, name in enumerate(FUSION_STATES)}
+ORIENTATION_MODES = ("so3", "paper")
+FUSION_VARIABLES = {"so3": ("x", "y", "z", "orientation"), "paper": ("x", "y", "z", "a", "b", "c")}
+FUSION = np.dtype([
+    ("seq", "u8"), ("state", "i4"), ("orientation", "i4"), ("n_variables", "i4"), ("contributing", "u4"),
+    ("weights", "f8", (len(FUSION_SOURCES), FUSION_MAX_VARIABLES)),
+    ("variances", "f8", (len(FUSION_SOURCES), FUSION_MAX_VARIABLES)),
+    ("fused_variance", "f8", (FUSION_MAX_VARIABLES,)), ("window", "i4", (FUSION_MAX_VARIABLES,)),
+    ("smoothing", "?", (FUSION_MAX_VARIABLES,)), ("rejections", "u8", (len(FUSION_SOURCES),)),
+])
+
 
 def halt_reason_names(mask: int) -> list[str]:
     return [text for bit, text in HALT_REASONS.items() if mask & bit]
@@ -57,7 +73,7 @@ def telemetry_dtype(n: int, m: int) -> np.dtype:
         ("t_ns", "i8"), ("tick", "u8"), ("dt_ns", "i8"), ("lateness_ns", "i8"), ("compute_ns", "i8"),
         ("overruns", "u8"), ("mode", "i4"), ("halt_mask", "u4"), ("selected", "i4"), ("controller", "i4"),
         ("joints_t_ns", "i8"), ("joint_positions", "f8", (n,)), ("joint_valid", "?", (n,)),
-        ("kinematic", pose), ("slam", pose), ("marker", pose), ("fused", pose),
+        ("kinematic", pose), ("slam", pose), ("marker", pose), ("fused", pose), ("fusion", FUSION),
         ("valves", "f8", (m,)), ("valves_enabled", "?"),
     ])
 

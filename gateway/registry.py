@@ -19,6 +19,10 @@ BUILTIN_DRIVERS: dict[str, str] = {
     "sim_marker": "sim_drivers.mock:SimMarker",
     "sim_camera": "sim_drivers.mock:SimCamera",
     "sim_valves": "sim_drivers.mock:SimValves",
+    "natnet": "drivers.natnet:NatNetMarker",
+    "canopen_encoders": "drivers.canopen_encoders:CanopenEncoders",
+    "modbus_valves": "drivers.modbus_valves:ModbusValves",
+    "ads_valves": "drivers.ads_valves:AdsValves",
 }
 
 

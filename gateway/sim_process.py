@@ -21,9 +21,12 @@ import zenoh
 
 from core.se3 import pose_from_transform, transform_inverse
 from gateway.config import GatewayConfig, ZenohConfig, parse_config
-from gateway.mailbox import SharedSegment, unlink_segment
+from gateway.mailbox import SharedSegment, Slot, unlink_segment
 from gateway.records import SIM_FAULT_FLAGS, sim_layout
 from gateway.zenoh_bus import zenoh_config
+from sim_drivers.can_devices import CanEncoderDevices
+from sim_drivers.modbus_valve_server import ModbusValveDevice
+from sim_drivers.natnet_server import NatNetServer
 from sim_drivers.plant import Plant, default_hiab033_params, plant_params_from_dict
 
 log = logging.getLogger("hdlr.sim")
@@ -69,6 +72,119 @@ class Simulation:
         self.root = cfg.key_root
         self._fault_lock = threading.Lock()
         self.steps = 0
+        self.natnet: NatNetServer | None = None
+        self.can: CanEncoderDevices | None = None
+        self.valve_device: ModbusValveDevice | None = None
+        self._device_faults: dict[str, bool] = {}
+
+    # -- devices that speak real protocols ------------------------------------------------
+    def uses_natnet(self) -> bool:
+        marker = self.cfg.sources.get("marker")
+        return marker is not None and marker.driver.get("type") == "natnet"
+
+    def start_devices(self) -> None:
+        """The simulated Motive (a thread of this process) when the marker source is NatNet."""
+        if not self.uses_natnet() or self.natnet is not None:
+            return
+        # The server thread reads through Slot views of its own (a Slot's scratch buffer is
+        # not shared between threads); the plant loop stays the only writer.
+        entries = self.segment.layout.entries
+        truth = Slot(self.segment.shm.buf, entries["truth"])
+        faults = Slot(self.segment.shm.buf, entries["faults"])
+        truth_out, faults_out = np.zeros(1, truth.dtype), np.zeros(1, faults.dtype)
+
+        def pose():
+            if not truth.try_read(truth_out) or truth_out[0]["t_ns"] == 0:
+                return None
+            rb = truth_out[0]["rb_in_mocap"]
+            return int(truth_out[0]["t_ns"]), rb["position"].copy(), rb["quaternion"].copy()
+
+        def injected():
+            if not faults.try_read(faults_out):
+                return {}
+            f = faults_out[0]
+            return {"stop": bool(f["stop_marker"]), "invalid": bool(f["invalid_marker"])}
+
+        n = self.sim.natnet
+        try:
+            self.natnet = NatNetServer(n, pose, injected).start()
+        except OSError as exc:
+            # The plant and the other devices carry on; the marker driver reports FAULT
+            # ("no SERVERINFO from Motive at ...") and this says why.
+            log.error("%s (sim.natnet.command_port / data_port; another gateway or Motive on them?)", exc)
+            return
+        log.info("simulated Motive: NatNet %s on %s command %d data %d, rigid body %r (id %d) at %g Hz",
+                 n.natnet_version, n.address, n.command_port, n.data_port, n.rigid_body_name, n.rigid_body_id,
+                 n.rate_hz)
+
+        self._start_can()
+        self._start_valve_controller()
+
+    def _start_can(self) -> None:
+        """The CAN hub and CiA 406 encoder nodes when the encoders speak CANopen."""
+        if self.cfg.encoders.driver.get("type") != "canopen_encoders" or self.can is not None:
+            return
+        if self.sim.can is None:
+            log.error("encoders use canopen_encoders but the config has no sim.can section: no simulated bus")
+            return
+        truth = Slot(self.segment.shm.buf, self.segment.layout.entries["truth"])
+        truth_out = np.zeros(1, truth.dtype)
+
+        def q_link():
+            if not truth.try_read(truth_out) or truth_out[0]["t_ns"] == 0:
+                return None
+            return truth_out[0]["q_link"].copy()
+
+        try:
+            self.can = CanEncoderDevices(self.sim.can, self.cfg.joint_names, q_link).start()
+        except (OSError, RuntimeError, ValueError) as exc:
+            log.error("simulated CAN bus not started: %s (sim.can.port taken?)", exc)
+            self.can = None
+            return
+        log.info("simulated CAN: socketcand hub on 127.0.0.1:%s, %d CiA 406 nodes", self.can.port,
+                 len(self.sim.can.nodes))
+
+    def _start_valve_controller(self) -> None:
+        """The Modbus TCP valve controller when the valves speak Modbus; it feeds the plant."""
+        if self.cfg.valves.driver.get("type") != "modbus_valves" or self.valve_device is not None:
+            return
+        # The device thread is the only writer of the plant's valve input slot.
+        valves = Slot(self.segment.shm.buf, self.segment.layout.entries["valves"])
+
+        def apply(t_ns: int, fractions: np.ndarray, enabled: bool) -> None:
+            valves.write(t_ns=t_ns, valves=fractions, enabled=enabled)
+
+        try:
+            device = ModbusValveDevice.from_config(self.cfg.valves.driver, self.sim.valve_controller, apply)
+            device.start()
+        except (OSError, RuntimeError, ValueError) as exc:
+            log.error("simulated Modbus valve controller not started: %s (port taken?)", exc)
+            return
+        self.valve_device = device
+
+    def apply_device_faults(self) -> None:
+        """Map the sim/fault flags onto the protocol devices (called from the plant loop)."""
+        faults = self.faults.read()[0]
+        state = {name: bool(faults[name]) for name in ("stop_encoders", "reject_valves")}
+        if state == self._device_faults:
+            return
+        previous, self._device_faults = self._device_faults, state
+        if self.can is not None and state["stop_encoders"] != previous.get("stop_encoders", False):
+            for joint in self.cfg.joint_names:
+                self.can.set_fault(joint, "stop_pdo", state["stop_encoders"])
+        if self.valve_device is not None and state["reject_valves"] != previous.get("reject_valves", False):
+            self.valve_device.set_fault("reject_writes", state["reject_valves"])
+
+    def stop_devices(self) -> None:
+        if self.natnet is not None:
+            self.natnet.close()
+            self.natnet = None
+        if self.can is not None:
+            self.can.stop()
+            self.can = None
+        if self.valve_device is not None:
+            self.valve_device.stop()
+            self.valve_device = None
 
     # -- zenoh --------------------------------------------------------------------------
     def open_zenoh(self, z: ZenohConfig) -> None:
@@ -142,6 +258,7 @@ class Simulation:
     def run(self, duration_s: float | None = None) -> None:
         period_ns = int(1e9 / self.sim.rate_hz)
         truth_every = max(1, int(round(self.sim.rate_hz / self.sim.truth_rate_hz)))
+        self.start_devices()
         start = time.monotonic_ns()
         deadline = start
         while not self.stop_requested:
@@ -151,6 +268,7 @@ class Simulation:
             self.step(period_ns * 1e-9, now)
             if self.steps % truth_every == 0:
                 self.publish_truth(now)
+                self.apply_device_faults()
             deadline += period_ns
             remaining = deadline - time.monotonic_ns()
             if remaining > 0:
@@ -163,6 +281,7 @@ class Simulation:
         self.publish_truth(now)
 
     def close(self) -> None:
+        self.stop_devices()
         if self.session is not None:
             time.sleep(0.05)  # let the last truth messages leave before the session closes
             try:

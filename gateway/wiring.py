@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
-from gateway.config import GatewayConfig
+import math
+
+from core.fusion import FusionParams, Prefilter
+from gateway.config import FusionConfig, GatewayConfig
 from core.pipeline import ControllerParams, PipelineParams, SourceParams
 
 SOURCE_ORDER = ("slam", "marker")
@@ -23,6 +26,8 @@ def pipeline_params(cfg: GatewayConfig) -> PipelineParams:
             T_base_world=src.extrinsics.T_base_world.matrix(),
             T_tcp_sensor=src.extrinsics.T_tcp_sensor.matrix(),
             max_quality=src.max_quality,
+            epsilon_calib=src.extrinsics.epsilon_calib,
+            prefilter=prefilter(cfg.pipeline.fusion, name),
         ))
     preferred = (cfg.pipeline.preferred_source,) + tuple(
         n for n in SOURCE_ORDER if n != cfg.pipeline.preferred_source and n in cfg.sources)
@@ -35,6 +40,24 @@ def pipeline_params(cfg: GatewayConfig) -> PipelineParams:
         controller=ControllerParams(kp=c.kp, max_command=c.max_command,
                                     deadband_compensation=c.deadband_compensation,
                                     goto_tolerance=c.goto_tolerance),
+        fusion=fusion_params(cfg.pipeline.fusion, cfg.loop.rate_hz),
+    )
+
+
+def prefilter(f: FusionConfig, name: str) -> Prefilter | None:
+    pf = f.prefilter.get(name)  # type: ignore[call-overload]
+    return None if pf is None else Prefilter(alpha=pf.alpha, position=pf.position, orientation=pf.orientation)
+
+
+def fusion_params(f: FusionConfig, rate_hz: float) -> FusionParams:
+    """``pipeline.fusion`` as core parameters; Ts (Table 1) is the loop period."""
+    return FusionParams(
+        orientation=f.orientation, N_min=f.N_min, N_max=f.N_max, k_N=f.k_N, k_epsilon=f.k_epsilon,
+        t1=f.t1, t2=f.t2, Ts=1.0 / rate_hz, smoothing=f.smoothing,
+        epsilon_calib_orientation=math.radians(f.epsilon_calib_orientation_deg),
+        gate=f.gate.enabled, gate_probability=f.gate.probability, gate_max_consecutive=f.gate.max_consecutive,
+        gate_floor_m=f.gate.floor_m, gate_floor_rad=math.radians(f.gate.floor_deg),
+        noise_min_samples=f.noise_min_samples,
     )
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import collections
 import json
 import os
+import random
 import signal
 import socket
 import subprocess
@@ -27,13 +28,51 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def free_udp_ports(n: int) -> list[int]:
+    """``n`` distinct UDP ports free on 127.0.0.1 now, chosen below the kernel's ephemeral
+    range so that no socket bound to port 0 meanwhile (a NatNet client's) can take one."""
+    try:
+        low = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        low = 32768
+    rng = random.Random()
+    ports: list[int] = []
+    for _ in range(1000):
+        port = rng.randrange(10000, max(low, 10001))
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+        if port not in ports:
+            ports.append(port)
+        if len(ports) == n:
+            return ports
+    raise AssertionError(f"no {n} free UDP ports found on 127.0.0.1")
+
+
 def make_config(tmp_path: Path, mutate: Callable[[dict], None] | None = None, name: str = "gw.yaml") -> tuple[Path, dict]:
-    """default.yaml on a free loopback port, with its own simulation segment name."""
+    """default.yaml on a free loopback port, with its own simulation segment name, and the
+    simulated devices (Motive/NatNet, the CAN bus, the Modbus valve controller) on free
+    ports that the drivers are pointed at."""
     data = yaml.safe_load(DEFAULT_YAML.read_text())
     port = free_port()
     data["zenoh"]["listen"] = [f"tcp/127.0.0.1:{port}"]
     data["zenoh"]["multicast_scouting"] = False
     data["sim"]["shm_name"] = f"hdlr-test-{os.getpid()}-{port}"
+    marker = data["sources"].get("marker", {}).get("driver", {})
+    if marker.get("type") == "natnet":
+        command_port, data_port = free_udp_ports(2)
+        data["sim"].setdefault("natnet", {}).update({"command_port": command_port, "data_port": data_port})
+        marker.update({"server_address": "127.0.0.1", "command_port": command_port, "data_port": data_port})
+    encoders = data["encoders"]["driver"]
+    if encoders.get("type") == "canopen_encoders" and data["sim"].get("can"):
+        can_port = free_port()
+        encoders["bus"]["port"] = can_port
+        data["sim"]["can"]["port"] = can_port
+    valves = data["valves"]["driver"]
+    if valves.get("type") == "modbus_valves":
+        valves["port"] = free_port()
     data["machine"] = "test"
     if mutate:
         mutate(data)

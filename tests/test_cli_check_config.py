@@ -52,7 +52,7 @@ def test_check_config_accepts_the_repository_default():
     assert result.returncode == 0, result.stderr
     assert result.stderr == ""
     assert result.stdout == ("config/default.yaml: OK (6 joints, key root hdlr/sim/boom1, drivers: "
-                             "encoders=sim_encoders, valves=sim_valves, slam=sim_camera, marker=sim_marker)\n")
+                             "encoders=canopen_encoders, valves=modbus_valves, slam=sim_camera, marker=natnet)\n")
 
 
 def test_check_config_without_argument_checks_the_bundled_default(tmp_path):
@@ -197,11 +197,11 @@ def test_hiab033_is_the_default_crane_with_real_drivers():
 
     enc = hiab["encoders"]["driver"]
     assert enc["type"] == "canopen_encoders"
-    assert (enc["interface"], enc["channel"], enc["bitrate"]) == ("socketcan", "can0", 500000)
-    assert list(enc["node_ids"]) == list(cfg.joint_names)
-    assert sorted(enc["node_ids"].values()) == list(range(1, 7))
-    assert enc["eds"] is None
-    assert enc["counts_per_rev"] == 65536 and enc["sync_period_ms"] > 0
+    assert enc["bus"] == {"interface": "socketcan", "channel": "can0", "bitrate": 500000}
+    assert [n["joint"] for n in enc["nodes"]] == list(cfg.joint_names)
+    assert sorted(n["node_id"] for n in enc["nodes"]) == list(range(1, 7))
+    assert all("eds" not in n for n in enc["nodes"])  # the built-in CiA 406 dictionary
+    assert enc["sync"]["producer"] is True and enc["sync"]["period_ms"] > 0
 
     natnet = hiab["sources"]["marker"]["driver"]
     assert natnet == {"type": "natnet", "server_address": "192.168.1.10", "local_address": "192.168.1.2",
@@ -219,7 +219,7 @@ def test_hiab033_is_the_default_crane_with_real_drivers():
 def test_hiab033_header_says_which_issue_brings_each_driver():
     header = "".join(line for line in HIAB033_YAML.read_text().splitlines(keepends=True)
                      if line.startswith("#"))
-    for type_name, issue in (("canopen_encoders", "field-bus issue"), ("modbus_valves", "field-bus issue"),
-                             ("natnet", "NatNet issue"), ("stereo_vo", "stereo camera issue")):
-        line = next((ln for ln in header.splitlines() if type_name in ln), "")
-        assert issue in line, f"{type_name}: no issue named in the header"
+    for type_name, where in (("canopen_encoders", "drivers/canopen_encoders.py"),
+                             ("modbus_valves", "drivers/modbus_valves.py"), ("natnet", "drivers/natnet.py"),
+                             ("stereo_vo", "stereo camera issue")):
+        assert type_name in header and where in header, f"{type_name}: the header does not say where it comes from"

@@ -27,6 +27,7 @@ from gateway.config import (
     load_config,
     parse_config,
 )
+from gateway.registry import available_types
 from gateway.wiring import pipeline_params, restart_only_changes
 
 REPO = Path(__file__).resolve().parents[1]
@@ -88,7 +89,7 @@ def test_default_config_loads_with_the_values_of_the_file():
     assert cfg.loop.lock_memory is True
     assert cfg.loop.cpu_affinity is None
     assert cfg.loop.telemetry_ring == 4096
-    assert (cfg.processes.max_restarts, cfg.processes.heartbeat_timeout_ms) == (5, 100.0)
+    assert (cfg.processes.max_restarts, cfg.processes.heartbeat_timeout_ms) == (5, 500.0)
 
     assert cfg.zenoh.mode == "peer"
     assert cfg.zenoh.listen == ["tcp/127.0.0.1:7447"]
@@ -115,8 +116,8 @@ def test_default_config_loads_with_the_values_of_the_file():
 
     assert cfg.encoders.timeout_ms == 50
     assert {k: v["type"] for k, v in cfg.driver_blocks().items()} == {
-        "encoders": "sim_encoders", "valves": "sim_valves", "slam": "sim_camera", "marker": "sim_marker"}
-    assert cfg.encoders.driver["counts_per_rev"] == 65536
+        "encoders": "canopen_encoders", "valves": "modbus_valves", "slam": "sim_camera", "marker": "natnet"}
+    assert [n["counts_per_rev"] for n in cfg.encoders.driver["nodes"] if "counts_per_rev" in n] == [16384] * 5
     assert set(cfg.sources) == {"slam", "marker"}
     marker, slam = cfg.sources["marker"], cfg.sources["slam"]
     assert (marker.timeout_ms, marker.max_quality, marker.extrinsics.epsilon_calib) == (100, 0.005, 0.01)
@@ -198,18 +199,18 @@ SINGLE_ERRORS = [
     ("unknown-key-in-a-joint", _set("kinematics", "joints", 5, "limit", 1.0),
      ["kinematics.joints[5].limit: unknown key (value 1.0)", "lower, upper"]),
     ("unknown-key-in-driver-block", _set("sources", "marker", "driver", "noise", 0.1),
-     ["sources.marker.driver.noise: unknown key (value 0.1)", "position_noise_m", "dropout_probability"]),
-    ("unknown-key-in-encoder-driver", _set("encoders", "driver", "cpr", 4096),
-     ["encoders.driver.cpr: unknown key (value 4096)", "counts_per_rev"]),
+     ["sources.marker.driver.noise: unknown key (value 0.1)", "server_address", "rigid_body"]),
+    ("unknown-key-in-encoder-driver", _set("encoders", "driver", "heartbeat", 100),
+     ["encoders.driver.heartbeat: unknown key (value 100)", "heartbeat_ms"]),
     ("unknown-driver-type", _set("sources", "marker", "driver", "type", "optitrack"),
      ["sources.marker.driver.type = 'optitrack'", "unknown driver type 'optitrack'",
-      "known types: sim_camera, sim_encoders, sim_marker, sim_valves"]),
+      f"known types: {', '.join(available_types())}", "natnet", "sim_marker"]),
     ("driver-type-not-a-string", _set("valves", "driver", "type", ["sim_valves"]),
      ["valves.driver.type = ['sim_valves']", "expected a driver type name", "sim_valves"]),
     ("driver-block-without-type", _delete("encoders", "driver", "type"),
      ["encoders.driver", "needs a 'type' key"]),
-    ("driver-value-out-of-range", _set("encoders", "driver", "rate_hz", 5000),
-     ["encoders.driver.rate_hz = 5000", "less than or equal to 1000"]),
+    ("driver-value-out-of-range", _set("valves", "driver", "rate_hz", 5000),
+     ["valves.driver.rate_hz = 5000", "less than or equal to 1000"]),
     ("wrong-type", _set("loop", "rate_hz", "fast"),
      ["loop.rate_hz = 'fast'", "500 or 1000"]),
     ("wrong-type-bool", _set("zenoh", "multicast_scouting", "sometimes"),
@@ -560,9 +561,10 @@ def _both(*changes: Callable[[dict], None]) -> Callable[[dict], None]:
     pytest.param(_set("sim", "seed", 3), ["sim"], id="sim"),
     pytest.param(_set("zenoh", "listen", ["tcp/127.0.0.1:7448"]), ["zenoh.listen"], id="zenoh.listen"),
     pytest.param(_set("zenoh", "multicast_scouting", True), ["zenoh.multicast_scouting"], id="zenoh.scouting"),
-    pytest.param(_set("encoders", "driver", "counts_per_rev", 4096), ["encoders.driver"], id="encoders.driver"),
+    pytest.param(_set("encoders", "driver", "heartbeat_ms", 50), ["encoders.driver"], id="encoders.driver"),
     pytest.param(_set("valves", "driver", "rate_hz", 100), ["valves.driver"], id="valves.driver"),
-    pytest.param(_set("sources", "marker", "driver", "rate_hz", 100), ["sources.marker.driver"], id="marker.driver"),
+    pytest.param(_set("sources", "marker", "driver", "frame_timeout_ms", 400), ["sources.marker.driver"],
+                 id="marker.driver"),
     pytest.param(_delete("sources", "slam"), ["sources (set of sources)"], id="a source removed"),
     pytest.param(_set("sources", "marker", "timeout_ms", 150), [], id="marker.timeout_ms"),
     pytest.param(_set("sources", "slam", "max_deviation_m", 0.1), [], id="slam.max_deviation_m"),
@@ -572,7 +574,7 @@ def _both(*changes: Callable[[dict], None]) -> Callable[[dict], None]:
     pytest.param(_set("zenoh", "rates_hz", "joints", 100), [], id="zenoh.rates_hz"),
     pytest.param(_set("pipeline", "controller", "kp", 1.5), [], id="pipeline"),
     pytest.param(_set("log_level", "DEBUG"), [], id="log_level"),
-    pytest.param(_both(_set("loop", "rate_hz", 500), _set("sources", "marker", "driver", "rate_hz", 100),
+    pytest.param(_both(_set("loop", "rate_hz", 500), _set("sources", "marker", "driver", "frame_timeout_ms", 400),
                        _set("sources", "marker", "timeout_ms", 150), _set("zenoh", "connect", ["tcp/10.0.0.2:7447"])),
                  ["loop", "zenoh.connect", "sources.marker.driver"], id="several"),
 ])

@@ -17,6 +17,12 @@ pytestmark = [pytest.mark.integration, pytest.mark.timeout(180)]
 
 POSE_FIELDS = {"t_ns": int, "frame": str, "position": list, "quaternion": list, "valid": bool, "source": str}
 STARTUP_S = 60.0  # five Python processes importing numpy/scipy/zenoh on a loaded 2-core CI machine
+# FUSED needs both sources through the fusion's initialisation phase (N_max = 4000 ticks, 4 s at
+# 1 kHz) after they first appear; until then the mode is the preferred single source.
+UP = {"MARKER_ONLY", "FUSED"}
+FUSION_FIELDS = {"t_ns": int, "mode": str, "state": str, "orientation": str, "variables": list, "sources": list,
+                 "contributing": list, "weights": dict, "variances": dict, "fused_variance": list,
+                 "window_lengths": list, "smoothing": list, "gate_rejections": dict}
 
 
 def _endpoint(data: dict) -> str:
@@ -44,7 +50,7 @@ def running(tmp_path_factory):
     probe = None
     try:
         probe = Probe(_endpoint(data), _root(data))
-        _wait_mode(probe, {"MARKER_ONLY"}, STARTUP_S)
+        _wait_mode(probe, {"FUSED"}, STARTUP_S)
         yield gw, probe, data, path, before
     finally:
         if probe is not None:
@@ -54,10 +60,11 @@ def running(tmp_path_factory):
 
 def test_publishes_every_state_key_with_the_documented_fields(running):
     gw, probe, data, _, _ = running
-    keys = ("joints", "tcp/kinematic", "tcp/slam", "tcp/marker")
+    keys = ("joints", "tcp/kinematic", "tcp/slam", "tcp/marker", "tcp/fused", "fusion")
     probe.wait_for(lambda: all(probe.count(k) > 5 and (probe.latest(k).get("valid") is not False) for k in keys),
                    20, "all state keys, valid")
-    for key, source in (("tcp/kinematic", "kinematic"), ("tcp/slam", "slam"), ("tcp/marker", "marker")):
+    for key, source in (("tcp/kinematic", "kinematic"), ("tcp/slam", "slam"), ("tcp/marker", "marker"),
+                        ("tcp/fused", "fused")):
         msg = probe.latest(key)
         for field, kind in POSE_FIELDS.items():
             assert isinstance(msg[field], kind), (key, field, msg)
@@ -69,7 +76,7 @@ def test_publishes_every_state_key_with_the_documented_fields(running):
     assert len(joints["positions"]) == 6 and joints["valid"] == [True] * 6
     health = probe.wait_for(lambda: (h := probe.latest("health")) and all(
         d["state"] == "OK" for d in h["drivers"].values()) and h, 20, "every driver OK")
-    assert health["mode"] == "MARKER_ONLY" and health["halt_reasons"] == []
+    assert health["mode"] == "FUSED" and health["halt_reasons"] == [] and health["selected_source"] == "fused"
     assert set(health["drivers"]) == {"encoders", "slam", "marker", "valves"}
     for d in health["drivers"].values():
         assert set(d) >= {"state", "detail", "last_sample_age_ms"} and d["state"] == "OK"
@@ -78,16 +85,36 @@ def test_publishes_every_state_key_with_the_documented_fields(running):
     assert set(loop["lateness_us"]) == {"p50", "p99", "max"} and set(loop["compute_us"]) == {"p50", "p99"}
     assert loop["lateness_us"]["p50"] <= loop["lateness_us"]["p99"] <= loop["lateness_us"]["max"]
     assert isinstance(loop["overruns"], int) and loop["ticks"] > 100
-    assert "fused" not in str(probe.messages.keys()), "tcp/fused is published only once fusion lands"
+    # On a loaded machine the camera's samples can come late and the slam source drop out for a
+    # moment (mode SLAM_ONLY / MARKER_ONLY, then FUSED again): look at messages of a fused tick.
+    fused = probe.wait_for(lambda: (m := probe.latest("tcp/fused")) and m["state"] == "fused" and m, 10,
+                           "tcp/fused of a fused tick")
+    assert sorted(fused["contributing"]) == ["marker", "slam"]
+    fusion = probe.wait_for(lambda: (m := probe.latest("fusion")) and m["state"] == "fused" and m, 10,
+                            "fusion of a fused tick")
+    for field, kind in FUSION_FIELDS.items():
+        assert isinstance(fusion[field], kind), (field, fusion)
+    assert fusion["mode"] == "FUSED" and fusion["state"] == "fused" and fusion["orientation"] == "so3"
+    assert fusion["variables"] == ["x", "y", "z", "orientation"] and fusion["sources"] == ["marker", "slam"]
+    for name in ("marker", "slam"):
+        assert len(fusion["weights"][name]) == 4 and all(v > 0 for v in fusion["variances"][name])
+    assert all(abs(fusion["weights"]["marker"][v] + fusion["weights"]["slam"][v] - 1.0) < 1e-9 for v in range(4))
+    # the marker is far less noisy (0.5 mm, 0.05°) than the camera (3 mm, 0.3°): it dominates
+    assert all(w > 0.8 for w in fusion["weights"]["marker"]), fusion["weights"]
+    assert all(200 <= n <= 4000 for n in fusion["window_lengths"])
+    assert all(f <= min(fusion["variances"]["marker"][v], fusion["variances"]["slam"][v]) + 1e-18
+               for v, f in enumerate(fusion["fused_variance"]))
 
 
 def test_visual_estimates_agree_with_the_simulated_truth(running):
     _, probe, _, _, _ = running
-    probe.wait_for(lambda: probe.latest("sim/truth/tcp") and probe.latest("tcp/marker"), 10, "truth and marker")
+    probe.wait_for(lambda: probe.latest("sim/truth/tcp") and probe.latest("tcp/marker") and (
+        m := probe.latest("tcp/fused")) and m["valid"] and m["state"] == "fused", 10, "truth, marker and fused")
     truth, marker = probe.latest("sim/truth/tcp"), probe.latest("tcp/marker")
-    kin = probe.latest("tcp/kinematic")
+    kin, fused = probe.latest("tcp/kinematic"), probe.latest("tcp/fused")
     # The crane moves at < 1 m/s; messages are within ~50 ms of each other.
     assert np.linalg.norm(np.subtract(marker["position"], truth["position"])) < 0.06
+    assert np.linalg.norm(np.subtract(fused["position"], truth["position"])) < 0.06
     # The kinematic model is off by DH errors and bending: centimetres, not metres.
     assert 0.001 < np.linalg.norm(np.subtract(kin["position"], truth["position"])) < 0.15
 
@@ -96,7 +123,8 @@ def test_keys_arrive_at_their_configured_rates(running):
     _, probe, data, _, _ = running
     t0 = time.monotonic()
     time.sleep(3.0)
-    for key, rate in (("joints", 50), ("tcp/marker", 100), ("tcp/kinematic", 50), ("tcp/slam", 50)):
+    for key, rate in (("joints", 50), ("tcp/marker", 100), ("tcp/kinematic", 50), ("tcp/slam", 50),
+                      ("tcp/fused", 50), ("fusion", 10)):
         # Rates hold in the loop's own time (loop_t_ns of the tick): the io process may batch
         # its sends, so arrival times jitter while the stream's own clock does not.
         stamps = np.array([m["loop_t_ns"] for m in probe.since(key, t0)])
@@ -152,13 +180,13 @@ def test_config_reload_validates_before_applying(running, tmp_path):
     ok, reply = probe.query("cmd/config/reload", {"path": str(tmp_path / "good.yaml")})
     assert ok and reply["generation"] == 1
     probe.wait_for(lambda: (probe.latest("health") or {}).get("config_generation") == 1, 10, "generation 1")
-    _wait_mode(probe, {"MARKER_ONLY"}, 10)
+    _wait_mode(probe, {"FUSED"}, 15)  # the reloaded pipeline's fusion initialises again (4 s)
 
 
 def test_halt_path_zeroes_the_valves(running):
     """Drive the crane, then lose every visual source and the encoders: HALT and zero valves."""
     _, probe, data, _, _ = running
-    _wait_mode(probe, {"MARKER_ONLY"}, 10)
+    _wait_mode(probe, {"FUSED"}, 15)
     target = [0.3, 0.5, -0.6, 0.2, 0.4, 0.1]
     ok, reply = probe.query("cmd/positioning/goto", {"joints": target})
     assert ok, reply
@@ -178,7 +206,8 @@ def test_halt_path_zeroes_the_valves(running):
     both = {"joint encoders invalid or stale", "no visual TCP source available"}
     probe.wait_for(lambda: set(probe.latest("health")["halt_reasons"]) == both, 3, f"halt reasons {both}")
     probe.wait_for(lambda: not probe.latest("sim/truth/joints")["valves_enabled"], 3, "valves disabled at the device")
-    time.sleep(0.3)
+    # At least 0.3 s of messages after the first 0.5 s (the waits above can end sooner than 0.5 s).
+    time.sleep(max(0.3, t_fault + 0.8 - time.monotonic()))
     # Every joints message since the HALT has zero valves, and the device saw zero.
     after = [m for m in probe.since("joints", t_fault + 0.5)]
     assert after and all(m["valves"] == [0.0] * 6 and not m["valves_enabled"] for m in after)
@@ -186,7 +215,7 @@ def test_halt_path_zeroes_the_valves(running):
 
     ok, _ = probe.query("sim/fault", {"stop_encoders": False, "stop_marker": False, "stop_camera": False})
     assert ok
-    _wait_mode(probe, {"MARKER_ONLY"}, 10)
+    _wait_mode(probe, {"FUSED"}, 10)  # both rejoin the fusion after N_min ticks
     # Recovery does not resume the motion by itself: the operator must command again.
     assert probe.latest("health")["controller"] == "idle"
     assert not probe.latest("joints")["valves_enabled"]
@@ -194,7 +223,7 @@ def test_halt_path_zeroes_the_valves(running):
 
 def test_losing_the_preferred_source_falls_back_then_halts(running):
     _, probe, _, _, _ = running
-    _wait_mode(probe, {"MARKER_ONLY"}, 10)
+    _wait_mode(probe, {"FUSED"}, 15)
     try:
         probe.query("sim/fault", {"invalid_marker": True})
         _wait_mode(probe, {"SLAM_ONLY"}, 3)
@@ -205,12 +234,12 @@ def test_losing_the_preferred_source_falls_back_then_halts(running):
         assert h["halt_reasons"] == ["no visual TCP source available"]
     finally:
         probe.query("sim/fault", {"invalid_marker": False, "stop_camera": False})
-    _wait_mode(probe, {"MARKER_ONLY"}, 10)
+    _wait_mode(probe, {"FUSED"}, 10)
 
 
 def test_a_crashed_child_is_detected_halted_and_restarted(running):
     _, probe, _, _, _ = running
-    _wait_mode(probe, {"MARKER_ONLY"}, 10)
+    _wait_mode(probe, {"FUSED"}, 15)
     ok, status = probe.query("cmd/status")
     camera_pid = status["processes"]["camera"]["pid"]
     probe.clear()
@@ -222,7 +251,7 @@ def test_a_crashed_child_is_detected_halted_and_restarted(running):
         h = probe.latest("health")
         return h if h["processes"]["camera"]["restarts"] == 1 and h["processes"]["camera"]["pid"] != camera_pid else None
     probe.wait_for(restarted, STARTUP_S, "camera restarted")
-    _wait_mode(probe, {"MARKER_ONLY"}, STARTUP_S)
+    _wait_mode(probe, {"FUSED"}, STARTUP_S)
     assert not pid_alive(camera_pid)
 
 
@@ -233,7 +262,7 @@ def test_sigterm_stops_everything_and_leaves_no_shared_memory(tmp_path):
     probe = None
     try:
         probe = Probe(_endpoint(data), _root(data))
-        _wait_mode(probe, {"MARKER_ONLY"}, STARTUP_S)
+        _wait_mode(probe, UP, STARTUP_S)
         children = children_of(gw.pid)
         assert len(children) >= 4, children  # core, io, camera, sim (+ the resource tracker)
         assert {f for f in shm_entries() if f.startswith(f"hdlr-{gw.pid}-")}, "the gateway's segment exists"
@@ -259,7 +288,7 @@ def test_core_death_zeroes_valves_and_exits_nonzero(tmp_path):
     probe = None
     try:
         probe = Probe(_endpoint(data), _root(data))
-        _wait_mode(probe, {"MARKER_ONLY"}, STARTUP_S)
+        _wait_mode(probe, UP, STARTUP_S)
         ok, _ = probe.query("cmd/positioning/goto", {"joints": [0.3, 0.5, -0.6, 0.2, 0.4, 0.1]})
         assert ok
         probe.wait_for(lambda: (probe.latest("sim/truth/joints") or {}).get("valves_enabled"), 5, "valves enabled")

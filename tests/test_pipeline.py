@@ -14,8 +14,10 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
+from core.fusion import FusionParams
 from core.kinematics import JointType
 from core.pipeline import (
+    FUSED,
     HALT,
     HALT_ENCODERS,
     HALT_NO_VISUAL,
@@ -321,6 +323,9 @@ def test_plausibility_is_not_checked_without_kinematics(pipe):
 
 
 # --------------------------------------------------------------------------- mode table
+# One tick from a fresh pipeline is inside the fusion's initialisation phase (P-IV: the
+# windows fill N_max samples first), so two available sources give the preferred source's
+# single-source mode here; FUSED follows after N_max ticks (see the fusion tests below).
 def _inputs_with(marker: bool, slam: bool) -> PipelineInputs:
     inputs = good_inputs()
     inputs.sources["marker"].valid = marker
@@ -691,3 +696,102 @@ def test_availability_iff_deviation_within_limit(q, name, direction, scale, rot_
     other = "slam" if name == "marker" else "marker"
     assert out.sources[other].available
     assert out.halt_mask == 0
+
+
+# --------------------------------------------------------------------------- fusion (P-IV)
+FAST_FUSION = FusionParams(N_min=20, N_max=50)  # short windows: the phases in a few ticks
+MARKER_OFFSET = np.array([0.002, 0.0, 0.0])     # where each source sees the TCP, in base
+SLAM_OFFSET = np.array([-0.004, 0.002, 0.0])
+
+
+_SAMPLES: dict = {}
+
+
+def offset_inputs(now: int, marker: bool = True, slam: bool = True) -> PipelineInputs:
+    """Fresh samples (1 ms old) of sources that see the TCP at their offsets."""
+    key = (tuple(MARKER_OFFSET), tuple(SLAM_OFFSET))
+    if key not in _SAMPLES:
+        T = fk(Q0)
+        samples = {}
+        for name, src, off in (("marker", MARKER, MARKER_OFFSET), ("slam", SLAM, SLAM_OFFSET)):
+            Ts = T.copy()
+            Ts[:3, 3] += off
+            samples[name] = sample_from_tcp(src, Ts, 0)
+        _SAMPLES[key] = samples
+    inputs = PipelineInputs(joints_t_ns=now - MS, joint_positions=Q0.copy(), joint_valid=np.ones(N, bool),
+                            sources={})
+    for name, ok in (("marker", marker), ("slam", slam)):
+        s = _SAMPLES[key][name]
+        inputs.sources[name] = SourceSample(t_ns=now - MS, position=s.position, quaternion=s.quaternion,
+                                            valid=ok, quality=s.quality)
+    return inputs
+
+
+def run_ticks(pipe: Pipeline, k0: int, k1: int, **kw):
+    out = None
+    for k in range(k0, k1):
+        out = pipe.step(offset_inputs(NOW + k * MS, **kw), NOW + k * MS)
+    return out
+
+
+def test_two_sources_fuse_after_the_initialisation_phase():
+    pipe = Pipeline(make_params(fusion=FAST_FUSION))
+    out = run_ticks(pipe, 0, FAST_FUSION.N_max - 1)
+    # initialisation: the preferred source, passed through; weights zero
+    assert out.mode == MARKER_ONLY and out.selected == "marker" and out.fusion.state == "warmup"
+    assert out.fused.available and out.fused.why == "warmup"
+    np.testing.assert_allclose(out.fused.T_base_tcp[:3, 3], fk(Q0)[:3, 3] + MARKER_OFFSET, atol=1e-9)
+    assert all(w == 0.0 for ws in out.fusion.weights for w in ws)
+    out = run_ticks(pipe, FAST_FUSION.N_max - 1, FAST_FUSION.N_max)
+    assert out.mode == FUSED and out.selected == "fused" and out.halt_mask == 0
+    assert out.fusion.state == "fused" and sorted(out.fusion.contributing_names) == ["marker", "slam"]
+    # noise-free sources have equal (floor) variances: the fused TCP is their midpoint
+    mid = fk(Q0)[:3, 3] + (MARKER_OFFSET + SLAM_OFFSET) / 2
+    np.testing.assert_allclose(out.fused.T_base_tcp[:3, 3], mid, atol=1e-9)
+    assert rotation_error(out.fused.T_base_tcp[:3, :3], fk(Q0)[:3, :3]) < 1e-9
+    for v in range(4):
+        assert out.fusion.weights[0][v] + out.fusion.weights[1][v] == pytest.approx(1.0)
+
+
+def test_a_lost_source_leaves_its_single_source_mode_then_halt_then_fused_again():
+    pipe = Pipeline(make_params(fusion=FAST_FUSION))
+    assert run_ticks(pipe, 0, 60).mode == FUSED
+    out = run_ticks(pipe, 60, 61, marker=False)
+    assert out.mode == SLAM_ONLY and out.selected == "slam" and out.fusion.state == "single"
+    out = run_ticks(pipe, 61, 62, marker=False, slam=False)
+    assert out.mode == HALT and out.halt_mask == HALT_NO_VISUAL and not out.fused.available
+    assert out.selected is None and not np.any(out.valves)
+    # back: both rejoin after N_min ticks; meanwhile the preferred one passes through
+    out = run_ticks(pipe, 62, 62 + FAST_FUSION.N_min - 1)
+    assert out.mode == MARKER_ONLY and out.fusion.state == "warmup"
+    out = run_ticks(pipe, 62 + FAST_FUSION.N_min - 1, 62 + FAST_FUSION.N_min)
+    assert out.mode == FUSED
+
+
+def test_the_fused_pose_moves_to_the_remaining_source_within_epsilon_steps():
+    """P-IV eq. 8–11: sources 6 cm apart, ε = k_ε · ε_calib = 1 cm: on the loss of one the
+    fused TCP glides to the other instead of jumping."""
+    marker = SourceParams(**{**MARKER.__dict__, "epsilon_calib": 0.01})
+    pipe = Pipeline(make_params(sources=(marker, SLAM), fusion=FAST_FUSION))
+    global SLAM_OFFSET
+    saved = SLAM_OFFSET
+    SLAM_OFFSET = np.array([0.06, 0.0, 0.0])
+    try:
+        run_ticks(pipe, 0, 60)
+        before = pipe.outputs.fused.T_base_tcp[:3, 3].copy()
+        steps = []
+        for k in range(60, 1000):
+            out = run_ticks(pipe, k, k + 1, marker=False)
+            steps.append(np.linalg.norm(out.fused.T_base_tcp[:3, 3] - before))
+            before = out.fused.T_base_tcp[:3, 3].copy()
+        assert max(steps) <= 0.01
+        np.testing.assert_allclose(before, fk(Q0)[:3, 3] + SLAM_OFFSET, atol=1e-9)
+    finally:
+        SLAM_OFFSET = saved
+
+
+def test_only_preferred_sources_are_fused():
+    pipe = Pipeline(make_params(preferred=("slam",), fusion=FAST_FUSION))
+    out = run_ticks(pipe, 0, 80)
+    assert out.mode == SLAM_ONLY and pipe.fused_names == ("slam",)
+    np.testing.assert_allclose(out.fused.T_base_tcp[:3, 3], fk(Q0)[:3, 3] + SLAM_OFFSET, atol=1e-9)

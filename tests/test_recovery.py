@@ -30,19 +30,19 @@ def test_io_and_sim_crashes_are_survived(tmp_path):
     probe = None
     try:
         probe = Probe(data["zenoh"]["listen"][0], f"hdlr/{data['machine']}/{data['boom']}")
-        _mode(probe, "MARKER_ONLY", 60)
+        _mode(probe, "FUSED", 60)
         pids = {k: v["pid"] for k, v in probe.query("cmd/status")[1]["processes"].items()}
 
         # io carries the Zenoh session: the client reconnects to the restarted one by itself.
         os.kill(pids["io"], signal.SIGKILL)
         t_kill = time.monotonic()
-        h = _mode(probe, "MARKER_ONLY", 60, io=1)
+        h = _mode(probe, "FUSED", 60, io=1)
         assert h["processes"]["io"]["pid"] != pids["io"] and not pid_alive(pids["io"])
         assert probe.since("tcp/marker", t_kill), "state keys flow again after the io restart"
 
         # The simulation (the devices) dies: HALT while it is gone, then back.
         os.kill(pids["sim"], signal.SIGKILL)
-        _mode(probe, "MARKER_ONLY", 60, io=1, sim=1)
+        _mode(probe, "FUSED", 60, io=1, sim=1)
         assert probe.query("cmd/status")[1]["processes"]["core"]["pid"] == pids["core"], "the core never restarted"
         assert gw.stop() == 0
         assert "Traceback" not in gw.log()
