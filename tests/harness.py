@@ -22,29 +22,10 @@ REPO = Path(__file__).resolve().parent.parent
 DEFAULT_YAML = REPO / "config" / "default.yaml"
 
 
-def free_port() -> int:
-    """A TCP port free on 127.0.0.1 now, below the kernel's ephemeral range: a server of the
-    gateway binds it a moment later, and an ephemeral port could meanwhile be taken by any
-    client connection's source port."""
-    try:
-        low = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
-    except (OSError, ValueError, IndexError):
-        low = 32768
-    rng = random.Random()
-    for _ in range(1000):
-        port = rng.randrange(10000, max(low, 10001))
-        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-            try:
-                s.bind(("127.0.0.1", port))
-            except OSError:
-                continue
-        return port
-    raise AssertionError("no free TCP port found on 127.0.0.1 below the ephemeral range")
-
-
-def free_udp_ports(n: int) -> list[int]:
-    """``n`` distinct UDP ports free on 127.0.0.1 now, chosen below the kernel's ephemeral
-    range so that no socket bound to port 0 meanwhile (a NatNet client's) can take one."""
+def _free_ports(n: int, kind: int) -> list[int]:
+    """``n`` distinct ports of socket type ``kind`` free on 127.0.0.1 now, chosen below the
+    kernel's ephemeral range: a simulated device binds them a moment later, and meanwhile
+    any socket bound to port 0 (a client's source port) could take an ephemeral one."""
     try:
         low = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
     except (OSError, ValueError, IndexError):
@@ -53,7 +34,7 @@ def free_udp_ports(n: int) -> list[int]:
     ports: list[int] = []
     for _ in range(1000):
         port = rng.randrange(10000, max(low, 10001))
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        with socket.socket(socket.AF_INET, kind) as s:
             try:
                 s.bind(("127.0.0.1", port))
             except OSError:
@@ -62,7 +43,17 @@ def free_udp_ports(n: int) -> list[int]:
             ports.append(port)
         if len(ports) == n:
             return ports
-    raise AssertionError(f"no {n} free UDP ports found on 127.0.0.1")
+    raise AssertionError(f"no {n} free ports of type {kind} found on 127.0.0.1 below the ephemeral range")
+
+
+def free_port() -> int:
+    """A free TCP port for a server the test starts (Zenoh listener, CAN hub, Modbus)."""
+    return _free_ports(1, socket.SOCK_STREAM)[0]
+
+
+def free_udp_ports(n: int) -> list[int]:
+    """Free UDP ports (the simulated Motive's command and data ports)."""
+    return _free_ports(n, socket.SOCK_DGRAM)
 
 
 def make_config(tmp_path: Path, mutate: Callable[[dict], None] | None = None, name: str = "gw.yaml") -> tuple[Path, dict]:

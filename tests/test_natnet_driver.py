@@ -446,9 +446,14 @@ def test_embedded_simulation_serves_the_plants_rigid_body_and_follows_its_fault_
             await wait_for(lambda: drv.health().state == HealthState.OK, 10, "driver OK")
             await asyncio.sleep(0.3)
             t_ns, valid, f = mailbox.samples[-1]
-            truth = sim.truth.read(truth_out)[0]["rb_in_mocap"]
-            # The rigid body in the mocap frame, as the plant has it (moving slowly, 10 ms old).
-            assert valid and np.linalg.norm(np.asarray(f["position"]) - truth["position"]) < 0.01
+            truth = sim.truth.read(truth_out)[0]["rb_in_mocap"].copy()
+            await asyncio.sleep(0.05)
+            later = sim.truth.read(truth_out)[0]["rb_in_mocap"].copy()
+            # The rigid body in the mocap frame, as the plant has it.  The sample is tens of ms
+            # old (Motive latency, frame period, the loaded io loop) and the crane moves, so the
+            # bound is 5 mm plus how far the body moves in 100 ms.
+            speed = np.linalg.norm(later["position"] - truth["position"]) / 0.05
+            assert valid and np.linalg.norm(np.asarray(f["position"]) - truth["position"]) < 0.005 + 0.1 * speed
             assert abs(abs(float(np.dot(f["quaternion"], truth["quaternion"]))) - 1.0) < 1e-3
             assert str(drv.version) == data["sim"]["natnet"]["natnet_version"]
             sim.set_faults(stop_marker=True)
