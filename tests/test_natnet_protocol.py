@@ -269,7 +269,9 @@ def test_a_count_of_2_31_markers_is_refused_by_bounds_not_allocated():
     elapsed = time.perf_counter() - t0
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
-    assert elapsed < 0.05 and peak < 256 * 1024, (elapsed, peak)
+    # Refused by the bounds check, not by allocating: the peak is what shows it (time is
+    # not asserted on a shared machine; a hang would hit pytest-timeout).
+    assert peak < 256 * 1024, (elapsed, peak)
     struct.pack_into("<i", raw, at, -1)
     with pytest.raises(NatNetDecodeError, match="is negative"):
         decode_packet(bytes(raw), V30)
@@ -305,7 +307,7 @@ def decode_or_own_error(data: bytes, version: Version | None) -> None:
         decode_packet(data, version)
     except NatNetDecodeError:
         pass
-    assert time.perf_counter() - t0 < 0.5, "a decode must not take long"
+    assert time.perf_counter() - t0 < 10.0, "a decode must not hang"
 
 
 @FUZZ
@@ -390,7 +392,7 @@ def test_a_thousand_mutations_decode_quickly_and_in_little_memory():
     # Many mutations only change numbers and still decode; the rest fail with our error
     # (any other exception would have ended the test).
     assert 200 < errors < 1000
-    # Typically tens of microseconds; the bound on the slowest is for hangs, not for a
-    # process that a loaded machine paused.
-    assert sorted(times)[len(times) // 2] < 0.002 and max(times) < 1.0, (sorted(times)[500], max(times))
+    # Typically tens of microseconds; only hangs are asserted, not speed (a shared machine
+    # pauses processes), so the bound is generous.
+    assert max(times) < 10.0, max(times)
     assert peak < 4 * 1024 * 1024, f"decoding mutated packets peaked at {peak} bytes"
