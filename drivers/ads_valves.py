@@ -132,14 +132,6 @@ class AdsValves(CyclicValveSink):
         self._conn: Any = None
         self._executor: concurrent.futures.ThreadPoolExecutor | None = None
 
-    @property
-    def channels(self) -> list[ChannelScale]:
-        return list(self.config.channels)
-
-    @property
-    def status_bits(self) -> StatusBits | None:
-        return self.config.status
-
     def endpoint(self) -> str:
         return f"ads {self.config.ams_net_id}:{self.config.ams_port} via {self.config.route_ip()}"
 

@@ -10,6 +10,7 @@ leaves a driver: faults become health states the pipeline acts on.
 from __future__ import annotations
 
 import abc
+import asyncio
 import enum
 import logging
 import time
@@ -75,6 +76,17 @@ class DriverContext:
     joint_names: tuple[str, ...] = ()
     # Extra attachments wired by the gateway (e.g. the simulation's shared memory).
     extras: dict[str, Any] = field(default_factory=dict)
+
+
+async def cancel_and_wait(task: "asyncio.Task | None") -> None:
+    """Cancel a driver's task and wait until it has ended; nothing it raises escapes."""
+    if task is None:
+        return
+    task.cancel()
+    try:
+        await task
+    except (asyncio.CancelledError, Exception):
+        pass
 
 
 class Driver(abc.ABC):

@@ -56,7 +56,7 @@ from canopen.objectdictionary import ObjectDictionary, ODVariable, import_od
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from drivers import cia406 as od406
-from drivers.base import Driver, DriverConfig, DriverContext, Health, HealthState
+from drivers.base import Driver, DriverConfig, DriverContext, Health, HealthState, cancel_and_wait
 from drivers.canopen_bus import BusListener, SyncProducer, open_bus
 from drivers.canopen_encoders_config import CanopenEncodersConfig, NodeConfig, TpdoConfig
 from drivers.canopen_setup import WrongDeviceError, check_device, map_tpdo
@@ -178,13 +178,8 @@ class CanopenEncoders(Driver):
         await asyncio.gather(*(asyncio.wrap_future(j) for j in jobs if j is not None), return_exceptions=True)
 
     async def stop(self) -> None:
-        if self._task is not None:
-            self._task.cancel()
-            try:
-                await self._task
-            except (asyncio.CancelledError, Exception):
-                pass
-            self._task = None
+        await cancel_and_wait(self._task)
+        self._task = None
         await self._shutdown()
         self.set_health(HealthState.STOPPED, "stopped")
 

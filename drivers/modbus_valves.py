@@ -128,14 +128,6 @@ class ModbusValves(CyclicValveSink):
         if pymodbus_log.level == logging.NOTSET:
             pymodbus_log.setLevel(logging.CRITICAL)
 
-    @property
-    def channels(self) -> list[ChannelScale]:
-        return list(self.config.channels)
-
-    @property
-    def status_bits(self) -> StatusBits | None:
-        return self.config.status
-
     def endpoint(self) -> str:
         return f"modbus {self.config.host}:{self.config.port} unit {self.config.unit_id}"
 

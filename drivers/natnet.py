@@ -31,7 +31,7 @@ from typing import Any, Union
 
 from pydantic import Field, StrictInt, StrictStr, field_validator
 
-from drivers.base import Driver, DriverConfig, HealthState
+from drivers.base import Driver, DriverConfig, HealthState, cancel_and_wait
 from drivers.natnet_protocol import (Connect, Control, FrameOfData, MessageId, MessageString, ModelDef,
                                      NatNetDecodeError, Response, ServerInfo, Version, check_stream_version,
                                      decode_packet, encode_packet)
@@ -192,13 +192,8 @@ class NatNetMarker(Driver):
         return sock
 
     async def stop(self) -> None:
-        if self._task is not None:
-            self._task.cancel()
-            try:
-                await self._task
-            except asyncio.CancelledError:
-                pass
-            self._task = None
+        await cancel_and_wait(self._task)
+        self._task = None
         if self._cmd is not None and self.server_info is not None:
             self._send(Control(MessageId.DISCONNECT))
         for transport in (self._cmd, self._data):

@@ -37,7 +37,7 @@ from typing import Any, ClassVar
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from drivers.base import DriverConfig, DriverContext, HealthState, ValveSink
+from drivers.base import DriverConfig, DriverContext, HealthState, ValveSink, cancel_and_wait
 
 
 class LinkDown(Exception):
@@ -122,15 +122,16 @@ class CyclicValveSink(ValveSink):
         self._health.counters = self.counters
 
     # -- what a protocol module provides --------------------------------------------------
+    # Both protocol configs carry ``channels`` and ``status``.
     @property
-    @abc.abstractmethod
     def channels(self) -> list[ChannelScale]:
         """The valve channels, in the order of the command's ``valves``."""
+        return list(self.config.channels)
 
     @property
-    @abc.abstractmethod
     def status_bits(self) -> StatusBits | None:
         """None: the controller's status is not read back."""
+        return self.config.status
 
     @abc.abstractmethod
     def endpoint(self) -> str:
@@ -191,11 +192,7 @@ class CyclicValveSink(ValveSink):
             try:
                 await asyncio.wait_for(asyncio.shield(self._task), timeout=period + 2 * self._timeout_s() + 0.1)
             except (asyncio.TimeoutError, Exception):
-                self._task.cancel()
-                try:
-                    await self._task
-                except (asyncio.CancelledError, Exception):
-                    pass
+                await cancel_and_wait(self._task)
             self._task = None
         safe = False
         if self._connected:

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 from pydantic import Field
 
-from drivers.base import Driver, DriverConfig, HealthState, ValveSink
+from drivers.base import Driver, DriverConfig, HealthState, ValveSink, cancel_and_wait
 
 
 class _PeriodicSource(Driver):
@@ -43,12 +43,7 @@ class _PeriodicSource(Driver):
         self._task = asyncio.create_task(self._run(), name=f"driver-{self.name}")
 
     async def stop(self) -> None:
-        if self._task is not None:
-            self._task.cancel()
-            try:
-                await self._task
-            except asyncio.CancelledError:
-                pass
+        await cancel_and_wait(self._task)
         self.set_health(HealthState.STOPPED, "stopped")
 
     async def _run(self) -> None:
@@ -242,12 +237,7 @@ class SimValves(ValveSink):
         self.set_health(HealthState.OK, detail, last_sample_ns=now)
 
     async def stop(self) -> None:
-        if self._task is not None:
-            self._task.cancel()
-            try:
-                await self._task
-            except asyncio.CancelledError:
-                pass
+        await cancel_and_wait(self._task)
         sim = self.ctx.extras.get("sim")
         if sim is not None and sim.truth() is not None:
             sim.write_valves(self.ctx.clock_ns(), np.zeros(len(self.ctx.joint_names)), False)
