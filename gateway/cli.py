@@ -87,7 +87,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_sim)
     from gateway import fusion_scenarios
 
-    fusion_scenarios.register_scenario(s)
+    sim_commands = s.add_subparsers(dest="sim_command")  # offline simulations: scenario, data sets
+    fusion_scenarios.register_scenario(sim_commands)
 
     c = sub.add_parser("check-config", help="validate a config file and say what is wrong")
     c.add_argument("path", nargs="?", help="YAML config (default: the bundled default.yaml)")
