@@ -16,9 +16,9 @@ import numpy as np
 
 from drivers.base import Driver, DriverContext, Health, HealthState
 from gateway.config import GatewayConfig, validate_driver_block
-from gateway.links import SimLink, SlotReader, SlotWriter
+from gateway.links import SimLink, SlotReader, SlotWriter, TargetWriter
 from gateway.mailbox import SharedSegment, Slot
-from gateway.records import MAX_DRIVERS_PER_PROCESS
+from gateway.records import MAX_COUNTERS, MAX_DRIVERS_PER_PROCESS
 from gateway.registry import driver_class
 
 log = logging.getLogger("hdlr.drivers")
@@ -40,6 +40,8 @@ def make_driver(name: str, block: dict[str, Any], cfg: GatewayConfig, segment: S
                               "prismatic": np.array([j.type.value == "prismatic" for j in cfg.kinematics.joints])}
     if sim is not None:
         extras["sim"] = sim
+    if name == "slam":  # the eye-in-hand camera also sees the tool and OOI markers
+        extras["target"] = TargetWriter(segment.slot("target"))
     ctx = DriverContext(
         name=name,
         output=SlotWriter(slot) if cls.role == "source" else None,
@@ -100,6 +102,11 @@ class DriverHost:
             d["last_sample_ns"] = h.last_sample_ns or 0
             d["errors"] = h.errors
             d["detail"] = h.detail.encode("utf-8", "replace")[:120]
+            counters = list(h.counters.items())[:MAX_COUNTERS]
+            d["n_counters"] = len(counters)
+            for k, (key, value) in enumerate(counters):
+                d["counters"][k]["name"] = str(key).encode()[:24]
+                d["counters"][k]["value"] = int(value)
         self.health_slot.commit()
 
     @staticmethod
@@ -135,5 +142,7 @@ def read_health_table(slot: Slot, now_ns: int) -> dict[str, dict[str, Any]]:
             "detail": d["detail"].decode("utf-8", "replace"),
             "last_sample_age_ms": round((now_ns - last) / 1e6, 3) if last else None,
             "errors": int(d["errors"]),
+            "counters": {d["counters"][k]["name"].decode(): int(d["counters"][k]["value"])
+                         for k in range(min(int(d["n_counters"]), MAX_COUNTERS))},
         }
     return out

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from gateway.mailbox import SharedSegment, Slot
-from gateway.records import sim_layout
+from gateway.records import MAX_OOI_MARKERS, sim_layout
 
 
 class SlotWriter:
@@ -102,3 +102,39 @@ class SimLink:
         if self.segment is not None:
             self.segment.close()
             self.segment = None
+
+
+class TargetWriter:
+    """Writes a ``target`` message (``drivers.aruco_markers.TargetEstimator.to_message``)
+    into the fixed-layout TARGET slot, so the io process can publish it."""
+
+    def __init__(self, slot: Slot) -> None:
+        self.slot = slot
+
+    @staticmethod
+    def _marker(dst: Any, src: dict[str, Any] | None) -> None:
+        if not src:
+            dst["id"], dst["valid"] = -1, False
+            dst["position"], dst["quaternion"] = 0.0, (1.0, 0.0, 0.0, 0.0)
+            return
+        dst["id"] = int(src["id"])
+        dst["valid"] = bool(src["valid"])
+        dst["position"] = src["position"]
+        dst["quaternion"] = src["quaternion"]
+
+    def __call__(self, msg: dict[str, Any], count: int) -> None:
+        oois = list(msg.get("ooi", []))[:MAX_OOI_MARKERS]
+        offset = msg.get("offset") or {}
+        rec = self.slot.begin()
+        try:
+            rec["t_ns"] = int(msg["t_ns"])
+            rec["valid"] = bool(msg.get("valid", False))
+            rec["count"] = count
+            self._marker(rec["tool"], msg.get("tool"))
+            rec["n_ooi"] = len(oois)
+            for i in range(MAX_OOI_MARKERS):
+                self._marker(rec["ooi"][i], oois[i] if i < len(oois) else None)
+            rec["offset"] = offset.get("position", (0.0, 0.0, 0.0))
+            rec["distance_m"] = float(offset.get("distance_m", float("nan")))
+        finally:
+            self.slot.commit()

@@ -127,3 +127,23 @@ def health_message(t_ns: int, mode_code: int, halt_mask: int, drivers: dict[str,
         "loop": loop,
         "processes": processes,
     }
+
+
+def _marker(m: Any) -> dict[str, Any]:
+    return {"id": int(m["id"]), "position": _floats(m["position"]), "quaternion": _floats(m["quaternion"]),
+            "valid": bool(m["valid"])}
+
+
+def target_message(rec: Any) -> dict[str, Any]:
+    """``target``: the tool marker and the OOI markers in the camera frame (P-V), and the
+    tool-to-OOI offset (from the tool marker to the first valid OOI, in the camera frame)."""
+    n = int(rec["n_ooi"])
+    return {
+        "t_ns": int(rec["t_ns"]),
+        "frame": "cam",
+        "valid": bool(rec["valid"]),
+        "tool": _marker(rec["tool"]),
+        "ooi": [_marker(rec["ooi"][i]) for i in range(n)],
+        "offset": {"position": _floats(rec["offset"]), "distance_m": float(rec["distance_m"])},
+        "count": int(rec["count"]),
+    }

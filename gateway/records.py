@@ -85,8 +85,11 @@ CORE_HIST = np.dtype([("lateness_us", "u8", (LATENCY_HIST_BINS,)), ("compute_us"
                       ("samples", "u8"), ("overruns", "u8")])
 PROCESS_STATUS = np.dtype([("heartbeat", "u8"), ("t_ns", "i8"), ("pid", "i8"), ("ready", "?"),
                            ("output_path_ok", "?"), ("valves_safe", "?")])
+MAX_COUNTERS = 8  # a driver's named counters (Health.counters) carried to the health message
+COUNTER = np.dtype([("name", "S24"), ("value", "i8")])
 DRIVER_HEALTH = np.dtype([("name", f"S32"), ("state", "i4"), ("last_sample_ns", "i8"), ("errors", "u8"),
-                          ("detail", f"S{DETAIL_BYTES}")])
+                          ("detail", f"S{DETAIL_BYTES}"), ("n_counters", "i4"),
+                          ("counters", COUNTER, (MAX_COUNTERS,))])
 HEALTH_TABLE = np.dtype([("t_ns", "i8"), ("count", "i4"),
                          ("drivers", DRIVER_HEALTH, (MAX_DRIVERS_PER_PROCESS,))])
 SUPERVISOR = np.dtype([("t_ns", "i8"), ("shutdown", "?"), ("halt_mask", "u4"), ("core_dead", "?"),
@@ -94,6 +97,15 @@ SUPERVISOR = np.dtype([("t_ns", "i8"), ("shutdown", "?"), ("halt_mask", "u4"), (
                        ("supervisor_pid", "i8")])
 PROCESS_NAMES = ("core", "io", "camera", "sim")
 CONFIG_BLOB = np.dtype([("generation", "u8"), ("length", "u4"), ("data", "u1", (CONFIG_BLOB_BYTES,))])
+
+
+# The camera process's marker view (drivers/aruco_markers.py TargetEstimator): the tool
+# marker and the OOI markers in the camera frame, and the tool-to-OOI offset.
+MAX_OOI_MARKERS = 8
+MARKER_POSE = np.dtype([("id", "i4"), ("valid", "?"), ("position", "f8", (3,)), ("quaternion", "f8", (4,))])
+TARGET = np.dtype([("t_ns", "i8"), ("valid", "?"), ("count", "u8"), ("tool", MARKER_POSE),
+                   ("n_ooi", "i4"), ("ooi", MARKER_POSE, (MAX_OOI_MARKERS,)),
+                   ("offset", "f8", (3,)), ("distance_m", "f8")])
 
 
 def control_request_dtype(n: int) -> np.dtype:
@@ -115,6 +127,7 @@ def gateway_layout(n_joints: int, n_valves: int, ring_capacity: int) -> SegmentL
     layout.add_slot("supervisor", SUPERVISOR)
     layout.add_slot("config_blob", CONFIG_BLOB)
     layout.add_slot("control_request", control_request_dtype(n_joints))
+    layout.add_slot("target", TARGET)
     return layout
 
 
