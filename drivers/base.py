@@ -78,6 +78,31 @@ class DriverContext:
     extras: dict[str, Any] = field(default_factory=dict)
 
 
+@dataclass
+class Backoff:
+    """Exponential backoff between reconnection (or reconfiguration) attempts.
+
+    ``failed()`` doubles the delay, from ``min_s`` up to ``max_s``, and returns it;
+    ``succeeded()`` starts again from ``min_s``; ``current_s`` is 0 until the first failure.
+    """
+
+    min_s: float
+    max_s: float
+    current_s: float = 0.0
+
+    def failed(self) -> float:
+        self.current_s = min(max(self.current_s * 2.0, self.min_s), self.max_s)
+        return self.current_s
+
+    def give_up_for_long(self) -> float:
+        """A failure that retrying soon cannot mend (a wrong device): wait the longest."""
+        self.current_s = self.max_s
+        return self.current_s
+
+    def succeeded(self) -> None:
+        self.current_s = 0.0
+
+
 async def cancel_and_wait(task: "asyncio.Task | None") -> None:
     """Cancel a driver's task and wait until it has ended; nothing it raises escapes."""
     if task is None:

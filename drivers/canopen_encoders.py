@@ -56,7 +56,7 @@ from canopen.objectdictionary import ObjectDictionary, ODVariable, import_od
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from drivers import cia406 as od406
-from drivers.base import Driver, DriverConfig, DriverContext, Health, HealthState, cancel_and_wait
+from drivers.base import Backoff, Driver, DriverConfig, DriverContext, Health, HealthState, cancel_and_wait
 from drivers.canopen_bus import BusListener, SyncProducer, open_bus
 from drivers.canopen_encoders_config import CanopenEncodersConfig, NodeConfig, TpdoConfig
 from drivers.canopen_setup import WrongDeviceError, check_device, map_tpdo
@@ -83,7 +83,7 @@ class _Channel:
     configured_ns: int = 0
     job: concurrent.futures.Future | None = None
     next_config_ns: int = 0
-    backoff_s: float = 0.0
+    backoff: Backoff = field(default_factory=lambda: Backoff(0.0, 0.0))  # replaced in _make_channel
     problem: str = ""        # why the node is not configured
     wrong_device: str = ""
     nmt_state: int | None = None
@@ -137,7 +137,7 @@ class CanopenEncoders(Driver):
         self._last_rx_ns = 0
         self._heard_node = False
         self._reconnect_at_ns = 0
-        self._reconnect_backoff_s = 0.0
+        self._reconnect_backoff = Backoff(config.reconnect_min_s, config.reconnect_max_s)
         self._connect_job: concurrent.futures.Future | None = None
         self.counters = dict.fromkeys(("writes", "reconnects", "connect_failures", "bus_off", "bus_errors",
                                        "restarted", "internal_errors"), 0)
@@ -260,7 +260,8 @@ class CanopenEncoders(Driver):
             period = t.event_timer_ms if t.mode == "event_timer" else cfg.sync.period_ms * t.sync_every
             timeout_ms = max(10.0, 5 * period)
         return _Channel(index=index, cfg=n, tpdo=t, od=od, cob_id=cob, mapped=mapped, frame=struct.Struct(fmt),
-                        pdo_timeout_ns=int(timeout_ms * 1e6), unwrap=od406.Unwrapper(n))
+                        pdo_timeout_ns=int(timeout_ms * 1e6), unwrap=od406.Unwrapper(n),
+                        backoff=Backoff(self.config.reconnect_min_s, self.config.reconnect_max_s))
 
     # == bus (executor threads) ============================================================
     def _connect(self) -> bool:
@@ -370,15 +371,13 @@ class CanopenEncoders(Driver):
                 self._publish_locked(now())
 
     def _config_failed(self, ch: _Channel, why: str, wrong: bool = False) -> None:
-        cfg = self.config
         with self._lock:
             ch.configured = False
             ch.counters["config_failures"] += 1
             ch.problem = why[:60]
             ch.wrong_device = why if wrong else ""
-            ch.backoff_s = cfg.reconnect_max_s if wrong else \
-                min(max(ch.backoff_s * 2, cfg.reconnect_min_s), cfg.reconnect_max_s)
-            ch.next_config_ns = self.ctx.clock_ns() + int(ch.backoff_s * 1e9)
+            delay = ch.backoff.give_up_for_long() if wrong else ch.backoff.failed()
+            ch.next_config_ns = self.ctx.clock_ns() + int(delay * 1e9)
             self._last_error = f"{ch.label}: {why}"[:80]
 
     def _submit_config(self, ch: _Channel) -> concurrent.futures.Future | None:
@@ -442,7 +441,7 @@ class CanopenEncoders(Driver):
                         self._bad_frame_locked(ch, now)
                         return
                     ch.position, ch.velocity, ch.last_pdo_ns = q, v, now
-                    ch.backoff_s = 0.0
+                    ch.backoff.succeeded()
                     ch.counters["pdos"] += 1
                     self._heard_node = True
                     self._publish_locked(now, only=ch)
@@ -550,18 +549,15 @@ class CanopenEncoders(Driver):
     def _bus_down_locked(self, reason: str) -> None:
         """Mark the bus down and schedule the next connection attempt (exponential backoff:
         from ``reconnect_min_s`` again after a connection on which nodes were heard)."""
-        cfg = self.config
         if self._bus_up and self._heard_node:
-            self._reconnect_backoff_s = cfg.reconnect_min_s
-        else:
-            self._reconnect_backoff_s = min(max(self._reconnect_backoff_s * 2, cfg.reconnect_min_s),
-                                            cfg.reconnect_max_s)
+            self._reconnect_backoff.succeeded()
+        delay = self._reconnect_backoff.failed()
         self._heard_node = False
         self._bus_up = False
         self._bus_reason = reason[:70]
         self._last_error = reason[:80]
         now = self.ctx.clock_ns()
-        self._reconnect_at_ns = now + int(self._reconnect_backoff_s * 1e9)
+        self._reconnect_at_ns = now + int(delay * 1e9)
         if self._n:
             self._publish_locked(now)
 
@@ -596,14 +592,14 @@ class CanopenEncoders(Driver):
             for ch in self._channels:
                 # OPERATIONAL but no TPDO long after configuration: the node lost its mapping
                 # (reset between our SDO writes, or by another master): configure it again.
-                quiet_ns = max(1_000_000_000, 10 * ch.pdo_timeout_ns) + int(ch.backoff_s * 1e9)
+                quiet_ns = max(1_000_000_000, 10 * ch.pdo_timeout_ns) + int(ch.backoff.current_s * 1e9)
                 alive = not self._hb_timeout_ns or (ch.nmt_state == od406.NMT_OPERATIONAL
                                                     and now - ch.last_hb_ns <= self._hb_timeout_ns)
                 if bus_up and ch.configured and alive and now - max(ch.last_pdo_ns, ch.configured_ns) > quiet_ns:
                     ch.configured = False
                     ch.problem = "no PDO after configuration"
                     ch.counters["restarts"] += 1
-                    ch.backoff_s = min(max(ch.backoff_s * 2, cfg.reconnect_min_s), cfg.reconnect_max_s)
+                    ch.backoff.failed()
                     ch.next_config_ns = now
             to_configure = [ch for ch in self._channels
                             if bus_up and not ch.configured and now >= ch.next_config_ns

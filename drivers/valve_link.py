@@ -37,7 +37,7 @@ from typing import Any, ClassVar
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from drivers.base import DriverConfig, DriverContext, HealthState, ValveSink, cancel_and_wait
+from drivers.base import Backoff, DriverConfig, DriverContext, HealthState, ValveSink, cancel_and_wait
 
 
 class LinkDown(Exception):
@@ -113,7 +113,7 @@ class CyclicValveSink(ValveSink):
         self._heartbeat = 0
         self._cycle_no = 0
         self._enable_misses = 0
-        self._backoff_s = self.config.reconnect_min_ms / 1000.0
+        self._backoff = Backoff(self.config.reconnect_min_ms / 1000.0, self.config.reconnect_max_ms / 1000.0)
         self._next_connect = 0.0
         self._last_written_safe = True   # the last write the controller accepted was zero/disabled
         self.status_words: list[int] = []
@@ -302,8 +302,7 @@ class CyclicValveSink(ValveSink):
         self.counters["link_errors"] += 1
         self._health.errors += 1
         loop = asyncio.get_running_loop()
-        delay = self._backoff_s
-        self._backoff_s = min(self._backoff_s * 2.0, self.config.reconnect_max_ms / 1000.0)
+        delay = self._backoff.failed()
         self.set_health(HealthState.FAULT, f"{reason}; reconnect in {delay:.1f} s")
         await self._close_quietly()
         self._next_connect = loop.time() + delay
@@ -418,7 +417,7 @@ class CyclicValveSink(ValveSink):
             if problem is not None:
                 return
         self.output_path_ok = True
-        self._backoff_s = self.config.reconnect_min_ms / 1000.0
+        self._backoff.succeeded()
         detail = "driving" if drive else f"outputs zero: {why}"
         self.set_health(HealthState.OK, detail, last_sample_ns=now)
 
