@@ -4,11 +4,9 @@
 #
 # Drivers: encoders canopen_encoders (drivers/canopen_encoders.py), valves modbus_valves
 # (drivers/modbus_valves.py; ads_valves for a Beckhoff PLC), marker natnet
-# (drivers/natnet.py). The slam driver `stereo_vo` comes with the stereo camera issue;
-# until it is registered, `hdlr-gateway check-config config/hiab033.yaml` reports exactly
-# that one "unknown driver type" error and nothing else
-# (tests/test_cli_check_config.py holds it to that); the keys inside each driver block are
-# checked by the driver's own schema once it exists.
+# (drivers/natnet.py), slam stereo_vo (drivers/stereo_vo.py: the ZED camera, visual
+# odometry and the ArUco markers). Each driver block is checked by its driver's own schema
+# (`hdlr-gateway check-config config/hiab033.yaml`).
 # The addresses are those of the lab LAN (192.168.1.0/24); change them for another site.
 machine: hiab033
 boom: boom1
@@ -69,10 +67,20 @@ sources:
     max_deviation_m: 0.25
     driver:
       type: stereo_vo
-      camera: zed
+      camera: zed                # ZED over UVC (side-by-side frames)
       device: /dev/video0
-      resolution: 672x376     # per eye
-      backend: opencv
+      resolution: 672x376        # per eye: 672x376, 1280x720, 1920x1080, 2208x1242
+      fps: 30
+      calibration_file: /etc/hdlr-gateway/SN10027281.conf   # the camera's factory calibration
+      backend: opencv            # or orbslam3 (GPL-3.0 extra; needs `vocabulary:`)
+      features: 1000
+      markers:                   # ArUco: the tool tip and the objects of interest (P-V)
+        dictionary: DICT_4X4_50
+        refinement: apriltag
+        size_m: 0.10
+        tool_id: 0
+        ooi_ids: [1, 2, 3]
+        average_frames: 10
     extrinsics:               # replace by `file: <calibration>.yaml` after calibrating
       T_base_world: {position: [4.58256, -0.069544, 0.888479], quaternion: [0.20450822, -0.67825219, 0.67802177, -0.19605313]}
       T_tcp_sensor: {position: [0.0, 0.05, 0.02], quaternion: [0.70707806, 0.00883872, 0.00176774, 0.70707806]}

@@ -23,6 +23,8 @@ BUILTIN_DRIVERS: dict[str, str] = {
     "canopen_encoders": "drivers.canopen_encoders:CanopenEncoders",
     "modbus_valves": "drivers.modbus_valves:ModbusValves",
     "ads_valves": "drivers.ads_valves:AdsValves",
+    "stereo_vo": "drivers.stereo_vo:StereoVo",
+    "sim_stereo_vo": "sim_drivers.sim_stereo_vo:SimStereoVo",
 }
 
 

@@ -1,5 +1,5 @@
 """`hdlr-gateway check-config [PATH]` as a user runs it (a subprocess), and the lab config
-config/hiab033.yaml, which must validate except for the drivers that later issues bring."""
+config/hiab033.yaml, which must validate with its real drivers."""
 
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ REPO = Path(__file__).resolve().parents[1]
 DEFAULT_YAML = REPO / "config" / "default.yaml"
 HIAB033_YAML = REPO / "config" / "hiab033.yaml"
 
-# Driver block -> the driver type hiab033.yaml names there (not implemented yet).
+# Driver block -> the driver type hiab033.yaml names there.
 HIAB033_DRIVERS = {
     "encoders.driver": "canopen_encoders",
     "valves.driver": "modbus_valves",
@@ -120,39 +120,32 @@ def test_check_config_odd_values_never_crash(tmp_path, capsys):
 
 
 # ------------------------------------------------------------------- config/hiab033.yaml
-def _pending_drivers() -> dict[str, str]:
-    """The hiab033 driver blocks whose driver is not registered yet."""
-    known = set(available_types())
-    return {where: t for where, t in HIAB033_DRIVERS.items() if t not in known}
+def test_hiab033_validates_with_its_real_drivers():
+    assert set(HIAB033_DRIVERS.values()) <= set(available_types())
+    cfg = load_config(HIAB033_YAML)
+    assert cfg.key_root == "hdlr/hiab033/boom1"
+    blocks = cfg.driver_blocks()
+    for where, type_name in HIAB033_DRIVERS.items():
+        name = where.split(".")[-2]
+        assert blocks[name]["type"] == type_name, where
 
 
-def _unknown_type_problem(where: str, type_name: str) -> str:
-    return (f"{where}.type = {type_name!r}: unknown driver type {type_name!r}; "
-            f"known types: {', '.join(available_types())}")
-
-
-def test_hiab033_fails_only_on_the_drivers_not_implemented_yet():
-    pending = _pending_drivers()
-    if not pending:
-        cfg = load_config(HIAB033_YAML)
-        assert cfg.key_root == "hdlr/hiab033/boom1"
-        return
-    with pytest.raises(ConfigError) as info:
-        load_config(HIAB033_YAML)
-    # Exactly one unknown-driver-type error per pending driver block, and nothing else.
-    assert sorted(info.value.problems) == sorted(_unknown_type_problem(w, t) for w, t in pending.items())
-
-
-def test_check_config_on_hiab033_says_unknown_driver_type():
-    pending = _pending_drivers()
+def test_check_config_on_hiab033_passes():
     result = check_config("config/hiab033.yaml")
-    if not pending:
-        assert result.returncode == 0, result.stderr
-        return
-    assert_refused(result, Path("config/hiab033.yaml"),
-                   *(_unknown_type_problem(w, t) for w, t in pending.items()))
-    assert len(re.findall(r"^  - ", result.stderr, re.M)) == len(pending)
-    assert result.stderr.count("unknown driver type") == len(pending)
+    assert result.returncode == 0, result.stderr
+    assert "slam=stereo_vo" in result.stdout and "marker=natnet" in result.stdout
+
+
+def test_hiab033_camera_block_refuses_what_the_camera_needs(tmp_path):
+    data = yaml.safe_load(HIAB033_YAML.read_text())
+    del data["sources"]["slam"]["driver"]["calibration_file"]
+    data["sources"]["slam"]["driver"]["backend"] = "orbslam3"
+    path = tmp_path / "hiab033-no-calib.yaml"
+    path.write_text(yaml.safe_dump(data))
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    text = str(info.value)
+    assert "sources.slam.driver" in text and "vocabulary" in text
 
 
 def test_hiab033_validates_with_simulated_drivers_in_their_place(tmp_path):
@@ -208,8 +201,10 @@ def test_hiab033_is_the_default_crane_with_real_drivers():
                       "command_port": 1510, "data_port": 1511, "rigid_body": "boom_tip", "multicast": False}
 
     slam = hiab["sources"]["slam"]["driver"]
-    assert slam == {"type": "stereo_vo", "camera": "zed", "device": "/dev/video0", "resolution": "672x376",
-                    "backend": "opencv"}
+    assert {k: slam[k] for k in ("type", "camera", "device", "resolution", "backend")} == \
+        {"type": "stereo_vo", "camera": "zed", "device": "/dev/video0", "resolution": "672x376", "backend": "opencv"}
+    assert slam["calibration_file"].endswith(".conf")  # the ZED's factory calibration
+    assert slam["markers"]["tool_id"] not in slam["markers"]["ooi_ids"]
 
     valves = hiab["valves"]["driver"]
     assert valves["type"] == "modbus_valves"
@@ -221,5 +216,5 @@ def test_hiab033_header_says_which_issue_brings_each_driver():
                      if line.startswith("#"))
     for type_name, where in (("canopen_encoders", "drivers/canopen_encoders.py"),
                              ("modbus_valves", "drivers/modbus_valves.py"), ("natnet", "drivers/natnet.py"),
-                             ("stereo_vo", "stereo camera issue")):
+                             ("stereo_vo", "drivers/stereo_vo.py")):
         assert type_name in header and where in header, f"{type_name}: the header does not say where it comes from"
