@@ -1,0 +1,164 @@
+"""The project's stereo calibration file (YAML), and the loader that accepts it or a ZED ``.conf``.
+
+The YAML file holds one :class:`StereoCalibration`, OpenCV conventions throughout::
+
+    # hdlr-gateway stereo calibration
+    width: 672                     # pixels per eye
+    height: 376
+    K_left: [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]
+    D_left: [k1, k2, p1, p2, k3]   # OpenCV order; 4, 5 or 8 coefficients
+    K_right: [[...], [...], [...]]
+    D_right: [k1, k2, p1, p2, k3]
+    R: [[...], [...], [...]]       # p_right = R · p_left + T
+    T: [tx, ty, tz]                # metres; about [-baseline, 0, 0] for a side-by-side rig
+    T_body_left: [[...] x 4]       # optional: the left camera in the rig's body frame (4x4)
+
+Unknown keys are refused, so that a misspelt key is not silently ignored.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from drivers.stereo_types import StereoCalibration, StereoCalibrationError
+
+REQUIRED_KEYS = ("width", "height", "K_left", "D_left", "K_right", "D_right", "R", "T")
+OPTIONAL_KEYS = ("T_body_left",)
+
+#  ZED resolution modes: name → (width, height) of one eye.
+ZED_RESOLUTIONS = {"VGA": (672, 376), "HD": (1280, 720), "FHD": (1920, 1080), "2K": (2208, 1242)}
+_RESOLUTION_ALIASES = {"HD720": "HD", "HD1080": "FHD", "HD2K": "2K"}
+
+
+def parse_resolution(resolution: str) -> tuple[str | None, int, int]:
+    """``"672x376"``, ``"VGA"``, ``"HD720"`` … → (ZED mode name or None, width, height)."""
+    text = str(resolution).strip().upper()
+    text = _RESOLUTION_ALIASES.get(text, text)
+    if text in ZED_RESOLUTIONS:
+        return (text, *ZED_RESOLUTIONS[text])
+    match = re.fullmatch(r"(\d+)\s*[X×]\s*(\d+)", text)
+    if not match or int(match.group(1)) <= 0 or int(match.group(2)) <= 0:
+        raise ValueError(f"resolution {resolution!r} is neither 'WIDTHxHEIGHT' nor one of {sorted(ZED_RESOLUTIONS)}")
+    width, height = int(match.group(1)), int(match.group(2))
+    mode = next((name for name, size in ZED_RESOLUTIONS.items() if size == (width, height)), None)
+    return mode, width, height
+
+
+def _matrix(path: Path, doc: dict, key: str, shape: tuple[int, ...]) -> np.ndarray:
+    try:
+        values = np.asarray(doc[key], dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise StereoCalibrationError(f"{path}: '{key}' must be numbers of shape {shape}, got {doc[key]!r}") from exc
+    if values.size != int(np.prod(shape)) or not np.all(np.isfinite(values)):
+        raise StereoCalibrationError(f"{path}: '{key}' must be {int(np.prod(shape))} finite numbers"
+                                     f" (shape {shape}), got {doc[key]!r}")
+    return values.reshape(shape)
+
+
+def _positive_int(path: Path, doc: dict, key: str) -> int:
+    value = doc[key]
+    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+        raise StereoCalibrationError(f"{path}: '{key}' must be a positive integer (pixels), got {value!r}")
+    return value
+
+
+def load_stereo_calibration(path: str | os.PathLike) -> StereoCalibration:
+    """Read the project's stereo calibration YAML (format in the module docstring)."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise StereoCalibrationError(f"{path}: cannot read the stereo calibration ({exc.strerror})") from exc
+    try:
+        doc = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise StereoCalibrationError(f"{path}: not valid YAML ({exc})") from exc
+    if not isinstance(doc, dict):
+        raise StereoCalibrationError(f"{path}: expected a mapping with keys {', '.join(REQUIRED_KEYS)}")
+    missing = [key for key in REQUIRED_KEYS if key not in doc]
+    if missing:
+        raise StereoCalibrationError(f"{path}: missing key{'s' if len(missing) > 1 else ''} {', '.join(missing)}")
+    unknown = sorted(set(doc) - set(REQUIRED_KEYS) - set(OPTIONAL_KEYS))
+    if unknown:
+        raise StereoCalibrationError(f"{path}: unknown key{'s' if len(unknown) > 1 else ''} {', '.join(unknown)}"
+                                     f" (expected {', '.join(REQUIRED_KEYS + OPTIONAL_KEYS)})")
+    D = {}
+    for key in ("D_left", "D_right"):
+        count = np.asarray(doc[key], dtype=object).size
+        if count not in (4, 5, 8):
+            raise StereoCalibrationError(f"{path}: '{key}' must hold 4, 5 or 8 coefficients (k1 k2 p1 p2 [k3 ...]),"
+                                         f" got {doc[key]!r}")
+        D[key] = _matrix(path, doc, key, (count,))
+    T_body_left = _matrix(path, doc, "T_body_left", (4, 4)) if "T_body_left" in doc else np.eye(4)
+    for key in ("K_left", "K_right"):
+        K = _matrix(path, doc, key, (3, 3))
+        if K[0, 0] <= 0 or K[1, 1] <= 0 or K[0, 1] != 0 or np.any(K[2] != (0.0, 0.0, 1.0)) or np.any(K[1, 0] != 0):
+            raise StereoCalibrationError(f"{path}: '{key}' must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with"
+                                         f" fx, fy > 0, got {doc[key]!r}")
+    try:
+        return StereoCalibration(
+            width=_positive_int(path, doc, "width"), height=_positive_int(path, doc, "height"),
+            K_left=_matrix(path, doc, "K_left", (3, 3)), D_left=D["D_left"],
+            K_right=_matrix(path, doc, "K_right", (3, 3)), D_right=D["D_right"],
+            R=_matrix(path, doc, "R", (3, 3)), T=_matrix(path, doc, "T", (3,)), T_body_left=T_body_left)
+    except StereoCalibrationError as exc:
+        if str(exc).startswith(str(path)):
+            raise
+        raise StereoCalibrationError(f"{path}: {exc}") from exc
+
+
+def save_stereo_calibration(path: str | os.PathLike, calib: StereoCalibration) -> None:
+    """Write ``calib`` in the project's YAML format; floats keep full precision."""
+    def rows(a: np.ndarray) -> list:
+        return np.asarray(a, dtype=float).tolist()
+
+    doc = {
+        "width": int(calib.width), "height": int(calib.height),
+        "K_left": rows(calib.K_left), "D_left": rows(calib.D_left),
+        "K_right": rows(calib.K_right), "D_right": rows(calib.D_right),
+        "R": rows(calib.R), "T": rows(calib.T), "T_body_left": rows(calib.T_body_left),
+    }
+    text = ("# hdlr-gateway stereo calibration: OpenCV conventions, p_right = R p_left + T (metres),\n"
+            "# distortion k1 k2 p1 p2 k3; T_body_left = left camera in the rig's body frame.\n"
+            + yaml.safe_dump(doc, sort_keys=False, default_flow_style=None))
+    Path(path).write_text(text)
+
+
+def _looks_like_zed_conf(path: Path) -> bool:
+    if path.suffix.lower() == ".conf":
+        return True
+    try:
+        head = path.read_text(errors="replace")[:4096]
+    except OSError:
+        return False
+    return re.search(r"^\s*\[(LEFT_CAM_|STEREO\])", head, flags=re.IGNORECASE | re.MULTILINE) is not None
+
+
+def load_calibration_file(path: str | os.PathLike, resolution: str | None = None) -> StereoCalibration:
+    """A ZED factory ``SN<serial>.conf`` (at ``resolution``, VGA when None) or the project's YAML.
+
+    For a YAML file, ``resolution`` (when given) must match the file's image size.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise StereoCalibrationError(f"{path}: no such calibration file")
+    if _looks_like_zed_conf(path):
+        # Imported here: zed_camera itself loads calibrations through this module.
+        from drivers.zed_camera import load_zed_conf
+
+        return load_zed_conf(path, resolution if resolution is not None else "672x376")
+    calib = load_stereo_calibration(path)
+    if resolution is not None:
+        try:
+            _, width, height = parse_resolution(resolution)
+        except ValueError as exc:
+            raise StereoCalibrationError(f"{path}: {exc}") from exc
+        if (width, height) != (calib.width, calib.height):
+            raise StereoCalibrationError(f"{path}: calibrated for {calib.width}x{calib.height}, but the camera runs"
+                                         f" at {width}x{height}")
+    return calib

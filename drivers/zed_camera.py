@@ -1,0 +1,279 @@
+"""The ZED stereo camera over plain UVC (no ZED SDK), and its factory calibration file.
+
+The thesis's eye-in-hand camera is a ZED on the boom tip.  Over UVC it delivers one
+side-by-side image (left | right, 2·width × height) per grab; this driver splits it, turns
+it grey and stamps it.  The SDK is not used: it needs CUDA, and the gateway only needs the
+raw pair and the factory calibration.
+
+The factory calibration ``SN<serial>.conf`` (downloaded from calib.stereolabs.com, found in
+``/usr/local/zed/settings/``) is an INI file::
+
+    [LEFT_CAM_VGA]            # also _HD, _FHD, _2K; the same for RIGHT_CAM_<mode>
+    fx=... fy=... cx=... cy=... k1=... k2=... p1=... p2=... k3=...
+    [STEREO]
+    Baseline=119.9            # mm, the right camera's x in the left camera's frame
+    TY=... TZ=...             # mm (older files: TY_<mode>, TZ_<mode>)
+    CV_VGA=... RX_VGA=... RZ_VGA=...   # Rodrigues vector (rx, cv, rz) per mode, radians
+
+We read ``(Baseline, TY, TZ)`` and ``Rodrigues(RX, CV, RZ)`` together as the right camera's
+pose in the left camera frame (``T_left_right``; the SDK calls it the left-to-right
+"stereo transform"), and turn it into OpenCV's ``p_right = R p_left + T``:
+``R = R_left_rightᵀ``, ``T = -R_left_rightᵀ · t_left_right`` (≈ ``[-baseline, 0, 0]``).
+Stereolabs' own OpenCV sample passes ``(Baseline, TY, TZ)`` to ``stereoRectify`` unchanged,
+which puts the right camera on the left; we do not copy that.
+"""
+
+from __future__ import annotations
+
+import configparser
+import os
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from drivers.stereo_calibration_file import ZED_RESOLUTIONS, load_calibration_file, parse_resolution
+from drivers.stereo_types import StereoCalibration, StereoCalibrationError, StereoFrame
+
+#  Frame rates the ZED firmware offers per mode (ZED / ZED 2 / ZED Mini datasheets).
+ZED_FRAME_RATES = {"VGA": (15, 30, 60, 100), "HD": (15, 30, 60), "FHD": (15, 30), "2K": (15,)}
+
+
+class ZedCameraError(RuntimeError):
+    """The ZED cannot be opened, delivers the wrong images, or is gone for good."""
+
+
+class ZedWrongImageError(ZedCameraError):
+    """The device delivers images of the wrong size or kind: not a ZED, or not in this mode."""
+
+
+# -- factory calibration -------------------------------------------------------------------
+
+def _section(parser: configparser.ConfigParser, path: Path, name: str) -> configparser.SectionProxy:
+    # Section names are case-sensitive in configparser; the factory files are upper case but
+    # hand-edited copies are not always.
+    for section in parser.sections():
+        if section.strip().upper() == name:
+            return parser[section]
+    raise StereoCalibrationError(f"{path}: missing section [{name}]")
+
+
+def _value(path: Path, section: configparser.SectionProxy, key: str, default: float | None = None) -> float:
+    raw = section.get(key.lower())
+    if raw is None:
+        if default is None:
+            raise StereoCalibrationError(f"{path}: missing key '{key}' in [{section.name}]")
+        return default
+    try:
+        value = float(raw)
+    except ValueError as exc:
+        raise StereoCalibrationError(f"{path}: [{section.name}] {key} = {raw!r} is not a number") from exc
+    if not np.isfinite(value):
+        raise StereoCalibrationError(f"{path}: [{section.name}] {key} = {raw!r} is not finite")
+    return value
+
+
+def _intrinsics(path: Path, section: configparser.SectionProxy) -> tuple[np.ndarray, np.ndarray]:
+    fx, fy, cx, cy = (_value(path, section, key) for key in ("fx", "fy", "cx", "cy"))
+    if fx <= 0 or fy <= 0:
+        raise StereoCalibrationError(f"{path}: [{section.name}] focal lengths must be positive, got fx={fx} fy={fy}")
+    k1, k2 = _value(path, section, "k1"), _value(path, section, "k2")
+    # Older factory files stop at k2; their p1, p2, k3 are zero by construction.
+    p1, p2, k3 = (_value(path, section, key, 0.0) for key in ("p1", "p2", "k3"))
+    K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    return K, np.array([k1, k2, p1, p2, k3])
+
+
+def load_zed_conf(path: str | os.PathLike, resolution: str = "672x376") -> StereoCalibration:
+    """The ZED factory calibration ``SN<serial>.conf`` at one resolution, in OpenCV form."""
+    import cv2
+
+    path = Path(path)
+    try:
+        mode, width, height = parse_resolution(resolution)
+    except ValueError as exc:
+        raise StereoCalibrationError(f"{path}: {exc}") from exc
+    if mode is None:
+        raise StereoCalibrationError(f"{path}: {width}x{height} is not a ZED resolution; the factory file covers"
+                                     f" {', '.join(f'{m} {w}x{h}' for m, (w, h) in ZED_RESOLUTIONS.items())}")
+    parser = configparser.ConfigParser(interpolation=None, strict=False)
+    try:
+        with path.open() as handle:
+            parser.read_file(handle)
+    except OSError as exc:
+        raise StereoCalibrationError(f"{path}: cannot read the ZED calibration ({exc.strerror})") from exc
+    except configparser.Error as exc:
+        raise StereoCalibrationError(f"{path}: not a ZED calibration file (INI): {exc}") from exc
+    K_left, D_left = _intrinsics(path, _section(parser, path, f"LEFT_CAM_{mode}"))
+    K_right, D_right = _intrinsics(path, _section(parser, path, f"RIGHT_CAM_{mode}"))
+    stereo = _section(parser, path, "STEREO")
+    baseline_mm = _value(path, stereo, "Baseline")
+    if baseline_mm <= 0:
+        raise StereoCalibrationError(f"{path}: [STEREO] Baseline must be positive (mm), got {baseline_mm}")
+    ty_mm = _value(path, stereo, f"TY_{mode}", _value(path, stereo, "TY", 0.0))
+    tz_mm = _value(path, stereo, f"TZ_{mode}", _value(path, stereo, "TZ", 0.0))
+    rotation_vector = np.array([_value(path, stereo, f"RX_{mode}"), _value(path, stereo, f"CV_{mode}"),
+                                _value(path, stereo, f"RZ_{mode}")])
+    R_left_right, _ = cv2.Rodrigues(rotation_vector)
+    t_left_right = np.array([baseline_mm, ty_mm, tz_mm]) * 1e-3
+    try:
+        return StereoCalibration(width, height, K_left, D_left, K_right, D_right,
+                                 R_left_right.T, -R_left_right.T @ t_left_right)
+    except StereoCalibrationError as exc:
+        raise StereoCalibrationError(f"{path}: {exc}") from exc
+
+
+# -- the camera ----------------------------------------------------------------------------
+
+def _default_capture_factory(device: str | int, api: int) -> Any:
+    import cv2
+
+    return cv2.VideoCapture(device, api)
+
+
+class ZedCamera:
+    """A :class:`FrameSource` over a ZED's UVC stream (``/dev/videoN``, via OpenCV's V4L2 backend).
+
+    ``capture_factory(device, api)`` builds the capture object (``cv2.VideoCapture`` by
+    default; tests inject a fake).  ``read`` stamps each frame with the monotonic clock
+    right after ``grab`` returns, minus ``latency_ns`` (the camera's exposure-to-dequeue
+    delay, if measured): the gateway's mailboxes and fusion all run on
+    ``CLOCK_MONOTONIC``, while the driver's buffer stamps OpenCV exposes are on a clock it
+    does not specify.  A failed grab makes ``read`` release and re-open the device and
+    return ``None``; after ``max_reopen_failures`` re-opens in a row fail, ``read`` raises.
+    """
+
+    def __init__(self, device: str | int = "/dev/video0", resolution: str = "672x376", fps: int = 30, *,
+                 calibration_file: str | os.PathLike, capture_factory: Callable[[Any, int], Any] | None = None,
+                 latency_ns: int = 0, max_reopen_failures: int = 10, reopen_interval_s: float = 0.5) -> None:
+        mode, width, height = parse_resolution(resolution)
+        if mode is None:
+            raise ValueError(f"resolution {resolution!r} is not a ZED mode; use one of "
+                             + ", ".join(f"{w}x{h} ({m})" for m, (w, h) in ZED_RESOLUTIONS.items()))
+        if fps not in ZED_FRAME_RATES[mode]:
+            raise ValueError(f"the ZED runs {mode} ({width}x{height}) at {ZED_FRAME_RATES[mode]} fps, not {fps}")
+        if max_reopen_failures < 1:
+            raise ValueError(f"max_reopen_failures must be at least 1, got {max_reopen_failures}")
+        self.device = device
+        self.mode, self.width, self.height, self.fps = mode, width, height, int(fps)
+        self.calibration: StereoCalibration = load_calibration_file(calibration_file, f"{width}x{height}")
+        self.latency_ns = int(latency_ns)
+        self.max_reopen_failures = int(max_reopen_failures)
+        self.reopen_interval_s = float(reopen_interval_s)
+        self._capture_factory = capture_factory or _default_capture_factory
+        self._capture: Any = None
+        self._started = False
+        self._index = 0
+        self._reopen_failures = 0
+        self._last_reopen = -float("inf")
+        self.reopens = 0
+
+    # lifecycle
+    def open(self) -> None:
+        self._open_capture()
+        self._started = True
+
+    def _open_capture(self) -> None:
+        import cv2
+
+        capture = self._capture_factory(self.device, cv2.CAP_V4L2)
+        if capture is None or not capture.isOpened():
+            if capture is not None:
+                capture.release()
+            raise ZedCameraError(f"cannot open the ZED at {self.device} (V4L2): no such device or it is busy")
+        capture.set(cv2.CAP_PROP_FRAME_WIDTH, 2 * self.width)
+        capture.set(cv2.CAP_PROP_FRAME_HEIGHT, self.height)
+        capture.set(cv2.CAP_PROP_FPS, self.fps)
+        # With V4L2's default 4 queued buffers a slow reader grabs frames up to 4 periods old
+        # and stamps them "now"; one buffer keeps the frame fresh and its stamp honest.
+        capture.set(cv2.CAP_PROP_BUFFERSIZE, 1)
+        got = (int(capture.get(cv2.CAP_PROP_FRAME_WIDTH)), int(capture.get(cv2.CAP_PROP_FRAME_HEIGHT)))
+        if got != (2 * self.width, self.height):
+            capture.release()
+            raise ZedWrongImageError(self._size_message(*got))
+        self._capture = capture
+
+    def close(self) -> None:
+        self._started = False
+        if self._capture is not None:
+            self._capture.release()
+            self._capture = None
+
+    def __enter__(self) -> "ZedCamera":
+        self.open()
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self.close()
+
+    # frames
+    def _size_message(self, width: int, height: int) -> str:
+        return (f"{self.device} delivers {width}x{height} images, but a ZED in {self.mode} gives"
+                f" {2 * self.width}x{self.height} (two {self.width}x{self.height} eyes side by side);"
+                " is this device a ZED, and is the mode supported?")
+
+    def split(self, side_by_side: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One side-by-side UVC image → (left, right) uint8 grey, each (height, width)."""
+        import cv2
+
+        image = np.asarray(side_by_side)
+        if image.ndim not in (2, 3) or image.shape[:2] != (self.height, 2 * self.width):
+            raise ZedWrongImageError(self._size_message(image.shape[1] if image.ndim >= 2 else 0,
+                                                    image.shape[0] if image.ndim >= 1 else 0))
+        if image.dtype != np.uint8:
+            raise ZedWrongImageError(f"{self.device} delivers {image.dtype} images, expected 8-bit")
+        if image.ndim == 3:
+            channels = image.shape[2]
+            if channels == 3:
+                image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+            elif channels == 4:
+                image = cv2.cvtColor(image, cv2.COLOR_BGRA2GRAY)
+            elif channels == 2:          # raw YUYV (CAP_PROP_CONVERT_RGB off): luma is channel 0
+                image = image[:, :, 0]
+            elif channels == 1:
+                image = image[:, :, 0]
+            else:
+                raise ZedWrongImageError(f"{self.device} delivers {channels}-channel images, expected grey, BGR or YUYV")
+        return (np.ascontiguousarray(image[:, : self.width]), np.ascontiguousarray(image[:, self.width:]))
+
+    def read(self) -> StereoFrame | None:
+        if not self._started:
+            raise RuntimeError(f"ZedCamera({self.device}): call open() before read()")
+        if self._capture is None:
+            self._try_reopen()
+            return None
+        if not self._capture.grab():
+            self._capture.release()
+            self._capture = None
+            self._try_reopen()
+            return None
+        t_ns = time.monotonic_ns() - self.latency_ns
+        ok, image = self._capture.retrieve()
+        if not ok or image is None:
+            self._capture.release()
+            self._capture = None
+            self._try_reopen()
+            return None
+        left, right = self.split(image)
+        frame = StereoFrame(t_ns=t_ns, left=left, right=right, index=self._index, rectified=False)
+        self._index += 1
+        return frame
+
+    def _try_reopen(self) -> None:
+        wait = self._last_reopen + self.reopen_interval_s - time.monotonic()
+        if wait > 0:
+            time.sleep(wait)
+        self._last_reopen = time.monotonic()
+        try:
+            self._open_capture()
+        except ZedWrongImageError:
+            raise                # a wrong device does not get better by retrying
+        except ZedCameraError as exc:
+            self._reopen_failures += 1
+            if self._reopen_failures >= self.max_reopen_failures:
+                raise ZedCameraError(f"the ZED at {self.device} is lost: {self._reopen_failures} re-opens failed"
+                                     f" in a row ({exc})") from exc
+            return
+        self._reopen_failures = 0
+        self.reopens += 1
