@@ -89,6 +89,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     sim_commands = s.add_subparsers(dest="sim_command")  # offline simulations: scenario, data sets
     fusion_scenarios.register_scenario(sim_commands)
+    from gateway import calibrate_cli
+
+    calibrate_cli.register_calibration_data(sim_commands)
 
     c = sub.add_parser("check-config", help="validate a config file and say what is wrong")
     c.add_argument("path", nargs="?", help="YAML config (default: the bundled default.yaml)")
@@ -108,6 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     natnet_cli.register(sub)
     fuse_cli.register(sub)
+    calibrate_cli.register(sub)
     return p
 
 

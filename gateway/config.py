@@ -276,6 +276,18 @@ class SimConfig(Strict):
     valve_controller: ModbusValveDeviceConfig = ModbusValveDeviceConfig()
 
 
+class CalibrationConfig(Strict):
+    """Live calibration over Zenoh (``cmd/calibration/*``, METHODS.md §6)."""
+
+    # Where ``cmd/calibration/apply`` writes the extrinsics YAML (the systemd unit's
+    # StateDirectory: the only writable place under ProtectSystem=strict).
+    output_dir: str = "/var/lib/hdlr-gateway/calibration"
+    max_duration_s: FiniteFloat = Field(default=300.0, gt=0, le=3600)   # a recording stops by itself
+    robot_rate_hz: FiniteFloat = Field(default=100.0, gt=0, le=1000)    # kinematic TCP subsampling
+    min_poses: int = Field(default=50, ge=10)                           # per trajectory, for stop
+    method: Literal["robust", "hmm", "cpd", "lsq", "icp"] = "robust"    # stop's default method
+
+
 class GatewayConfig(Strict):
     machine: str = Field(pattern=r"^[A-Za-z0-9_-]+$")
     boom: str = Field(pattern=r"^[A-Za-z0-9_-]+$")
@@ -288,6 +300,7 @@ class GatewayConfig(Strict):
     valves: ValvesConfig
     pipeline: PipelineConfig = PipelineConfig()
     sim: SimConfig | None = None
+    calibration: CalibrationConfig = CalibrationConfig()
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
 
     @property

@@ -14,12 +14,12 @@ import logging
 import os
 import signal
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from core.pipeline import ControlRequestError, Pipeline
+from gateway.calibration_service import CalibrationService
 from gateway.config import ConfigError, GatewayConfig, load_config, parse_config
 from gateway.driver_host import DriverHost, make_driver, read_health_table
 from gateway.links import SimLink
@@ -72,6 +72,8 @@ class IoService:
         self.config_generation = 0
         self.request_counter = 0
         self._validator = Pipeline(pipeline_params(cfg))
+        self.calibration = CalibrationService(cfg, {name: self.segment.slot(name) for name in cfg.sources},
+                                              self.hand_config_to_core)
 
     @staticmethod
     def _make_gates(cfg: GatewayConfig) -> dict[str, RateGate]:
@@ -115,6 +117,7 @@ class IoService:
                 if self.gates["fusion"].due(t):
                     self.bus.put("fusion", fusion_message(rec, fused_sources))
         self.last_rec = recs[-1:].copy()
+        self.calibration.on_telemetry(recs)
 
     def health(self) -> dict[str, Any]:
         now = time.monotonic_ns()
@@ -158,12 +161,21 @@ class IoService:
             new = load_config(path)
         except ConfigError as exc:
             raise CommandError(f"config refused, the running one is kept: {exc}") from None
+        answer = self.hand_config_to_core(new)
+        self.config_path = str(path)
+        return {**answer, "path": str(path)}
+
+    def hand_config_to_core(self, new: GatewayConfig) -> dict[str, Any]:
+        """Make ``new`` the running config: checked for restart-only changes, handed to the
+        core through the config blob with the next generation (config/reload and
+        calibration/apply both come here)."""
         changed = restart_only_changes(self.cfg, new)
         if changed:
             raise CommandError(f"config refused, the running one is kept: these keys need a restart: {', '.join(changed)}")
         blob = json.dumps(new.model_dump(mode="json")).encode()
         if len(blob) > CONFIG_BLOB_BYTES:
             raise CommandError(f"config too large to hand to the core ({len(blob)} bytes > {CONFIG_BLOB_BYTES})")
+        validator = Pipeline(pipeline_params(new))
         self.config_generation += 1
         rec = self.config_slot.begin()
         rec["generation"] = self.config_generation
@@ -171,10 +183,10 @@ class IoService:
         rec["data"][: len(blob)] = np.frombuffer(blob, np.uint8)
         self.config_slot.commit()
         self.cfg = new
-        self.config_path = str(path)
         self.gates = self._make_gates(new)
-        self._validator = Pipeline(pipeline_params(new))
-        return {"generation": self.config_generation, "path": str(path)}
+        self._validator = validator
+        self.calibration.update_config(new)
+        return {"generation": self.config_generation}
 
     def _request(self, controller: str, target: np.ndarray | None = None) -> dict[str, Any]:
         try:
@@ -220,6 +232,10 @@ class IoService:
         self.bus.command("positioning/goto", self.cmd_goto)
         self.bus.command("positioning/abort", self.cmd_abort)
         self.bus.command("mode", self.cmd_mode)
+        self.bus.command("calibration/start", self.calibration.cmd_start)
+        self.bus.command("calibration/stop", self.calibration.cmd_stop)
+        self.bus.command("calibration/status", self.calibration.cmd_status)
+        self.bus.command("calibration/apply", self.calibration.cmd_apply)
         self.telemetry.start_at_head()
         health_gate_period = 1.0 / self.cfg.rate_hz("health")
         next_health = time.monotonic()
@@ -240,6 +256,7 @@ class IoService:
                 with self.bus.lock:
                     self.drain_telemetry()
                     self.host.write_health(now_ns)
+                    self.calibration.poll(now_ns)
                     if time.monotonic() >= next_health:
                         next_health += health_gate_period
                         if next_health < time.monotonic():
@@ -265,6 +282,7 @@ class IoService:
         self.status_slot.write(heartbeat=self.heartbeat + 1, t_ns=time.monotonic_ns(), pid=os.getpid(),
                                ready=False, output_path_ok=False, valves_safe=True)
         await self.host.stop([n for n in self.host.drivers if n != "valves"])
+        self.calibration.close()
         self.bus.close()
         if self.sim is not None:
             self.sim.close()
