@@ -54,7 +54,24 @@ sources:
   slam:                       # eye-in-hand stereo VO: camera pose in the VO start frame
     timeout_ms: 200
     max_deviation_m: 0.25
-    driver: {type: sim_camera, rate_hz: 40, position_noise_m: 0.003, orientation_noise_deg: 0.3, latency_ms: 25, seed: 1}
+    driver:                   # the stereo VO on the synthetic stereo camera (sim_drivers/sim_stereo_vo.py)
+      type: sim_stereo_vo
+      width: 672              # the ZED at VGA: 672x376 per eye, fx 350 px, 12 cm baseline
+      height: 376
+      fps: 20
+      preset: easy            # or hard: blur, exposure changes, left/right gain mismatch, noise
+      seed: 1
+      backend: opencv         # or orbslam3 (GPL-3.0; needs `vocabulary:`, see README)
+      features: 500
+      markers:                # the tool tip's marker and the OOI markers on the wall (P-V)
+        dictionary: DICT_4X4_50
+        refinement: apriltag
+        tool_id: 0
+        ooi_ids: [1, 2, 3]    # the simulated wall's markers (sim_stereo_vo ooi_markers)
+        size_m: 0.25
+        sizes_m: {0: 0.04}    # the tool tip's marker
+        average_frames: 10
+        every_n_frames: 2
     extrinsics:
       T_base_world: {position: [4.58256, -0.069544, 0.888479], quaternion: [0.20450822, -0.67825219, 0.67802177, -0.19605313]}
       T_tcp_sensor: {position: [0.0, 0.05, 0.02], quaternion: [0.70707806, 0.00883872, 0.00176774, 0.70707806]}

@@ -18,13 +18,13 @@ mailbox: ``T_vo_cam`` (the left camera in the ``vo`` frame) stamped with the fra
 acquisition time, ``valid`` false whenever tracking is not OK -- so lost tracking makes the
 source unavailable to the pipeline at once.
 
-The ``vo`` frame is the camera at VO start.  A source may know that start pose in a fixed
-frame (the simulated camera knows the configured ``sim.T_base_vo`` frame, as the thesis
-knows the initial pose for its coarse alignment, METHODS.md §6.1): then the first tracked
-pose is anchored there.  Otherwise the anchor is the identity and ``T_base_vo`` comes from
-calibrating that VO session (``cmd/calibration/*``).  After a backend reset the new
-session is re-anchored to the last good pose (odometry continues, with the drift of the
-gap), and the health detail says so.
+The ``vo`` frame is the frame ``sources.slam.extrinsics.T_base_world`` names.  Each VO
+session (the start, and every backend restart or reset) has its own origin; the driver
+anchors it in the vo frame at its first tracked pose: where the joint encoders and the
+extrinsics predict the camera to be (the coarse alignment from the known pose of
+METHODS.md §6.1; good to the kinematic model's few centimetres, within the pipeline's
+plausibility bound), else at the last good pose (odometry continues, with the drift of
+the gap).  The simulated camera anchors its first session at the true start pose.
 """
 
 from __future__ import annotations
@@ -50,13 +50,14 @@ class MarkersConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     dictionary: str = "DICT_4X4_50"
-    refinement: Literal["apriltag", "subpix", "contour", "none"] = "apriltag"
+    refinement: Literal["apriltag", "edge", "subpix", "contour", "none"] = "apriltag"
     size_m: float = Field(default=0.10, gt=0)            # side of the black square
     sizes_m: dict[int, float] = Field(default_factory=dict)  # per-id sizes where they differ
     tool_id: int = Field(default=0, ge=0)
     ooi_ids: list[int] = Field(default_factory=lambda: [1, 2, 3])
     average_frames: int = Field(default=10, ge=1, le=100)
     every_n_frames: int = Field(default=1, ge=1)         # detect on every n-th frame only
+    max_age_ms: float = Field(default=200.0, gt=0)       # a marker unseen this long is not valid
 
     @model_validator(mode="after")
     def _ids(self) -> "MarkersConfig":
@@ -81,7 +82,10 @@ class StereoVoConfig(DriverConfig):
     sequence: str | None = None                 # euroc: the sequence folder (mav0/ inside)
     backend: Literal["opencv", "orbslam3"] = "opencv"
     vocabulary: str | None = None               # orbslam3: DBoW2 text vocabulary (vo train-vocabulary)
-    features: int = Field(default=1000, ge=100, le=10000)
+    features: int | None = Field(default=None, ge=100, le=10000)  # None: the backend's own (500 / 2000)
+    # Image regions rigid with the camera (the tool, the boom tip) in pixels of the rectified
+    # images: polygons [[u, v], ...]; features there would vote for "no motion".
+    static_mask: dict[Literal["left", "right"], list[list[tuple[float, float]]]] | None = None
     frame_timeout_ms: float = Field(default=2000.0, gt=0)  # no frame (or no VO answer) for this long: FAULT
     markers: MarkersConfig | None = None
 
@@ -113,6 +117,7 @@ class StereoVo(Driver):
         self.lost = 0
         self.samples = 0
         self.target_count = 0
+        self.anchors = 0
         self.anchor = np.eye(4)       # T_vo_session: this VO session's origin in the vo frame
         self.last_good: np.ndarray | None = None
         self._needs_anchor = True
@@ -133,9 +138,15 @@ class StereoVo(Driver):
 
         return EurocSequence(c.sequence)
 
-    def initial_pose(self, frame: StereoFrame) -> np.ndarray | None:
-        """The camera's pose in the vo frame at the first tracked frame, where the source knows it."""
-        return None
+    def anchor_pose(self, frame: StereoFrame, first: bool) -> np.ndarray | None:
+        """Where the camera is in the vo frame at ``frame``, to anchor a new VO session there:
+        the kinematic prediction ``T_base_world⁻¹ · T_base_tcp(q) · T_tcp_sensor`` from the
+        joint encoders and the extrinsics (``ctx.extras["predicted_pose"]``, wired by the
+        gateway) -- the coarse alignment from the known pose of METHODS.md §6.1, within the
+        kinematic model's few centimetres.  None: no prediction (then the last good pose,
+        or at the very start the identity)."""
+        predict = self.ctx.extras.get("predicted_pose")
+        return predict(int(frame.t_ns)) if predict is not None and self.live_clock() else None
 
     def live_clock(self) -> bool:
         """Whether frame stamps are on this machine's monotonic clock (a recording's are not)."""
@@ -146,15 +157,44 @@ class StereoVo(Driver):
         if c.backend == "orbslam3":
             from drivers.vo_orbslam3 import Orbslam3VO
 
-            return Orbslam3VO(K, baseline_m, width, height, c.vocabulary, frame_timeout_s=c.frame_timeout_ms / 1e3)
+            settings = {"ORBextractor.nFeatures": c.features} if c.features else None
+            return Orbslam3VO(K, baseline_m, width, height, c.vocabulary, settings=settings, fps=c.fps,
+                              frame_timeout_s=c.frame_timeout_ms / 1e3, static_mask=self.static_mask(width, height))
         from drivers.vo_opencv import OpenCvStereoVO
 
-        return OpenCvStereoVO(K, baseline_m, width, height, n_features=c.features)
+        kw = {"n_features": c.features} if c.features else {}
+        return OpenCvStereoVO(K, baseline_m, width, height, static_mask=self.static_mask(width, height), **kw)
+
+    def static_mask(self, width: int, height: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """Left/right masks of the regions rigid with the camera, from ``static_mask:``."""
+        polygons = self.config.static_mask
+        if not polygons:
+            return None
+        import cv2
+
+        masks = []
+        for side in ("left", "right"):
+            m = np.zeros((height, width), np.uint8)
+            for poly in polygons.get(side, polygons.get("left", [])):
+                cv2.fillPoly(m, [np.round(np.asarray(poly, float)).astype(np.int32)], 1)
+            masks.append(m)
+        return masks[0], masks[1]
 
     # -- lifecycle --------------------------------------------------------------------------
     async def start(self) -> None:
         source = self.make_source()
-        await asyncio.to_thread(source.open)  # raises a clear error if the camera is wrong
+        # Opening a camera and loading a vocabulary take seconds: off the event loop, which
+        # keeps writing the process's heartbeat meanwhile.
+        await asyncio.to_thread(self._open_parts, source)  # raises a clear error if the camera is wrong
+        self._source = source
+        self._stop.clear()
+        self.set_health(HealthState.STARTING, "waiting for the first frame")
+        self._last_frame_mono = time.monotonic()
+        self._thread = threading.Thread(target=self._run, name=f"driver-{self.name}", daemon=True)
+        self._thread.start()
+
+    def _open_parts(self, source: FrameSource) -> None:
+        source.open()
         try:
             calib = source.calibration
             self._rectifier = calib.rectifier()
@@ -165,14 +205,11 @@ class StereoVo(Driver):
             self._vo = self.make_backend(K, self._rectifier.baseline_m, int(calib.width), int(calib.height))
             self._markers = self._make_markers(K) if self.config.markers is not None else None
         except BaseException:
+            if self._vo is not None:
+                self._vo.close()
+                self._vo = None
             source.close()
             raise
-        self._source = source
-        self._stop.clear()
-        self.set_health(HealthState.STARTING, "waiting for the first frame")
-        self._last_frame_mono = time.monotonic()
-        self._thread = threading.Thread(target=self._run, name=f"driver-{self.name}", daemon=True)
-        self._thread.start()
 
     async def stop(self) -> None:
         self._stop.set()
@@ -189,7 +226,10 @@ class StereoVo(Driver):
 
     def health(self):
         h = self._health
-        h.counters.update(frames=self.frames, tracked=self.tracked, lost=self.lost)
+        h.counters.update(frames=self.frames, tracked=self.tracked, lost=self.lost, anchors=self.anchors)
+        restarts = getattr(self._vo, "restarts", None)  # the orbslam3 backend's worker restarts
+        if restarts is not None:
+            h.counters["vo_restarts"] = int(restarts)
         if self._thread is not None and self._thread.is_alive() and h.state in (HealthState.OK, HealthState.DEGRADED):
             silent = time.monotonic() - self._last_frame_mono
             if silent * 1e3 > self.config.frame_timeout_ms:
@@ -228,11 +268,13 @@ class StereoVo(Driver):
         if ok:
             T_session_cam = self._T_rect_cam.T @ result.T_vo_cam @ self._T_rect_cam
             if self._needs_anchor:
-                known = self.initial_pose(frame)
-                if known is not None and self.last_good is None:
+                first = self.last_good is None
+                known = self.anchor_pose(frame, first)
+                if known is not None:
                     self.anchor = known @ np.linalg.inv(T_session_cam)
-                elif self.last_good is not None:
+                elif not first:
                     self.anchor = self.last_good @ np.linalg.inv(T_session_cam)
+                self.anchors += 1
                 self._needs_anchor = False
             T_vo_cam = self.anchor @ T_session_cam
             self.last_good = T_vo_cam
@@ -254,18 +296,20 @@ class StereoVo(Driver):
 
     # -- markers -----------------------------------------------------------------------------
     def _make_markers(self, K: np.ndarray) -> Any:
-        from drivers.aruco_markers import MarkerDetector, TargetEstimator
+        from drivers.aruco_markers import MarkerDetector, MarkerPoseAverager, TargetEstimator
 
         m = self.config.markers
+        # the images are rectified: the rectified K, no distortion
         detector = MarkerDetector(K, np.zeros(5), dictionary=m.dictionary, refinement=m.refinement,
                                   marker_sizes={int(k): float(v) for k, v in m.sizes_m.items()},
                                   default_size_m=m.size_m)
-        estimator = TargetEstimator(m.tool_id, list(m.ooi_ids), window=m.average_frames)
-        return detector, estimator
+        averager = MarkerPoseAverager(window=m.average_frames)
+        estimator = TargetEstimator(m.tool_id, list(m.ooi_ids), max_age_ns=int(m.max_age_ms * 1e6))
+        return detector, averager, estimator
 
     def _update_markers(self, left: np.ndarray, t_ns: int) -> None:
-        detector, estimator = self._markers
-        estimator.update(detector.detect(left), t_ns)
+        detector, averager, estimator = self._markers
+        estimator.update(t_ns, averager.update(detector.detect(left)))
         writer = self.ctx.extras.get("target")
         if writer is None:
             return

@@ -35,20 +35,31 @@ def camera_main(config_json: str, segment_name: str) -> None:
     supervisor = segment.slot("supervisor")
     stop = asyncio.Event()
 
+    async def beat() -> None:
+        # Its own task: a camera that takes seconds to open (a scene to build, a vocabulary
+        # to load), at start or on a retry, must not look like a hung process meanwhile.
+        heartbeat = 0
+        while not stop.is_set():
+            heartbeat += 1
+            now = time.monotonic_ns()
+            status.write(heartbeat=heartbeat, t_ns=now, pid=os.getpid(), ready=host.all_up(),
+                         output_path_ok=True, valves_safe=True)
+            host.write_health(now)
+            if supervisor.read()[0]["shutdown"]:
+                stop.set()
+            await asyncio.sleep(0.01)
+
     async def main() -> None:
         asyncio.get_running_loop().add_signal_handler(signal.SIGTERM, stop.set)
-        await host.start_all()
-        heartbeat = 0
+        beating = asyncio.create_task(beat())
         try:
-            while not stop.is_set() and not supervisor.read()[0]["shutdown"]:
-                heartbeat += 1
-                now = time.monotonic_ns()
-                status.write(heartbeat=heartbeat, t_ns=now, pid=os.getpid(), ready=host.all_up(),
-                             output_path_ok=True, valves_safe=True)
-                host.write_health(now)
+            await host.start_all()
+            while not stop.is_set():
                 await host.retry_failed()
-                await asyncio.sleep(0.01)
+                await asyncio.sleep(0.05)
         finally:
+            stop.set()
+            await beating
             await host.stop()
             if sim is not None:
                 sim.close()

@@ -92,6 +92,9 @@ def build_parser() -> argparse.ArgumentParser:
     from gateway import calibrate_cli
 
     calibrate_cli.register_calibration_data(sim_commands)
+    from sim_drivers.stereo_sequence import register_stereo_sequence
+
+    register_stereo_sequence(sim_commands)
 
     c = sub.add_parser("check-config", help="validate a config file and say what is wrong")
     c.add_argument("path", nargs="?", help="YAML config (default: the bundled default.yaml)")
@@ -112,6 +115,9 @@ def build_parser() -> argparse.ArgumentParser:
     natnet_cli.register(sub)
     fuse_cli.register(sub)
     calibrate_cli.register(sub)
+    from gateway import vo_cli
+
+    vo_cli.register(sub)
     return p
 
 

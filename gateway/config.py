@@ -9,6 +9,7 @@ value found and what was expected.
 from __future__ import annotations
 
 import importlib.resources
+import json
 import math
 import types
 import typing
@@ -17,7 +18,7 @@ from typing import Annotated, Any, Literal
 
 import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from core.kinematics import DHChain, DHJoint, JointType
 from core.se3 import transform_from_pose
@@ -114,6 +115,10 @@ class ProcessesConfig(Strict):
     # A child that *dies* is seen at once through its process sentinel; this is for one that
     # hangs, and is lenient so that a loaded io process is not mistaken for a hung one.
     heartbeat_timeout_ms: float = Field(default=500.0, gt=0)
+    # The camera process renders/captures, tracks and detects markers: on a loaded machine its
+    # heartbeat may pause for longer, and the pipeline already guards the eye-in-hand source
+    # by its own freshness (sources.slam.timeout_ms), so killing it early buys nothing.
+    camera_heartbeat_timeout_ms: float = Field(default=3000.0, gt=0)
     camera_process: bool = True
 
 
@@ -165,6 +170,18 @@ class ZenohConfig(Strict):
         return rates
 
 
+def _as_json(block: dict[str, Any]) -> dict[str, Any]:
+    """A driver block as the child processes will see it (they get the config as JSON): YAML
+    integer keys become strings here already, so a reload of the same file compares equal."""
+    try:
+        return json.loads(json.dumps(block))
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"driver block must hold only plain values: {exc}") from None
+
+
+DriverBlock = Annotated[dict[str, Any], AfterValidator(_as_json)]
+
+
 class ExtrinsicsConfig(Strict):
     """How a visual source's sensor is tied to the manipulator (DESIGN.md frames).
 
@@ -180,7 +197,7 @@ class ExtrinsicsConfig(Strict):
 
 
 class SourceConfig(Strict):
-    driver: dict[str, Any]
+    driver: DriverBlock
     timeout_ms: float = Field(default=100.0, gt=0)
     max_deviation_m: float = Field(default=0.5, gt=0)
     max_quality: float | None = Field(default=None, gt=0)
@@ -188,12 +205,12 @@ class SourceConfig(Strict):
 
 
 class EncodersConfig(Strict):
-    driver: dict[str, Any]
+    driver: DriverBlock
     timeout_ms: float = Field(default=50.0, gt=0)
 
 
 class ValvesConfig(Strict):
-    driver: dict[str, Any]
+    driver: DriverBlock
     rate_hz: float = Field(default=100.0, gt=0, le=1000)
     command_timeout_ms: float = Field(default=50.0, gt=0)
 

@@ -16,7 +16,7 @@ import numpy as np
 
 from drivers.base import Driver, DriverContext, Health, HealthState
 from gateway.config import GatewayConfig, validate_driver_block
-from gateway.links import SimLink, SlotReader, SlotWriter, TargetWriter
+from gateway.links import KinematicCameraPrediction, SimLink, SlotReader, SlotWriter, TargetWriter
 from gateway.mailbox import SharedSegment, Slot
 from gateway.records import MAX_COUNTERS, MAX_DRIVERS_PER_PROCESS
 from gateway.registry import driver_class
@@ -42,6 +42,7 @@ def make_driver(name: str, block: dict[str, Any], cfg: GatewayConfig, segment: S
         extras["sim"] = sim
     if name == "slam":  # the eye-in-hand camera also sees the tool and OOI markers
         extras["target"] = TargetWriter(segment.slot("target"))
+        extras["predicted_pose"] = KinematicCameraPrediction(cfg, segment)
     ctx = DriverContext(
         name=name,
         output=SlotWriter(slot) if cls.role == "source" else None,

@@ -25,7 +25,7 @@ from gateway.driver_host import DriverHost, make_driver, read_health_table
 from gateway.links import SimLink
 from gateway.mailbox import SharedSegment
 from gateway.messages import (SOURCE_OF_CODE, fused_pose_message, fusion_message, health_message, joints_message,
-                               loop_stats, mode_name, pose_message)
+                               loop_stats, mode_name, pose_message, target_message)
 from gateway.records import CONFIG_BLOB_BYTES, CONTROLLERS, PROCESS_NAMES, layout_for
 from gateway.wiring import pipeline_params, restart_only_changes
 from gateway.zenoh_bus import CommandError, RateGate, ZenohBus
@@ -61,6 +61,9 @@ class IoService:
         self.core_status_slot = self.segment.slot("core_status")
         self.request_slot = self.segment.slot("control_request")
         self.config_slot = self.segment.slot("config_blob")
+        self.target_slot = self.segment.slot("target")
+        self._target = np.zeros(1, self.target_slot.dtype)
+        self._target_count = 0
         self.heartbeat = 0
         self.gates = self._make_gates(cfg)
         self.lateness = np.zeros(STATS_WINDOW, np.int64)
@@ -77,7 +80,7 @@ class IoService:
 
     @staticmethod
     def _make_gates(cfg: GatewayConfig) -> dict[str, RateGate]:
-        keys = ["joints", *POSE_KEYS, "tcp/fused", "fusion"]
+        keys = ["joints", *POSE_KEYS, "tcp/fused", "fusion", "target"]
         return {k: RateGate(cfg.rate_hz(k)) for k in keys}
 
     def _core_dead(self) -> bool:
@@ -118,6 +121,16 @@ class IoService:
                     self.bus.put("fusion", fusion_message(rec, fused_sources))
         self.last_rec = recs[-1:].copy()
         self.calibration.on_telemetry(recs)
+
+    def publish_target(self) -> None:
+        """The camera process's marker view (``target``), each new record once, at its rate."""
+        rec = self.target_slot.read(self._target)[0]
+        count = int(rec["count"])
+        if count == 0 or count == self._target_count:
+            return
+        self._target_count = count
+        if self.gates["target"].due(int(rec["t_ns"])):
+            self.bus.put("target", target_message(rec))
 
     def health(self) -> dict[str, Any]:
         now = time.monotonic_ns()
@@ -255,6 +268,7 @@ class IoService:
                                        valves_safe=bool(getattr(self.valves, "outputs_safe", True)))
                 with self.bus.lock:
                     self.drain_telemetry()
+                    self.publish_target()
                     self.host.write_health(now_ns)
                     self.calibration.poll(now_ns)
                     if time.monotonic() >= next_health:

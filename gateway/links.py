@@ -113,12 +113,15 @@ class TargetWriter:
 
     @staticmethod
     def _marker(dst: Any, src: dict[str, Any] | None) -> None:
-        if not src:
-            dst["id"], dst["valid"] = -1, False
-            dst["position"], dst["quaternion"] = 0.0, (1.0, 0.0, 0.0, 0.0)
+        dst["id"] = int(src["id"]) if src else -1
+        if not src or src.get("position") is None:  # a marker never seen: no pose
+            dst["seen"] = dst["valid"] = False
+            dst["position"], dst["quaternion"], dst["age_ms"] = 0.0, (1.0, 0.0, 0.0, 0.0), float("nan")
             return
-        dst["id"] = int(src["id"])
+        dst["seen"] = True
         dst["valid"] = bool(src["valid"])
+        age = src.get("age_ms")
+        dst["age_ms"] = float("nan") if age is None else float(age)
         dst["position"] = src["position"]
         dst["quaternion"] = src["quaternion"]
 
@@ -134,7 +137,54 @@ class TargetWriter:
             rec["n_ooi"] = len(oois)
             for i in range(MAX_OOI_MARKERS):
                 self._marker(rec["ooi"][i], oois[i] if i < len(oois) else None)
-            rec["offset"] = offset.get("position", (0.0, 0.0, 0.0))
-            rec["distance_m"] = float(offset.get("distance_m", float("nan")))
+            known = offset.get("position") is not None
+            rec["offset"] = offset["position"] if known else (0.0, 0.0, 0.0)
+            rec["distance_m"] = float(offset["distance_m"]) if known else float("nan")
         finally:
             self.slot.commit()
+
+
+class KinematicCameraPrediction:
+    """Where the joint encoders put the eye-in-hand camera: ``T_world_cam =
+    T_base_world⁻¹ · T_base_tcp(q) · T_tcp_sensor`` from the latest joints mailbox and the
+    running extrinsics (re-read when a config reload or an applied calibration changes
+    them).  The stereo_vo driver anchors each new VO session there (``predicted_pose``)."""
+
+    def __init__(self, cfg: Any, segment: SharedSegment, source: str = "slam", max_age_ms: float = 200.0) -> None:
+        self.chain = cfg.kinematics.chain()
+        self.source = source
+        self.joints = segment.slot("joints")
+        self.config_slot = segment.slot("config_blob")
+        self._joints = np.zeros(1, self.joints.dtype)
+        self._blob = np.zeros(1, self.config_slot.dtype)
+        self.max_age_ns = int(max_age_ms * 1e6)
+        self.generation = 0
+        self._set_extrinsics(cfg)
+
+    def _set_extrinsics(self, cfg: Any) -> None:
+        ext = cfg.sources[self.source].extrinsics
+        self.T_world_base = np.linalg.inv(ext.T_base_world.matrix())
+        self.T_tcp_sensor = ext.T_tcp_sensor.matrix()
+
+    def _refresh(self) -> None:
+        blob = self.config_slot.read(self._blob)[0]
+        generation = int(blob["generation"])
+        if generation == self.generation or generation == 0:
+            return
+        import json
+
+        from gateway.config import ConfigError, parse_config
+
+        try:
+            cfg = parse_config(json.loads(bytes(blob["data"][: int(blob["length"])]).decode()), "<config reload>")
+            self._set_extrinsics(cfg)
+        except (ConfigError, ValueError, KeyError):
+            pass  # the core refuses such a blob too; keep the extrinsics we have
+        self.generation = generation
+
+    def __call__(self, t_ns: int) -> np.ndarray | None:
+        self._refresh()
+        rec = self.joints.read(self._joints)[0]
+        if not bool(np.all(rec["valid"])) or abs(int(rec["t_ns"]) - int(t_ns)) > self.max_age_ns:
+            return None
+        return self.T_world_base @ self.chain.forward(rec["positions"]) @ self.T_tcp_sensor

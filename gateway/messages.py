@@ -130,20 +130,25 @@ def health_message(t_ns: int, mode_code: int, halt_mask: int, drivers: dict[str,
 
 
 def _marker(m: Any) -> dict[str, Any]:
-    return {"id": int(m["id"]), "position": _floats(m["position"]), "quaternion": _floats(m["quaternion"]),
-            "valid": bool(m["valid"])}
+    seen = bool(m["seen"])
+    return {"id": int(m["id"]), "position": _floats(m["position"]) if seen else None,
+            "quaternion": _floats(m["quaternion"]) if seen else None, "valid": bool(m["valid"]),
+            "age_ms": float(m["age_ms"]) if seen and np.isfinite(m["age_ms"]) else None}
 
 
 def target_message(rec: Any) -> dict[str, Any]:
     """``target``: the tool marker and the OOI markers in the camera frame (P-V), and the
-    tool-to-OOI offset (from the tool marker to the first valid OOI, in the camera frame)."""
+    tool-to-OOI offset (tool marker to the OOI markers' mean pose, in the camera frame;
+    null until the tool and every OOI marker have been seen)."""
     n = int(rec["n_ooi"])
+    known = bool(np.isfinite(rec["distance_m"]))
     return {
         "t_ns": int(rec["t_ns"]),
         "frame": "cam",
         "valid": bool(rec["valid"]),
         "tool": _marker(rec["tool"]),
         "ooi": [_marker(rec["ooi"][i]) for i in range(n)],
-        "offset": {"position": _floats(rec["offset"]), "distance_m": float(rec["distance_m"])},
+        "offset": {"position": _floats(rec["offset"]) if known else None,
+                   "distance_m": float(rec["distance_m"]) if known else None},
         "count": int(rec["count"]),
     }

@@ -102,7 +102,8 @@ CONFIG_BLOB = np.dtype([("generation", "u8"), ("length", "u4"), ("data", "u1", (
 # The camera process's marker view (drivers/aruco_markers.py TargetEstimator): the tool
 # marker and the OOI markers in the camera frame, and the tool-to-OOI offset.
 MAX_OOI_MARKERS = 8
-MARKER_POSE = np.dtype([("id", "i4"), ("valid", "?"), ("position", "f8", (3,)), ("quaternion", "f8", (4,))])
+MARKER_POSE = np.dtype([("id", "i4"), ("seen", "?"), ("valid", "?"), ("position", "f8", (3,)),
+                        ("quaternion", "f8", (4,)), ("age_ms", "f8")])
 TARGET = np.dtype([("t_ns", "i8"), ("valid", "?"), ("count", "u8"), ("tool", MARKER_POSE),
                    ("n_ooi", "i4"), ("ooi", MARKER_POSE, (MAX_OOI_MARKERS,)),
                    ("offset", "f8", (3,)), ("distance_m", "f8")])

@@ -166,10 +166,11 @@ class Gateway:
 
     def _check_heartbeats(self) -> None:
         now = time.monotonic()
-        timeout = self.cfg.processes.heartbeat_timeout_ms / 1e3
+        timeouts = {"camera": self.cfg.processes.camera_heartbeat_timeout_ms / 1e3}
         for child in list(self.children.values()):
             if child.process is None:
                 continue
+            timeout = timeouts.get(child.name, self.cfg.processes.heartbeat_timeout_ms / 1e3)
             beat = self._heartbeat_of(child.name)
             if beat == -2:
                 if child.name in self._halt_children and child.process.is_alive() and now - child.started_at > 1.0:

@@ -56,11 +56,24 @@ def free_udp_ports(n: int) -> list[int]:
     return _free_ports(n, socket.SOCK_DGRAM)
 
 
-def make_config(tmp_path: Path, mutate: Callable[[dict], None] | None = None, name: str = "gw.yaml") -> tuple[Path, dict]:
+# The in-process mock of the eye-in-hand source: rendering and tracking at camera rate
+# would double the CPU load of every integration test on a 2-core CI machine; the tests of
+# the camera path ask for it with ``camera="rendered"``.
+MOCK_CAMERA = {"type": "sim_camera", "rate_hz": 40, "position_noise_m": 0.003, "orientation_noise_deg": 0.3,
+               "latency_ms": 25, "seed": 1}
+
+
+def make_config(tmp_path: Path, mutate: Callable[[dict], None] | None = None, name: str = "gw.yaml",
+                camera: str = "mock") -> tuple[Path, dict]:
     """default.yaml on a free loopback port, with its own simulation segment name, and the
     simulated devices (Motive/NatNet, the CAN bus, the Modbus valve controller) on free
-    ports that the drivers are pointed at."""
+    ports that the drivers are pointed at; the eye-in-hand source is the mock unless
+    ``camera="rendered"`` (default.yaml's synthetic stereo camera and VO)."""
     data = yaml.safe_load(DEFAULT_YAML.read_text())
+    if camera == "mock":
+        data["sources"]["slam"]["driver"] = dict(MOCK_CAMERA)
+    elif camera != "rendered":
+        raise ValueError(f"camera must be 'mock' or 'rendered', got {camera!r}")
     port = free_port()
     data["zenoh"]["listen"] = [f"tcp/127.0.0.1:{port}"]
     data["zenoh"]["multicast_scouting"] = False

@@ -52,7 +52,7 @@ def test_check_config_accepts_the_repository_default():
     assert result.returncode == 0, result.stderr
     assert result.stderr == ""
     assert result.stdout == ("config/default.yaml: OK (6 joints, key root hdlr/sim/boom1, drivers: "
-                             "encoders=canopen_encoders, valves=modbus_valves, slam=sim_camera, marker=natnet)\n")
+                             "encoders=canopen_encoders, valves=modbus_valves, slam=sim_stereo_vo, marker=natnet)\n")
 
 
 def test_check_config_without_argument_checks_the_bundled_default(tmp_path):

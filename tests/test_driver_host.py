@@ -62,3 +62,40 @@ def test_only_the_first_counters_travel():
     finally:
         seg.close()
         seg.unlink()
+
+
+def test_kinematic_camera_prediction_follows_the_joints_and_a_reloaded_calibration():
+    import json
+
+    from gateway.config import default_config_path, load_config
+    from gateway.links import KinematicCameraPrediction, SlotWriter
+    from gateway.records import layout_for
+
+    cfg = load_config(default_config_path())
+    seg = SharedSegment(layout_for(cfg), f"hdlr-test-predict-{time.monotonic_ns()}", create=True)
+    try:
+        predict = KinematicCameraPrediction(cfg, seg)
+        q = np.array([0.1, 0.3, -0.7, 0.05, 0.4, -0.2])
+        now = time.monotonic_ns()
+        assert predict(now) is None  # no joint sample yet
+        SlotWriter(seg.slot("joints")).write(now, np.ones(6, bool), positions=q, velocities=np.zeros(6), count=1)
+        ext = cfg.sources["slam"].extrinsics
+        expected = np.linalg.inv(ext.T_base_world.matrix()) @ cfg.kinematics.chain().forward(q) @ \
+            ext.T_tcp_sensor.matrix()
+        assert np.allclose(predict(now), expected)
+        assert predict(now + 1_000_000_000) is None  # the joints are too old for that frame
+        # an applied calibration moves the vo frame: the next prediction uses it
+        data = cfg.model_dump(mode="json")
+        data["sources"]["slam"]["extrinsics"]["T_base_world"]["position"] = [4.0, 0.0, 1.0]
+        blob = json.dumps(data).encode()
+        rec = seg.slot("config_blob").begin()
+        rec["generation"], rec["length"] = 1, len(blob)
+        rec["data"][: len(blob)] = np.frombuffer(blob, np.uint8)
+        seg.slot("config_blob").commit()
+        moved = predict(now)
+        assert predict.generation == 1 and not np.allclose(moved, expected)
+        T_base_world = cfg.kinematics.chain().forward(q) @ ext.T_tcp_sensor.matrix() @ np.linalg.inv(moved)
+        assert np.allclose(T_base_world[:3, 3], [4.0, 0.0, 1.0])
+    finally:
+        seg.close()
+        seg.unlink()

@@ -50,3 +50,29 @@ def test_io_and_sim_crashes_are_survived(tmp_path):
         if probe is not None:
             probe.close()
         gw.close()
+
+
+def test_a_hung_camera_process_is_restarted_after_its_own_timeout(tmp_path):
+    def mutate(data):
+        data["processes"]["camera_heartbeat_timeout_ms"] = 2500
+    path, data = make_config(tmp_path, mutate)
+    gw = GatewayProcess(path)
+    probe = None
+    try:
+        probe = Probe(data["zenoh"]["listen"][0], f"hdlr/{data['machine']}/{data['boom']}")
+        _mode(probe, "FUSED", 60)
+        camera = probe.query("cmd/status")[1]["processes"]["camera"]["pid"]
+        os.kill(camera, signal.SIGSTOP)  # hung: alive, but no heartbeat
+        t_stop = time.monotonic()
+        h = probe.wait_for(lambda: (h := probe.latest("health")) and h["processes"]["camera"]["restarts"] == 1 and h,
+                           30, "the hung camera process restarted")
+        waited = time.monotonic() - t_stop
+        # not at the io/core timeout (0.5 s): the camera's own, longer one
+        assert waited > 2.0, waited
+        assert h["processes"]["camera"]["pid"] != camera and not pid_alive(camera)
+        _mode(probe, "FUSED", 60, camera=1)
+        assert gw.stop() == 0
+    finally:
+        if probe is not None:
+            probe.close()
+        gw.close()

@@ -87,8 +87,9 @@ def _driver(source, vo, initial=None, live=False, markers=None):
             self.backend_args = (K, baseline_m, width, height)
             return vo
 
-        def initial_pose(self, frame):
-            return initial
+        def anchor_pose(self, frame, first):
+            self.anchor_calls.append(first)
+            return initial if first else None
 
         def live_clock(self):
             return live
@@ -96,6 +97,7 @@ def _driver(source, vo, initial=None, live=False, markers=None):
     cfg = StereoVoConfig(type="stereo_vo", camera="euroc", sequence="/nonexistent", markers=markers)
     writer = _Writer()
     drv = Scripted(cfg, DriverContext(name="slam", output=writer))
+    drv.anchor_calls = []
     return drv, writer
 
 
@@ -149,12 +151,46 @@ def test_lost_tracking_writes_invalid_samples_and_a_new_session_is_re_anchored()
     assert drv.lost == 1 and drv.tracked == 4 and drv.frames == 6
 
 
+def test_a_new_session_is_anchored_where_the_encoders_put_the_camera():
+    # live camera: the gateway's kinematic prediction anchors every session (start and restart)
+    predicted = {"calls": 0}
+
+    def predict(t_ns):
+        predicted["calls"] += 1
+        return _pose(2.0 + predicted["calls"], 0.2)  # where the encoders say the camera is
+
+    class Live(StereoVo):
+        def make_source(self):
+            return _ScriptedSource(5, CALIB)
+
+        def make_backend(self, K, baseline_m, width, height):
+            return _ScriptedVO([np.eye(4), _pose(0.1), TrackingState.NOT_INITIALIZED, _pose(5.0), _pose(5.1)])
+
+    cfg = StereoVoConfig(type="stereo_vo", camera="euroc", sequence="/nonexistent")
+    w = _Writer()
+    drv = Live(cfg, DriverContext(name="slam", output=w, extras={"predicted_pose": predict}))
+
+    async def go():
+        await drv.start()
+        while drv.frames < 5:
+            await asyncio.sleep(0.005)
+        await drv.stop()
+    drv.live_clock = lambda: True
+    asyncio.run(go())
+    got = _poses(w)
+    assert predicted["calls"] == 2 and drv.anchors == 2
+    assert np.allclose(got[0], _pose(3.0, 0.2))                       # session 1 at the prediction
+    assert np.allclose(got[1], _pose(3.0, 0.2) @ _pose(0.1))
+    assert np.allclose(got[3], _pose(4.0, 0.2))                       # session 2 at the new prediction,
+    assert np.allclose(got[4], _pose(4.0, 0.2) @ np.linalg.inv(_pose(5.0)) @ _pose(5.1))  # not at 5.0
+
+
 def test_health_follows_tracking_and_the_end_of_a_recording():
     drv, w = _driver(_ScriptedSource(2, CALIB), _ScriptedVO([np.eye(4), TrackingState.LOST]))
     _run_to_end(drv)
     h = drv.health()
     assert h.state == HealthState.STOPPED
-    assert h.counters == {"frames": 2, "tracked": 1, "lost": 1}
+    assert h.counters == {"frames": 2, "tracked": 1, "lost": 1, "anchors": 1}
 
 
 def test_a_camera_error_is_a_fault_and_capture_goes_on():

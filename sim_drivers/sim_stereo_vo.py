@@ -1,0 +1,169 @@
+"""``type: sim_stereo_vo``: the stereo_vo driver on the synthetic stereo camera.
+
+The embedded simulation's eye-in-hand source.  It is :class:`drivers.stereo_vo.StereoVo`
+-- the same VO backends and marker pipeline as on the machine -- with the frame source
+replaced by :class:`sim_drivers.sim_stereo_camera.SimStereoCamera`, which renders the rock
+wall and the markers from the plant's true camera pose (the simulation's truth slot,
+through ``ctx.extras["sim"]``; duck-typed, nothing imported from ``gateway``).
+
+The scene is placed from the truth at start: the wall square-on to the camera's pose in
+the configured VO start frame (``sim.T_base_vo``), the tool marker where ``T_tcp_tool``
+puts it.  The first tracked pose is anchored at the camera's true pose in that frame
+(as if the VO frame had been calibrated); later sessions (after a backend restart) are
+anchored from the encoders as on the machine; everything else is the VO's own estimate.
+
+Faults (``sim/fault``): ``stop_camera`` stops the frames (the driver goes FAULT after
+``frame_timeout_ms``); ``invalid_camera`` covers the lens (black frames: tracking is lost,
+the source becomes unavailable, and VO relocalises or restarts when the lens is clear).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any, ClassVar, Literal
+
+import numpy as np
+from pydantic import Field
+
+from core.se3 import transform_from_pose, transform_inverse
+from drivers.base import DriverConfig
+from drivers.stereo_types import StereoCalibration, StereoFrame
+from drivers.stereo_vo import StereoVo, StereoVoConfig
+
+
+class SimStereoVoConfig(StereoVoConfig):
+    camera: Literal["sim"] = "sim"  # type: ignore[assignment]
+    width: int = Field(default=672, ge=64, le=4096)
+    height: int = Field(default=376, ge=48, le=4096)
+    fx: float = Field(default=350.0, gt=0)          # the ZED at VGA
+    baseline_m: float = Field(default=0.12, gt=0)
+    fps: float = Field(default=30.0, gt=0, le=120)
+    preset: Literal["easy", "hard"] = "easy"        # image effects of sim_drivers/stereo_sequence.py
+    seed: int = 1
+    wall_distance_m: float = Field(default=2.5, gt=0.3, le=20.0)
+    # big enough that the default script's slewing (±34°) keeps the wall in view throughout
+    wall_size_m: tuple[float, float] = (60.0, 30.0)
+    texel_m: float = Field(default=0.01, gt=0)
+    tool_marker: bool = True
+    tool_marker_size_m: float = Field(default=0.04, gt=0)
+    # OOI markers on the wall: (id, size_m, x_m, y_m, angle_rad) in the wall plane, centred
+    # on the camera's start view; 25 cm squares are ~35 px at 2.5 m on the VGA ZED.
+    ooi_markers: list[tuple[int, float, float, float, float]] = Field(default_factory=lambda: [
+        (1, 0.25, -0.9, 0.45, 0.0), (2, 0.25, 0.8, -0.35, 0.4), (3, 0.25, 0.35, 0.75, -0.3)])
+
+
+def _pose(rec: Any, name: str) -> np.ndarray:
+    return transform_from_pose(np.asarray(rec[name]["position"], float), np.asarray(rec[name]["quaternion"], float))
+
+
+class _SimCameraWithFaults:
+    """The simulated camera with the ``sim/fault`` flags applied, and the true pose in the vo
+    frame of each rendered frame kept for the anchor."""
+
+    def __init__(self, driver: "SimStereoVo") -> None:
+        self.driver = driver
+        self.camera = None
+        self.calibration: StereoCalibration | None = None
+        self.truth_in_vo: dict[int, np.ndarray] = {}
+        self._lock = threading.Lock()
+
+    def _pose_source(self) -> tuple[int, np.ndarray] | None:
+        rec = self.driver.sim.truth()
+        if rec is None or int(rec["t_ns"]) == 0:
+            return None
+        t_ns = int(rec["t_ns"])
+        with self._lock:
+            if len(self.truth_in_vo) > 64:
+                self.truth_in_vo.clear()
+            self.truth_in_vo[t_ns] = _pose(rec, "camera_in_vo")
+        return t_ns, _pose(rec, "camera")
+
+    def open(self) -> None:
+        from sim_drivers.sim_stereo_camera import SimStereoCamera
+        from sim_drivers.stereo_render import StereoRenderer
+        from sim_drivers.stereo_scene import Scene
+        from sim_drivers.stereo_sequence import preset
+
+        c = self.driver.config
+        rec = self.driver.sim.truth()
+        if rec is None or int(rec["t_ns"]) == 0:
+            raise RuntimeError("simulation not running (no truth published yet)")
+        T_base_cam, T_base_tcp = _pose(rec, "camera"), _pose(rec, "tcp")
+        T_base_vo = T_base_cam @ transform_inverse(_pose(rec, "camera_in_vo"))
+        T_tcp_cam = transform_inverse(T_base_tcp) @ T_base_cam
+        T_tcp_tool = transform_inverse(T_base_tcp) @ _pose(rec, "tool")
+        marker_kw = dict(T_tcp_cam=T_tcp_cam, T_tcp_tool=T_tcp_tool, tool_marker_size_m=c.tool_marker_size_m) \
+            if c.tool_marker else {}
+        tool_id = c.markers.tool_id if c.markers is not None else 0
+        scene = Scene.facing_camera(T_base_vo, distance_m=c.wall_distance_m, texel_m=c.texel_m, seed=c.seed,
+                                    wall_size_m=tuple(c.wall_size_m),
+                                    ooi=[tuple(m) for m in c.ooi_markers], tool_marker_id=tool_id, **marker_kw)
+        calib = StereoCalibration.ideal(c.width, c.height, c.fx, c.baseline_m)
+        renderer = StereoRenderer(scene, calib, seed=c.seed, effects=preset(c.preset)["effects"])
+        self.camera = SimStereoCamera(renderer, self._pose_source, c.fps)
+        self.calibration = calib
+        self.scene = scene
+        self.camera.open()
+
+    def read(self) -> StereoFrame | None:
+        faults = self.driver.sim.faults()
+        if faults["stop_camera"]:
+            time.sleep(1.0 / self.driver.config.fps)
+            return None
+        frame = self.camera.read()
+        if frame is not None and faults["invalid_camera"]:
+            frame.left = np.zeros_like(frame.left)
+            frame.right = np.zeros_like(frame.right)
+        return frame
+
+    def close(self) -> None:
+        if self.camera is not None:
+            self.camera.close()
+
+
+class SimStereoVo(StereoVo):
+    Config: ClassVar[type[DriverConfig]] = SimStereoVoConfig
+
+    @property
+    def sim(self) -> Any:
+        return self.ctx.extras.get("sim")
+
+    def make_source(self):
+        if self.sim is None:
+            raise RuntimeError(f"{self.name}: sim_stereo_vo needs the simulation (a sim: section in the config, "
+                               "or `hdlr-gateway sim` running)")
+        self._sim_source = _SimCameraWithFaults(self)
+        return self._sim_source
+
+    def anchor_pose(self, frame: StereoFrame, first: bool) -> np.ndarray | None:
+        if not first:  # a restarted session: from the encoders, as on the machine
+            return super().anchor_pose(frame, first)
+        with self._sim_source._lock:
+            return self._sim_source.truth_in_vo.get(int(frame.t_ns))
+
+    def live_clock(self) -> bool:
+        return True
+
+    def static_mask(self, width: int, height: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """The tool marker's plate (rigid with the camera) masked in both images, unless the
+        config gives its own ``static_mask``: a boom-tip camera sees the tool in the same place
+        in every frame, and features there vote for "no motion" (ORB-SLAM3 then stalls)."""
+        if self.config.static_mask or self._sim_source.scene.tool_marker is None:
+            return super().static_mask(width, height)
+        import cv2
+
+        spec = self._sim_source.scene.tool_marker
+        calib = self._sim_source.calibration
+        half = 0.5 * spec.size_m * (1.0 + 2.0 * spec.margin) * 1.1  # the plate and some slack
+        corners = np.array([[-half, half, 0.0], [half, half, 0.0], [half, -half, 0.0], [-half, -half, 0.0]])
+        p_left = corners @ spec.T_ref_marker[:3, :3].T + spec.T_ref_marker[:3, 3]
+        K = calib.K_left
+        masks = []
+        for shift in (0.0, calib.baseline_m):  # the right camera sits at (b, 0, 0) in the left one
+            p = p_left - np.array([shift, 0.0, 0.0])
+            uv = p[:, :2] / p[:, 2:3] * K[0, 0] + K[:2, 2]
+            m = np.zeros((height, width), np.uint8)
+            cv2.fillConvexPoly(m, np.round(uv).astype(np.int32), 1)
+            masks.append(cv2.dilate(m, np.ones((9, 9), np.uint8)))
+        return masks[0], masks[1]
