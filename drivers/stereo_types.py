@@ -152,6 +152,10 @@ class VoResult:
 
 
 class VisualOdometry(Protocol):
+    """A VO backend.  Backends that start new sessions by themselves (a worker restarted, a
+    new map after loss), re-anchored internally on their last good pose, count them in an
+    ``int`` attribute ``sessions``, so the driver can anchor each one anew."""
+
     def track(self, left: np.ndarray, right: np.ndarray, t_s: float) -> VoResult: ...
     def reset(self) -> None: ...
     def close(self) -> None: ...

@@ -118,6 +118,7 @@ class StereoVo(Driver):
         self.samples = 0
         self.target_count = 0
         self.anchors = 0
+        self._backend_sessions: int | None = None
         self.anchor = np.eye(4)       # T_vo_session: this VO session's origin in the vo frame
         self.last_good: np.ndarray | None = None
         self._needs_anchor = True
@@ -267,6 +268,13 @@ class StereoVo(Driver):
         ok = result.state == TrackingState.OK and result.T_vo_cam is not None
         if ok:
             T_session_cam = self._T_rect_cam.T @ result.T_vo_cam @ self._T_rect_cam
+            sessions = getattr(self._vo, "sessions", None)
+            if sessions is not None and sessions != self._backend_sessions:
+                # the backend began a new session and re-anchored it on its last good pose,
+                # which is off by whatever moved during the gap: anchor it from the encoders
+                if self._backend_sessions is not None:
+                    self._needs_anchor = True
+                self._backend_sessions = sessions
             if self._needs_anchor:
                 first = self.last_good is None
                 known = self.anchor_pose(frame, first)

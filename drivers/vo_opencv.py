@@ -164,6 +164,11 @@ class OpenCvStereoVO:
         self.n_relocalisations = 0
         self.n_reanchors = 0
 
+    @property
+    def sessions(self) -> int:
+        """Tracking sessions so far: a re-anchor after a long loss starts a new one."""
+        return 1 + self.n_reanchors
+
     def close(self) -> None:
         """Release the stored keyframes (nothing else is held: no threads, no files)."""
         self.keyframes = []

@@ -200,6 +200,7 @@ camera: tool, boom) is blurred out of the images before ORB-SLAM3 sees them.
         self._ready = False
         self._finalizer = weakref.finalize(self, _finalize, None, self._tmpdir)
         self.restarts = 0
+        self.sessions = 0               # ORB-SLAM3 maps started (each with its own origin)
         self._failures = 0              # consecutive, for the backoff
         self._next_start_s = 0.0
         self._anchor = np.eye(4)        # T_vo_world of the current ORB-SLAM3 map
@@ -360,6 +361,7 @@ camera: tool, boom) is blurred out of the images before ORB-SLAM3 sees them.
             start = self._last_good if self._last_good is not None else np.eye(4)
             self._anchor = start @ np.linalg.inv(pose_wc)
             self._need_anchor = False
+            self.sessions += 1
         T_vo_cam = self._anchor @ pose_wc
         if state == TrackingState.OK:
             self._last_good = T_vo_cam

@@ -146,6 +146,7 @@ def residual_table(result, kind: str) -> str:
             ("orientation RMSE", f"{s['orientation_rmse_deg']:.3f} deg"),
             ("orientation max", f"{s['orientation_max_deg']:.3f} deg"),
             ("epsilon_calib", f"{1e3 * result.epsilon_calib:.2f} mm"),
+            ("outlier poses", f"{result.n_outliers}"),
             ("time offset", f"{1e3 * result.time_offset_s:.1f} ms"),
             ("iterations", f"{result.iterations}{'' if result.converged else ' (not converged)'}")]
     width = max(len(r[0]) for r in rows)

@@ -235,6 +235,7 @@ def extrinsics_document(result: CalibrationResult, kind: str, inputs: dict[str, 
         "time_offset_s": float(result.time_offset_s),
         "residuals": {k: (None if not math.isfinite(v) else v) for k, v in stats.items()},
         "epsilon_calib": None if not math.isfinite(eps) else eps,
+        "outlier_poses": result.n_outliers,   # rejected by the method; epsilon_calib is over the rest
         "iterations": int(result.iterations),
         "converged": bool(result.converged),
         "inputs": digests,

@@ -291,6 +291,10 @@ def test_cauchy_beats_linear_with_outliers_and_uncertainty_covers_the_error():
     assert np.all(np.abs(rot_err_deg) < 4 * np.array(cauchy.uncertainty["Z_rotation_deg"]))
     # and the σ are not vacuous: below the noise of one pose
     assert max(cauchy.uncertainty["X_position_m"]) < 0.01
+    # epsilon_calib (the transition smoothing's bound) is the largest residual of the inliers,
+    # not of the rejected outliers
+    assert cauchy.n_outliers == cauchy.extra["outlier_poses"]
+    assert cauchy.epsilon_calib < 0.1 < float(np.max(cauchy.residual_position_m))
 
 
 def test_deflection_is_recovered_and_ignoring_it_biases_the_extrinsics():

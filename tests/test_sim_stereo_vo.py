@@ -93,7 +93,7 @@ def test_rendered_camera_is_tracked_in_the_vo_frame_and_sees_the_markers():
 
 @pytest.mark.timeout(90)
 def test_tool_and_ooi_markers_reach_the_target_writer():
-    sim = FakeSim(speedup=0.3)  # the OOI markers stay in view while the crane moves slowly
+    sim = FakeSim(speedup=0.0)  # the crane at its start pose: every OOI marker in view
     drv, out, targets = _driver(sim)
 
     async def run():

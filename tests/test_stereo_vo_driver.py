@@ -185,6 +185,43 @@ def test_a_new_session_is_anchored_where_the_encoders_put_the_camera():
     assert np.allclose(got[4], _pose(4.0, 0.2) @ np.linalg.inv(_pose(5.0)) @ _pose(5.1))  # not at 5.0
 
 
+def test_a_session_the_backend_re_anchored_itself_is_anchored_from_the_encoders():
+    # ORB-SLAM3's restarted worker goes on from its last good pose (sessions 1 -> 2): the
+    # camera moved meanwhile, so the driver anchors the new session at the prediction
+    class Restarting(_ScriptedVO):
+        sessions = 1
+
+        def track(self, left, right, t_s):
+            if self.calls == 2:
+                self.sessions = 2
+            return super().track(left, right, t_s)
+
+    class Live(StereoVo):
+        def make_source(self):
+            return _ScriptedSource(4, CALIB)
+
+        def make_backend(self, K, baseline_m, width, height):
+            return Restarting([np.eye(4), _pose(0.1), _pose(0.1), _pose(0.15)])
+
+    predictions = iter([_pose(1.0), _pose(7.0)])
+    cfg = StereoVoConfig(type="stereo_vo", camera="euroc", sequence="/nonexistent")
+    w = _Writer()
+    drv = Live(cfg, DriverContext(name="slam", output=w, extras={"predicted_pose": lambda t: next(predictions)}))
+    drv.live_clock = lambda: True
+
+    async def go():
+        await drv.start()
+        while drv.frames < 4:
+            await asyncio.sleep(0.005)
+        await drv.stop()
+    asyncio.run(go())
+    got = _poses(w)
+    assert drv.anchors == 2
+    assert np.allclose(got[1], _pose(1.0) @ _pose(0.1))
+    assert np.allclose(got[2], _pose(7.0))                      # the new session, where the encoders say
+    assert np.allclose(got[3], _pose(7.0) @ np.linalg.inv(_pose(0.1)) @ _pose(0.15))
+
+
 def test_health_follows_tracking_and_the_end_of_a_recording():
     drv, w = _driver(_ScriptedSource(2, CALIB), _ScriptedVO([np.eye(4), TrackingState.LOST]))
     _run_to_end(drv)

@@ -200,7 +200,8 @@ def finish_result(method: str, robot: PoseTrajectory, sensor: PoseTrajectory, T_
     return CalibrationResult(method=method, T_tcp_sensor=T_tcp_sensor, T_base_world=T_base_world,
                              time_offset_s=0.0, residual_position_m=position, residual_orientation_rad=orientation,
                              iterations=int(iterations), converged=bool(converged),
-                             warnings=list(warnings or []), extra=extra)
+                             warnings=list(warnings or []), extra=extra,
+                             inliers=None if w is None else w > 0.5)
 
 
 def report(progress: ProgressCallback | None, fraction: float, message: str) -> None:

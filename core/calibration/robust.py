@@ -436,7 +436,8 @@ def calibrate_robust(robot: PoseTrajectory, sensor: PoseTrajectory, *, estimate_
         groups["deflection"] = (slice(12 + int(estimate_delay), problem.n), 1.0 / L)
     uncertainty = {name: (sigma[s] * factor).tolist() for name, (s, factor) in groups.items()}
     sigma_hat = scale / _TUNING[loss]
-    n_outliers = int(np.sum(_pose_mean_z((r / sigma_hat) ** 2) > 9.0))
+    inliers = _pose_mean_z((r / sigma_hat) ** 2) <= 9.0
+    n_outliers = int(np.sum(~inliers))
     if estimate_delay and abs(abs(delay) - max_delay_s) < 1e-9:
         warnings.append(f"the time offset ended on its bound ±{max_delay_s} s; widen max_delay_s")
     if not sol.success:
@@ -449,7 +450,7 @@ def calibrate_robust(robot: PoseTrajectory, sensor: PoseTrajectory, *, estimate_
         residual_orientation_rad=np.linalg.norm(r[:, 3:], axis=1),
         iterations=iterations, converged=bool(sol.success),
         deflection=(dict(zip(deflection.param_names, (u / L).tolist())) if deflection is not None else {}),
-        uncertainty=uncertainty, warnings=warnings,
+        uncertainty=uncertainty, warnings=warnings, inliers=inliers,
         extra={"n_pairs": len(t_s), "n_dropped": n_dropped, "characteristic_length": L, "f_scale": scale * L,
                "outlier_poses": n_outliers, "initial_time_offset_s": delay0, "cost": float(sol.cost),
                "status": int(sol.status), "message": str(sol.message)})

@@ -117,6 +117,9 @@ class CalibrationResult:
     uncertainty: dict[str, list[float]] = field(default_factory=dict)  # 1-σ per parameter group
     warnings: list[str] = field(default_factory=list)
     extra: dict[str, object] = field(default_factory=dict)
+    # per pose: True where the method counted the pose as an inlier (robust loss, mixture
+    # posterior); None when it has no such notion (every pose counts)
+    inliers: np.ndarray | None = None
 
     def residual_stats(self) -> dict[str, float]:
         p = np.asarray(self.residual_position_m, float)
@@ -130,6 +133,13 @@ class CalibrationResult:
 
     @property
     def epsilon_calib(self) -> float:
-        """The largest absolute position residual (P-IV §3.4 uses it for transition smoothing)."""
-        p = np.asarray(self.residual_position_m, float)
-        return float(np.max(np.abs(p))) if p.size else float("nan")
+        """The largest absolute position residual of the inlier poses (P-IV §3.4 uses it for
+        transition smoothing: a gross outlier the method rejected would make it meaningless)."""
+        p = np.abs(np.asarray(self.residual_position_m, float))
+        if self.inliers is not None and len(self.inliers) == len(p) and np.any(self.inliers):
+            p = p[np.asarray(self.inliers, bool)]
+        return float(np.max(p)) if p.size else float("nan")
+
+    @property
+    def n_outliers(self) -> int:
+        return 0 if self.inliers is None else int(np.sum(~np.asarray(self.inliers, bool)))
