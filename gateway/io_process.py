@@ -306,6 +306,8 @@ def io_main(config_json: str, config_path: str | None, segment_name: str) -> Non
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     cfg = parse_config(json.loads(config_json), config_path or "<io>")
     logging.basicConfig(level=cfg.log_level, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
+    # canopen narrates every PDO mapping and NMT command at INFO; the driver says what matters
+    logging.getLogger("canopen").setLevel(max(logging.getLevelName(cfg.log_level), logging.WARNING))
     service = IoService(cfg, config_path, segment_name)
 
     async def main() -> None:
