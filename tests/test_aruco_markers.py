@@ -363,7 +363,7 @@ def test_averager_refuses_bad_input():
         MarkerPoseAverager().update({7: np.full((4, 4), np.nan)})
     with pytest.raises(ValueError, match=r"T_cam_marker of marker 7 must be a rigid transform"):
         MarkerPoseAverager().update({7: np.diag([2.0, 1.0, 1.0, 1.0])})
-    with pytest.raises(ValueError, match=r"takes MarkerObservation items"):
+    with pytest.raises(ValueError, match=r"takes marker observations \(with .id and .T_cam_marker\)"):
         MarkerPoseAverager().update([np.eye(4)])
 
 
