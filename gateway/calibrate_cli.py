@@ -196,6 +196,11 @@ def cmd_calibrate(args: argparse.Namespace, stdout: TextIO | None = None, stderr
     out = Path(args.out)
     if not out.parent.is_dir():
         return fail(f"--out {out}: directory {out.parent} does not exist")
+    if args.report:
+        try:
+            import matplotlib  # noqa: F401  (checked before solving, not after)
+        except ImportError:
+            return fail("--report needs matplotlib: pip install 'hdlr-gateway[figures]'")
     try:
         robot = read_tum(args.robot, name=f"robot ({args.robot})")
         sensor = read_tum(args.sensor, name=f"sensor ({args.sensor})")

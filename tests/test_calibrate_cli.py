@@ -220,3 +220,15 @@ def test_progress_bar_accepts_fraction_and_counts():
     text = stream.getvalue()
     assert text.count("\r") == 3 and " 25.0%" in text and " 75.0%" in text and "100.0%" in text
     assert "stage one" in text and text.endswith("\n")
+
+
+def test_report_without_matplotlib_is_refused_before_solving(dataset, tmp_path, capsys, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # as on an install without the figures extra
+    out = tmp_path / "e.yaml"
+    rc, stdout, stderr = _run(capsys, "--robot", str(dataset / "robot_tcp.tum"), "--sensor", str(dataset / "camera.tum"),
+                              "--kind", "eye-in-hand", "--method", "lsq", "--out", str(out),
+                              "--report", str(tmp_path / "figures"), "--quiet")
+    assert rc == 2 and "hdlr-gateway[figures]" in stderr
+    assert not out.exists()
