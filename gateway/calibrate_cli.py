@@ -13,6 +13,7 @@ with its truth, for trying and benchmarking the methods.
 from __future__ import annotations
 
 import argparse
+import importlib
 import math
 import sys
 import time
@@ -198,7 +199,7 @@ def cmd_calibrate(args: argparse.Namespace, stdout: TextIO | None = None, stderr
         return fail(f"--out {out}: directory {out.parent} does not exist")
     if args.report:
         try:
-            import matplotlib  # noqa: F401  (checked before solving, not after)
+            importlib.import_module("matplotlib")  # checked before solving, not after
         except ImportError:
             return fail("--report needs matplotlib: pip install 'hdlr-gateway[figures]'")
     try:
