@@ -21,6 +21,7 @@ temporary directory removed on :meth:`close`.
 from __future__ import annotations
 
 import multiprocessing as mp
+import importlib.util
 import os
 import shutil
 import signal
@@ -180,6 +181,9 @@ camera: tool, boom) is blurred out of the images before ORB-SLAM3 sees them.
             raise ValueError(f"frame_timeout_s must be positive, got {frame_timeout_s}")
         if not (np.isfinite(start_timeout_s) and start_timeout_s > 0):
             raise ValueError(f"start_timeout_s must be positive, got {start_timeout_s}")
+        if importlib.util.find_spec("pyorbslam3") is None:  # else the worker dies with only an ImportError in its log
+            raise Orbslam3Error("the orbslam3 backend needs pyorbslam3 (GPL-3.0-only): "
+                                "pip install 'hdlr-gateway[orbslam3]', or use backend: opencv")
         from drivers.vo_opencv import static_masks
 
         self._static = static_masks(static_mask, self.width, self.height)

@@ -210,3 +210,12 @@ def test_static_mask_is_blurred_out_before_orbslam3_sees_it(sequence):
 
     assert len(on_tool(left)) > 30
     assert on_tool(blanked) == []
+
+
+def test_without_pyorbslam3_the_backend_names_the_extra(vocabulary, monkeypatch):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "pyorbslam3" else real(name, *a))
+    with pytest.raises(Orbslam3Error, match=r"hdlr-gateway\[orbslam3\]"):
+        _vo(vocabulary)
