@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from core.pipeline import ControlRequestError, Pipeline
+from drivers.base import cancel_and_wait
 from gateway.calibration_service import CalibrationService
 from gateway.config import ConfigError, GatewayConfig, load_config, parse_config
 from gateway.driver_host import DriverHost, make_driver, read_health_table
@@ -253,6 +254,7 @@ class IoService:
         health_gate_period = 1.0 / self.cfg.rate_hz("health")
         next_health = time.monotonic()
         ready = False
+        retrying = asyncio.create_task(self._retry_drivers(), name="io-driver-retries")
         try:
             while not self.stop_event.is_set():
                 now_ns = time.monotonic_ns()
@@ -276,10 +278,18 @@ class IoService:
                         if next_health < time.monotonic():
                             next_health = time.monotonic() + health_gate_period
                         self.bus.put("health", self.health())
-                await self.host.retry_failed()
                 await asyncio.sleep(0.005)
         finally:
+            await cancel_and_wait(retrying)
             await self.shutdown()
+
+    async def _retry_drivers(self) -> None:
+        # Its own task: a driver whose start waits on its device (a connect or bring-up
+        # timeout, seconds on a real network) must not pause this process's heartbeat, or
+        # the supervisor takes io for hung and restarts it, again and again.
+        while not self.stop_event.is_set():
+            await self.host.retry_failed()
+            await asyncio.sleep(0.05)
 
     async def _valves_safe(self) -> None:
         safe = getattr(self.valves, "safe_state", None)

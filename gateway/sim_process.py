@@ -83,6 +83,13 @@ class Simulation:
         return marker is not None and marker.driver.get("type") == "natnet"
 
     def start_devices(self) -> None:
+        """Each simulated device the config's drivers talk to; one that cannot start is
+        logged and leaves the others running."""
+        self._start_natnet()
+        self._start_can()
+        self._start_valve_controller()
+
+    def _start_natnet(self) -> None:
         """The simulated Motive (a thread of this process) when the marker source is NatNet."""
         if not self.uses_natnet() or self.natnet is not None:
             return
@@ -116,9 +123,6 @@ class Simulation:
         log.info("simulated Motive: NatNet %s on %s command %d data %d, rigid body %r (id %d) at %g Hz",
                  n.natnet_version, n.address, n.command_port, n.data_port, n.rigid_body_name, n.rigid_body_id,
                  n.rate_hz)
-
-        self._start_can()
-        self._start_valve_controller()
 
     def _start_can(self) -> None:
         """The CAN hub and CiA 406 encoder nodes when the encoders speak CANopen."""

@@ -76,3 +76,56 @@ def test_a_hung_camera_process_is_restarted_after_its_own_timeout(tmp_path):
         if probe is not None:
             probe.close()
         gw.close()
+
+
+SLOW_DRIVER = '''
+import asyncio
+from drivers.base import Driver
+
+
+class SlowToFail(Driver):
+    """A plugin source whose device never comes up, and whose every retry waits 2 s on it
+    (a connect timeout on a real network) before it fails."""
+
+    attempts = 0
+
+    async def start(self):
+        SlowToFail.attempts += 1
+        if SlowToFail.attempts > 1:
+            await asyncio.sleep(2.0)
+        raise ConnectionError(f"device unreachable (attempt {SlowToFail.attempts})")
+
+    async def stop(self):
+        pass
+'''
+
+
+def test_a_driver_retrying_slowly_does_not_make_io_look_hung(tmp_path):
+    # A third-party driver (entry point hdlr_gateway.drivers) whose start takes seconds to
+    # fail: the retries must not pause io's heartbeat (0.5 s) and get io restarted.
+    plugin = tmp_path / "plugin"
+    (plugin / "slowdrv-0.dist-info").mkdir(parents=True)
+    (plugin / "slowdrv-0.dist-info" / "METADATA").write_text("Metadata-Version: 2.1\nName: slowdrv\nVersion: 0\n")
+    (plugin / "slowdrv-0.dist-info" / "entry_points.txt").write_text(
+        "[hdlr_gateway.drivers]\nslow_to_fail = slowdrv_module:SlowToFail\n")
+    (plugin / "slowdrv_module.py").write_text(SLOW_DRIVER)
+
+    def mutate(data):
+        data["sources"]["marker"]["driver"] = {"type": "slow_to_fail"}
+    path, data = make_config(tmp_path, mutate)
+    env = {"PYTHONPATH": os.pathsep.join(filter(None, [str(plugin), os.environ.get("PYTHONPATH")]))}
+    gw = GatewayProcess(path, env=env)
+    probe = None
+    try:
+        probe = Probe(data["zenoh"]["listen"][0], f"hdlr/{data['machine']}/{data['boom']}")
+        h = probe.wait_for(lambda: (h := probe.latest("health")) and "attempt 3" in h["drivers"]["marker"]["detail"]
+                           and h, 60, "the plugin driver retried twice")
+        assert h["drivers"]["marker"]["state"] == "FAULT"
+        assert h["processes"]["io"]["restarts"] == 0, h["processes"]
+        # the pipeline acts on the missing source: the camera alone carries the TCP
+        _mode(probe, "SLAM_ONLY", 30, io=0)
+        assert gw.stop() == 0
+    finally:
+        if probe is not None:
+            probe.close()
+        gw.close()
