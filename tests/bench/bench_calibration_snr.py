@@ -30,6 +30,8 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import argparse  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
 import platform  # noqa: E402
 import time  # noqa: E402
 
@@ -42,11 +44,9 @@ from core.calibration.icp import calibrate_icp  # noqa: E402
 from core.calibration.lsq import calibrate_lsq  # noqa: E402
 from core.calibration.trajectory import PoseTrajectory  # noqa: E402
 
-T_BASE_WORLD = np.eye(4)
-T_BASE_WORLD[:3, :3] = Rotation.from_euler("xyz", [10, -20, 35], degrees=True).as_matrix()
-T_BASE_WORLD[:3, 3] = [1.5, -0.7, 0.4]
-T_TCP_SENSOR = np.eye(4)
-T_TCP_SENSOR[:3, :3] = Rotation.from_euler("xyz", [3, -2, 4], degrees=True).as_matrix()
+# the same synthetic crane sweep and extrinsics as the tests
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests/
+from test_calibration_methods import T_BASE_WORLD, T_TCP_SENSOR, boom_sweep  # noqa: E402
 
 METHODS = {
     "HMM": calibrate_hmm,
@@ -57,29 +57,10 @@ METHODS = {
 }
 
 
-def boom_sweep(n: int, seed: int, duration_s: float = 60.0):
-    """T_base_tcp of a crane boom's smooth random sweep: ~±2 m of travel, rotations to ~±40°."""
-    rng = np.random.default_rng(seed)
-    t = np.linspace(0.0, duration_s, n)
-    s = t / duration_s
-    position = np.zeros((n, 3))
-    rotvec = np.zeros((n, 3))
-    for axis in range(3):
-        for harmonic in range(1, 4):
-            phase = 2 * np.pi * harmonic * s * rng.uniform(0.5, 1.5) + rng.uniform(0, 2 * np.pi)
-            position[:, axis] += rng.uniform(0.3, 1.2) / harmonic * np.sin(phase)
-            phase = 2 * np.pi * harmonic * s * rng.uniform(0.5, 1.5) + rng.uniform(0, 2 * np.pi)
-            rotvec[:, axis] += rng.uniform(0.15, 0.5) / harmonic * np.sin(phase)
-    T = np.tile(np.eye(4), (n, 1, 1))
-    T[:, :3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
-    T[:, :3, 3] = position + [4.0, 1.0, 2.0]
-    return t, T
-
-
 def case(n: int, seed: int, snr_db: float | None, sigma_m: float = 0.005, sigma_deg: float = 0.3,
          outlier_fraction: float = 0.0):
     """(robot, noisy sensor, clean sensor); outliers are VO-like jumps of 0.3–1 m."""
-    t, T_base_tcp = boom_sweep(n, seed)
+    t, T_base_tcp = boom_sweep(n, seed, duration_s=60.0)
     clean = np.linalg.inv(T_BASE_WORLD) @ T_base_tcp @ T_TCP_SENSOR
     rng = np.random.default_rng(1000 + seed)
     noisy = clean.copy()
