@@ -151,19 +151,8 @@ class SimStereoVo(StereoVo):
         in every frame, and features there vote for "no motion" (ORB-SLAM3 then stalls)."""
         if self.config.static_mask or self._sim_source.scene.tool_marker is None:
             return super().static_mask(width, height)
-        import cv2
+        from sim_drivers.stereo_scene import marker_plate_masks
 
         spec = self._sim_source.scene.tool_marker
-        calib = self._sim_source.calibration
         half = 0.5 * spec.size_m * (1.0 + 2.0 * spec.margin) * 1.1  # the plate and some slack
-        corners = np.array([[-half, half, 0.0], [half, half, 0.0], [half, -half, 0.0], [-half, -half, 0.0]])
-        p_left = corners @ spec.T_ref_marker[:3, :3].T + spec.T_ref_marker[:3, 3]
-        K = calib.K_left
-        masks = []
-        for shift in (0.0, calib.baseline_m):  # the right camera sits at (b, 0, 0) in the left one
-            p = p_left - np.array([shift, 0.0, 0.0])
-            uv = p[:, :2] / p[:, 2:3] * K[0, 0] + K[:2, 2]
-            m = np.zeros((height, width), np.uint8)
-            cv2.fillConvexPoly(m, np.round(uv).astype(np.int32), 1)
-            masks.append(cv2.dilate(m, np.ones((9, 9), np.uint8)))
-        return masks[0], masks[1]
+        return marker_plate_masks(spec.T_ref_marker, half, self._sim_source.calibration, dilate_px=9)

@@ -305,3 +305,24 @@ class Scene:
     def wall_point_base(self, x_m: float, y_m: float) -> np.ndarray:
         """A point of the wall's base plane (relief not added), wall coordinates in metres."""
         return self.T_base_wall[:3, :3] @ np.array([x_m, y_m, 0.0]) + self.T_base_wall[:3, 3]
+
+
+def marker_plate_masks(T_cam_marker: np.ndarray, half_side_m: float, calibration, dilate_px: int) -> \
+        tuple[np.ndarray, np.ndarray]:
+    """Left/right uint8 masks (1 inside) of a square plate of half side ``half_side_m``
+    at ``T_cam_marker`` in the left camera of an ideal rectified rig (the right camera at
+    ``(baseline, 0, 0)``), grown by ``dilate_px``: the tool marker's plate, rigid with the
+    camera, is masked out of the VO this way."""
+    h = float(half_side_m)
+    corners = np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
+    p_left = corners @ T_cam_marker[:3, :3].T + T_cam_marker[:3, 3]
+    K = calibration.K_left
+    masks = []
+    for shift in (0.0, calibration.baseline_m):
+        p = p_left - np.array([shift, 0.0, 0.0])
+        uv = p[:, :2] / p[:, 2:3] * K[0, 0] + K[:2, 2]
+        m = np.zeros((calibration.height, calibration.width), np.uint8)
+        cv2.fillConvexPoly(m, np.round(uv).astype(np.int32), 1)
+        masks.append(cv2.dilate(m, np.ones((dilate_px, dilate_px), np.uint8)))
+    return masks[0], masks[1]
+

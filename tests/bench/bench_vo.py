@@ -105,6 +105,7 @@ def _tool_masks(seq_dir: Path, calib) -> tuple[np.ndarray, np.ndarray] | None:
     import yaml
 
     from core.se3 import transform_from_pose
+    from sim_drivers.stereo_scene import marker_plate_masks
 
     doc = yaml.safe_load((seq_dir / "markers.yaml").read_text())
     tool = doc.get("tool_marker")
@@ -112,16 +113,7 @@ def _tool_masks(seq_dir: Path, calib) -> tuple[np.ndarray, np.ndarray] | None:
         return None
     T_cam_tool = transform_from_pose(tool["position"], tool["quaternion_wxyz"])
     half = 0.5 * tool["size_m"] * 1.6  # the plate: square + 0.25 size margin each side, + slack
-    corners = np.array([[-half, half, 0], [half, half, 0], [half, -half, 0], [-half, -half, 0]])
-    p_left = corners @ T_cam_tool[:3, :3].T + T_cam_tool[:3, 3]
-    masks = []
-    for shift in (0.0, calib.baseline_m):  # right camera at (b, 0, 0) in the left one
-        p = p_left - np.array([shift, 0.0, 0.0])
-        uv = p[:, :2] / p[:, 2:3] * calib.K_left[0, 0] + calib.K_left[:2, 2]
-        m = np.zeros((calib.height, calib.width), np.uint8)
-        cv2.fillConvexPoly(m, np.round(uv).astype(np.int32), 1)
-        masks.append(cv2.dilate(m, np.ones((21, 21), np.uint8)))
-    return masks[0], masks[1]
+    return marker_plate_masks(T_cam_tool, half, calib, dilate_px=21)
 
 
 def _metrics(poses, truth: np.ndarray) -> dict:
