@@ -54,9 +54,7 @@ def camera_main(config_json: str, segment_name: str) -> None:
         beating = asyncio.create_task(beat())
         try:
             await host.start_all()
-            while not stop.is_set():
-                await host.retry_failed()
-                await asyncio.sleep(0.05)
+            await host.keep_retrying(stop)
         finally:
             stop.set()
             await beating

@@ -87,6 +87,13 @@ class DriverHost:
             if name not in self.started and now >= self._retry_at.get(name, 0.0):
                 await self._start(name)
 
+    async def keep_retrying(self, stop: asyncio.Event, period_s: float = 0.05) -> None:
+        """Retry failed drivers until ``stop``; run it as a task of its own: a start that
+        waits seconds on its device must not pause the process's heartbeat."""
+        while not stop.is_set():
+            await self.retry_failed()
+            await asyncio.sleep(period_s)
+
     def all_up(self) -> bool:
         return all(self.drivers[n].health().state in (HealthState.OK, HealthState.DEGRADED)
                    for n in self.drivers)

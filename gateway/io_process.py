@@ -254,7 +254,9 @@ class IoService:
         health_gate_period = 1.0 / self.cfg.rate_hz("health")
         next_health = time.monotonic()
         ready = False
-        retrying = asyncio.create_task(self._retry_drivers(), name="io-driver-retries")
+        # a driver start that waits on its device (a connect or bring-up timeout, seconds on a
+        # real network) would otherwise pause this loop's heartbeat: io taken for hung, restarted
+        retrying = asyncio.create_task(self.host.keep_retrying(self.stop_event), name="io-driver-retries")
         try:
             while not self.stop_event.is_set():
                 now_ns = time.monotonic_ns()
@@ -282,14 +284,6 @@ class IoService:
         finally:
             await cancel_and_wait(retrying)
             await self.shutdown()
-
-    async def _retry_drivers(self) -> None:
-        # Its own task: a driver whose start waits on its device (a connect or bring-up
-        # timeout, seconds on a real network) must not pause this process's heartbeat, or
-        # the supervisor takes io for hung and restarts it, again and again.
-        while not self.stop_event.is_set():
-            await self.host.retry_failed()
-            await asyncio.sleep(0.05)
 
     async def _valves_safe(self) -> None:
         safe = getattr(self.valves, "safe_state", None)
