@@ -1,5 +1,5 @@
 # hdlr-gateway: embedded simulation of a HIAB033-like crane with a 3-DOF wrist
-# (METHODS.md §1), about 5 m reach.  `hdlr-gateway run` uses this file when no --config
+# (docs/methods.md §1), about 5 m reach.  `hdlr-gateway run` uses this file when no --config
 # is given.  Every key is documented in README.md ("Configuration").
 machine: sim
 boom: boom1

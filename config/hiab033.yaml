@@ -1,4 +1,4 @@
-# hdlr-gateway: the HIAB033 lab crane with its 3-DOF wrist (METHODS.md §1) on real hardware.
+# hdlr-gateway: the HIAB033 lab crane with its 3-DOF wrist (docs/methods.md §1) on real hardware.
 # It is the crane of default.yaml with the same kinematics, extrinsics, loop and pipeline
 # and the same key layout (hdlr/<machine>/<boom>/...); there is no sim: section.
 #
@@ -28,7 +28,7 @@ zenoh:
   mode: peer
   # Listens on every interface so the cabin UI on the machine LAN can connect.  Anyone on
   # that network reaches the gateway: commands (cmd/**) must be limited by Zenoh access
-  # control (DESIGN.md "Zenoh interface"); use "tcp/127.0.0.1:7447" for a bench setup.
+  # control (docs/architecture.md "Zenoh interface"); use "tcp/127.0.0.1:7447" for a bench setup.
   listen: ["tcp/0.0.0.0:7447"]
   connect: []                 # e.g. ["tcp/<router>:7447"] for a site router
   multicast_scouting: false   # off on the machine network; peers connect explicitly

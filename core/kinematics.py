@@ -1,6 +1,6 @@
 """Forward kinematics of serial manipulators in standard Denavit–Hartenberg form.
 
-METHODS.md §1 (P-I eq. 1–2, P-II eq. 1–2, P-III eq. 19–20):
+docs/methods.md §1 (P-I eq. 1–2, P-II eq. 1–2, P-III eq. 19–20):
 
     T_i = Rz(θ_i) · Tz(d_i) · Tx(a_i) · Rx(α_i)
     T_base_tcp = T_base_root · T_1 · … · T_n · T_last_tcp
@@ -26,7 +26,7 @@ import numpy as np
 
 __all__ = ["JointType", "DHJoint", "DHChain", "MAX_JOINTS"]
 
-#: Longest chain accepted (mining booms have up to 8 joints, METHODS.md §1).
+#: Longest chain accepted (mining booms have up to 8 joints, docs/methods.md §1).
 MAX_JOINTS = 8
 
 _TRANSFORM_TOL = 1e-6  # orthonormality tolerance for T_base_root / T_last_tcp
@@ -41,7 +41,7 @@ class JointType(str, enum.Enum):
 
 @dataclass(frozen=True)
 class DHJoint:
-    """One row of a standard DH table (METHODS.md §1).
+    """One row of a standard DH table (docs/methods.md §1).
 
     ``theta`` and ``d`` are the constant parts; the joint variable plus ``offset`` is added
     to θ (revolute) or d (prismatic). ``lower``/``upper`` are joint limits in the joint

@@ -1,4 +1,4 @@
-"""Marker poses over time, and the tool-to-OOI offset (thesis P-V, METHODS.md §7).
+"""Marker poses over time, and the tool-to-OOI offset (thesis P-V, docs/methods.md §7).
 
 Pure computation on marker poses in the camera frame (``T_cam_marker``), whatever
 detected them (``drivers/aruco_markers.py`` on the machine): a per-marker average over
@@ -228,7 +228,7 @@ class TargetEstimator:
         return TargetState(t_ns, tool, ooi, T_cam_ooi, T_tool_ooi, offset_cam, offset_tool, distance, valid)
 
     def to_message(self, t_ns: int) -> dict:
-        """The Zenoh ``target`` message (DESIGN.md): plain JSON types, positions in m in ``cam``,
+        """The Zenoh ``target`` message (docs/architecture.md): plain JSON types, positions in m in ``cam``,
         quaternions [w, x, y, z]; fields of a marker never seen are null."""
         s = self.state(t_ns)
 

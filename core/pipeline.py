@@ -1,15 +1,15 @@
-"""One tick of the gateway (DESIGN.md "One tick of the pipeline").
+"""One tick of the gateway (docs/architecture.md "One tick of the pipeline").
 
 ``Pipeline.step(inputs, t_ns) -> outputs`` is a plain object: the core process drives it
 from the real-time loop, tests drive it with simulated time.  It never reads a clock; the
 time of each tick is given, and the measured period is the difference of successive times.
 
 Steps: forward kinematics -> each visual source mapped into ``base`` through its
-extrinsics -> availability per source (fresh, valid, plausible; METHODS.md §2) -> fusion
+extrinsics -> availability per source (fresh, valid, plausible; docs/methods.md §2) -> fusion
 with transition smoothing (core.fusion; P-IV) -> mode -> controller -> valve commands
 (zero in HALT).
 
-Mode (METHODS.md §2, P-II Fig. 4): FUSED while two or more sources take part in the fusion,
+Mode (docs/methods.md §2, P-II Fig. 4): FUSED while two or more sources take part in the fusion,
 SLAM_ONLY / MARKER_ONLY while one does, HALT when none is available.  Only the sources in
 ``preferred`` are used, in that order.  A source takes part once it has been available for
 N_max ticks (P-IV's initialisation phase: 4 s at 1 kHz with Table 1) and, after a loss,
@@ -242,7 +242,7 @@ class Pipeline:
                     continue
             est.available, est.why = True, ""
 
-        # Fusion (P-IV) and mode (METHODS.md §2): FUSED with two or more sources taking part,
+        # Fusion (P-IV) and mode (docs/methods.md §2): FUSED with two or more sources taking part,
         # the single-source mode with one (or, while none takes part yet, the best available),
         # HALT when none is available.
         out.selected = None

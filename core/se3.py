@@ -1,7 +1,7 @@
 """Rotations and rigid transforms: unit quaternions, rotation matrices, XYZ Euler angles,
 SO(3)/SE(3) exponential and logarithm maps, 4x4 homogeneous transforms.
 
-Conventions (METHODS.md §1: orientation is handled internally as rotation matrices / unit
+Conventions (docs/methods.md §1: orientation is handled internally as rotation matrices / unit
 quaternions; Euler angles only at the edges):
 
 - Quaternions are ``[w, x, y, z]`` (scalar first), unit norm, Hamilton product. Functions

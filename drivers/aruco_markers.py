@@ -1,9 +1,9 @@
 """ArUco marker poses of the tool and the objects of interest (OOI) in the camera frame.
 
-Vision-aided positioning (thesis P-V, METHODS.md §7) drives the tool to a visually detected
+Vision-aided positioning (thesis P-V, docs/methods.md §7) drives the tool to a visually detected
 OOI: one ArUco marker sits on the tool tip, in the eye-in-hand camera's view, and one or more
 on the OOI; the pose error between tool and OOI is measured directly in the camera frame
-``cam`` (DESIGN.md), so the kinematic model's errors do not enter it.  This module is that
+``cam`` (docs/architecture.md), so the kinematic model's errors do not enter it.  This module is that
 measurement:
 
 - :class:`MarkerDetector` — OpenCV's ``cv2.aruco.ArucoDetector`` for the corners, their

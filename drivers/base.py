@@ -1,4 +1,4 @@
-"""The driver contract (DESIGN.md "Drivers", STYLE.md: ros2_control, python-can).
+"""The driver contract (docs/architecture.md "Drivers"; the shape of ros2_control and python-can).
 
 A driver is one class in one module, chosen by the ``type:`` string of its config block.
 It has a lifecycle (``start`` / ``stop``), reports ``health()``, and meets the real-time

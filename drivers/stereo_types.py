@@ -143,7 +143,7 @@ class TrackingState(enum.IntEnum):
 
 @dataclass
 class VoResult:
-    """``T_vo_cam``: the left (rectified) camera in the VO start frame ``vo`` (DESIGN.md)."""
+    """``T_vo_cam``: the left (rectified) camera in the VO start frame ``vo`` (docs/architecture.md)."""
 
     T_vo_cam: np.ndarray | None
     state: TrackingState

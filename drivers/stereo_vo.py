@@ -11,7 +11,7 @@
 * optionally the ArUco marker pipeline (``drivers/aruco_markers.py``) for the tool and the
   objects of interest, written to the ``target`` mailbox.
 
-It runs in the camera process (DESIGN.md "Processes" 3).  Capture and tracking block for
+It runs in the camera process (docs/architecture.md "Processes" 3).  Capture and tracking block for
 tens of milliseconds per frame, so they run in one worker thread of that process; the
 asyncio loop there only writes heartbeats and health.  Each tracked frame writes the SLAM
 mailbox: ``T_vo_cam`` (the left camera in the ``vo`` frame) stamped with the frame's
@@ -22,7 +22,7 @@ The ``vo`` frame is the frame ``sources.slam.extrinsics.T_base_world`` names.  E
 session (the start, and every backend restart or reset) has its own origin; the driver
 anchors it in the vo frame at its first tracked pose: where the joint encoders and the
 extrinsics predict the camera to be (the coarse alignment from the known pose of
-METHODS.md §6.1; good to the kinematic model's few centimetres, within the pipeline's
+docs/methods.md §6.1; good to the kinematic model's few centimetres, within the pipeline's
 plausibility bound), else at the last good pose (odometry continues, with the drift of
 the gap).  The simulated camera anchors its first session at the true start pose.
 """
@@ -143,7 +143,7 @@ class StereoVo(Driver):
         """Where the camera is in the vo frame at ``frame``, to anchor a new VO session there:
         the kinematic prediction ``T_base_world⁻¹ · T_base_tcp(q) · T_tcp_sensor`` from the
         joint encoders and the extrinsics (``ctx.extras["predicted_pose"]``, wired by the
-        gateway) -- the coarse alignment from the known pose of METHODS.md §6.1, within the
+        gateway) -- the coarse alignment from the known pose of docs/methods.md §6.1, within the
         kinematic model's few centimetres.  None: no prediction (then the last good pose,
         or at the very start the identity)."""
         predict = self.ctx.extras.get("predicted_pose")

@@ -1,7 +1,7 @@
 """Stereo keyframe visual odometry with OpenCV only (permissive licence; the default backend).
 
 The thesis's eye-in-hand source is ORB-SLAM2 Stereo on a boom-tip ZED (P-I, P-II, P-IV;
-availability per METHODS.md §2); ORB-SLAM is GPL, so this backend gives the gateway the
+availability per docs/methods.md §2); ORB-SLAM is GPL, so this backend gives the gateway the
 same kind of estimate with OpenCV (Apache-2.0) and SciPy alone, fast enough for one core:
 
 * gain normalisation: CLAHE on every image, so exposure steps and a left/right gain

@@ -1,7 +1,7 @@
 """ORB-SLAM3 stereo visual odometry (``pyorbslam3``, GPL-3.0, optional extra) in a watched worker.
 
 The thesis's eye-in-hand estimate is ORB-SLAM2 Stereo on the boom-tip ZED camera (P-I, P-II,
-P-IV; METHODS.md §2 treats a lost VO as an unavailable source).  ORB-SLAM3 is its
+P-IV; docs/methods.md §2 treats a lost VO as an unavailable source).  ORB-SLAM3 is its
 successor.  The upstream library may call ``exit()`` (a vocabulary or settings it cannot
 read) or crash (segfaults in its mapping threads), so it never runs in the caller's
 process: a ``spawn`` worker owns the ``pyorbslam3.Slam``, frames go to it through a pipe,

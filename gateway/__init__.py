@@ -1,0 +1,1 @@
+"""hdlr-gateway: the daemon (runtime, ipc, bus), its configuration and its command line."""

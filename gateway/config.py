@@ -183,7 +183,7 @@ DriverBlock = Annotated[dict[str, Any], AfterValidator(_as_json)]
 
 
 class ExtrinsicsConfig(Strict):
-    """How a visual source's sensor is tied to the manipulator (DESIGN.md frames).
+    """How a visual source's sensor is tied to the manipulator (docs/architecture.md frames).
 
     ``T_base_world`` maps the sensor's world frame (``vo`` or ``mocap``) into ``base``;
     ``T_tcp_sensor`` is the sensor mount (``cam`` or ``rb``) on the TCP.  Either inline or
@@ -294,7 +294,7 @@ class SimConfig(Strict):
 
 
 class CalibrationConfig(Strict):
-    """Live calibration over Zenoh (``cmd/calibration/*``, METHODS.md §6)."""
+    """Live calibration over Zenoh (``cmd/calibration/*``, docs/methods.md §6)."""
 
     # Where ``cmd/calibration/apply`` writes the extrinsics YAML (the systemd unit's
     # StateDirectory: the only writable place under ProtectSystem=strict).
@@ -420,7 +420,7 @@ def _format_pydantic(err: ValidationError, prefix: tuple[Any, ...] = (),
 
 
 def validate_driver_block(where: tuple[Any, ...], block: Any) -> tuple[DriverConfig | None, list[str]]:
-    from gateway.registry import UnknownDriverError, available_types, driver_class
+    from drivers.registry import UnknownDriverError, available_types, driver_class
 
     if not isinstance(block, dict) or "type" not in block:
         return None, [f"{_loc(where)}: a driver block needs a 'type' key naming the driver"]

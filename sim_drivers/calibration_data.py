@@ -1,4 +1,4 @@
-"""Simulated calibration data sets (METHODS.md §6, P-I/P-III): the plant moved offline through
+"""Simulated calibration data sets (docs/methods.md §6, P-I/P-III): the plant moved offline through
 a motion rich in rotation, seen by the joint encoders, the eye-in-hand camera (visual
 odometry, ``T_vo_cam``) and the eye-to-hand tracker (``T_mocap_rb``).
 

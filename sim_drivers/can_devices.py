@@ -1,6 +1,6 @@
 """The simulation's CANopen side in one object: the socketcand hub and the encoder nodes.
 
-For the simulation process (``gateway/sim_process.py``), which steps the plant in a plain
+For the simulation process (``gateway/runtime/sim_process.py``), which steps the plant in a plain
 loop: ``CanEncoderDevices.start()`` returns at once and everything runs in threads of its
 own (the hub's asyncio loop, one receive thread per node, the PDO scheduler, canopen's
 heartbeat timers).  The nodes read the true joint values from ``truth_fn`` (e.g.

@@ -1,8 +1,8 @@
-"""Simulated plant: the ground truth of a HIAB033-like hydraulic crane (DESIGN.md "Simulation").
+"""Simulated plant: the ground truth of a HIAB033-like hydraulic crane (docs/architecture.md "Simulation").
 
 The plant is pure computation: the simulator process calls :meth:`Plant.step` with its own
 fixed ``dt`` (1-5 ms) and reads the true joint values and poses; nothing here reads a clock
-or does I/O.  What the gateway believes (its nominal DH chain, METHODS.md §1) and what the
+or does I/O.  What the gateway believes (its nominal DH chain, docs/methods.md §1) and what the
 plant is differ in the ways that matter on a real long-reach crane:
 
 * **Kinematic errors** - the true DH chain is the nominal one with per-joint errors in
@@ -419,7 +419,7 @@ def _axis_rotation(z: np.ndarray, o: np.ndarray, angle: float) -> np.ndarray:
 # HIAB033-like defaults
 # --------------------------------------------------------------------------------------
 def hiab033_nominal_chain() -> DHChain:
-    """The nominal HIAB033 + 3-DOF wrist chain of METHODS.md §1 with our chosen values
+    """The nominal HIAB033 + 3-DOF wrist chain of docs/methods.md §1 with our chosen values
     (a1 0.2, d1 1.0, a2 2.5, a3 0.3, d3 2.0, d4 0.2, d6 0.15 m; tilt offset +π/2)."""
     R, hp = JointType.REVOLUTE, math.pi / 2
     return DHChain([
@@ -460,7 +460,7 @@ def default_hiab033_params(**overrides) -> PlantParams:
     DH errors of 1-8 mm and 0.06-0.46°; bending 1e-6 rad/(N·m) at lift and tilt with 400 kg
     of booms and 100 kg payload (W = 2.9 kN; ~2.8 cm droop and 0.5° at the longest horizontal
     reach of the nominal chain, a 3 m lever from the lift axis; ~0.7 mm at a 0.5 m lever).
-    Note: with the METHODS.md §1 table and d3 = 2.0 the 2 m of d3 lie along the tilt axis
+    Note: with the docs/methods.md §1 table and d3 = 2.0 the 2 m of d3 lie along the tilt axis
     (sideways), so the tip's horizontal reach is ~3.2 m in the boom plane; droop scales with
     lever², so rescale the compliances for another geometry.
     max speeds 0.2-0.25 rad/s (booms), 0.5 rad/s (wrist); camera 5 cm off the TCP, optical

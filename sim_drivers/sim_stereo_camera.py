@@ -1,4 +1,4 @@
-"""The simulated eye-in-hand stereo camera as a :class:`FrameSource` (DESIGN.md "Simulation";
+"""The simulated eye-in-hand stereo camera as a :class:`FrameSource` (docs/architecture.md "Simulation";
 the thesis's ZED on the boom tip, thesis ch. 3 on P-I, Fig. 3.1).
 
 :class:`SimStereoCamera` paces itself to ``rate_hz`` on the monotonic clock, asks its pose

@@ -1,4 +1,4 @@
-"""Renders the simulated eye-in-hand stereo pair from the true camera pose (DESIGN.md
+"""Renders the simulated eye-in-hand stereo pair from the true camera pose (docs/architecture.md
 "Simulation"; the thesis's ZED + ORB-SLAM2 Stereo source, thesis ch. 3 on P-I, Fig. 3.1).
 
 Output: rectified, distortion-free pinhole pairs (``StereoCalibration.ideal``), ``uint8``

@@ -1,8 +1,8 @@
-"""The scene the simulated eye-in-hand stereo camera looks at (DESIGN.md "Simulation").
+"""The scene the simulated eye-in-hand stereo camera looks at (docs/architecture.md "Simulation").
 
 The thesis's eye-in-hand source is a ZED stereo camera on the boom tip running ORB-SLAM2
 Stereo in front of a textured rock wall, with ArUco markers on the tool and on objects of
-interest (thesis ch. 3: P-I, Fig. 3.1; P-V, METHODS.md §7).  This module builds that scene, seeded and
+interest (thesis ch. 3: P-I, Fig. 3.1; P-V, docs/methods.md §7).  This module builds that scene, seeded and
 deterministic:
 
 * a **rock wall**: a large plane (default 12 m × 8 m) with a multi-octave albedo texture

@@ -1,6 +1,6 @@
 """Synthetic stereo sequences with ground truth, in the EuRoC layout, for the VO backends
-and the marker detection (DESIGN.md "Simulation"; thesis ch. 3 on P-I: ORB-SLAM2 Stereo on a ZED
-at 672×376 in front of a textured test wall; P-V markers, METHODS.md §7).
+and the marker detection (docs/architecture.md "Simulation"; thesis ch. 3 on P-I: ORB-SLAM2 Stereo on a ZED
+at 672×376 in front of a textured test wall; P-V markers, docs/methods.md §7).
 
 ``write_sequence`` drives the simulated crane (:class:`~sim_drivers.plant.Plant`, default
 HIAB033-like truth) along a sped-up, smaller version of its scripted motion, so that in

@@ -1,5 +1,5 @@
 """``hdlr-gateway sim calibration-data`` and ``hdlr-gateway calibrate`` on a small simulated
-data set (gateway/calibrate_cli.py, sim_drivers/calibration_data.py, gateway/calibration_report.py)."""
+data set (gateway/cli/calibrate.py, sim_drivers/calibration_data.py, gateway/calibration/report.py)."""
 
 from __future__ import annotations
 
@@ -12,8 +12,9 @@ import yaml
 
 from core.calibration.degeneracy import rotation_spread_deg
 from core.se3 import transform_inverse
-from gateway.calibrate_cli import ProgressBar, data_main, main, register, register_calibration_data
-from gateway.calibration_files import read_extrinsics, read_joints_csv, read_tum
+from gateway.cli.calibrate import data_main, main, register, register_calibration_data
+from gateway.tools.progress import ProgressBar
+from gateway.calibration.files import read_extrinsics, read_joints_csv, read_tum
 from gateway.config import default_config_path, load_config
 from sim_drivers.calibration_data import CalibrationDataOptions, simulate_calibration_data
 
@@ -198,7 +199,7 @@ def test_bad_input_exits_2_with_one_line_and_no_output(dataset, tmp_path, capsys
 
 
 def test_degenerate_motion_exits_2(tmp_path, capsys):
-    from gateway.calibration_files import write_tum
+    from gateway.calibration.files import write_tum
 
     t = np.arange(100) * 0.01
     T = np.tile(np.eye(4), (100, 1, 1))

@@ -1,5 +1,5 @@
 """Calibration files: TUM trajectories, joint CSV, the extrinsics YAML and its loading
-through the gateway's config (gateway/calibration_files.py)."""
+through the gateway's config (gateway/calibration/files.py)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import yaml
 
 from core.calibration.trajectory import CalibrationResult
 from core.se3 import so3_exp, make_transform
-from gateway.calibration_files import (CalibrationFileError, extrinsics_document, read_extrinsics, read_joints_csv,
+from gateway.calibration.files import (CalibrationFileError, extrinsics_document, read_extrinsics, read_joints_csv,
                                        read_tum, write_extrinsics, write_joints_csv, write_tum)
 from gateway.config import ConfigError, default_config_path, load_config
 

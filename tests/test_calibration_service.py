@@ -1,4 +1,4 @@
-"""Live calibration over Zenoh (gateway/calibration_service.py): the state machine fed with
+"""Live calibration over Zenoh (gateway/calibration/service.py): the state machine fed with
 fake telemetry and mailbox slots, one spawned solve, and one run on a real gateway."""
 
 from __future__ import annotations
@@ -12,11 +12,11 @@ import yaml
 
 from core.calibration.trajectory import CalibrationResult
 from core.se3 import pose_from_transform, transform_inverse
-from gateway.calibration_files import read_extrinsics
-from gateway.calibration_service import CalibrationService, ProcessSolveJob, solve_recording
+from gateway.calibration.files import read_extrinsics
+from gateway.calibration.service import CalibrationService, ProcessSolveJob, solve_recording
 from gateway.config import default_config_path, load_config, parse_config
-from gateway.records import POSE_SAMPLE, telemetry_dtype
-from gateway.zenoh_bus import CommandError
+from gateway.ipc.records import POSE_SAMPLE, telemetry_dtype
+from gateway.bus.session import CommandError
 from sim_drivers.calibration_data import CalibrationDataOptions, simulate_calibration_data
 
 

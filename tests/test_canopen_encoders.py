@@ -1,8 +1,8 @@
 """The CANopen encoder driver against simulated CiA 406 nodes, each side in its own process.
 
 The hub and the nodes run in a spawned child (``can_sim_helper``); the driver runs here on
-an asyncio loop of its own and writes a real shared-memory mailbox (``gateway.mailbox``
-via ``gateway.links.SlotWriter``).  The true joint values are functions of the system-wide
+an asyncio loop of its own and writes a real shared-memory mailbox (``gateway.ipc.mailbox``
+via ``gateway.ipc.links.SlotWriter``).  The true joint values are functions of the system-wide
 monotonic clock, so the test knows what every sample should have said.  One driver lives
 through the whole sequence of faults, as in the field; each test clears its fault and
 checks the recovery.
@@ -25,9 +25,9 @@ from pydantic import ValidationError
 from can_sim_helper import CanSimProcess, truth_value
 from drivers.base import DriverContext, HealthState
 from drivers.canopen_encoders import CanopenEncoders, WrongDeviceError
-from gateway.links import SlotWriter
-from gateway.mailbox import SegmentLayout, SharedSegment
-from gateway.records import joints_dtype
+from gateway.ipc.links import SlotWriter
+from gateway.ipc.mailbox import SegmentLayout, SharedSegment
+from gateway.ipc.records import joints_dtype
 
 EDS = str(Path(__file__).parent / "data" / "cia406_multiturn.eds")
 JOINTS = ["rotation", "lift", "tilt", "telescope"]

@@ -15,7 +15,7 @@ import yaml
 
 from gateway.cli import main as cli_main
 from gateway.config import ConfigError, GatewayConfig, default_config_path, load_config
-from gateway.registry import available_types
+from drivers.registry import available_types
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_YAML = REPO / "config" / "default.yaml"

@@ -27,7 +27,7 @@ from gateway.config import (
     load_config,
     parse_config,
 )
-from gateway.registry import available_types
+from drivers.registry import available_types
 from gateway.wiring import pipeline_params, restart_only_changes
 
 REPO = Path(__file__).resolve().parents[1]

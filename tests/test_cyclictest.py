@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gateway import cyclictest as ct
-from gateway.cyclictest import (
+from gateway.tools import cyclictest as ct
+from gateway.tools.cyclictest import (
     CyclictestResult,
     build_cyclictest_command,
     parse_cyclictest_histogram,

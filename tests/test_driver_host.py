@@ -7,9 +7,9 @@ import time
 import numpy as np
 
 from drivers.base import Driver, HealthState
-from gateway.driver_host import DriverHost, read_health_table
-from gateway.mailbox import SegmentLayout, SharedSegment
-from gateway.records import HEALTH_TABLE, MAX_COUNTERS
+from gateway.runtime.driver_host import DriverHost, read_health_table
+from gateway.ipc.mailbox import SegmentLayout, SharedSegment
+from gateway.ipc.records import HEALTH_TABLE, MAX_COUNTERS
 
 
 class _Counting(Driver):
@@ -68,8 +68,8 @@ def test_kinematic_camera_prediction_follows_the_joints_and_a_reloaded_calibrati
     import json
 
     from gateway.config import default_config_path, load_config
-    from gateway.links import KinematicCameraPrediction, SlotWriter
-    from gateway.records import layout_for
+    from gateway.ipc.links import KinematicCameraPrediction, SlotWriter
+    from gateway.ipc.records import layout_for
 
     cfg = load_config(default_config_path())
     seg = SharedSegment(layout_for(cfg), f"hdlr-test-predict-{time.monotonic_ns()}", create=True)

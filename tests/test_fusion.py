@@ -1,4 +1,4 @@
-"""Redundant pose fusion (core/fusion; P-II eq. 3–4, P-IV §2, METHODS.md §2–5).
+"""Redundant pose fusion (core/fusion; P-II eq. 3–4, P-IV §2, docs/methods.md §2–5).
 
 Sources are simulated here: a smoothly moving TCP, sampled by each source at its own rate
 with white noise, and replayed on a 1 kHz loop clock with the latest sample held.

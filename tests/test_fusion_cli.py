@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from gateway import fuse_cli, fusion_scenarios
-from gateway.fuse_cli import TumError, read_tum
+from gateway.cli import fuse as fuse_cli
+from gateway.scenarios import fusion_cases as fusion_scenarios
+from gateway.cli.fuse import TumError, read_tum
 
 
 def truth(t):
@@ -99,21 +100,17 @@ def test_source_spec_must_be_name_equals_file(tmp_path):
         fuse_cli.main(["--source", "slam.tum", "--out", str(tmp_path / "o.tum")])
 
 
-def test_register_adds_fuse_and_scenario_to_a_cli():
-    """As the lead wires them into gateway/cli.py: ``fuse`` at the top, ``scenario`` under ``sim``."""
-    p = argparse.ArgumentParser(prog="hdlr-gateway")
-    sub = p.add_subparsers(dest="command", required=True)
-    fuse_cli.register(sub)
-    s = sub.add_parser("sim")
-    s.add_argument("--config")
-    s.add_argument("--duration", type=float)
-    s.set_defaults(func="cmd_sim")
-    fusion_scenarios.register_scenario(s)
+def test_the_command_line_has_fuse_at_the_top_and_fusion_cases_under_sim_scenario():
+    from gateway.cli import build_parser
+
+    p = build_parser()
     a = p.parse_args(["fuse", "--source", "a=x.tum", "--out", "o.tum"])
     assert a.func is fuse_cli.cmd_fuse and a.rate == 1000.0 and a.orientation is None
     a = p.parse_args(["sim", "scenario", "fusion-cases", "--out", "d"])
     assert a.func is fusion_scenarios.cmd_fusion_cases and a.scenario_duration == 60.0
-    assert p.parse_args(["sim", "--duration", "5"]).func == "cmd_sim"
+    from gateway.cli.sim import cmd_sim
+
+    assert p.parse_args(["sim", "--duration", "5"]).func is cmd_sim
 
 
 def test_fusion_cases_write_the_figures_and_the_table(tmp_path, capsys):

@@ -1,5 +1,5 @@
 """The fusion in the core loop and on the Zenoh contract: telemetry record, ``tcp/fused`` and
-``fusion`` messages, config keys (gateway/records.py, core_process.py, messages.py, config.py)."""
+``fusion`` messages, config keys (gateway/ipc/records.py, core_process.py, messages.py, config.py)."""
 
 from __future__ import annotations
 
@@ -13,10 +13,10 @@ import yaml
 from core.fusion import FusionParams
 from core.se3 import pose_from_transform, transform_inverse
 from gateway.config import ConfigError, default_config_path, parse_config
-from gateway.core_process import CoreLoop
-from gateway.mailbox import SharedSegment
-from gateway.messages import fused_pose_message, fusion_message
-from gateway.records import layout_for
+from gateway.runtime.core_process import CoreLoop
+from gateway.ipc.mailbox import SharedSegment
+from gateway.bus.messages import fused_pose_message, fusion_message
+from gateway.ipc.records import layout_for
 from gateway.wiring import pipeline_params
 
 MS = 1_000_000

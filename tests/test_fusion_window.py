@@ -1,4 +1,4 @@
-"""Sliding-window statistics of the fusion (core/fusion/window.py; P-IV eq. 5–6, METHODS.md §4).
+"""Sliding-window statistics of the fusion (core/fusion/window.py; P-IV eq. 5–6, docs/methods.md §4).
 
 References are direct recomputations with numpy over the window.
 """

@@ -39,7 +39,7 @@ def Tx(a):
 
 
 def reference_frames(joints, q, base=None):
-    """Literal METHODS.md §1 product of elementary matrices, one joint at a time."""
+    """Literal docs/methods.md §1 product of elementary matrices, one joint at a time."""
     T = np.eye(4) if base is None else np.asarray(base, dtype=float)
     out = [T]
     for j, qi in zip(joints, q):
@@ -65,7 +65,7 @@ def rigid(rotvec, p):
 
 
 def hiab_joints():
-    """METHODS.md §1 HIAB033 + 3-DOF wrist table with plausible lengths (reach ~5 m)."""
+    """docs/methods.md §1 HIAB033 + 3-DOF wrist table with plausible lengths (reach ~5 m)."""
     return [
         DHJoint("rotation", alpha=PI / 2, a=0.2, d=1.0),
         DHJoint("lift", alpha=0.0, a=2.5),

@@ -1,7 +1,7 @@
-"""Shared-memory mailboxes (gateway/mailbox.py): seqlock slots, SPSC rings, segments.
+"""Shared-memory mailboxes (gateway/ipc/mailbox.py): seqlock slots, SPSC rings, segments.
 
 The concurrency tests run the writer in another process started with the ``spawn``
-method, as the gateway does (DESIGN.md "Processes"), so reader and writer really run at
+method, as the gateway does (docs/architecture.md "Processes"), so reader and writer really run at
 the same time.  No test asserts on timing; durations only bound how long a run lasts.
 """
 
@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gateway.mailbox import (
+from gateway.ipc.mailbox import (
     ALIGN,
     LocalRecord,
     Ring,

@@ -424,7 +424,7 @@ def test_embedded_simulation_serves_the_plants_rigid_body_and_follows_its_fault_
     import yaml
 
     from gateway.config import parse_config
-    from gateway.sim_process import Simulation
+    from gateway.runtime.sim_process import Simulation
     from harness import DEFAULT_YAML
 
     data = yaml.safe_load(DEFAULT_YAML.read_text())

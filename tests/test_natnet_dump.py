@@ -1,4 +1,4 @@
-"""``hdlr-gateway natnet dump`` (gateway/natnet_cli.py) on raw packet files, on a pcapng
+"""``hdlr-gateway natnet dump`` (gateway/cli/natnet.py) on raw packet files, on a pcapng
 capture that the test writes byte by byte itself, and live from the simulated Motive."""
 
 from __future__ import annotations
@@ -11,18 +11,18 @@ from pathlib import Path
 import pytest
 
 from drivers.natnet_protocol import FrameOfData, RigidBody, Version, encode_packet
-from gateway import natnet_cli
-from gateway.pcapng import CaptureError, PcapngWriter, read_udp
+from gateway.cli import natnet as natnet_cli
+from gateway.tools.pcapng import CaptureError, PcapngWriter, read_udp
 from harness import free_udp_ports
 from sim_drivers.natnet_server import NatNetServer, NatNetServerConfig, MovingPose
 
-TESTDATA = Path(__file__).resolve().parents[2] / "shared" / "testdata" / "natnet"
+TESTDATA = Path(__file__).resolve().parent / "data" / "natnet"  # real Motive captures, see its README.md
 
 
 def capture(name: str) -> Path:
     path = TESTDATA / name
     if not path.is_file():
-        pytest.fail(f"the real Motive captures are missing: {path} not found (expected ../shared/testdata/natnet)")
+        pytest.fail(f"the real Motive capture {path} is missing from the repository")
     return path
 
 
@@ -82,7 +82,7 @@ def test_dump_refuses_bad_arguments(capsys):
 
 # ------------------------------------------------------------------------------ pcapng
 def handmade_pcapng(packets: list[tuple[float, str, int, str, int, bytes]], big_endian: bool = False) -> bytes:
-    """A pcapng written here from the format's definition, independently of gateway.pcapng:
+    """A pcapng written here from the format's definition, independently of gateway.tools.pcapng:
     section header, an Ethernet interface with nanosecond timestamps, enhanced packet
     blocks of Ethernet/IPv4/UDP, plus a block type the reader must skip."""
     e = ">" if big_endian else "<"
@@ -192,8 +192,7 @@ def test_register_plugs_into_the_gateway_command_line(capsys):
 
     parser = build_parser()
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
-    if "natnet" not in sub.choices:  # until gateway/cli.py calls natnet_cli.register itself
-        natnet_cli.register(sub)
+    assert "natnet" in sub.choices
     args = parser.parse_args(["natnet", "dump", str(capture("mocapframe_packet_v3.bin"))])
     assert args.func(args) == 0
     assert json.loads(capsys.readouterr().out)["frame_number"] == 162734

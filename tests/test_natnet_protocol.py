@@ -20,7 +20,7 @@ from drivers.natnet_protocol import (
     Request, Response, RigidBody, RigidBodyDescription, RigidBodyMarker, RigidBodyMarkerDescription, ServerInfo,
     Skeleton, SkeletonDescription, UnknownDescription, UnknownMessage, Version, decode_packet, encode_packet)
 
-TESTDATA = Path(__file__).resolve().parents[2] / "shared" / "testdata" / "natnet"
+TESTDATA = Path(__file__).resolve().parent / "data" / "natnet"  # real Motive captures, see its README.md
 V30, V41 = Version(3, 0), Version(4, 1)
 ALL_VERSIONS = [Version(2, 0), Version(2, 5), Version(2, 6), Version(2, 9), Version(2, 11), V30, Version(4, 0), V41]
 
@@ -28,8 +28,7 @@ ALL_VERSIONS = [Version(2, 0), Version(2, 5), Version(2, 6), Version(2, 9), Vers
 def capture(name: str) -> bytes:
     path = TESTDATA / name
     if not path.is_file():
-        pytest.fail(f"the real Motive captures are missing: {path} not found (expected the shared "
-                    f"testdata next to the repository, ../shared/testdata/natnet)")
+        pytest.fail(f"the real Motive capture {path} is missing from the repository")
     return path.read_bytes()
 
 

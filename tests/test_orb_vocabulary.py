@@ -118,7 +118,7 @@ def test_identical_descriptors_make_a_single_word():
 
 
 def test_cli_train_vocabulary(tmp_path, images, capsys):
-    from gateway.vo_cli import main
+    from gateway.cli.vo import main
 
     folder = tmp_path / "imgs" / "cam0"
     folder.mkdir(parents=True)

@@ -25,7 +25,8 @@ def test_wheel_ships_the_default_config_and_the_console_script(tmp_path):
         shipped_default = zf.read("gateway/config_files/default.yaml").decode()
     assert "gateway/config_files/hiab033.yaml" in names
     assert shipped_default == (REPO / "config" / "default.yaml").read_text()
-    for package in ("core", "gateway", "drivers", "sim_drivers"):
+    for package in ("core", "core/fusion", "core/calibration", "gateway", "gateway/runtime", "gateway/ipc",
+                    "gateway/bus", "gateway/calibration", "gateway/cli", "gateway/tools", "drivers", "sim_drivers"):
         assert f"{package}/__init__.py" in names, package
     assert not any(n.startswith("tests/") for n in names)
     assert "hdlr-gateway = gateway.cli:main" in entry_points

@@ -418,7 +418,7 @@ def test_halt_mask_combines_every_reason(pipe, conditions):
 def test_halt_bits_are_distinct_and_match_the_records_vocabulary():
     bits = [HALT_NO_VISUAL, HALT_ENCODERS, HALT_OUTPUT_PATH, HALT_SUPERVISOR]
     assert all(b and b & (b - 1) == 0 for b in bits) and len(set(bits)) == 4
-    records = pytest.importorskip("gateway.records")
+    records = pytest.importorskip("gateway.ipc.records")
     assert [records.HALT_NO_VISUAL, records.HALT_ENCODERS, records.HALT_OUTPUT_PATH,
             records.HALT_SUPERVISOR] == bits
 

@@ -19,8 +19,8 @@ from pathlib import Path
 
 import pytest
 
-from gateway import realtime
-from gateway.realtime import RealtimeReport, apply_realtime
+from gateway.runtime import realtime
+from gateway.runtime.realtime import RealtimeReport, apply_realtime
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -28,7 +28,7 @@ PRELUDE = textwrap.dedent(
     f"""
     import dataclasses, json, os, resource, sys
     sys.path.insert(0, {str(REPO)!r})
-    from gateway.realtime import apply_realtime, drop_realtime
+    from gateway.runtime.realtime import apply_realtime, drop_realtime
 
     def vmlck_kb():
         for line in open("/proc/self/status"):

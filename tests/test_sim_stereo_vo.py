@@ -12,7 +12,7 @@ import pytest
 
 from core.se3 import pose_from_transform, transform_from_pose, transform_inverse
 from drivers.base import DriverContext, HealthState
-from gateway.records import SIM_FAULTS, sim_truth_dtype
+from gateway.ipc.records import SIM_FAULTS, sim_truth_dtype
 from sim_drivers.plant import Plant, default_hiab033_params
 from sim_drivers.sim_stereo_vo import SimStereoVo, SimStereoVoConfig
 

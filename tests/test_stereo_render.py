@@ -397,7 +397,7 @@ def test_sim_camera_paces_renders_and_stamps(small_scene, motion):
 
 
 def test_truth_pose_source_reads_the_sim_record(motion):
-    from gateway.records import sim_truth_dtype
+    from gateway.ipc.records import sim_truth_dtype
 
     rec = np.zeros(1, sim_truth_dtype(6))[0]
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from gateway.systemd_notify import SystemdNotifier, WatchdogFeeder, watchdog_interval_s
+from gateway.runtime.systemd_notify import SystemdNotifier, WatchdogFeeder, watchdog_interval_s
 
 REPO = Path(__file__).resolve().parents[1]
 UNIT = REPO / "systemd" / "hdlr-gateway.service"

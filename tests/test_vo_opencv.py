@@ -190,14 +190,14 @@ def write_euroc(path, frames, calibration: StereoCalibration, rate_hz: float = 3
 
 
 def read_positions(path) -> tuple[np.ndarray, np.ndarray]:
-    from gateway.fuse_cli import read_tum
+    from gateway.cli.fuse import read_tum
 
     tum = read_tum(path)
     return tum.t_ns, tum.position
 
 
 def test_cli_tracks_a_rectified_euroc_sequence(tmp_path, sequence):
-    from gateway.vo_cli import main
+    from gateway.cli.vo import main
 
     write_euroc(tmp_path / "seq", sequence[:40], StereoCalibration.ideal(WIDTH, HEIGHT, FX, BASELINE))
     out = tmp_path / "traj.tum"
@@ -209,7 +209,7 @@ def test_cli_tracks_a_rectified_euroc_sequence(tmp_path, sequence):
 
 
 def test_cli_rectifies_and_reports_the_original_left_camera(tmp_path):
-    from gateway.vo_cli import main
+    from gateway.cli.vo import main
 
     # A real-looking rig: the right camera yawed 1.5 degrees and with its own intrinsics.
     R = cv2.Rodrigues(np.array([0.0, np.radians(1.5), np.radians(0.5)]))[0]
@@ -224,7 +224,7 @@ def test_cli_rectifies_and_reports_the_original_left_camera(tmp_path):
     write_euroc(tmp_path / "seq", frames, calib)
     out = tmp_path / "traj.tum"
     assert main(["--sequence", str(tmp_path / "seq"), "--out", str(out)]) == 0
-    from gateway.fuse_cli import read_tum
+    from gateway.cli.fuse import read_tum
 
     tum = read_tum(out)
     assert len(tum.t_ns) >= 38
@@ -236,7 +236,7 @@ def test_cli_rectifies_and_reports_the_original_left_camera(tmp_path):
 
 
 def test_cli_errors_exit_2(tmp_path, capsys):
-    from gateway.vo_cli import main
+    from gateway.cli.vo import main
 
     assert main(["--sequence", str(tmp_path / "missing"), "--out", str(tmp_path / "t.tum")]) == 2
     assert "no such folder" in capsys.readouterr().err
@@ -290,8 +290,8 @@ def test_static_mask_is_checked():
 
 def test_cli_takes_the_calibration_from_calib_yaml(tmp_path, sequence):
     from drivers.stereo_calibration_file import save_stereo_calibration
-    from gateway.fuse_cli import read_tum
-    from gateway.vo_cli import main
+    from gateway.cli.fuse import read_tum
+    from gateway.cli.vo import main
 
     write_euroc(tmp_path / "seq", sequence[:15], StereoCalibration.ideal(WIDTH, HEIGHT, FX, BASELINE))
     # The sensor.yaml files say fx=250; the --calib file (what the camera really has) wins.

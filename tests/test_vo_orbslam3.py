@@ -182,8 +182,8 @@ def test_settings_carry_the_rectified_calibration():
 
 
 def test_cli_orbslam3_backend(vocabulary, sequence, tmp_path):
-    from gateway.fuse_cli import read_tum
-    from gateway.vo_cli import main
+    from gateway.cli.fuse import read_tum
+    from gateway.cli.vo import main
 
     write_euroc(tmp_path / "seq", sequence[:20], StereoCalibration.ideal(WIDTH, HEIGHT, FX, BASELINE))
     out = tmp_path / "traj.tum"

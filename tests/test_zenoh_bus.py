@@ -9,7 +9,7 @@ import pytest
 import zenoh
 
 from gateway.config import ZenohConfig
-from gateway.zenoh_bus import CommandError, RateGate, ZenohBus, zenoh_config
+from gateway.bus.session import CommandError, RateGate, ZenohBus, zenoh_config
 from harness import free_port
 
 

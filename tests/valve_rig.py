@@ -6,7 +6,7 @@
   controller's ``apply`` steps a simulated plant (``sim_drivers.plant``) in the child.
 * ``FakeCore`` owns a real command slot (``SharedSegment`` + ``command_dtype``) and, from a
   thread, refreshes it like the core loop does, so the driver under test reads it through
-  ``gateway.links.SlotReader`` exactly as in the io process.
+  ``gateway.ipc.links.SlotReader`` exactly as in the io process.
 
 Every loop here is bounded in count and time; the child exits by itself when the pipe
 goes quiet (``valve_device_child.CHILD_IDLE_S``).
@@ -25,9 +25,9 @@ from typing import Any, Callable
 import numpy as np
 
 from drivers.base import DriverContext
-from gateway.links import SlotReader
-from gateway.mailbox import SegmentLayout, SharedSegment
-from gateway.records import command_dtype
+from gateway.ipc.links import SlotReader
+from gateway.ipc.mailbox import SegmentLayout, SharedSegment
+from gateway.ipc.records import command_dtype
 from valve_device_child import device_main
 
 CTX = mp.get_context("spawn")

@@ -1,4 +1,4 @@
-"""Camera / tracker to kinematic calibration (METHODS.md §6, P-I, P-III) and a robust
+"""Camera / tracker to kinematic calibration (docs/methods.md §6, P-I, P-III) and a robust
 robot-world-hand-eye solver.  Pure computation: trajectories in, extrinsics out."""
 
 from core.calibration.trajectory import (CalibrationInputError, CalibrationResult, DegenerateMotionError,

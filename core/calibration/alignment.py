@@ -1,4 +1,4 @@
-"""What every trajectory-registration method shares (METHODS.md §6, P-III §II-A).
+"""What every trajectory-registration method shares (docs/methods.md §6, P-III §II-A).
 
 - :func:`coarse_frame_alignment`: P-III §II-A, the first sensor pose tied to the robot's
   pose at the same instant, so that fine matching starts near the right optimum.

@@ -4,7 +4,7 @@
 poses turn about at least two non-parallel axes (Shah 2013; with one axis, X and Z may
 both turn about it freely), and the robust solver weighs orientation residuals by the
 TCP's spread of positions, so the TCP must also translate.  The thesis's calibration
-(METHODS.md §6, P-III) matched point sets and needed neither; the full formulation that
+(docs/methods.md §6, P-III) matched point sets and needed neither; the full formulation that
 removes its camera-offset limitation does.
 
 Rotation spread: the rotation vectors ``φ_i = log(R̄ᵀ R_i)`` of each pose about the

@@ -2,7 +2,7 @@
 
 ``A_i = T_base_tcp`` (kinematic TCP), ``X = T_tcp_sensor`` (camera or rigid-body mount),
 ``Z = T_base_world`` (VO start frame or mocap frame in the base), ``B_i = T_world_sensor``.
-This is the full formulation that METHODS.md §6 (end) names as the fix for the limitation
+This is the full formulation that docs/methods.md §6 (end) names as the fix for the limitation
 of P-III: a camera off the TCP axis is modelled, not absorbed into the residual.
 
 Rotation: Shah (2013), "Solving the robot-world/hand-eye calibration problem using the

@@ -1,6 +1,6 @@
 """Robust robot-world-hand-eye calibration with time offset and gravity bending.
 
-Model (the full formulation that removes the camera-offset limitation of P-III, METHODS.md
+Model (the full formulation that removes the camera-offset limitation of P-III, docs/methods.md
 §6 end):
 
     T_base_tcp(t) · T_tcp_sensor = T_base_world · T_world_sensor(t + δ),   i.e.  A(t) X = Z B(t + δ)

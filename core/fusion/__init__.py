@@ -1,4 +1,4 @@
-"""Redundant visual TCP fusion (P-II, P-IV; METHODS.md §2–5).  Pure: numpy/scipy, no I/O."""
+"""Redundant visual TCP fusion (P-II, P-IV; docs/methods.md §2–5).  Pure: numpy/scipy, no I/O."""
 
 from core.fusion.equations import fused_variance, gma_filter, inverse_variance_weights, smoothing_step, window_length
 from core.fusion.fusion import STATES, FusionOutput, PoseFusion

@@ -1,4 +1,4 @@
-"""The equations of confidence-weighted fusion, one function each (METHODS.md §3–5).
+"""The equations of confidence-weighted fusion, one function each (docs/methods.md §3–5).
 
 Array functions for analysis and tests; the per-tick filter (:mod:`core.fusion.fusion`)
 uses the same formulas on Python floats.
@@ -13,7 +13,7 @@ __all__ = ["inverse_variance_weights", "fused_variance", "window_length", "gma_f
 
 def inverse_variance_weights(variances, axis: int = 0) -> np.ndarray:
     """Weights ``w_i = (1/σ_i²) / Σ_j (1/σ_j²)`` along ``axis`` (P-IV eq. 4, as corrected in
-    METHODS.md §3: the printed eq. 4 lacks the division, which the minimiser of eq. 3 under
+    docs/methods.md §3: the printed eq. 4 lacks the division, which the minimiser of eq. 3 under
     ``Σ w_i = 1`` has).  Non-negative and summing to 1.  A zero variance takes all the
     weight (shared equally among the zero-variance inputs)."""
     var = np.asarray(variances, dtype=float)
@@ -27,7 +27,7 @@ def inverse_variance_weights(variances, axis: int = 0) -> np.ndarray:
 
 def fused_variance(weights, variances, axis: int = 0) -> np.ndarray:
     """``σ_F² = Σ w_i² σ_i²`` (P-IV eq. 3, the variance of the weighted sum of independent
-    inputs; METHODS.md §3).  With the weights of eq. 4 this is ``1 / Σ 1/σ_i²`` ≤ min σ_i²."""
+    inputs; docs/methods.md §3).  With the weights of eq. 4 this is ``1 / Σ 1/σ_i²`` ≤ min σ_i²."""
     w = np.asarray(weights, dtype=float)
     return np.sum(w * w * np.asarray(variances, dtype=float), axis=axis)
 
@@ -59,7 +59,7 @@ def gma_filter(x, alpha: float, axis: int = 0) -> np.ndarray:
 
 
 def smoothing_step(x_hat: float, x_F: float, epsilon: float, Ts: float, t1: float, t2: float) -> float:
-    """One tick of transition smoothing (P-IV eq. 8–11, reading of METHODS.md §5): ``x_F``
+    """One tick of transition smoothing (P-IV eq. 8–11, reading of docs/methods.md §5): ``x_F``
     when ``|x̂ − x_F| < ε``, else the line through ``(t1, x̂)`` and ``(t2, x_F)`` at
     ``t1 + Ts``, i.e. ``x̂ + (x_F − x̂)·Ts/(t2 − t1)``."""
     if abs(x_hat - x_F) < epsilon:

@@ -1,4 +1,4 @@
-"""Redundant pose fusion, one tick at a time (P-II eq. 3–4, P-IV §2; METHODS.md §2–5).
+"""Redundant pose fusion, one tick at a time (P-II eq. 3–4, P-IV §2; docs/methods.md §2–5).
 
 :class:`PoseFusion` takes, each tick, every source's availability, the acquisition time of
 its latest sample and its pose in the common frame (samples are held between arrivals, as on
@@ -34,7 +34,7 @@ acts on each new sample of a source (in so3 its weight then uses α/(2 − α) o
 variance, what the filter leaves of white noise); a
 source takes part once it has been available for N_max ticks the first time (P-IV: the
 initialisation phase, weights zero until then) and N_min ticks after a loss; the output
-passes through transition smoothing (eq. 8–11, METHODS.md §5 reading) with
+passes through transition smoothing (eq. 8–11, docs/methods.md §5 reading) with
 ``ε = k_ε · max_i ε_calib,i`` for positions and ``k_ε · ε_calib_orientation`` for angles.
 
 States (``FusionOutput.state``): ``none`` (no source available; output invalid), ``warmup``

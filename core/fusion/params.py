@@ -42,7 +42,7 @@ class FusionSource:
 
 @dataclass(frozen=True)
 class FusionParams:
-    """Names follow P-IV (Table 1 defaults); see METHODS.md §3–5."""
+    """Names follow P-IV (Table 1 defaults); see docs/methods.md §3–5."""
 
     orientation: str = SO3           # "so3" (our default) or "paper" (the thesis, per variable)
     N_min: int = 200                 # eq. 7 clamp

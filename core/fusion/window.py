@@ -6,7 +6,7 @@ variance (divisor N−1) of the last N samples, where N itself changes after eac
 running sum drifts.  Here the sums are *prefix sums kept in a ring*: the sum of the last n
 samples is ``P(m) − P(m − n)`` for any ``n ≤ capacity``, one subtraction whatever n is.
 
-Numerical safety (METHODS.md §4): the prefix sums are re-anchored every ``capacity``
+Numerical safety (docs/methods.md §4): the prefix sums are re-anchored every ``capacity``
 samples (each epoch counts from zero, and a lookup into the previous epoch subtracts that
 epoch's total), so their magnitude is bounded by two windows' worth of data however long
 the gateway runs; every channel is re-centred on its first sample; and a variance is

@@ -1,5 +1,5 @@
 """Benchmark: calibration-induced TCP error and wall time of every calibration method
-(METHODS.md §6, P-III Table 2 style) against OpenCV's robot-world-hand-eye solvers.
+(docs/methods.md §6, P-III Table 2 style) against OpenCV's robot-world-hand-eye solvers.
 
 Data: ``sim_drivers.calibration_data`` with the bundled default.yaml (the HIAB033-like
 crane), 3000 sensor poses at 30 Hz, 10 mm / 0.5° sensor noise per axis, 3 % gross
@@ -35,7 +35,7 @@ from scipy.spatial.transform import Rotation
 
 from core.calibration.trajectory import CalibrationResult, PoseTrajectory
 from core.se3 import make_transform, transform_inverse
-from gateway.calibrate_cli import robot_at_sensor_stamps, run_calibration
+from core.calibration.dispatch import robot_at_sensor_stamps, run_calibration
 from gateway.config import default_config_path, load_config
 from sim_drivers.calibration_data import CalibrationDataOptions, simulate_calibration_data
 

@@ -35,9 +35,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # the repository
 from can_sim_helper import CanSimProcess  # noqa: E402
 from drivers.base import DriverContext  # noqa: E402
 from drivers.canopen_encoders import CanopenEncoders  # noqa: E402
-from gateway.links import SlotWriter  # noqa: E402
-from gateway.mailbox import SegmentLayout, SharedSegment  # noqa: E402
-from gateway.records import joints_dtype  # noqa: E402
+from gateway.ipc.links import SlotWriter  # noqa: E402
+from gateway.ipc.mailbox import SegmentLayout, SharedSegment  # noqa: E402
+from gateway.ipc.records import joints_dtype  # noqa: E402
 
 SCALING = {"counts_per_metre": 1e6, "wrap": "none"}  # 1 count = 1 µm = 1 µs of the 1 m/s ramp
 

@@ -1,4 +1,4 @@
-"""Benchmark: single-pose DHChain.forward() of the 6-joint HIAB-like chain (METHODS.md §1)
+"""Benchmark: single-pose DHChain.forward() of the 6-joint HIAB-like chain (docs/methods.md §1)
 against a baseline measured in the same run — the bare numpy product of six precomputed
 4x4 matrices (what forward() would cost if the DH matrices were free). Also prints the
 single-pose se3 hot-path helpers and the per-pose cost of a batched forward().

@@ -1,5 +1,5 @@
 """Benchmark: ArUco marker position error at 2 m after a 10-frame average (P-V's tool and
-OOI markers, METHODS.md §7), per corner refinement; target <= 5 mm.
+OOI markers, docs/methods.md §7), per corner refinement; target <= 5 mm.
 
 Scene: 1280x720 pinhole camera (fx = fy = ``--fx``, no distortion), one 10 cm DICT_4X4_50
 marker at 2 m depth, random lateral position inside the image, random tilt up to

@@ -47,7 +47,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 from core.calibration.alignment import fit_rigid  # noqa: E402
 from drivers.euroc_sequence import EurocSequence  # noqa: E402
 from drivers.stereo_types import TrackingState, iterate  # noqa: E402
-from gateway.fuse_cli import read_tum  # noqa: E402
+from gateway.cli.fuse import read_tum  # noqa: E402
 
 
 def _cpu_seconds(pid: int) -> float:

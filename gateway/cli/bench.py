@@ -10,6 +10,8 @@ as the floor this machine allows.
 
 from __future__ import annotations
 
+import argparse
+import json
 import socket
 import threading
 import time
@@ -18,8 +20,8 @@ from typing import Any
 import numpy as np
 
 from gateway.config import GatewayConfig
-from gateway.cyclictest import cyclictest_available, percentiles_from_histogram, run_cyclictest_with_reason
-from gateway.records import LATENCY_HIST_BINS
+from gateway.tools.cyclictest import cyclictest_available, percentiles_from_histogram, run_cyclictest_with_reason
+from gateway.ipc.records import LATENCY_HIST_BINS
 
 
 def _free_port() -> int:
@@ -49,7 +51,7 @@ def _stats(hist: np.ndarray) -> dict[str, float | None]:
 
 
 def bench_loop(cfg: GatewayConfig, config_path: str | None, seconds: float, warmup_s: float = 3.0) -> dict[str, Any]:
-    from gateway.supervisor import Gateway
+    from gateway.runtime.supervisor import Gateway
 
     data = cfg.model_dump(mode="json")
     data["zenoh"]["listen"] = [f"tcp/127.0.0.1:{_free_port()}"]
@@ -149,3 +151,27 @@ def format_loop_result(r: dict[str, Any]) -> str:
         lines.append(f"  lateness p99 / cyclictest p99 = {r['lateness_p99_ratio_to_cyclictest']:.2f} (target ≤ 1.5)")
     lines.append(f"  compute p99 {r['compute_us']['p99']:.0f} µs (target ≤ 100 µs)")
     return "\n".join(lines)
+
+
+def cmd_bench_loop(args: argparse.Namespace) -> int:
+    from gateway.cli.common import load
+
+    cfg, path = load(args.config)
+    if args.cpu is not None:
+        cfg.loop.cpu_affinity = [args.cpu]
+    result = bench_loop(cfg, path, args.seconds, warmup_s=args.warmup)
+    print(json.dumps(result, indent=2) if args.json else format_loop_result(result))
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    b = sub.add_parser("bench", help="benchmarks")
+    bsub = b.add_subparsers(dest="bench", required=True)
+    bl = bsub.add_parser("loop", help="the core loop as deployed, with io and the simulation running")
+    bl.add_argument("--seconds", type=float, default=10.0)
+    bl.add_argument("--warmup", type=float, default=3.0)
+    bl.add_argument("--config")
+    bl.add_argument("--json", action="store_true")
+    bl.add_argument("--cpu", type=int, help="pin the core process to this CPU and keep the rest off it")
+    bl.set_defaults(func=cmd_bench_loop)
+    return b

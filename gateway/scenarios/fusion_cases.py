@@ -373,14 +373,10 @@ def cmd_fusion_cases(args: argparse.Namespace) -> int:
     return 0
 
 
-def register_scenario(target) -> argparse.ArgumentParser:
-    """Add ``scenario fusion-cases`` under ``target``: the ``sim`` sub-command's parser (a
-    sub-command group is added to it) or an existing sub-parsers object."""
-    subs = target if isinstance(target, argparse._SubParsersAction) else target.add_subparsers(dest="sim_command")
-    sc = subs.add_parser("scenario", help="run a simulated scenario offline and write its figures")
-    scs = sc.add_subparsers(dest="scenario", required=True)
-    p = scs.add_parser("fusion-cases", help="P-IV cases 1-3: figures like Figs. 3-10 and a table",
-                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def register(scenarios: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add ``fusion-cases`` to the ``sim scenario`` sub-parsers."""
+    p = scenarios.add_parser("fusion-cases", help="P-IV cases 1-3: figures like Figs. 3-10 and a table",
+                             description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     _add_arguments(p)
     p.set_defaults(func=cmd_fusion_cases)
     return p

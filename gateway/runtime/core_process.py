@@ -1,4 +1,4 @@
-"""The core process: the fixed-rate loop and nothing else (DESIGN.md "Processes" 1).
+"""The core process: the fixed-rate loop and nothing else (docs/architecture.md "Processes" 1).
 
 No asyncio, no other threads, no logging inside the loop, ``gc.freeze()`` after start-up,
 preallocated records.  It sleeps to absolute CLOCK_MONOTONIC deadlines; when a tick wakes a
@@ -21,8 +21,8 @@ import numpy as np
 
 from core.pipeline import HALT, ControlRequestError, Pipeline, PipelineInputs, SourceSample
 from gateway.config import GatewayConfig, parse_config
-from gateway.mailbox import LocalRecord, SharedSegment
-from gateway.records import (CONTROLLERS, FUSION_SOURCES, FUSION_STATE_CODE, LATENCY_HIST_BINS, MODE_CODE,
+from gateway.ipc.mailbox import LocalRecord, SharedSegment
+from gateway.ipc.records import (CONTROLLERS, FUSION_SOURCES, FUSION_STATE_CODE, LATENCY_HIST_BINS, MODE_CODE,
                              ORIENTATION_MODES, layout_for)
 from gateway.wiring import pipeline_params
 
@@ -295,7 +295,7 @@ def core_main(config_json: str, segment_name: str) -> None:
     segment = SharedSegment(layout_for(cfg), segment_name)
     loop = CoreLoop(cfg, segment)
     signal.signal(signal.SIGTERM, lambda *_: setattr(loop, "stop_requested", True))
-    from gateway.realtime import apply_realtime
+    from gateway.runtime.realtime import apply_realtime
 
     report = apply_realtime(cfg.loop.sched_fifo_priority, cfg.loop.lock_memory, cfg.loop.cpu_affinity)
     loop.rt_report = report

@@ -1,4 +1,4 @@
-"""Shared-memory mailboxes between the gateway's processes (DESIGN.md "Processes").
+"""Shared-memory mailboxes between the gateway's processes (docs/architecture.md "Processes").
 
 One ``SharedSegment`` (a ``multiprocessing.shared_memory`` block) holds every mailbox of
 one gateway, at offsets fixed by a ``SegmentLayout`` that every process computes from the

@@ -27,7 +27,7 @@ from typing import Any, Iterable, Iterator
 
 from drivers.natnet_protocol import (Connect, Control, FrameOfData, MessageId, ModelDef, NatNetDecodeError,
                                      ServerInfo, Version, decode_packet, encode_packet, message_name)
-from gateway.pcapng import CaptureError, is_capture, read_udp
+from gateway.tools.pcapng import CaptureError, is_capture, read_udp
 
 GUESS_ORDER = [Version(4, 1), Version(4, 0), Version(3, 0), Version(2, 11), Version(2, 9), Version(2, 7),
                Version(2, 6), Version(2, 3), Version(2, 1), Version(2, 0)]

@@ -1,6 +1,6 @@
 """Figures of a calibration result, like P-III Figs. 3-6: the trajectories before and after
 alignment in 3-D, the per-axis position residuals over time, the orientation residuals and
-the residual histograms (METHODS.md §6).
+the residual histograms (docs/methods.md §6).
 
 The residuals shown are recomputed here on one footing for every method: each sensor pose,
 mapped through the estimated extrinsics into a TCP pose in ``base``

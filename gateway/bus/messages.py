@@ -1,4 +1,4 @@
-"""JSON messages of the Zenoh contract (DESIGN.md "Zenoh interface"; README documents them)."""
+"""JSON messages of the Zenoh contract (docs/architecture.md "Zenoh interface"; README documents them)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from typing import Any
 import numpy as np
 
 from core.se3 import quat_from_matrix
-from gateway.records import (FUSION_SOURCES, FUSION_STATES, FUSION_VARIABLES, MODES, ORIENTATION_MODES,
+from gateway.ipc.records import (FUSION_SOURCES, FUSION_STATES, FUSION_VARIABLES, MODES, ORIENTATION_MODES,
                              halt_reason_names)
 
 SOURCE_OF_CODE = {0: None, 1: "slam", 2: "marker", 3: "fused"}

@@ -16,10 +16,10 @@ import numpy as np
 
 from drivers.base import Driver, DriverContext, Health, HealthState
 from gateway.config import GatewayConfig, validate_driver_block
-from gateway.links import KinematicCameraPrediction, SimLink, SlotReader, SlotWriter, TargetWriter
-from gateway.mailbox import SharedSegment, Slot
-from gateway.records import MAX_COUNTERS, MAX_DRIVERS_PER_PROCESS
-from gateway.registry import driver_class
+from gateway.ipc.links import KinematicCameraPrediction, SimLink, SlotReader, SlotWriter, TargetWriter
+from gateway.ipc.mailbox import SharedSegment, Slot
+from gateway.ipc.records import MAX_COUNTERS, MAX_DRIVERS_PER_PROCESS
+from drivers.registry import driver_class
 
 log = logging.getLogger("hdlr.drivers")
 

@@ -1,4 +1,4 @@
-"""``hdlr-gateway calibrate`` and ``hdlr-gateway sim calibration-data`` (METHODS.md §6, P-III).
+"""``hdlr-gateway calibrate`` and ``hdlr-gateway sim calibration-data`` (docs/methods.md §6, P-III).
 
 ``calibrate`` solves ``T_base_tcp(t) · T_tcp_sensor = T_base_world · T_world_sensor(t + δ)``
 from a robot TCP trajectory and a sensor trajectory (TUM files) with one of the methods of
@@ -14,130 +14,26 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import math
 import sys
-import time
 from pathlib import Path
-from typing import Any, Callable, TextIO
+from typing import TextIO
 
 import numpy as np
 import yaml
 
-METHODS = ("robust", "hmm", "cpd", "lsq", "icp")
+from core.calibration.dispatch import METHODS, CalibrationOptionError, motion_warnings, run_calibration
+from gateway.tools.progress import ProgressBar
+
 EXIT_BAD_INPUT = 2
+# The command-line flag of each option of core.calibration.dispatch
+FLAG_OF_OPTION = {"method": "--method", "estimate_delay": "--estimate-delay", "deflection": "--estimate-deflection",
+                  "correspondence": "--correspondence"}
 
 
-class CalibrationUsageError(ValueError):
-    """The command line asks for something the methods cannot do; exit code 2."""
-
-
-# -- running a method -------------------------------------------------------------------
-
-
-class ProgressBar:
-    """A plain-text progress bar on a terminal stream (carriage return, no dependency).
-
-    Methods report progress as ``progress(fraction)`` or ``progress(done, total)``; both are
-    accepted, and a trailing message, if any, is shown after the bar.
-    """
-
-    WIDTH = 30
-
-    def __init__(self, label: str, stream: TextIO | None = None, min_interval_s: float = 0.1) -> None:
-        self.label = label
-        self.stream = stream if stream is not None else sys.stderr
-        self.min_interval_s = min_interval_s
-        self._last = -math.inf
-        self._shown = False
-        self._start = time.monotonic()
-
-    def __call__(self, *args: Any, **kwargs: Any) -> None:
-        numbers = [a for a in args if isinstance(a, (int, float, np.integer, np.floating)) and not isinstance(a, bool)]
-        words = [str(a) for a in args if isinstance(a, str)]
-        if len(numbers) >= 2 and numbers[1]:
-            fraction = float(numbers[0]) / float(numbers[1])
-        elif numbers:
-            fraction = float(numbers[0])
-        else:
-            fraction = float(kwargs.get("fraction", 0.0))
-        fraction = min(max(fraction if math.isfinite(fraction) else 0.0, 0.0), 1.0)
-        now = time.monotonic()
-        if fraction < 1.0 and now - self._last < self.min_interval_s:
-            return
-        self._last = now
-        filled = int(round(fraction * self.WIDTH))
-        bar = "#" * filled + "-" * (self.WIDTH - filled)
-        text = f"\r{self.label} [{bar}] {100 * fraction:5.1f}% {now - self._start:6.1f} s"
-        # padded: a shorter message must overwrite the longer one before it
-        text += " " + (" ".join(words)[:40]).ljust(40)
-        self.stream.write(text)
-        self.stream.flush()
-        self._shown = True
-
-    def close(self) -> None:
-        if self._shown:
-            self(1.0)
-            self.stream.write("\n")
-            self.stream.flush()
-            self._shown = False
-
-
-def run_calibration(method: str, robot, sensor, *, estimate_delay: bool = False, deflection=None,
-                    joints: tuple[np.ndarray, np.ndarray] | None = None, correspondence: bool = False,
-                    progress: Callable[..., None] | None = None, mount_guess: np.ndarray | None = None):
-    """Solve with ``method`` (one of :data:`METHODS`); the solvers are imported here, lazily,
-    so that the gateway starts without loading them."""
-    if method not in METHODS:
-        raise CalibrationUsageError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
-    if estimate_delay and method != "robust":
-        raise CalibrationUsageError(f"--estimate-delay needs --method robust (method {method!r} has no delay term)")
-    if deflection is not None and method != "robust":
-        raise CalibrationUsageError(f"--estimate-deflection needs --method robust (method {method!r} has none)")
-    if correspondence and method not in ("hmm", "cpd"):
-        raise CalibrationUsageError(f"--correspondence applies to --method hmm or cpd, not {method!r}")
-    if method == "robust":
-        from core.calibration.robust import calibrate_robust
-
-        return calibrate_robust(robot, sensor, estimate_delay=estimate_delay, deflection=deflection,
-                                joints=joints, progress=progress)
-    if method == "hmm":
-        from core.calibration.hmm import calibrate_hmm
-
-        return calibrate_hmm(robot, sensor, correspondence=correspondence, progress=progress,
-                             T_tcp_sensor_guess=mount_guess)
-    if method == "cpd":
-        from core.calibration.cpd import calibrate_cpd
-
-        return calibrate_cpd(robot, sensor, correspondence=correspondence, progress=progress,
-                             T_tcp_sensor_guess=mount_guess)
-    if method == "lsq":
-        from core.calibration.lsq import calibrate_lsq
-
-        robot, sensor = robot_at_sensor_stamps(robot, sensor)
-        return calibrate_lsq(robot, sensor, progress=progress)
-    from core.calibration.icp import calibrate_icp
-
-    return calibrate_icp(robot, sensor, progress=progress, T_tcp_sensor_guess=mount_guess)
-
-
-def robot_at_sensor_stamps(robot, sensor):
-    """One robot pose per sensor pose (the paired least squares needs them): the robot
-    trajectory interpolated at the sensor stamps inside its span, and those sensor poses."""
-    from core.calibration.interpolation import PoseInterpolant, overlap_mask
-    from core.calibration.trajectory import PoseTrajectory
-
-    if len(robot) == len(sensor) and np.array_equal(robot.t, sensor.t):
-        return robot, sensor
-    inside = overlap_mask(sensor.t, (float(robot.t[0]), float(robot.t[-1])))
-    sensor = sensor.sliced(inside)
-    T = PoseInterpolant(robot).poses(sensor.t) if len(sensor) else np.zeros((0, 4, 4))
-    return PoseTrajectory(sensor.t.copy(), T, robot.name), sensor
-
-
-def motion_warnings(robot, sensor) -> list[str]:
-    from core.calibration.degeneracy import check_motion
-
-    return list(check_motion(robot, sensor))
+def option_error_text(exc: CalibrationOptionError) -> str:
+    """A method option refused by the dispatch, worded in this command's flags."""
+    needs = exc.needs.replace("method ", "--method ")
+    return f"{FLAG_OF_OPTION.get(exc.option, exc.option)} {needs} ({exc.why})"
 
 
 def residual_table(result, kind: str) -> str:
@@ -184,7 +80,7 @@ def _add_calibrate_arguments(p: argparse.ArgumentParser) -> None:
 
 def cmd_calibrate(args: argparse.Namespace, stdout: TextIO | None = None, stderr: TextIO | None = None) -> int:
     from core.calibration.trajectory import CalibrationInputError
-    from gateway.calibration_files import CalibrationFileError, read_joints_csv, read_tum, write_extrinsics
+    from gateway.calibration.files import CalibrationFileError, read_joints_csv, read_tum, write_extrinsics
     from gateway.config import ConfigError, default_config_path, load_config
 
     out_stream = stdout if stdout is not None else sys.stdout
@@ -241,8 +137,10 @@ def cmd_calibrate(args: argparse.Namespace, stdout: TextIO | None = None, stderr
         result = run_calibration(args.method, robot, sensor, estimate_delay=args.estimate_delay,
                                  deflection=deflection, joints=joints, correspondence=args.correspondence,
                                  progress=progress, mount_guess=mount_guess)
-    except (CalibrationInputError, CalibrationUsageError) as exc:
+    except CalibrationInputError as exc:
         return fail(str(exc))
+    except CalibrationOptionError as exc:
+        return fail(option_error_text(exc))
     finally:
         if progress is not None:
             progress.close()
@@ -258,7 +156,7 @@ def cmd_calibrate(args: argparse.Namespace, stdout: TextIO | None = None, stderr
         print(f"warning: {w}", file=err_stream)
     print(f"wrote {out}", file=out_stream)
     if args.report:
-        from gateway.calibration_report import write_report
+        from gateway.calibration.report import write_report
 
         figures = write_report(args.report, robot, sensor, result)
         print(f"wrote {len(figures)} figures to {args.report}", file=out_stream)
@@ -287,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
 def write_calibration_data(data, out_dir: str | Path) -> dict[str, Path]:
     """The data set's files in ``out_dir`` (created): robot_tcp.tum, joints.csv, camera.tum,
     rigid_body.tum, true_tcp.tum, camera_true.tum, rigid_body_true.tum, truth.yaml."""
-    from gateway.calibration_files import write_joints_csv, write_text_atomic, write_tum
+    from gateway.calibration.files import write_joints_csv, write_text_atomic, write_tum
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -1,4 +1,4 @@
-"""The io process (DESIGN.md "Processes" 2): drivers, the Zenoh bus, commands.
+"""The io process (docs/architecture.md "Processes" 2): drivers, the Zenoh bus, commands.
 
 asyncio throughout.  It drains the core's telemetry ring, publishes each key at its own
 rate, publishes ``health``, answers the ``cmd/`` queryables, and owns the valve sink: when
@@ -20,16 +20,16 @@ import numpy as np
 
 from core.pipeline import ControlRequestError, Pipeline
 from drivers.base import cancel_and_wait
-from gateway.calibration_service import CalibrationService
+from gateway.calibration.service import CalibrationService
 from gateway.config import ConfigError, GatewayConfig, load_config, parse_config
-from gateway.driver_host import DriverHost, make_driver, read_health_table
-from gateway.links import SimLink
-from gateway.mailbox import SharedSegment
-from gateway.messages import (SOURCE_OF_CODE, fused_pose_message, fusion_message, health_message, joints_message,
+from gateway.runtime.driver_host import DriverHost, make_driver, read_health_table
+from gateway.ipc.links import SimLink
+from gateway.ipc.mailbox import SharedSegment
+from gateway.bus.messages import (SOURCE_OF_CODE, fused_pose_message, fusion_message, health_message, joints_message,
                                loop_stats, mode_name, pose_message, target_message)
-from gateway.records import CONFIG_BLOB_BYTES, CONTROLLERS, PROCESS_NAMES, layout_for
+from gateway.ipc.records import CONFIG_BLOB_BYTES, CONTROLLERS, PROCESS_NAMES, layout_for
 from gateway.wiring import pipeline_params, restart_only_changes
-from gateway.zenoh_bus import CommandError, RateGate, ZenohBus
+from gateway.bus.session import CommandError, RateGate, ZenohBus
 
 log = logging.getLogger("hdlr.io")
 

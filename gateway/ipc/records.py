@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from core.pipeline import HALT_ENCODERS, HALT_NO_VISUAL, HALT_OUTPUT_PATH, HALT_SUPERVISOR
-from gateway.mailbox import SegmentLayout
+from gateway.ipc.mailbox import SegmentLayout
 
 MAX_DRIVERS_PER_PROCESS = 16
 DETAIL_BYTES = 120

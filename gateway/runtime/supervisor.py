@@ -24,21 +24,21 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable
 
-from gateway.camera_process import camera_main
+from gateway.runtime.camera_process import camera_main
 from gateway.config import GatewayConfig
-from gateway.core_process import core_main
-from gateway.io_process import io_main
-from gateway.mailbox import SharedSegment, unlink_segment
-from gateway.records import MODES, PROCESS_NAMES, layout_for
-from gateway.sim_process import sim_main
-from gateway.systemd_notify import SystemdNotifier, WatchdogFeeder
+from gateway.runtime.core_process import core_main
+from gateway.runtime.io_process import io_main
+from gateway.ipc.mailbox import SharedSegment, unlink_segment
+from gateway.ipc.records import MODES, PROCESS_NAMES, layout_for
+from gateway.runtime.sim_process import sim_main
+from gateway.runtime.systemd_notify import SystemdNotifier, WatchdogFeeder
 
 log = logging.getLogger("hdlr.supervisor")
 
 EXIT_OK = 0
 EXIT_CORE_DIED = 3
 EXIT_START_FAILED = 4
-SPAWN = mp.get_context("spawn")  # fork after zenoh.open hangs (DESIGN.md)
+SPAWN = mp.get_context("spawn")  # fork after zenoh.open hangs (docs/architecture.md)
 STARTUP_GRACE_S = 15.0  # first heartbeat of a freshly spawned child (imports take seconds)
 
 

@@ -1,5 +1,5 @@
 """Live calibration in the io process: ``cmd/calibration/{start,stop,status,apply}``
-(METHODS.md §6, P-III; DESIGN.md "Processes").
+(docs/methods.md §6, P-III; docs/architecture.md "Processes").
 
 ``start {source: "slam"|"marker", max_duration_s?}`` records two trajectories from the
 running pipeline: the kinematic TCP from the telemetry records io drains anyway
@@ -29,7 +29,7 @@ from typing import Any, Callable, Protocol
 
 import numpy as np
 
-from gateway.zenoh_bus import CommandError
+from gateway.bus.session import CommandError
 
 KIND_OF_SOURCE = {"slam": "eye-in-hand", "marker": "eye-to-hand"}
 STATES = ("idle", "recording", "recorded", "solving", "done", "failed", "applied")
@@ -40,7 +40,7 @@ def solve_recording(method: str, robot_t: np.ndarray, robot_T: np.ndarray, senso
     """The calibration of a recording (runs in the worker process).  ``mount_guess``: the
     running config's sensor mount, where the registration methods start their coarse alignment."""
     from core.calibration.trajectory import PoseTrajectory
-    from gateway.calibrate_cli import motion_warnings, run_calibration
+    from core.calibration.dispatch import motion_warnings, run_calibration
 
     robot = PoseTrajectory(robot_t, robot_T, "kinematic TCP")
     sensor = PoseTrajectory(sensor_t, sensor_T, "sensor")
@@ -263,7 +263,7 @@ class CalibrationService:
         if self.state not in ("recording", "recorded"):
             raise CommandError("refused: no calibration is recording (send cmd/calibration/start first)")
         method = args.get("method", self.cfg.calibration.method)
-        from gateway.calibrate_cli import METHODS
+        from core.calibration.dispatch import METHODS
 
         if method not in METHODS:
             raise CommandError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
@@ -295,7 +295,7 @@ class CalibrationService:
         if self.result is None:
             raise CommandError(f"refused: no calibration result to apply (state {self.state}"
                                + (f": {self.error}" if self.error else "") + ")")
-        from gateway.calibration_files import write_extrinsics
+        from gateway.calibration.files import write_extrinsics
         from gateway.config import parse_config
 
         eps = self.result.epsilon_calib

@@ -61,7 +61,7 @@ def run_vo(args: argparse.Namespace) -> int:
     from core.se3 import quat_from_matrix
     from drivers.euroc_sequence import EurocSequence, EurocSequenceError
     from drivers.stereo_types import StereoCalibrationError, TrackingState
-    from gateway.fuse_cli import write_tum
+    from gateway.cli.fuse import write_tum
 
     if args.sequence is None or args.out is None:
         raise _UsageError("give --sequence DIR and --out traj.tum (or the train-vocabulary sub-command)")

@@ -1,4 +1,4 @@
-"""The camera process (DESIGN.md "Processes" 3): the eye-in-hand source.
+"""The camera process (docs/architecture.md "Processes" 3): the eye-in-hand source.
 
 Capture, rectification, visual odometry and marker detection are heavy OpenCV work; they
 run here so they never hold the io process's event loop or the core loop.  This process
@@ -15,10 +15,10 @@ import signal
 import time
 
 from gateway.config import parse_config
-from gateway.driver_host import DriverHost, make_driver
-from gateway.links import SimLink
-from gateway.mailbox import SharedSegment
-from gateway.records import layout_for
+from gateway.runtime.driver_host import DriverHost, make_driver
+from gateway.ipc.links import SimLink
+from gateway.ipc.mailbox import SharedSegment
+from gateway.ipc.records import layout_for
 
 
 def camera_main(config_json: str, segment_name: str) -> None:

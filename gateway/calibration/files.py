@@ -1,4 +1,4 @@
-"""Files of the calibration workflow (METHODS.md §6, P-III): pose trajectories, joint
+"""Files of the calibration workflow (docs/methods.md §6, P-III): pose trajectories, joint
 readings and the extrinsics YAML that ``sources.<name>.extrinsics.file`` loads.
 
 * TUM trajectories, one pose a line: ``timestamp tx ty tz qx qy qz qw`` (the TUM RGB-D
@@ -251,7 +251,7 @@ def write_extrinsics(path: str | Path, result: CalibrationResult, kind: str,
     if doc["epsilon_calib"] is None:
         # The gateway's config requires a finite epsilon_calib; without residuals there is none.
         del doc["epsilon_calib"]
-    header = ("# hdlr-gateway calibration result (METHODS.md §6).  Load it with\n"
+    header = ("# hdlr-gateway calibration result (docs/methods.md §6).  Load it with\n"
               "# sources.<name>.extrinsics.file: <this file>\n")
     return write_text_atomic(path, header + yaml.safe_dump(doc, sort_keys=False, default_flow_style=None))
 

@@ -7,8 +7,8 @@ from typing import Any
 
 import numpy as np
 
-from gateway.mailbox import SharedSegment, Slot
-from gateway.records import MAX_OOI_MARKERS, sim_layout
+from gateway.ipc.mailbox import SharedSegment, Slot
+from gateway.ipc.records import MAX_OOI_MARKERS, sim_layout
 
 
 class SlotWriter:

@@ -21,9 +21,9 @@ import zenoh
 
 from core.se3 import pose_from_transform, transform_inverse
 from gateway.config import GatewayConfig, ZenohConfig, parse_config
-from gateway.mailbox import SharedSegment, Slot, unlink_segment
-from gateway.records import SIM_FAULT_FLAGS, sim_layout
-from gateway.zenoh_bus import zenoh_config
+from gateway.ipc.mailbox import SharedSegment, Slot, unlink_segment
+from gateway.ipc.records import SIM_FAULT_FLAGS, sim_layout
+from gateway.bus.session import zenoh_config
 from sim_drivers.can_devices import CanEncoderDevices
 from sim_drivers.modbus_valve_server import ModbusValveDevice
 from sim_drivers.natnet_server import NatNetServer

@@ -1,0 +1,1 @@
+"""Helpers of the offline commands: packet-capture files, cyclictest, progress bars."""
