@@ -19,20 +19,20 @@ from __future__ import annotations
 
 import enum
 import math
-from dataclasses import dataclass
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
+
+from core.se3 import check_rigid_transform
 
 __all__ = ["JointType", "DHJoint", "DHChain", "MAX_JOINTS"]
 
 #: Longest chain accepted (mining booms have up to 8 joints, docs/methods.md §1).
 MAX_JOINTS = 8
 
-_TRANSFORM_TOL = 1e-6  # orthonormality tolerance for T_base_root / T_last_tcp
 
-
-class JointType(str, enum.Enum):
+class JointType(enum.StrEnum):
     """Joint kind: the joint variable is θ (revolute, rad) or d (prismatic, m)."""
 
     REVOLUTE = "revolute"
@@ -52,10 +52,10 @@ class DHJoint:
 
     name: str
     type: JointType = JointType.REVOLUTE
-    alpha: float = 0.0   # rad
-    a: float = 0.0       # m
-    theta: float = 0.0   # rad, constant part (for a prismatic joint the whole theta)
-    d: float = 0.0       # m, constant part (for a revolute joint the whole d)
+    alpha: float = 0.0  # rad
+    a: float = 0.0  # m
+    theta: float = 0.0  # rad, constant part (for a prismatic joint the whole theta)
+    d: float = 0.0  # m, constant part (for a revolute joint the whole d)
     offset: float = 0.0  # added to the joint variable (rad or m)
     lower: float = -math.inf
     upper: float = math.inf
@@ -67,46 +67,24 @@ class DHJoint:
             jt = JointType(self.type)
         except ValueError:
             raise ValueError(
-                f"DH joint {self.name!r}: type must be one of "
-                f"{[t.value for t in JointType]}, got {self.type!r}") from None
+                f"DH joint {self.name!r}: type must be one of {[t.value for t in JointType]}, got {self.type!r}"
+            ) from None
         object.__setattr__(self, "type", jt)
         for field in ("alpha", "a", "theta", "d", "offset", "lower", "upper"):
             raw = getattr(self, field)
             try:
                 value = float(raw)
             except (TypeError, ValueError):
-                raise ValueError(f"DH joint {self.name!r}: {field} must be a number, "
-                                 f"got {raw!r}") from None
-            if math.isnan(value) or (field not in ("lower", "upper")
-                                     and not math.isfinite(value)):
-                raise ValueError(f"DH joint {self.name!r}: {field} must be finite, "
-                                 f"got {value}")
+                raise ValueError(f"DH joint {self.name!r}: {field} must be a number, got {raw!r}") from None
+            if math.isnan(value) or (field not in ("lower", "upper") and not math.isfinite(value)):
+                raise ValueError(f"DH joint {self.name!r}: {field} must be finite, got {value}")
             object.__setattr__(self, field, value)
         if self.lower > self.upper:
-            raise ValueError(f"DH joint {self.name!r}: lower limit {self.lower} is above "
-                             f"upper limit {self.upper}")
+            raise ValueError(f"DH joint {self.name!r}: lower limit {self.lower} is above upper limit {self.upper}")
 
 
 def _check_rigid(T, name: str) -> np.ndarray:
-    if T is None:
-        return np.eye(4)
-    try:
-        M = np.array(T, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name}: expected a 4x4 numeric matrix, got {T!r}") from None
-    if M.shape != (4, 4):
-        raise ValueError(f"{name}: expected shape (4, 4), got {M.shape}")
-    if not np.isfinite(M).all():
-        raise ValueError(f"{name} contains NaN or infinite values")
-    if np.abs(M[3] - (0.0, 0.0, 0.0, 1.0)).max() > 1e-9:
-        raise ValueError(f"{name}: last row must be [0, 0, 0, 1], got {M[3].tolist()}")
-    R = M[:3, :3]
-    err = np.abs(R.T @ R - np.eye(3)).max()
-    if err > _TRANSFORM_TOL or np.linalg.det(R) < 0:
-        raise ValueError(f"{name}: rotation part is not a proper rotation "
-                         f"(|RᵀR − I| = {err:.2e}, det = {np.linalg.det(R):.3f})")
-    M[3] = (0.0, 0.0, 0.0, 1.0)
-    return M
+    return np.eye(4) if T is None else check_rigid_transform(T, name)
 
 
 class DHChain:
@@ -139,20 +117,26 @@ class DHChain:
         self._T_last_tcp.setflags(write=False)
         self._base_rows = tuple(self._T_base_root[:3].ravel().tolist())
         self._base_identity = bool(np.array_equal(self._T_base_root, np.eye(4)))
-        self._tcp_rows = (None if np.array_equal(self._T_last_tcp, np.eye(4))
-                          else tuple(self._T_last_tcp[:3].ravel().tolist()))
+        self._tcp_rows = (
+            None if np.array_equal(self._T_last_tcp, np.eye(4)) else tuple(self._T_last_tcp[:3].ravel().tolist())
+        )
 
         # scalar-path parameters, one tuple per joint
         params = []
         for j in joints:
             prism = j.type is JointType.PRISMATIC
-            params.append((
-                prism,
-                j.theta if prism else j.theta + j.offset,   # θ constant part
-                j.d + j.offset if prism else j.d,           # d constant part
-                j.a, math.cos(j.alpha), math.sin(j.alpha),
-                math.cos(j.theta), math.sin(j.theta),       # used when prismatic
-            ))
+            params.append(
+                (
+                    prism,
+                    j.theta if prism else j.theta + j.offset,  # θ constant part
+                    j.d + j.offset if prism else j.d,  # d constant part
+                    j.a,
+                    math.cos(j.alpha),
+                    math.sin(j.alpha),
+                    math.cos(j.theta),
+                    math.sin(j.theta),  # used when prismatic
+                )
+            )
         self._params = tuple(params)
         # vectorised-path parameters
         self._prism = np.array([p[0] for p in params], dtype=bool)
@@ -177,7 +161,7 @@ class DHChain:
     def T_last_tcp(self) -> np.ndarray:
         return self._T_last_tcp.copy()
 
-    def with_joints(self, joints: Sequence[DHJoint]) -> "DHChain":
+    def with_joints(self, joints: Sequence[DHJoint]) -> DHChain:
         """A new chain with other DH joints and the same T_base_root / T_last_tcp."""
         return DHChain(joints, self._T_base_root, self._T_last_tcp)
 
@@ -191,19 +175,21 @@ class DHChain:
             try:
                 q = np.asarray(q, dtype=np.float64)
             except (TypeError, ValueError):
-                raise ValueError(f"joint vector q: expected numbers of shape ({n},) or "
-                                 f"(..., {n}), got {q!r}") from None
+                raise ValueError(f"joint vector q: expected numbers of shape ({n},) or (..., {n}), got {q!r}") from None
         if q.ndim == 0 or q.shape[-1] != n:
-            raise ValueError(f"joint vector q: expected shape ({n},) or (..., {n}) for "
-                             f"joints {list(self.names)}, got shape {q.shape}")
+            raise ValueError(
+                f"joint vector q: expected shape ({n},) or (..., {n}) for "
+                f"joints {list(self.names)}, got shape {q.shape}"
+            )
         return q
 
     def _bad_joint(self, q: np.ndarray) -> ValueError:
         bad = np.argwhere(~np.isfinite(q))[0]
         i = int(bad[-1])
         where = f" at batch index {tuple(int(b) for b in bad[:-1])}" if q.ndim > 1 else ""
-        return ValueError(f"joint vector q: joint {i} ({self.names[i]!r}) is "
-                          f"{q[tuple(bad)]}{where}; joint values must be finite")
+        return ValueError(
+            f"joint vector q: joint {i} ({self.names[i]!r}) is {q[tuple(bad)]}{where}; joint values must be finite"
+        )
 
     # ------------------------------------------------------------------ scalar path
     def _chain_1d(self, ql: list, keep_frames: bool):
@@ -251,8 +237,12 @@ class DHChain:
         out = []
         for k in (0, 4, 8):
             x, y, z, w = rows[k], rows[k + 1], rows[k + 2], rows[k + 3]
-            out += (x * t00 + y * t10 + z * t20, x * t01 + y * t11 + z * t21,
-                    x * t02 + y * t12 + z * t22, x * t03 + y * t13 + z * t23 + w)
+            out += (
+                x * t00 + y * t10 + z * t20,
+                x * t01 + y * t11 + z * t21,
+                x * t02 + y * t12 + z * t22,
+                x * t03 + y * t13 + z * t23 + w,
+            )
         return out
 
     def _list_1d(self, q: np.ndarray) -> list:
@@ -352,18 +342,17 @@ class DHChain:
                     cols.append((zx, zy, zz, 0.0, 0.0, 0.0))
                 else:
                     dx, dy, dz = px - f[3], py - f[7], pz - f[11]
-                    cols.append((zy * dz - zz * dy, zz * dx - zx * dz, zx * dy - zy * dx,
-                                 zx, zy, zz))
+                    cols.append((zy * dz - zz * dy, zz * dx - zx * dz, zx * dy - zy * dx, zx, zy, zz))
             return np.array(cols).T.copy()
         if not np.isfinite(q).all():
             raise self._bad_joint(q)
         F = self._frames_batch(q)
         n = self.n_joints
         T_tcp = F[..., n, :, :] @ self._T_last_tcp
-        z = F[..., :n, :3, 2]                 # (..., n, 3)
+        z = F[..., :n, :3, 2]  # (..., n, 3)
         p = F[..., :n, :3, 3]
-        p_tcp = T_tcp[..., None, :3, 3]       # (..., 1, 3)
-        rev = ~self._prism[:, None]           # (n, 1)
+        p_tcp = T_tcp[..., None, :3, 3]  # (..., 1, 3)
+        rev = ~self._prism[:, None]  # (n, 1)
         Jv = np.where(rev, np.cross(z, p_tcp - p), z)
         Jw = np.where(rev, z, 0.0)
         return np.swapaxes(np.concatenate([Jv, Jw], axis=-1), -1, -2)

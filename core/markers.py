@@ -13,13 +13,14 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from core.se3 import quat_from_matrix, transform_inverse
+from core.se3 import check_rigid_transform, quat_from_matrix, transform_inverse
 
 
 def _finite_matrix(value, name: str, shape: tuple[int, ...]) -> np.ndarray:
@@ -35,11 +36,7 @@ def _finite_matrix(value, name: str, shape: tuple[int, ...]) -> np.ndarray:
 
 
 def _check_transform(T, name: str) -> np.ndarray:
-    T = _finite_matrix(T, name, (4, 4))
-    R = T[:3, :3]
-    if np.abs(R.T @ R - np.eye(3)).max() > 1e-6 or np.linalg.det(R) <= 0 or np.any(T[3] != (0, 0, 0, 1)):
-        raise ValueError(f"{name} must be a rigid transform (rotation + translation), got {T.tolist()}")
-    return T
+    return check_rigid_transform(_finite_matrix(T, name, (4, 4)), name)
 
 
 def _poses_by_id(poses, what: str) -> dict[int, np.ndarray]:
@@ -50,8 +47,10 @@ def _poses_by_id(poses, what: str) -> dict[int, np.ndarray]:
         items = []
         for o in poses:
             if not (hasattr(o, "id") and hasattr(o, "T_cam_marker")):
-                raise ValueError(f"{what} takes marker observations (with .id and .T_cam_marker) or a mapping "
-                                 f"id -> T_cam_marker, got {o!r}")
+                raise ValueError(
+                    f"{what} takes marker observations (with .id and .T_cam_marker) or a mapping "
+                    f"id -> T_cam_marker, got {o!r}"
+                )
             items.append((o.id, o.T_cam_marker))
     return {int(i): _check_transform(T, f"T_cam_marker of marker {i}") for i, T in items}
 
@@ -75,8 +74,9 @@ class MarkerPoseAverager:
     ``flips_resolved``), so that a flip neither restarts the window nor enters it.
     """
 
-    def __init__(self, window: int = 10, *, jump_position_m: float = 0.05,
-                 jump_angle_rad: float = math.radians(10.0)) -> None:
+    def __init__(
+        self, window: int = 10, *, jump_position_m: float = 0.05, jump_angle_rad: float = math.radians(10.0)
+    ) -> None:
         if not isinstance(window, (int, np.integer)) or isinstance(window, bool) or window < 1:
             raise ValueError(f"window must be an integer number of frames >= 1, got {window!r}")
         for name, value in (("jump_position_m", jump_position_m), ("jump_angle_rad", jump_angle_rad)):
@@ -95,9 +95,15 @@ class MarkerPoseAverager:
         if not isinstance(poses, Mapping):
             poses = list(poses)
         frame = _poses_by_id(poses, "MarkerPoseAverager.update")
-        alternatives = {} if isinstance(poses, Mapping) else {
-            o.id: o.T_cam_marker_alternative for o in poses
-            if getattr(o, "ambiguous", False) and getattr(o, "T_cam_marker_alternative", None) is not None}
+        alternatives = (
+            {}
+            if isinstance(poses, Mapping)
+            else {
+                o.id: o.T_cam_marker_alternative
+                for o in poses
+                if getattr(o, "ambiguous", False) and getattr(o, "T_cam_marker_alternative", None) is not None
+            }
+        )
         for lost in set(self._history) - set(frame):
             del self._history[lost]
             del self._average[lost]
@@ -129,8 +135,10 @@ class MarkerPoseAverager:
         self._average.clear()
 
     def _jumped(self, average: np.ndarray, T: np.ndarray) -> bool:
-        return (np.linalg.norm(T[:3, 3] - average[:3, 3]) > self.jump_position_m
-                or _rotation_angle(average, T) > self.jump_angle_rad)
+        return (
+            np.linalg.norm(T[:3, 3] - average[:3, 3]) > self.jump_position_m
+            or _rotation_angle(average, T) > self.jump_angle_rad
+        )
 
 
 def _rotation_angle(Ta: np.ndarray, Tb: np.ndarray) -> float:
@@ -208,8 +216,9 @@ class TargetEstimator:
             if marker_id == self.tool_id or marker_id in self.ooi_ids:
                 previous = self._last.get(marker_id)
                 if previous is not None and t_ns < previous[0]:
-                    raise ValueError(f"marker {marker_id}: frame time {t_ns} ns is older than its last sighting "
-                                     f"at {previous[0]} ns")
+                    raise ValueError(
+                        f"marker {marker_id}: frame time {t_ns} ns is older than its last sighting at {previous[0]} ns"
+                    )
                 self._last[marker_id] = (t_ns, T)
         return self.state(t_ns)
 
@@ -234,8 +243,13 @@ class TargetEstimator:
 
         def marker(track: MarkerTrack) -> dict:
             position, quaternion = _pose_fields(track.T_cam_marker)
-            return {"id": track.id, "position": position, "quaternion": quaternion, "valid": track.valid,
-                    "age_ms": None if track.age_ns is None else track.age_ns / 1e6}
+            return {
+                "id": track.id,
+                "position": position,
+                "quaternion": quaternion,
+                "valid": track.valid,
+                "age_ms": None if track.age_ns is None else track.age_ns / 1e6,
+            }
 
         position, quaternion = _pose_fields(s.T_cam_ooi)
         return {

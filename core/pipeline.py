@@ -29,7 +29,7 @@ import numpy as np
 
 from core.fusion import FusionOutput, FusionParams, FusionSource, PoseFusion, Prefilter
 from core.kinematics import DHChain
-from core.se3 import matrix_from_quat, quat_from_matrix, transform_inverse
+from core.se3 import quat_from_matrix, transform_inverse
 
 # Mode names and HALT reason bits are the public vocabulary of ``health``.
 HALT, SLAM_ONLY, MARKER_ONLY, FUSED = "HALT", "SLAM_ONLY", "MARKER_ONLY", "FUSED"
@@ -96,7 +96,7 @@ class PipelineInputs:
     external_halt: bool = False
 
     @classmethod
-    def empty(cls, params: PipelineParams) -> "PipelineInputs":
+    def empty(cls, params: PipelineParams) -> PipelineInputs:
         n = params.chain.n_joints
         return cls(0, np.zeros(n), np.zeros(n, bool), {s.name: SourceSample() for s in params.sources})
 
@@ -144,8 +144,11 @@ class Pipeline:
         by_name = {s.name: s for s in params.sources}
         fused = [by_name[n] for n in params.preferred if n in by_name]
         self.fused_names = tuple(s.name for s in fused)
-        self.fusion = PoseFusion(params.fusion, [FusionSource(s.name, s.epsilon_calib, s.prefilter) for s in fused]) \
-            if fused else None
+        self.fusion = (
+            PoseFusion(params.fusion, [FusionSource(s.name, s.epsilon_calib, s.prefilter) for s in fused])
+            if fused
+            else None
+        )
         self._f_available = [False] * len(fused)
         self._f_t_ns = [0] * len(fused)
         self._f_T = [self.outputs.sources[n].T_base_tcp for n in self.fused_names]
@@ -227,9 +230,11 @@ class Pipeline:
             xy, xz, yz = k * qx * qy, k * qx * qz, k * qy * qz
             wx, wy, wz = k * qw * qx, k * qw * qy, k * qw * qz
             Tws = self._T_world_sensor
-            Tws[:3] = ((1.0 - yy - zz, xy - wz, xz + wy, px),
-                       (xy + wz, 1.0 - xx - zz, yz - wx, py),
-                       (xz - wy, yz + wx, 1.0 - xx - yy, pz))
+            Tws[:3] = (
+                (1.0 - yy - zz, xy - wz, xz + wy, px),
+                (xy + wz, 1.0 - xx - zz, yz - wx, py),
+                (xz - wy, yz + wx, 1.0 - xx - yy, pz),
+            )
             T_out = est.T_base_tcp
             np.matmul(s.T_base_world, Tws, out=self._tmp)
             np.matmul(self._tmp, self._T_sensor_tcp[s.name], out=T_out)

@@ -22,6 +22,7 @@ Pure computation: numpy only, no I/O, no state.
 from __future__ import annotations
 
 import math
+
 import numpy as np
 
 __all__ = [
@@ -47,12 +48,20 @@ __all__ = [
     "transform_compose",
     "transform_point",
     "rotation_angle",
+    "RIGID_TOL",
+    "rotation_problem",
+    "rigid_transform_problem",
+    "check_rigid_transform",
 ]
 
 #: A quaternion whose norm is below this is treated as zero (cannot be normalised).
 QUAT_MIN_NORM = 1e-12
 #: |cos(b)| below this counts as gimbal lock in :func:`euler_xyz_from_matrix`.
 GIMBAL_LOCK_TOL = 1e-10
+#: Tolerance of :func:`rigid_transform_problem` on |RᵀR − I| and on the last row: a rotation
+#: typed from a drawing or written with five or six significant digits passes (and is then
+#: made exact by :func:`check_rigid_transform`); a scaled, sheared or mirrored one does not.
+RIGID_TOL = 1e-4
 #: Below this rotation angle (rad) the SE(3) coefficients use their Taylor series.
 _SERIES_ANGLE = 1e-2
 
@@ -65,12 +74,12 @@ def _as_array(x, name: str, tail: tuple[int, ...], *, finite: bool = True) -> np
     try:
         a = np.asarray(x, dtype=_f64)
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"{name}: expected a numeric array of shape (..., "
-                         f"{', '.join(map(str, tail))}), got {type(x).__name__}") from exc
+        raise ValueError(
+            f"{name}: expected a numeric array of shape (..., {', '.join(map(str, tail))}), got {type(x).__name__}"
+        ) from exc
     k = len(tail)
-    if a.ndim < k or a.shape[a.ndim - k:] != tail:
-        raise ValueError(f"{name}: expected shape (..., {', '.join(map(str, tail))}), "
-                         f"got shape {a.shape}")
+    if a.ndim < k or a.shape[a.ndim - k :] != tail:
+        raise ValueError(f"{name}: expected shape (..., {', '.join(map(str, tail))}), got shape {a.shape}")
     if finite and not np.isfinite(a).all():
         raise ValueError(f"{name} contains NaN or infinite values")
     return a
@@ -79,8 +88,7 @@ def _as_array(x, name: str, tail: tuple[int, ...], *, finite: bool = True) -> np
 def _bad_quat(norm: float, name: str = "quaternion") -> ValueError:
     if not math.isfinite(norm):
         return ValueError(f"{name} contains NaN or infinite values")
-    return ValueError(f"{name} has norm {norm:.3g} (below {QUAT_MIN_NORM:g}); "
-                      "a zero quaternion is not a rotation")
+    return ValueError(f"{name} has norm {norm:.3g} (below {QUAT_MIN_NORM:g}); a zero quaternion is not a rotation")
 
 
 def _canonical_sign(q: np.ndarray) -> np.ndarray:
@@ -124,9 +132,7 @@ def _rows_from_quat(w, x, y, z):
     xx, yy, zz = x * x * s, y * y * s, z * z * s
     xy, xz, yz = x * y * s, x * z * s, y * z * s
     wx, wy, wz = w * x * s, w * y * s, w * z * s
-    return (1.0 - yy - zz, xy - wz, xz + wy,
-            xy + wz, 1.0 - xx - zz, yz - wx,
-            xz - wy, yz + wx, 1.0 - xx - yy)
+    return (1.0 - yy - zz, xy - wz, xz + wy, xy + wz, 1.0 - xx - zz, yz - wx, xz - wy, yz + wx, 1.0 - xx - yy)
 
 
 # ----------------------------------------------------------------------- quaternions
@@ -149,12 +155,15 @@ def quat_from_matrix(R) -> np.ndarray:
     r10, r11, r12 = R[..., 1, 0], R[..., 1, 1], R[..., 1, 2]
     r20, r21, r22 = R[..., 2, 0], R[..., 2, 1], R[..., 2, 2]
     tr = r00 + r11 + r22
-    cand = np.stack([
-        np.stack([1.0 + tr, r21 - r12, r02 - r20, r10 - r01], axis=-1),
-        np.stack([r21 - r12, 1.0 + r00 - r11 - r22, r01 + r10, r02 + r20], axis=-1),
-        np.stack([r02 - r20, r01 + r10, 1.0 - r00 + r11 - r22, r12 + r21], axis=-1),
-        np.stack([r10 - r01, r02 + r20, r12 + r21, 1.0 - r00 - r11 + r22], axis=-1),
-    ], axis=-2)  # (..., 4 candidates, 4)
+    cand = np.stack(
+        [
+            np.stack([1.0 + tr, r21 - r12, r02 - r20, r10 - r01], axis=-1),
+            np.stack([r21 - r12, 1.0 + r00 - r11 - r22, r01 + r10, r02 + r20], axis=-1),
+            np.stack([r02 - r20, r01 + r10, 1.0 - r00 + r11 - r22, r12 + r21], axis=-1),
+            np.stack([r10 - r01, r02 + r20, r12 + r21, 1.0 - r00 - r11 + r22], axis=-1),
+        ],
+        axis=-2,
+    )  # (..., 4 candidates, 4)
     choice = np.argmax(np.stack([tr, r00, r11, r22], axis=-1), axis=-1)
     q = np.take_along_axis(cand, choice[..., None, None], axis=-2)[..., 0, :]
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
@@ -207,22 +216,30 @@ def quat_multiply(q1, q2) -> np.ndarray:
 
     Inputs are not normalised (the product of unit quaternions is unit).
     """
-    if (type(q1) is np.ndarray and type(q2) is np.ndarray
-            and q1.shape == (4,) and q2.shape == (4,)):
+    if type(q1) is np.ndarray and type(q2) is np.ndarray and q1.shape == (4,) and q2.shape == (4,):
         w1, x1, y1, z1 = q1.tolist()
         w2, x2, y2, z2 = q2.tolist()
-        return np.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-                         w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                         w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-                         w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+        return np.array(
+            [
+                w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+                w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+                w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+            ]
+        )
     q1 = _as_array(q1, "q1", (4,), finite=False)
     q2 = _as_array(q2, "q2", (4,), finite=False)
     w1, x1, y1, z1 = q1[..., 0], q1[..., 1], q1[..., 2], q1[..., 3]
     w2, x2, y2, z2 = q2[..., 0], q2[..., 1], q2[..., 2], q2[..., 3]
-    return np.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-                     w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-                     w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2], axis=-1)
+    return np.stack(
+        [
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        ],
+        axis=-1,
+    )
 
 
 def quat_angle(q1, q2) -> float | np.ndarray:
@@ -304,7 +321,7 @@ def euler_xyz_from_matrix(R) -> np.ndarray:
     across b = ±π/2 — use quaternions or matrices.
     """
     R = _as_array(R, "rotation matrix", (3, 3))
-    r01, r02 = R[..., 0, 1], R[..., 0, 2]
+    r02 = R[..., 0, 2]
     r10, r11, r12 = R[..., 1, 0], R[..., 1, 1], R[..., 1, 2]
     r20, r21, r22 = R[..., 2, 0], R[..., 2, 1], R[..., 2, 2]
     cb = np.hypot(r12, r22)
@@ -328,10 +345,15 @@ def quat_from_euler_xyz(angles) -> np.ndarray:
     ca, cb, cc = c[..., 0], c[..., 1], c[..., 2]
     sa, sb, sc = s[..., 0], s[..., 1], s[..., 2]
     # q = qx(a) ⊗ qy(b) ⊗ qz(c)
-    q = np.stack([ca * cb * cc - sa * sb * sc,
-                  sa * cb * cc + ca * sb * sc,
-                  ca * sb * cc - sa * cb * sc,
-                  ca * cb * sc + sa * sb * cc], axis=-1)
+    q = np.stack(
+        [
+            ca * cb * cc - sa * sb * sc,
+            sa * cb * cc + ca * sb * sc,
+            ca * sb * cc - sa * cb * sc,
+            ca * cb * sc + sa * sb * cc,
+        ],
+        axis=-1,
+    )
     return _canonical_sign(q)
 
 
@@ -350,8 +372,8 @@ def so3_exp(rotvec) -> np.ndarray:
     """
     w = _as_array(rotvec, "rotation vector", (3,))
     th = np.linalg.norm(w, axis=-1)
-    A = np.sinc(th / np.pi)                     # sin θ / θ
-    B = 0.5 * np.sinc(th / (2 * np.pi)) ** 2    # (1 - cos θ) / θ²
+    A = np.sinc(th / np.pi)  # sin θ / θ
+    B = 0.5 * np.sinc(th / (2 * np.pi)) ** 2  # (1 - cos θ) / θ²
     C = np.cos(th)
     x, y, z = w[..., 0], w[..., 1], w[..., 2]
     R = np.empty(w.shape[:-1] + (3, 3))
@@ -433,8 +455,9 @@ def se3_log(T) -> np.ndarray:
     w = so3_log(T[..., :3, :3])
     p = T[..., :3, 3]
     th = np.linalg.norm(w, axis=-1)
-    D = _series_or(th, lambda t: (1.0 - 0.5 * t * np.cos(0.5 * t) / np.sin(0.5 * t)) / (t * t),
-                   1 / 12, 1 / 720, 1 / 30240)
+    D = _series_or(
+        th, lambda t: (1.0 - 0.5 * t * np.cos(0.5 * t) / np.sin(0.5 * t)) / (t * t), 1 / 12, 1 / 720, 1 / 30240
+    )
     wxp = np.cross(w, p)
     v = p - 0.5 * wxp + D[..., None] * np.cross(w, wxp)
     return np.concatenate([v, w], axis=-1)
@@ -459,14 +482,14 @@ def transform_from_pose(p, q) -> np.ndarray:
 
     ``q`` is normalised; ValueError on NaN/inf in p or q, or a zero quaternion.
     """
-    if (type(p) is np.ndarray and type(q) is np.ndarray
-            and p.shape == (3,) and q.shape == (4,)):
+    if type(p) is np.ndarray and type(q) is np.ndarray and p.shape == (3,) and q.shape == (4,):
         x, y, z = p.tolist()
         if not math.isfinite(x + y + z):
             raise ValueError("position contains NaN or infinite values")
         r = _rows_from_quat(*q.tolist())
-        return np.array((r[0], r[1], r[2], x, r[3], r[4], r[5], y,
-                         r[6], r[7], r[8], z, 0.0, 0.0, 0.0, 1.0)).reshape(4, 4)
+        return np.array((r[0], r[1], r[2], x, r[3], r[4], r[5], y, r[6], r[7], r[8], z, 0.0, 0.0, 0.0, 1.0)).reshape(
+            4, 4
+        )
     p = _as_array(p, "position", (3,))
     return make_transform(matrix_from_quat(q), p)
 
@@ -486,10 +509,26 @@ def transform_inverse(T) -> np.ndarray:
     inverse; assumes an orthonormal R). Not checked for NaN (hot path)."""
     if type(T) is np.ndarray and T.shape == (4, 4):
         (a, b, c, x), (d, e, f, y), (g, h, i, z), _ = T.tolist()
-        return np.array((a, d, g, -(a * x + d * y + g * z),
-                         b, e, h, -(b * x + e * y + h * z),
-                         c, f, i, -(c * x + f * y + i * z),
-                         0.0, 0.0, 0.0, 1.0)).reshape(4, 4)
+        return np.array(
+            (
+                a,
+                d,
+                g,
+                -(a * x + d * y + g * z),
+                b,
+                e,
+                h,
+                -(b * x + e * y + h * z),
+                c,
+                f,
+                i,
+                -(c * x + f * y + i * z),
+                0.0,
+                0.0,
+                0.0,
+                1.0,
+            )
+        ).reshape(4, 4)
     T = _as_array(T, "transform", (4, 4), finite=False)
     Rt = np.swapaxes(T[..., :3, :3], -1, -2)
     out = np.zeros(T.shape)
@@ -518,3 +557,55 @@ def transform_point(T, p) -> np.ndarray:
     T = _as_array(T, "transform", (4, 4), finite=False)
     p = _as_array(p, "point", (3,), finite=False)
     return (T[..., :3, :3] @ p[..., None])[..., 0] + T[..., :3, 3]
+
+
+def rotation_problem(R) -> str | None:
+    """Why ``R`` is not a proper 3x3 rotation, in words (``None``: it is one, within
+    :data:`RIGID_TOL`)."""
+    a = np.asarray(R)
+    if a.shape != (3, 3):
+        return f"expected a 3x3 matrix, got shape {a.shape}"
+    try:
+        a = a.astype(np.float64)
+    except (TypeError, ValueError):
+        return "expected a matrix of numbers"
+    if not np.all(np.isfinite(a)):
+        return "NaN or infinite entries"
+    ortho = float(np.abs(a.T @ a - np.eye(3)).max())
+    det = float(np.linalg.det(a))
+    if ortho > RIGID_TOL or det < 0:
+        return f"|RᵀR − I| = {ortho:.2e}, det R = {det:.3f}"
+    return None
+
+
+def rigid_transform_problem(T) -> str | None:
+    """Why ``T`` is not a rigid transform ``[R p; 0 0 0 1]`` with R a proper rotation, in
+    words (``None``: it is one, within :data:`RIGID_TOL`)."""
+    a = np.asarray(T)
+    if a.shape != (4, 4):
+        return f"expected a 4x4 matrix, got shape {a.shape}"
+    problem = rotation_problem(a[:3, :3])
+    if problem is not None:
+        return problem
+    a = a.astype(np.float64)
+    if not np.all(np.isfinite(a)):
+        return "NaN or infinite entries"
+    if np.abs(a[3] - (0.0, 0.0, 0.0, 1.0)).max() > RIGID_TOL:
+        return f"last row {a[3].tolist()}"
+    return None
+
+
+def check_rigid_transform(T, name: str) -> np.ndarray:
+    """``T`` as a float64 copy made exactly rigid (R the nearest rotation, last row exact);
+    ``ValueError`` naming ``name`` and the problem when it is not rigid within
+    :data:`RIGID_TOL`."""
+    problem = rigid_transform_problem(T)
+    if problem is not None:
+        raise ValueError(f"{name} must be a rigid transform [R p; 0 0 0 1] with R a rotation ({problem})")
+    a = np.array(T, dtype=np.float64)
+    R = a[:3, :3]
+    if np.abs(R.T @ R - np.eye(3)).max() > 1e-12:  # exact input stays bit for bit as given
+        U, _, Vt = np.linalg.svd(R)
+        a[:3, :3] = U @ Vt  # det > 0 here: the check refused reflections
+    a[3] = (0.0, 0.0, 0.0, 1.0)
+    return a

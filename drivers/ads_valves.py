@@ -57,7 +57,7 @@ class AdsStatus(StatusBits):
 class AdsValvesConfig(ValveLinkConfig):
     ams_net_id: str = Field(default="127.0.0.1.1.1", pattern=AMS_NET_ID)
     ams_port: int = Field(default=851, ge=1, le=65535)  # 851: TwinCAT 3 PLC runtime 1
-    ip_address: str | None = None                        # route target "host" or "host:port"; default from ams_net_id
+    ip_address: str | None = None  # route target "host" or "host:port"; default from ams_net_id
     local_ams_net_id: str | None = Field(default=None, pattern=AMS_NET_ID)  # Linux only
     heartbeat_symbol: str = "GVL_Valves.nHeartbeat"
     enable_symbol: str = "GVL_Valves.bEnable"
@@ -73,7 +73,7 @@ class AdsValvesConfig(ValveLinkConfig):
         return v
 
     @model_validator(mode="after")
-    def _distinct(self) -> "AdsValvesConfig":
+    def _distinct(self) -> AdsValvesConfig:
         written = {"heartbeat_symbol": self.heartbeat_symbol, "enable_symbol": self.enable_symbol}
         for i, ch in enumerate(self.channels):
             written[f"channels[{i}].symbol"] = ch.symbol
@@ -105,8 +105,10 @@ def import_pyads() -> Any:
     try:
         import pyads
     except ImportError as exc:
-        raise RuntimeError("the ads_valves driver needs pyads, an optional extra: "
-                           f"pip install 'hdlr-gateway[ads]' (import failed: {exc})") from None
+        raise RuntimeError(
+            "the ads_valves driver needs pyads, an optional extra: "
+            f"pip install 'hdlr-gateway[ads]' (import failed: {exc})"
+        ) from None
     return pyads
 
 

@@ -14,12 +14,13 @@ measurement:
   square), each refined by ``solvePnPRefineLM``; an observation is flagged ``ambiguous``
   when the two solutions reproject almost equally well (the classic planar flip:
   orientation uncertain, position nearly the same) and carries both.
-- :class:`core.markers.MarkerPoseAverager` (pure, re-exported here) — a per-id sliding window over frames (positions: mean,
-  rotations: Markley's quaternion average, ``scipy.spatial.transform.Rotation.mean``),
-  restarted when an id is lost or its pose jumps; of an ambiguous observation it takes
-  the pose consistent with the window.
-- :class:`core.markers.TargetEstimator` (pure, re-exported here) — tool and OOI poses, ``T_tool_ooi``, the tool→OOI position error
-  in the camera and in the tool frame, validity and age, and the Zenoh ``target`` message.
+- :class:`core.markers.MarkerPoseAverager` (pure, re-exported here) — a per-id sliding
+  window over frames (positions: mean, rotations: Markley's quaternion average,
+  ``scipy.spatial.transform.Rotation.mean``), restarted when an id is lost or its pose
+  jumps; of an ambiguous observation it takes the pose consistent with the window.
+- :class:`core.markers.TargetEstimator` (pure, re-exported here) — tool and OOI poses,
+  ``T_tool_ooi``, the tool→OOI position error in the camera and in the tool frame,
+  validity and age, and the Zenoh ``target`` message.
 
 Marker frame (OpenCV's): origin at the marker centre, x to the right of the printed marker,
 y up, z out of the printed face towards the viewer.  ``T_cam_marker`` maps marker
@@ -69,15 +70,14 @@ sharp images, so a camera whose images are much blurrier can pass its own
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Mapping
 
 import cv2
 import numpy as np
 from scipy.ndimage import map_coordinates
 
-from core.markers import (MarkerPoseAverager, MarkerTrack, TargetEstimator, TargetState,  # noqa: F401 (re-exported)
-                          _finite_matrix)
+from core.markers import MarkerPoseAverager, MarkerTrack, TargetEstimator, TargetState, _finite_matrix  # noqa: F401 (re-exported)
 
 __all__ = [
     "CornerBias",
@@ -162,8 +162,9 @@ def marker_object_points(size_m: float) -> np.ndarray:
     return np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
 
 
-def fit_marker_edges(gray: np.ndarray, corners: np.ndarray, cells_per_side: int, *,
-                     iterations: int = 2, min_contrast: float = 10.0) -> np.ndarray | None:
+def fit_marker_edges(
+    gray: np.ndarray, corners: np.ndarray, cells_per_side: int, *, iterations: int = 2, min_contrast: float = 10.0
+) -> np.ndarray | None:
     """Corners (4, 2) of the marker's black square refitted to its four outer edges.
 
     Written here because OpenCV's refinements leave 0.1-0.5 px of edge-phase-dependent
@@ -188,7 +189,7 @@ def fit_marker_edges(gray: np.ndarray, corners: np.ndarray, cells_per_side: int,
     hi = np.minimum(hi, (gray.shape[1], gray.shape[0]))
     if np.any(hi - lo < 8):
         return None
-    patch = gray[lo[1]:hi[1], lo[0]:hi[0]].astype(np.float64)
+    patch = gray[lo[1] : hi[1], lo[0] : hi[0]].astype(np.float64)
     c = corners - lo
     for _ in range(iterations):
         centre = c.mean(axis=0)
@@ -214,11 +215,11 @@ def fit_marker_edges(gray: np.ndarray, corners: np.ndarray, cells_per_side: int,
         P = np.concatenate([a + t[:, None] * d for a, d, t in zip(starts, directions, along)])
         N = np.concatenate([np.broadcast_to(n, (t.size, 2)) for n, t in zip(normals, along)])
         Q = P[:, None, :] + s[None, :, None] * N[:, None, :]
-        I = map_coordinates(patch, [Q[..., 1].ravel(), Q[..., 0].ravel()], order=1, mode="nearest")
-        I = I.reshape(Q.shape[:2])
+        intensity = map_coordinates(patch, [Q[..., 1].ravel(), Q[..., 0].ravel()], order=1, mode="nearest")
+        intensity = intensity.reshape(Q.shape[:2])
         lines = []
         for edge in np.split(np.arange(P.shape[0]), np.cumsum([t.size for t in along])[:-1]):
-            profiles = I[edge]
+            profiles = intensity[edge]
             dark, bright = np.median(profiles[:, 0]), np.median(profiles[:, -1])
             if bright - dark < min_contrast:
                 return None
@@ -298,24 +299,41 @@ class MarkerDetector:
     quad search accepts; keep it above ~7x the sensor noise.
     """
 
-    def __init__(self, K, dist=None, *, dictionary: str = "DICT_4X4_50", refinement: str = "apriltag",
-                 marker_sizes: Mapping[int, float] | None = None, default_size_m: float | None = 0.1,
-                 corner_bias: CornerBias | None = None, refine_lm: bool = True,
-                 ambiguity_margin_px: float = 0.3, apriltag_min_contrast: int = 30) -> None:
+    def __init__(
+        self,
+        K,
+        dist=None,
+        *,
+        dictionary: str = "DICT_4X4_50",
+        refinement: str = "apriltag",
+        marker_sizes: Mapping[int, float] | None = None,
+        default_size_m: float | None = 0.1,
+        corner_bias: CornerBias | None = None,
+        refine_lm: bool = True,
+        ambiguity_margin_px: float = 0.3,
+        apriltag_min_contrast: int = 30,
+    ) -> None:
         self.K = _finite_matrix(K, "K (camera matrix)", (3, 3))
         if self.K[0, 0] <= 0 or self.K[1, 1] <= 0 or np.any(self.K[2] != (0.0, 0.0, 1.0)):
-            raise ValueError(f"K must be a camera matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0, "
-                             f"got {self.K.tolist()}")
+            raise ValueError(
+                f"K must be a camera matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0, "
+                f"got {self.K.tolist()}"
+            )
         if dist is None:
             self.dist = np.zeros(5)
         else:
             d = np.asarray(dist, dtype=float).reshape(-1)
             if d.size not in (4, 5, 8, 12, 14) or not np.all(np.isfinite(d)):
-                raise ValueError(f"dist must hold 4, 5, 8, 12 or 14 finite coefficients in OpenCV's order "
-                                 f"(k1 k2 p1 p2 [k3 ...]), got {d.tolist()}")
+                raise ValueError(
+                    f"dist must hold 4, 5, 8, 12 or 14 finite coefficients in OpenCV's order "
+                    f"(k1 k2 p1 p2 [k3 ...]), got {d.tolist()}"
+                )
             self.dist = d
-        if not isinstance(dictionary, str) or not dictionary.startswith("DICT_") \
-                or not isinstance(getattr(cv2.aruco, dictionary, None), int):
+        if (
+            not isinstance(dictionary, str)
+            or not dictionary.startswith("DICT_")
+            or not isinstance(getattr(cv2.aruco, dictionary, None), int)
+        ):
             known = sorted(n for n in dir(cv2.aruco) if n.startswith("DICT_"))
             raise ValueError(f"unknown ArUco dictionary {dictionary!r}; OpenCV knows {', '.join(known)}")
         if refinement not in REFINEMENTS:
@@ -336,8 +354,9 @@ class MarkerDetector:
         params = cv2.aruco.DetectorParameters()
         params.cornerRefinementMethod = REFINEMENTS[refinement]
         if not isinstance(apriltag_min_contrast, (int, np.integer)) or not 0 <= apriltag_min_contrast <= 255:
-            raise ValueError(f"apriltag_min_contrast must be a grey-level difference 0..255, "
-                             f"got {apriltag_min_contrast!r}")
+            raise ValueError(
+                f"apriltag_min_contrast must be a grey-level difference 0..255, got {apriltag_min_contrast!r}"
+            )
         # OpenCV's default (5 grey levels) lets sensor noise of sigma 2-4 form thousands of
         # candidate clusters in the AprilTag quad search: 300-400 ms per 1280x720 frame instead
         # of 10-13 ms (measured), with the same corners on the marker.
@@ -387,16 +406,24 @@ class MarkerDetector:
         corners = _finite_matrix(corners, "corners", (4, 2))
         object_points = marker_object_points(size_m)
         image_points = corners.reshape(4, 1, 2)
-        n, rvecs, tvecs, _errors = cv2.solvePnPGeneric(object_points, image_points, self.K, self.dist,
-                                                       flags=cv2.SOLVEPNP_IPPE_SQUARE)
+        n, rvecs, tvecs, _errors = cv2.solvePnPGeneric(
+            object_points, image_points, self.K, self.dist, flags=cv2.SOLVEPNP_IPPE_SQUARE
+        )
         if n == 0:
             return None
         # Ambiguity is judged on IPPE's own two solutions: LM started from the worse one can
         # slide into the better one and would hide the flip.
         solutions = sorted(
-            ((self._rms_error(object_points, corners, r, t), np.asarray(r, dtype=float).reshape(3, 1),
-              np.asarray(t, dtype=float).reshape(3, 1)) for r, t in zip(rvecs, tvecs)),
-            key=lambda s: s[0])
+            (
+                (
+                    self._rms_error(object_points, corners, r, t),
+                    np.asarray(r, dtype=float).reshape(3, 1),
+                    np.asarray(t, dtype=float).reshape(3, 1),
+                )
+                for r, t in zip(rvecs, tvecs)
+            ),
+            key=lambda s: s[0],
+        )
         best_error, rvec, tvec = solutions[0]
         alternative_error = solutions[1][0] if len(solutions) > 1 else math.inf
         ambiguous = alternative_error - best_error < self.ambiguity_margin_px
@@ -409,13 +436,20 @@ class MarkerDetector:
         if len(solutions) > 1 and solutions[1][2][2, 0] > 0.0:
             _, rvec_alt, tvec_alt = solutions[1]
             if self.refine_lm:
-                rvec_alt, tvec_alt = cv2.solvePnPRefineLM(object_points, image_points, self.K, self.dist,
-                                                          rvec_alt, tvec_alt)
+                rvec_alt, tvec_alt = cv2.solvePnPRefineLM(
+                    object_points, image_points, self.K, self.dist, rvec_alt, tvec_alt
+                )
             T_alternative = _transform_from_rt(rvec_alt, tvec_alt)
         return MarkerObservation(
-            id=int(marker_id), corners=corners, T_cam_marker=_transform_from_rt(rvec, tvec),
-            reprojection_error_px=float(best_error), ambiguous=bool(ambiguous), size_m=float(size_m),
-            alternative_error_px=float(alternative_error), T_cam_marker_alternative=T_alternative)
+            id=int(marker_id),
+            corners=corners,
+            T_cam_marker=_transform_from_rt(rvec, tvec),
+            reprojection_error_px=float(best_error),
+            ambiguous=bool(ambiguous),
+            size_m=float(size_m),
+            alternative_error_px=float(alternative_error),
+            T_cam_marker_alternative=T_alternative,
+        )
 
     def _rms_error(self, object_points, corners, rvec, tvec) -> float:
         projected, _ = cv2.projectPoints(object_points, rvec, tvec, self.K, self.dist)
@@ -426,8 +460,10 @@ class MarkerDetector:
         if not isinstance(gray, np.ndarray):
             raise ValueError(f"image must be a numpy array, got {type(gray).__name__}")
         if gray.ndim != 2:
-            raise ValueError(f"image must be grey (H, W), got shape {gray.shape}; convert colour images with "
-                             f"cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)")
+            raise ValueError(
+                f"image must be grey (H, W), got shape {gray.shape}; convert colour images with "
+                f"cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)"
+            )
         if gray.dtype != np.uint8:
             raise ValueError(f"image must be uint8 grey levels, got dtype {gray.dtype}")
         if gray.shape[0] < 8 or gray.shape[1] < 8:

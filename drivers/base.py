@@ -14,8 +14,9 @@ import asyncio
 import enum
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable, ClassVar, Protocol
+from typing import Any, ClassVar, Protocol
 
 from pydantic import BaseModel, ConfigDict
 
@@ -103,7 +104,7 @@ class Backoff:
         self.current_s = 0.0
 
 
-async def cancel_and_wait(task: "asyncio.Task | None") -> None:
+async def cancel_and_wait(task: asyncio.Task | None) -> None:
     """Cancel a driver's task and wait until it has ended; nothing it raises escapes."""
     if task is None:
         return

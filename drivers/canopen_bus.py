@@ -12,7 +12,8 @@ import logging
 import socket
 import threading
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import can
 import canopen
@@ -71,8 +72,14 @@ class BusListener(can.Listener):
 class SyncProducer(threading.Thread):
     """SYNC (zero-length frame) to absolute deadlines; a send error ends it and is reported."""
 
-    def __init__(self, network: canopen.Network, cob_id: int, period_s: float, on_fault: Callable[[str], None],
-                 name: str = "canopen-sync") -> None:
+    def __init__(
+        self,
+        network: canopen.Network,
+        cob_id: int,
+        period_s: float,
+        on_fault: Callable[[str], None],
+        name: str = "canopen-sync",
+    ) -> None:
         super().__init__(name=name, daemon=True)
         self.network, self.cob_id, self.period_ns, self.on_fault = network, cob_id, int(period_s * 1e9), on_fault
         self.halt = threading.Event()

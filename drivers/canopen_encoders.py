@@ -84,7 +84,7 @@ class _Channel:
     job: concurrent.futures.Future | None = None
     next_config_ns: int = 0
     backoff: Backoff = field(default_factory=lambda: Backoff(0.0, 0.0))  # replaced in _make_channel
-    problem: str = ""        # why the node is not configured
+    problem: str = ""  # why the node is not configured
     wrong_device: str = ""
     nmt_state: int | None = None
     last_hb_ns: int = 0
@@ -96,9 +96,24 @@ class _Channel:
     position: float = math.nan
     velocity: float = math.nan
     valid: bool = False
-    counters: dict[str, int] = field(default_factory=lambda: dict.fromkeys(
-        ("pdos", "bad_frames", "late_frames", "bad_timestamps", "emcy", "nmt_changes", "heartbeat_losses",
-         "pdo_timeouts", "configs", "config_failures", "restarts"), 0))
+    counters: dict[str, int] = field(
+        default_factory=lambda: dict.fromkeys(
+            (
+                "pdos",
+                "bad_frames",
+                "late_frames",
+                "bad_timestamps",
+                "emcy",
+                "nmt_changes",
+                "heartbeat_losses",
+                "pdo_timeouts",
+                "configs",
+                "config_failures",
+                "restarts",
+            ),
+            0,
+        )
+    )
 
     @property
     def label(self) -> str:
@@ -139,8 +154,9 @@ class CanopenEncoders(Driver):
         self._reconnect_at_ns = 0
         self._reconnect_backoff = Backoff(config.reconnect_min_s, config.reconnect_max_s)
         self._connect_job: concurrent.futures.Future | None = None
-        self.counters = dict.fromkeys(("writes", "reconnects", "connect_failures", "bus_off", "bus_errors",
-                                       "restarted", "internal_errors"), 0)
+        self.counters = dict.fromkeys(
+            ("writes", "reconnects", "connect_failures", "bus_off", "bus_errors", "restarted", "internal_errors"), 0
+        )
         self._last_error = ""
         # mailbox record, preallocated
         self._n = 0
@@ -155,12 +171,13 @@ class CanopenEncoders(Driver):
         self._channels = self._build_channels()
         self._loop = asyncio.get_running_loop()
         self._executor = concurrent.futures.ThreadPoolExecutor(
-            max_workers=len(self._channels) + 1, thread_name_prefix=f"{self.name}-canopen")
+            max_workers=len(self._channels) + 1, thread_name_prefix=f"{self.name}-canopen"
+        )
         self.set_health(HealthState.STARTING, "opening the bus")
         self._running = True
         try:
             await asyncio.wait_for(self._initial_bringup(), cfg.start_timeout_s)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             pass  # nodes still configuring: the monitor carries on
         wrong = [f"{ch.label}: {ch.wrong_device}" for ch in self._channels if ch.wrong_device]
         if wrong:
@@ -187,8 +204,9 @@ class CanopenEncoders(Driver):
         self._stopping = True
         loop = asyncio.get_running_loop()
         if self._executor is not None:
-            pending = [f for f in [self._connect_job, *(ch.job for ch in self._channels)]
-                       if f is not None and not f.done()]
+            pending = [
+                f for f in [self._connect_job, *(ch.job for ch in self._channels)] if f is not None and not f.done()
+            ]
             await loop.run_in_executor(self._executor, self._close_network)  # ends SDO waits early
             if pending:  # each is bounded by the SDO timeout
                 await asyncio.wait([asyncio.wrap_future(f) for f in pending], timeout=5.0)
@@ -209,8 +227,10 @@ class CanopenEncoders(Driver):
         by_joint = {n.joint: n for n in cfg.nodes}
         unknown = [n.joint for n in cfg.nodes if n.joint not in names]
         if unknown:
-            raise ValueError(f"{self.name}: encoder node(s) for joint(s) {unknown} that the kinematics "
-                             f"does not have (joints: {', '.join(names)})")
+            raise ValueError(
+                f"{self.name}: encoder node(s) for joint(s) {unknown} that the kinematics "
+                f"does not have (joints: {', '.join(names)})"
+            )
         missing = [j for j in names if j not in by_joint]
         if missing:
             raise ValueError(f"{self.name}: joint(s) {missing} have no encoder node in nodes")
@@ -233,10 +253,14 @@ class CanopenEncoders(Driver):
         else:
             od = od406.cia406_dictionary(n.node_id, n)
         t = n.tpdo or cfg.tpdo
-        if od406.od_variable(od, od406.TPDO_COMM + t.number - 1, 1) is None or \
-                od406.od_variable(od, od406.TPDO_MAP + t.number - 1, 0) is None:
-            raise ValueError(f"{where}: the dictionary has no TPDO{t.number} (0x{od406.TPDO_COMM + t.number - 1:04X}"
-                             f" / 0x{od406.TPDO_MAP + t.number - 1:04X})")
+        if (
+            od406.od_variable(od, od406.TPDO_COMM + t.number - 1, 1) is None
+            or od406.od_variable(od, od406.TPDO_MAP + t.number - 1, 0) is None
+        ):
+            raise ValueError(
+                f"{where}: the dictionary has no TPDO{t.number} (0x{od406.TPDO_COMM + t.number - 1:04X}"
+                f" / 0x{od406.TPDO_MAP + t.number - 1:04X})"
+            )
         pos = od406.od_variable(od, od406.POSITION)
         if pos is None or not pos.pdo_mappable:
             raise ValueError(f"{where}: the dictionary has no PDO-mappable position value 0x6004")
@@ -249,8 +273,10 @@ class CanopenEncoders(Driver):
             mapped.append(speed)
         fmt = "<" + "".join(ODVariable.STRUCT_TYPES[v.data_type].format.lstrip("<") for v in mapped)
         if t.mode == "event_timer" and od406.od_variable(od, od406.TPDO_COMM + t.number - 1, 5) is None:
-            raise ValueError(f"{where}: event_timer mode but the dictionary has no event timer "
-                             f"0x{od406.TPDO_COMM + t.number - 1:04X} sub 5")
+            raise ValueError(
+                f"{where}: event_timer mode but the dictionary has no event timer "
+                f"0x{od406.TPDO_COMM + t.number - 1:04X} sub 5"
+            )
         cob = t.cob_id if t.cob_id is not None else (0x180 + 0x100 * (t.number - 1) + n.node_id)
         if t.cob_id is None and t.number > 4:
             raise ValueError(f"{where}: TPDO{t.number} has no predefined COB-ID; set tpdo.cob_id")
@@ -259,9 +285,18 @@ class CanopenEncoders(Driver):
         else:
             period = t.event_timer_ms if t.mode == "event_timer" else cfg.sync.period_ms * t.sync_every
             timeout_ms = max(10.0, 5 * period)
-        return _Channel(index=index, cfg=n, tpdo=t, od=od, cob_id=cob, mapped=mapped, frame=struct.Struct(fmt),
-                        pdo_timeout_ns=int(timeout_ms * 1e6), unwrap=od406.Unwrapper(n),
-                        backoff=Backoff(self.config.reconnect_min_s, self.config.reconnect_max_s))
+        return _Channel(
+            index=index,
+            cfg=n,
+            tpdo=t,
+            od=od,
+            cob_id=cob,
+            mapped=mapped,
+            frame=struct.Struct(fmt),
+            pdo_timeout_ns=int(timeout_ms * 1e6),
+            unwrap=od406.Unwrapper(n),
+            backoff=Backoff(self.config.reconnect_min_s, self.config.reconnect_max_s),
+        )
 
     # == bus (executor threads) ============================================================
     def _connect(self) -> bool:
@@ -340,9 +375,14 @@ class CanopenEncoders(Driver):
                 # PRE-OPERATIONAL (one bus, in order): forget the state, wait for OPERATIONAL.
                 with self._lock:
                     ch.nmt_state = None
-            map_tpdo(node, t.number, ch.cob_id, ch.mapped,
-                     od406.TRANS_EVENT if t.mode == "event_timer" else t.sync_every,
-                     t.event_timer_ms if t.mode == "event_timer" else None)
+            map_tpdo(
+                node,
+                t.number,
+                ch.cob_id,
+                ch.mapped,
+                od406.TRANS_EVENT if t.mode == "event_timer" else t.sync_every,
+                t.event_timer_ms if t.mode == "event_timer" else None,
+            )
             node.nmt.send_command(od406.NMT_START)
             if cfg.heartbeat_ms:
                 deadline = now() + int((2 * cfg.heartbeat_ms + cfg.sdo_timeout_ms) * 1e6)
@@ -447,6 +487,7 @@ class CanopenEncoders(Driver):
                     self._publish_locked(now, only=ch)
             except Exception as exc:  # nothing leaves a driver
                 self._internal_error(exc)
+
         return on_pdo
 
     def _heartbeat_cb(self, ch: _Channel):
@@ -473,6 +514,7 @@ class CanopenEncoders(Driver):
                         self._publish_locked(now)
             except Exception as exc:
                 self._internal_error(exc)
+
         return on_heartbeat
 
     def _emcy_cb(self, ch: _Channel):
@@ -493,6 +535,7 @@ class CanopenEncoders(Driver):
                         self._publish_locked(now)
             except Exception as exc:
                 self._internal_error(exc)
+
         return on_emcy
 
     def _internal_error(self, exc: Exception) -> None:
@@ -532,7 +575,7 @@ class CanopenEncoders(Driver):
         ``only``: a PDO of that joint arrived -- the others' validity is as the monitor last
         found it (at most ``monitor_period_ms`` old), which keeps a write per PDO cheap.
         """
-        for ch in (self._channels if only is None else (only,)):
+        for ch in self._channels if only is None else (only,):
             self._refresh_locked(ch, now)
         oldest, latest = 0, 0
         for ch in self._channels:
@@ -543,8 +586,13 @@ class CanopenEncoders(Driver):
                 oldest = t
         self.counters["writes"] += 1
         if self.ctx.output is not None:
-            self.ctx.output.write(oldest or latest or now, self._valid, positions=self._positions,
-                                  velocities=self._velocities, count=self.counters["writes"])
+            self.ctx.output.write(
+                oldest or latest or now,
+                self._valid,
+                positions=self._positions,
+                velocities=self._velocities,
+                count=self.counters["writes"],
+            )
 
     def _bus_down_locked(self, reason: str) -> None:
         """Mark the bus down and schedule the next connection attempt (exponential backoff:
@@ -593,19 +641,27 @@ class CanopenEncoders(Driver):
                 # OPERATIONAL but no TPDO long after configuration: the node lost its mapping
                 # (reset between our SDO writes, or by another master): configure it again.
                 quiet_ns = max(1_000_000_000, 10 * ch.pdo_timeout_ns) + int(ch.backoff.current_s * 1e9)
-                alive = not self._hb_timeout_ns or (ch.nmt_state == od406.NMT_OPERATIONAL
-                                                    and now - ch.last_hb_ns <= self._hb_timeout_ns)
+                alive = not self._hb_timeout_ns or (
+                    ch.nmt_state == od406.NMT_OPERATIONAL and now - ch.last_hb_ns <= self._hb_timeout_ns
+                )
                 if bus_up and ch.configured and alive and now - max(ch.last_pdo_ns, ch.configured_ns) > quiet_ns:
                     ch.configured = False
                     ch.problem = "no PDO after configuration"
                     ch.counters["restarts"] += 1
                     ch.backoff.failed()
                     ch.next_config_ns = now
-            to_configure = [ch for ch in self._channels
-                            if bus_up and not ch.configured and now >= ch.next_config_ns
-                            and (ch.job is None or ch.job.done())]
-        if reconnect_due and not jobs_busy and (self._connect_job is None or self._connect_job.done()) \
-                and self._executor is not None and not self._stopping:
+            to_configure = [
+                ch
+                for ch in self._channels
+                if bus_up and not ch.configured and now >= ch.next_config_ns and (ch.job is None or ch.job.done())
+            ]
+        if (
+            reconnect_due
+            and not jobs_busy
+            and (self._connect_job is None or self._connect_job.done())
+            and self._executor is not None
+            and not self._stopping
+        ):
             with self._lock:
                 self.counters["reconnects"] += 1
             self._connect_job = self._executor.submit(self._connect)
@@ -633,15 +689,29 @@ class CanopenEncoders(Driver):
                 if n_valid == len(self._channels) and not problems:
                     state = HealthState.OK
                 elif n_valid == 0:
-                    state = HealthState.FAULT if any(ch.configured or ch.problem for ch in self._channels) \
+                    state = (
+                        HealthState.FAULT
+                        if any(ch.configured or ch.problem for ch in self._channels)
                         else HealthState.STARTING
+                    )
                 else:
                     state = HealthState.DEGRADED
                 detail = f"{n_valid}/{len(self._channels)} joints valid"
                 if problems:
                     detail += "; " + "; ".join(problems)
-            errors = sum(counters[k] for k in ("bad_frames", "late_frames", "config_failures", "connect_failures",
-                                               "bus_off", "heartbeat_losses", "pdo_timeouts", "internal_errors"))
+            errors = sum(
+                counters[k]
+                for k in (
+                    "bad_frames",
+                    "late_frames",
+                    "config_failures",
+                    "connect_failures",
+                    "bus_off",
+                    "heartbeat_losses",
+                    "pdo_timeouts",
+                    "internal_errors",
+                )
+            )
         return Health(state, detail[:118], last_sample_ns=last, errors=errors, counters=counters)
 
     def _channel_problem(self, ch: _Channel, now: int) -> str:
@@ -669,15 +739,27 @@ class CanopenEncoders(Driver):
         now = self.ctx.clock_ns()
         with self._lock:
             return {
-                "bus_up": self._bus_up, "bus_reason": self._bus_reason, "last_error": self._last_error,
+                "bus_up": self._bus_up,
+                "bus_reason": self._bus_reason,
+                "last_error": self._last_error,
                 "syncs_sent": self._syncs_sent + (self._sync.sent if self._sync is not None else 0),
                 "counters": dict(self.counters),
-                "nodes": {ch.cfg.joint: {
-                    "node_id": ch.cfg.node_id, "valid": self._valid_locked(ch, now), "configured": ch.configured,
-                    "nmt": od406.NMT_STATE_NAMES.get(ch.nmt_state, None) if ch.nmt_state is not None else None,
-                    "problem": self._channel_problem(ch, now), "position": ch.position, "velocity": ch.velocity,
-                    "pdo_age_ms": (now - ch.last_pdo_ns) / 1e6 if ch.last_pdo_ns else None,
-                    "heartbeat_age_ms": (now - ch.last_hb_ns) / 1e6 if ch.last_hb_ns else None,
-                    "emcy_active": ch.emcy_active, "emcy_last": ch.emcy_last, "config_problem": ch.problem,
-                    "counters": dict(ch.counters)} for ch in self._channels},
+                "nodes": {
+                    ch.cfg.joint: {
+                        "node_id": ch.cfg.node_id,
+                        "valid": self._valid_locked(ch, now),
+                        "configured": ch.configured,
+                        "nmt": od406.NMT_STATE_NAMES.get(ch.nmt_state, None) if ch.nmt_state is not None else None,
+                        "problem": self._channel_problem(ch, now),
+                        "position": ch.position,
+                        "velocity": ch.velocity,
+                        "pdo_age_ms": (now - ch.last_pdo_ns) / 1e6 if ch.last_pdo_ns else None,
+                        "heartbeat_age_ms": (now - ch.last_hb_ns) / 1e6 if ch.last_hb_ns else None,
+                        "emcy_active": ch.emcy_active,
+                        "emcy_last": ch.emcy_last,
+                        "config_problem": ch.problem,
+                        "counters": dict(ch.counters),
+                    }
+                    for ch in self._channels
+                },
             }

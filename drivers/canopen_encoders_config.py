@@ -59,12 +59,15 @@ class CanopenEncodersConfig(DriverConfig):
     sync: SyncConfig = Field(default_factory=SyncConfig)
     heartbeat_ms: int = Field(default=100, ge=0, le=0xFFFF, description="0x1017; 0: no heartbeat, no consumer")
     heartbeat_timeout_ms: float = Field(default=300.0, gt=0)
-    pdo_timeout_ms: float | None = Field(default=None, gt=0,
-                                         description="default 5 nominal PDO periods, at least 10 ms")
+    pdo_timeout_ms: float | None = Field(
+        default=None, gt=0, description="default 5 nominal PDO periods, at least 10 ms"
+    )
     bus_silence_ms: float | None = Field(default=None, gt=0, description="default heartbeat_timeout_ms")
     timestamps: Literal["bus", "receipt"] = Field(
-        default="bus", description="bus: receipt time minus the frame's age by its bus timestamp (kernel / "
-                                   "socketcand, wall clock of this host); receipt: time of the callback")
+        default="bus",
+        description="bus: receipt time minus the frame's age by its bus timestamp (kernel / "
+        "socketcand, wall clock of this host); receipt: time of the callback",
+    )
     sdo_timeout_ms: float = Field(default=300.0, gt=0)
     check_device: bool = Field(default=True, description="device type 406 and resolution must match")
     emcy_invalidates: bool = Field(default=False, description="an active EMCY makes its joint invalid")
@@ -74,15 +77,16 @@ class CanopenEncodersConfig(DriverConfig):
     start_timeout_s: float = Field(default=10.0, gt=0)
 
     @model_validator(mode="after")
-    def _check(self) -> "CanopenEncodersConfig":
+    def _check(self) -> CanopenEncodersConfig:
         for attr in ("node_id", "joint"):
             values = [getattr(n, attr) for n in self.nodes]
             dupes = sorted({v for v in values if values.count(v) > 1}, key=str)
             if dupes:
                 raise ValueError(f"nodes: {attr} used more than once: {dupes}")
         if self.heartbeat_ms and self.heartbeat_timeout_ms <= self.heartbeat_ms:
-            raise ValueError(f"heartbeat_timeout_ms ({self.heartbeat_timeout_ms}) must exceed "
-                             f"heartbeat_ms ({self.heartbeat_ms})")
+            raise ValueError(
+                f"heartbeat_timeout_ms ({self.heartbeat_timeout_ms}) must exceed heartbeat_ms ({self.heartbeat_ms})"
+            )
         if self.reconnect_max_s < self.reconnect_min_s:
             raise ValueError("reconnect_max_s must be at least reconnect_min_s")
         return self

@@ -30,8 +30,10 @@ def check_device(node: canopen.RemoteNode, od: ObjectDictionary, s: EncoderScali
         raise WrongDeviceError(f"device type 0x{dt:08X} is not a CiA 406 encoder")
     linear_device = (dt >> 16) & 0xFF in LINEAR_TYPES
     if linear_device != s.linear:
-        raise WrongDeviceError(f"device type 0x{dt:08X} is a {'linear' if linear_device else 'rotary'} "
-                               f"encoder, the config describes a {'linear' if s.linear else 'rotary'} one")
+        raise WrongDeviceError(
+            f"device type 0x{dt:08X} is a {'linear' if linear_device else 'rotary'} "
+            f"encoder, the config describes a {'linear' if s.linear else 'rotary'} one"
+        )
 
     def read(index: int, sub: int = 0) -> int | None:
         if od406.od_variable(od, index, sub) is None:
@@ -55,8 +57,14 @@ def check_device(node: canopen.RemoteNode, od: ObjectDictionary, s: EncoderScali
         raise WrongDeviceError(f"0x6002 range = {total}, config {s.range}")
 
 
-def map_tpdo(node: canopen.RemoteNode, number: int, cob_id: int, mapped: list[ODVariable], trans_type: int,
-             event_timer_ms: int | None) -> PdoMap:
+def map_tpdo(
+    node: canopen.RemoteNode,
+    number: int,
+    cob_id: int,
+    mapped: list[ODVariable],
+    trans_type: int,
+    event_timer_ms: int | None,
+) -> PdoMap:
     """Write TPDO ``number``'s mapping and communication parameters (disable, map, enable).
 
     canopen subscribes its own decoder on the COB-ID; the driver decodes the frames itself,

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from core.se3 import rigid_transform_problem
 from drivers.stereo_types import StereoCalibration, StereoCalibrationError, StereoFrame
 
 CAMERAS = ("cam0", "cam1")
@@ -38,6 +39,7 @@ class EurocSequenceError(ValueError):
 
 
 # -- sensor.yaml ---------------------------------------------------------------------------
+
 
 def _transform_from_R_T(R: np.ndarray, T: np.ndarray) -> np.ndarray:
     M = np.eye(4)
@@ -73,8 +75,9 @@ def _yaml_scalar(text: str) -> str:
     return dumped[:-4].rstrip() if dumped.endswith("\n...") else dumped
 
 
-def sensor_yaml_text(comment: str, T_BS: np.ndarray, rate_hz: float, width: int, height: int,
-                     K: np.ndarray, D: np.ndarray) -> str:
+def sensor_yaml_text(
+    comment: str, T_BS: np.ndarray, rate_hz: float, width: int, height: int, K: np.ndarray, D: np.ndarray
+) -> str:
     """A camera's ``sensor.yaml`` exactly in EuRoC's form (``%YAML:1.0`` header included)."""
     rows = [", ".join(repr(float(v)) for v in T_BS[i]) for i in range(4)]
     data = ",\n         ".join(rows)
@@ -130,8 +133,9 @@ def _numbers(path: Path, doc: dict, key: str, count: int | tuple[int, ...]) -> n
     except (TypeError, ValueError) as exc:
         raise EurocSequenceError(f"{path}: '{key}' must be a list of numbers, got {doc[key]!r}") from exc
     if values.size not in counts or not np.all(np.isfinite(values)):
-        raise EurocSequenceError(f"{path}: '{key}' must hold {' or '.join(map(str, counts))} finite numbers,"
-                                 f" got {doc[key]!r}")
+        raise EurocSequenceError(
+            f"{path}: '{key}' must hold {' or '.join(map(str, counts))} finite numbers, got {doc[key]!r}"
+        )
     return values
 
 
@@ -144,23 +148,27 @@ def read_sensor_yaml(path: str | os.PathLike) -> dict:
         raise EurocSequenceError(f"{path}: camera_model '{model}' is not supported (expected pinhole)")
     dist_model = doc.get("distortion_model", "radial-tangential")
     if dist_model not in ("radial-tangential", "radtan", "plumb_bob"):
-        raise EurocSequenceError(f"{path}: distortion_model '{dist_model}' is not supported"
-                                 " (expected radial-tangential)")
+        raise EurocSequenceError(
+            f"{path}: distortion_model '{dist_model}' is not supported (expected radial-tangential)"
+        )
     T_BS_block = doc.get("T_BS")
     if not isinstance(T_BS_block, dict):
         raise EurocSequenceError(f"{path}: missing key 'T_BS' (a mapping with cols, rows, data)")
     if T_BS_block.get("rows") != 4 or T_BS_block.get("cols") != 4:
-        raise EurocSequenceError(f"{path}: 'T_BS' must be 4 rows x 4 cols, got rows={T_BS_block.get('rows')}"
-                                 f" cols={T_BS_block.get('cols')}")
+        raise EurocSequenceError(
+            f"{path}: 'T_BS' must be 4 rows x 4 cols, got rows={T_BS_block.get('rows')} cols={T_BS_block.get('cols')}"
+        )
     T_BS = _numbers(path, T_BS_block, "data", 16).reshape(4, 4)
-    R_BS = T_BS[:3, :3]
-    if np.abs(R_BS.T @ R_BS - np.eye(3)).max() > 1e-4 or np.linalg.det(R_BS) < 0:
-        raise EurocSequenceError(f"{path}: 'T_BS' rotation part is not a rotation matrix")
+    problem = rigid_transform_problem(T_BS)
+    if problem is not None:
+        raise EurocSequenceError(f"{path}: 'T_BS' is not a rigid transform ({problem})")
     fu, fv, cu, cv = _numbers(path, doc, "intrinsics", 4)
     D = _numbers(path, doc, "distortion_coefficients", (4, 5, 8))
     width, height = _numbers(path, doc, "resolution", 2)
     if width <= 0 or height <= 0 or not float(width).is_integer() or not float(height).is_integer():
-        raise EurocSequenceError(f"{path}: 'resolution' must be two positive integers [w, h], got {doc['resolution']!r}")
+        raise EurocSequenceError(
+            f"{path}: 'resolution' must be two positive integers [w, h], got {doc['resolution']!r}"
+        )
     rate_hz = float(_numbers(path, doc, "rate_hz", 1)[0]) if "rate_hz" in doc else 0.0
     K = np.array([[fu, 0.0, cu], [0.0, fv, cv], [0.0, 0.0, 1.0]])
     return {"T_BS": T_BS, "K": K, "D": D, "width": int(width), "height": int(height), "rate_hz": rate_hz}
@@ -172,12 +180,23 @@ def read_euroc_calibration(mav0: str | os.PathLike) -> StereoCalibration:
     left = read_sensor_yaml(mav0 / "cam0" / "sensor.yaml")
     right = read_sensor_yaml(mav0 / "cam1" / "sensor.yaml")
     if (left["width"], left["height"]) != (right["width"], right["height"]):
-        raise EurocSequenceError(f"{mav0}: cam0 resolution {left['width']}x{left['height']} differs from cam1"
-                                 f" {right['width']}x{right['height']}")
+        raise EurocSequenceError(
+            f"{mav0}: cam0 resolution {left['width']}x{left['height']} differs from cam1"
+            f" {right['width']}x{right['height']}"
+        )
     T_cam1_cam0 = _invert_transform(right["T_BS"]) @ left["T_BS"]
     try:
-        return StereoCalibration(left["width"], left["height"], left["K"], left["D"], right["K"], right["D"],
-                                 T_cam1_cam0[:3, :3], T_cam1_cam0[:3, 3], T_body_left=left["T_BS"])
+        return StereoCalibration(
+            left["width"],
+            left["height"],
+            left["K"],
+            left["D"],
+            right["K"],
+            right["D"],
+            T_cam1_cam0[:3, :3],
+            T_cam1_cam0[:3, 3],
+            T_body_left=left["T_BS"],
+        )
     except StereoCalibrationError as exc:
         raise EurocSequenceError(f"{mav0}: cam0/cam1 sensor.yaml give an unusable stereo calibration: {exc}") from exc
 
@@ -185,13 +204,19 @@ def read_euroc_calibration(mav0: str | os.PathLike) -> StereoCalibration:
 def is_rectified_rig(calib: StereoCalibration, tol: float = 1e-9) -> bool:
     """True when the calibration describes an already rectified pair (identical K, no
     distortion, no rotation, baseline along x): then the images need no rectification."""
-    return (np.allclose(calib.K_left, calib.K_right, atol=tol)
-            and not np.any(np.abs(calib.D_left) > tol) and not np.any(np.abs(calib.D_right) > tol)
-            and np.allclose(calib.R, np.eye(3), atol=tol)
-            and abs(calib.T[1]) <= tol and abs(calib.T[2]) <= tol and calib.T[0] < 0)
+    return (
+        np.allclose(calib.K_left, calib.K_right, atol=tol)
+        and not np.any(np.abs(calib.D_left) > tol)
+        and not np.any(np.abs(calib.D_right) > tol)
+        and np.allclose(calib.R, np.eye(3), atol=tol)
+        and abs(calib.T[1]) <= tol
+        and abs(calib.T[2]) <= tol
+        and calib.T[0] < 0
+    )
 
 
 # -- data.csv ------------------------------------------------------------------------------
+
 
 def read_data_csv(path: Path) -> list[tuple[int, str]]:
     """``(t_ns, filename)`` rows of a camera's ``data.csv``; stamps must strictly increase."""
@@ -209,8 +234,9 @@ def read_data_csv(path: Path) -> list[tuple[int, str]]:
             try:
                 t_ns = int(fields[0].strip())
             except ValueError as exc:
-                raise EurocSequenceError(f"{path}:{line_no}: timestamp {fields[0].strip()!r} is not an integer"
-                                         " number of nanoseconds") from exc
+                raise EurocSequenceError(
+                    f"{path}:{line_no}: timestamp {fields[0].strip()!r} is not an integer number of nanoseconds"
+                ) from exc
             if rows and t_ns <= rows[-1][0]:
                 raise EurocSequenceError(f"{path}:{line_no}: timestamps not increasing ({t_ns} after {rows[-1][0]})")
             rows.append((t_ns, fields[1].strip()))
@@ -227,6 +253,7 @@ def _mav0_folder(path: Path) -> Path:
 
 # -- writer --------------------------------------------------------------------------------
 
+
 class EurocWriter:
     """Records stereo frames as a EuRoC sequence under ``out_dir`` (created if missing).
 
@@ -235,8 +262,13 @@ class EurocWriter:
     and ``data.csv`` rows are flushed per frame, so an interrupted recording stays readable.
     """
 
-    def __init__(self, out_dir: str | os.PathLike, calibration: StereoCalibration, rate_hz: float,
-                 comment: str = "hdlr-gateway stereo recording") -> None:
+    def __init__(
+        self,
+        out_dir: str | os.PathLike,
+        calibration: StereoCalibration,
+        rate_hz: float,
+        comment: str = "hdlr-gateway stereo recording",
+    ) -> None:
         if not np.isfinite(rate_hz) or rate_hz <= 0:
             raise ValueError(f"rate_hz must be a positive number, got {rate_hz!r}")
         self.out_dir = Path(out_dir)
@@ -248,15 +280,25 @@ class EurocWriter:
         T_BS0 = calibration.T_body_left
         # T_body_right = T_body_left · T_left_right, with T_right_left = [R | T].
         T_BS1 = T_BS0 @ _invert_transform(_transform_from_R_T(calibration.R, calibration.T))
-        intrinsics = ((T_BS0, calibration.K_left, calibration.D_left),
-                      (T_BS1, calibration.K_right, calibration.D_right))
+        intrinsics = (
+            (T_BS0, calibration.K_left, calibration.D_left),
+            (T_BS1, calibration.K_right, calibration.D_right),
+        )
         self._csv_files = []
         for cam, (T_BS, K, D) in zip(CAMERAS, intrinsics):
             cam_dir = self.mav0 / cam
             (cam_dir / "data").mkdir(parents=True, exist_ok=True)
             (cam_dir / "sensor.yaml").write_text(
-                sensor_yaml_text(f"{comment} {cam} ({'left' if cam == 'cam0' else 'right'})", T_BS, self.rate_hz,
-                                 calibration.width, calibration.height, K, D))
+                sensor_yaml_text(
+                    f"{comment} {cam} ({'left' if cam == 'cam0' else 'right'})",
+                    T_BS,
+                    self.rate_hz,
+                    calibration.width,
+                    calibration.height,
+                    K,
+                    D,
+                )
+            )
             handle = (cam_dir / "data.csv").open("w", newline="")
             handle.write(DATA_CSV_HEADER + "\n")
             handle.flush()
@@ -275,8 +317,10 @@ class EurocWriter:
         for side, image in zip(("left", "right"), images):
             image = np.asarray(image)
             if image.dtype != np.uint8 or image.shape != expected:
-                raise ValueError(f"{side} image must be uint8 grey of shape {expected} (the calibration's"
-                                 f" {self.calibration.width}x{self.calibration.height}), got {image.dtype} {image.shape}")
+                raise ValueError(
+                    f"{side} image must be uint8 grey of shape {expected} (the calibration's"
+                    f" {self.calibration.width}x{self.calibration.height}), got {image.dtype} {image.shape}"
+                )
         filename = f"{t_ns}.png"
         for cam, image, handle in zip(CAMERAS, images, self._csv_files):
             target = self.mav0 / cam / "data" / filename
@@ -292,7 +336,7 @@ class EurocWriter:
             handle.close()
         self._csv_files = []
 
-    def __enter__(self) -> "EurocWriter":
+    def __enter__(self) -> EurocWriter:
         return self
 
     def __exit__(self, *exc_info) -> None:
@@ -300,6 +344,7 @@ class EurocWriter:
 
 
 # -- reader --------------------------------------------------------------------------------
+
 
 class EurocSequence:
     """A :class:`FrameSource` playing a EuRoC folder (``path`` is the root or its ``mav0``).
@@ -324,8 +369,10 @@ class EurocSequence:
         self._pairs = [(t_ns, name, right_rows[t_ns]) for t_ns, name in left_rows if t_ns in right_rows]
         self.unpaired = len(left_rows) + len(right_rows) - 2 * len(self._pairs)
         if not self._pairs:
-            raise EurocSequenceError(f"{self.mav0}: no cam0/cam1 image pairs with equal timestamps"
-                                     f" ({len(left_rows)} left, {len(right_rows)} right images listed)")
+            raise EurocSequenceError(
+                f"{self.mav0}: no cam0/cam1 image pairs with equal timestamps"
+                f" ({len(left_rows)} left, {len(right_rows)} right images listed)"
+            )
         self._rectified = is_rectified_rig(self.calibration)
         self._cursor: int | None = None
 
@@ -357,12 +404,16 @@ class EurocSequence:
         left = self._load("cam0", left_name)
         right = self._load("cam1", right_name)
         if left.shape != right.shape:
-            raise EurocSequenceError(f"{self.mav0}: images at {t_ns} ns differ in size: cam0 {left.shape[1]}x"
-                                     f"{left.shape[0]}, cam1 {right.shape[1]}x{right.shape[0]}")
+            raise EurocSequenceError(
+                f"{self.mav0}: images at {t_ns} ns differ in size: cam0 {left.shape[1]}x"
+                f"{left.shape[0]}, cam1 {right.shape[1]}x{right.shape[0]}"
+            )
         expected = (int(self.calibration.height), int(self.calibration.width))
         if left.shape != expected:
-            raise EurocSequenceError(f"{self.mav0}: images at {t_ns} ns are {left.shape[1]}x{left.shape[0]} but the"
-                                     f" calibration is {self.calibration.width}x{self.calibration.height}")
+            raise EurocSequenceError(
+                f"{self.mav0}: images at {t_ns} ns are {left.shape[1]}x{left.shape[0]} but the"
+                f" calibration is {self.calibration.width}x{self.calibration.height}"
+            )
         frame = StereoFrame(t_ns=t_ns, left=left, right=right, index=self._cursor, rectified=self._rectified)
         self._cursor += 1
         return frame
@@ -370,7 +421,7 @@ class EurocSequence:
     def close(self) -> None:
         self._cursor = None
 
-    def __enter__(self) -> "EurocSequence":
+    def __enter__(self) -> EurocSequence:
         self.open()
         return self
 

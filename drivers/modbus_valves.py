@@ -37,12 +37,20 @@ from drivers.valve_link import (
 )
 
 MAX_REGS_PER_WRITE = 123  # Modbus application protocol, function 16
-MAX_REGS_PER_READ = 125   # function 3 / 4
-EXCEPTION_NAMES = {1: "illegal function", 2: "illegal data address", 3: "illegal data value",
-                   4: "server device failure", 5: "acknowledge", 6: "server device busy",
-                   8: "memory parity error", 10: "gateway path unavailable",
-                   11: "gateway target failed to respond"}
+MAX_REGS_PER_READ = 125  # function 3 / 4
+EXCEPTION_NAMES = {
+    1: "illegal function",
+    2: "illegal data address",
+    3: "illegal data value",
+    4: "server device failure",
+    5: "acknowledge",
+    6: "server device busy",
+    8: "memory parity error",
+    10: "gateway path unavailable",
+    11: "gateway target failed to respond",
+}
 MAP_EXCEPTIONS = {1, 2, 3}  # the register map does not fit the device
+
 
 class ModbusChannel(ChannelScale):
     address: int = Field(ge=0, le=0xFFFF)  # holding register of the set-point
@@ -65,7 +73,7 @@ class ModbusValvesConfig(ValveLinkConfig):
     status: ModbusStatus | None = ModbusStatus()
 
     @model_validator(mode="after")
-    def _distinct(self) -> "ModbusValvesConfig":
+    def _distinct(self) -> ModbusValvesConfig:
         written = {"heartbeat_address": self.heartbeat_address, "enable_address": self.enable_address}
         for i, ch in enumerate(self.channels):
             written[f"channels[{i}].address"] = ch.address
@@ -85,15 +93,15 @@ class ModbusValvesConfig(ValveLinkConfig):
 
     def written_registers(self, counts: list[int], enable: bool, heartbeat: int) -> dict[int, int]:
         """Address -> 16-bit register value of one write cycle."""
-        regs = {self.heartbeat_address: heartbeat & 0xFFFF,
-                self.enable_address: self.enable_value if enable else 0}
+        regs = {self.heartbeat_address: heartbeat & 0xFFFF, self.enable_address: self.enable_value if enable else 0}
         for ch, c in zip(self.channels, counts):
             regs[ch.address] = c & 0xFFFF
         return regs
 
 
-def register_runs(regs: dict[int, int], first_address: int | None = None,
-                  last_address: int | None = None) -> list[tuple[int, list[int]]]:
+def register_runs(
+    regs: dict[int, int], first_address: int | None = None, last_address: int | None = None
+) -> list[tuple[int, list[int]]]:
     """Consecutive addresses grouped into (start, values) runs of at most 123 registers.
 
     The run containing ``first_address`` is moved to the front, the one containing
@@ -109,7 +117,7 @@ def register_runs(regs: dict[int, int], first_address: int | None = None,
     def holds(run: tuple[int, list[int]], addr: int | None) -> bool:
         return addr is not None and run[0] <= addr < run[0] + len(run[1])
 
-    runs.sort(key=lambda r: (0 if holds(r, first_address) else 2 if holds(r, last_address) else 1))
+    runs.sort(key=lambda r: 0 if holds(r, first_address) else 2 if holds(r, last_address) else 1)
     return runs
 
 
@@ -138,9 +146,14 @@ class ModbusValves(CyclicValveSink):
         # pymodbus' own reconnect is off (reconnect_delay=0): the sink reconnects with its
         # backoff and reports it.  ``timeout`` bounds the connect; each request is bounded
         # by request_timeout_ms around it.
-        client = AsyncModbusTcpClient(self.config.host, port=self.config.port,
-                                      timeout=self.config.connect_timeout_ms / 1000.0,
-                                      retries=0, reconnect_delay=0, name=self.name)
+        client = AsyncModbusTcpClient(
+            self.config.host,
+            port=self.config.port,
+            timeout=self.config.connect_timeout_ms / 1000.0,
+            retries=0,
+            reconnect_delay=0,
+            name=self.name,
+        )
         self._client = client
         try:
             ok = await client.connect()
@@ -179,8 +192,11 @@ class ModbusValves(CyclicValveSink):
 
         cfg = self.config
         regs = cfg.written_registers(counts, enable, heartbeat)
-        runs = register_runs(regs, first_address=None if enable else cfg.enable_address,
-                             last_address=cfg.enable_address if enable else None)
+        runs = register_runs(
+            regs,
+            first_address=None if enable else cfg.enable_address,
+            last_address=cfg.enable_address if enable else None,
+        )
         client = self._live_client()
         for start, values in runs:
             try:

@@ -27,14 +27,26 @@ import logging
 import math
 import socket
 import time
-from typing import Any, Union
+from typing import Any
 
 from pydantic import Field, StrictInt, StrictStr, field_validator
 
 from drivers.base import Driver, DriverConfig, HealthState, cancel_and_wait
-from drivers.natnet_protocol import (Connect, Control, FrameOfData, MessageId, MessageString, ModelDef,
-                                     NatNetDecodeError, Response, ServerInfo, Version, check_stream_version,
-                                     decode_packet, encode_packet)
+from drivers.natnet_protocol import (
+    Connect,
+    Control,
+    FrameOfData,
+    MessageId,
+    MessageString,
+    ModelDef,
+    NatNetDecodeError,
+    Response,
+    ServerInfo,
+    Version,
+    check_stream_version,
+    decode_packet,
+    encode_packet,
+)
 
 RECV_BYTES = 65536 + 64
 TICK_S = 0.05  # the watchdog's period: timeouts, keep-alive, reconnects
@@ -49,7 +61,7 @@ class NatNetConfig(DriverConfig):
     data_port: int = Field(default=1511, ge=1, le=65535)  # multicast data port
     multicast: bool = False
     multicast_group: str = "239.255.42.99"
-    rigid_body: Union[StrictInt, StrictStr]  # Motive's name (needs MODELDEF) or streaming id
+    rigid_body: StrictInt | StrictStr  # Motive's name (needs MODELDEF) or streaming id
     frame_timeout_ms: float = Field(default=500.0, gt=0, le=60000)
     keepalive_interval_s: float = Field(default=1.0, gt=0, le=30)
     connect_retry_s: float = Field(default=1.0, gt=0, le=60)
@@ -102,7 +114,7 @@ class _RateLimitedLog:
 
 
 class _Protocol(asyncio.DatagramProtocol):
-    def __init__(self, driver: "NatNetMarker", multicast_data: bool = False) -> None:
+    def __init__(self, driver: NatNetMarker, multicast_data: bool = False) -> None:
         self.driver = driver
         self.multicast_data = multicast_data
 
@@ -113,9 +125,22 @@ class _Protocol(asyncio.DatagramProtocol):
         self.driver._on_socket_error(exc)
 
 
-COUNTERS = ("frames", "malformed", "dropped", "out_of_order", "missing_body", "tracking_invalid", "foreign",
-            "early_frames", "socket_errors", "internal_errors", "connects_sent", "reconnects", "modeldefs",
-            "last_frame_number")
+COUNTERS = (
+    "frames",
+    "malformed",
+    "dropped",
+    "out_of_order",
+    "missing_body",
+    "tracking_invalid",
+    "foreign",
+    "early_frames",
+    "socket_errors",
+    "internal_errors",
+    "connects_sent",
+    "reconnects",
+    "modeldefs",
+    "last_frame_number",
+)
 
 
 class NatNetMarker(Driver):
@@ -160,17 +185,22 @@ class NatNetMarker(Driver):
             sock.setblocking(False)
         except OSError as exc:
             sock.close()
-            raise ConnectionError(f"{self.name}: cannot open the NatNet command socket on {cfg.local_address}: "
-                                  f"{exc.strerror or exc} (check local_address)") from None
+            raise ConnectionError(
+                f"{self.name}: cannot open the NatNet command socket on {cfg.local_address}: "
+                f"{exc.strerror or exc} (check local_address)"
+            ) from None
         self._cmd, _ = await loop.create_datagram_endpoint(lambda: _Protocol(self), sock=sock)
         if cfg.multicast:
             try:
-                self._data, _ = await loop.create_datagram_endpoint(lambda: _Protocol(self, True),
-                                                                    sock=self._multicast_socket())
+                self._data, _ = await loop.create_datagram_endpoint(
+                    lambda: _Protocol(self, True), sock=self._multicast_socket()
+                )
             except OSError as exc:
                 self._cmd.close()
-                raise ConnectionError(f"{self.name}: cannot join multicast group {cfg.multicast_group} on "
-                                      f"{cfg.local_address} port {cfg.data_port}: {exc.strerror or exc}") from None
+                raise ConnectionError(
+                    f"{self.name}: cannot join multicast group {cfg.multicast_group} on "
+                    f"{cfg.local_address} port {cfg.data_port}: {exc.strerror or exc}"
+                ) from None
         self._started_ns = self.ctx.clock_ns()
         self.set_health(HealthState.STARTING, f"connecting to Motive at {self._where()}")
         self._send_connect(self._started_ns)
@@ -242,8 +272,10 @@ class NatNetMarker(Driver):
             if now - self._last_connect_ns >= retry_ns:
                 self._send_connect(now)
             if now - self._started_ns >= timeout_ns:
-                self.set_health(HealthState.FAULT, f"no SERVERINFO from Motive at {self._where()} "
-                                                   f"({self.counters['connects_sent']} CONNECT sent)")
+                self.set_health(
+                    HealthState.FAULT,
+                    f"no SERVERINFO from Motive at {self._where()} ({self.counters['connects_sent']} CONNECT sent)",
+                )
             return
         if not cfg.multicast and now - self._last_keepalive_ns >= int(cfg.keepalive_interval_s * 1e9):
             self._last_keepalive_ns = now
@@ -256,16 +288,22 @@ class NatNetMarker(Driver):
                 self._outage = True
                 self.counters["reconnects"] += 1
             age = "never" if self._last_frame_ns is None else f"for {(now - last) / 1e6:.0f} ms"
-            self.set_health(HealthState.FAULT, f"no frames from Motive at {self._where()} {age} "
-                                               f"(last frame {self.counters['last_frame_number']}); reconnecting")
+            self.set_health(
+                HealthState.FAULT,
+                f"no frames from Motive at {self._where()} {age} "
+                f"(last frame {self.counters['last_frame_number']}); reconnecting",
+            )
             if now - self._last_connect_ns >= retry_ns:
                 self._send_connect(now)
             return
         if self.rb_id is not None:
             body_last = self._last_body_ns if self._last_body_ns is not None else self._started_ns
             if now - body_last > timeout_ns:
-                self.set_health(HealthState.FAULT, f"rigid body {self._rb_label()} not in Motive's frames for "
-                                                   f"{(now - body_last) / 1e6:.0f} ms (occluded or not streamed)")
+                self.set_health(
+                    HealthState.FAULT,
+                    f"rigid body {self._rb_label()} not in Motive's frames for "
+                    f"{(now - body_last) / 1e6:.0f} ms (occluded or not streamed)",
+                )
 
     # -- receiving --------------------------------------------------------------------------
     def _on_socket_error(self, exc: Exception) -> None:
@@ -298,8 +336,14 @@ class NatNetMarker(Driver):
         except NatNetDecodeError as exc:
             self.counters["malformed"] += 1
             self._health.errors += 1
-            self._log.warning("%s: malformed NatNet packet of %d bytes from %s:%d dropped: %s",
-                              self.name, len(data), addr[0], addr[1], exc)
+            self._log.warning(
+                "%s: malformed NatNet packet of %d bytes from %s:%d dropped: %s",
+                self.name,
+                len(data),
+                addr[0],
+                addr[1],
+                exc,
+            )
             return
         if isinstance(msg, FrameOfData):
             self._on_frame(msg, now)
@@ -321,13 +365,22 @@ class NatNetMarker(Driver):
         first = self.server_info is None or self._outage or info.natnet_version != self.version
         self.server_info, self.version = info, info.natnet_version
         if first:
-            self.ctx.logger.info("%s: %s %s at %s streams NatNet %s%s", self.name, info.app_name, info.app_version,
-                                 self._where(), info.natnet_version,
-                                 f" (multicast {info.multicast_group}:{info.data_port})" if info.multicast else "")
+            self.ctx.logger.info(
+                "%s: %s %s at %s streams NatNet %s%s",
+                self.name,
+                info.app_name,
+                info.app_version,
+                self._where(),
+                info.natnet_version,
+                f" (multicast {info.multicast_group}:{info.data_port})" if info.multicast else "",
+            )
             self._request_modeldef(now)
             if self.health().state == HealthState.STARTING:
-                self.set_health(HealthState.STARTING, f"connected to {info.app_name} {info.app_version}, "
-                                                      f"NatNet {info.natnet_version}; waiting for frames")
+                self.set_health(
+                    HealthState.STARTING,
+                    f"connected to {info.app_name} {info.app_version}, "
+                    f"NatNet {info.natnet_version}; waiting for frames",
+                )
 
     def _on_modeldef(self, model: ModelDef) -> None:
         self.counters["modeldefs"] += 1
@@ -391,9 +444,15 @@ class NatNetMarker(Driver):
         position = rb.position if finite else (0.0, 0.0, 0.0)
         latency = self._latency_ns(frame)
         self.samples += 1
-        self.ctx.output.write(now - latency, valid, position=position, quaternion=quaternion,
-                              quality=rb.mean_error if math.isfinite(rb.mean_error) else math.inf,
-                              latency_ns=latency, count=self.samples)
+        self.ctx.output.write(
+            now - latency,
+            valid,
+            position=position,
+            quaternion=quaternion,
+            quality=rb.mean_error if math.isfinite(rb.mean_error) else math.inf,
+            latency_ns=latency,
+            count=self.samples,
+        )
         if not rb.tracking_valid:
             c["tracking_invalid"] += 1
         # The health table carries state, detail (120 bytes) and errors: the counters that

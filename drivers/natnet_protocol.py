@@ -26,8 +26,9 @@ from __future__ import annotations
 import enum
 import socket
 import struct
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable, NamedTuple, Union
+from typing import Any, NamedTuple
 
 HEADER = struct.Struct("<HH")
 MAX_PAYLOAD = 0xFFFF  # the header's size field is 16 bits
@@ -70,7 +71,7 @@ class Version(NamedTuple):
         return f"{self.major}.{self.minor}{tail}"
 
     @classmethod
-    def parse(cls, text: str) -> "Version":
+    def parse(cls, text: str) -> Version:
         try:
             parts = [int(p) for p in str(text).split(".")]
         except ValueError:
@@ -303,8 +304,16 @@ class UnknownDescription:
     raw: bytes
 
 
-Description = Union[MarkerSetDescription, RigidBodyDescription, SkeletonDescription, ForcePlateDescription,
-                    DeviceDescription, CameraDescription, AssetDescription, UnknownDescription]
+Description = (
+    MarkerSetDescription
+    | RigidBodyDescription
+    | SkeletonDescription
+    | ForcePlateDescription
+    | DeviceDescription
+    | CameraDescription
+    | AssetDescription
+    | UnknownDescription
+)
 
 
 @dataclass(frozen=True, slots=True)
@@ -377,11 +386,30 @@ class UnknownMessage:
     payload: bytes
 
 
-Message = Union[Connect, ServerInfo, Request, Response, MessageString, Control, EchoRequest, EchoResponse,
-                ModelDef, FrameOfData, UnknownMessage]
-CONTROL_IDS = frozenset({MessageId.REQUEST_MODELDEF, MessageId.REQUEST_FRAMEOFDATA, MessageId.DISCONNECT,
-                         MessageId.KEEPALIVE, MessageId.DISCONNECTBYTIMEOUT, MessageId.DISCOVERY,
-                         MessageId.UNRECOGNIZED_REQUEST})
+Message = (
+    Connect
+    | ServerInfo
+    | Request
+    | Response
+    | MessageString
+    | Control
+    | EchoRequest
+    | EchoResponse
+    | ModelDef
+    | FrameOfData
+    | UnknownMessage
+)
+CONTROL_IDS = frozenset(
+    {
+        MessageId.REQUEST_MODELDEF,
+        MessageId.REQUEST_FRAMEOFDATA,
+        MessageId.DISCONNECT,
+        MessageId.KEEPALIVE,
+        MessageId.DISCONNECTBYTIMEOUT,
+        MessageId.DISCOVERY,
+        MessageId.UNRECOGNIZED_REQUEST,
+    }
+)
 
 
 # -- reading ------------------------------------------------------------------------------
@@ -406,8 +434,9 @@ class _Reader:
 
     def _take(self, st: struct.Struct, what: str) -> tuple:
         if self.end - self.pos < st.size:
-            raise NatNetDecodeError(f"{what}: truncated at byte {self.pos}: needs {st.size} bytes, "
-                                    f"{self.end - self.pos} left")
+            raise NatNetDecodeError(
+                f"{what}: truncated at byte {self.pos}: needs {st.size} bytes, {self.end - self.pos} left"
+            )
         value = st.unpack_from(self.data, self.pos)
         self.pos += st.size
         return value
@@ -448,8 +477,10 @@ class _Reader:
         if n < 0:
             raise NatNetDecodeError(f"{what} count {n} at byte {self.pos - 4} is negative")
         if n * min_item_bytes > self.left:
-            raise NatNetDecodeError(f"{what} count {n} at byte {self.pos - 4} cannot fit: {n} items need at "
-                                    f"least {n * min_item_bytes} bytes, {self.left} left")
+            raise NatNetDecodeError(
+                f"{what} count {n} at byte {self.pos - 4} cannot fit: {n} items need at "
+                f"least {n * min_item_bytes} bytes, {self.left} left"
+            )
         return n
 
     def cstring(self, what: str, max_len: int = MAX_STRING) -> str:
@@ -457,29 +488,30 @@ class _Reader:
         nul = self.data.find(b"\0", self.pos, stop)
         if nul < 0:
             raise NatNetDecodeError(f"{what}: no string terminator within {stop - self.pos} bytes at byte {self.pos}")
-        text = self.data[self.pos:nul].decode("utf-8", "replace")
+        text = self.data[self.pos : nul].decode("utf-8", "replace")
         self.pos = nul + 1
         return text
 
     def fixed_string(self, n: int, what: str) -> str:
         if self.left < n:
             raise NatNetDecodeError(f"{what}: truncated at byte {self.pos}: needs {n} bytes, {self.left} left")
-        raw = self.data[self.pos:self.pos + n]
+        raw = self.data[self.pos : self.pos + n]
         self.pos += n
         return raw.split(b"\0", 1)[0].decode("utf-8", "replace")
 
     def bytes(self, n: int, what: str) -> bytes:
         if n < 0 or self.left < n:
             raise NatNetDecodeError(f"{what}: truncated at byte {self.pos}: needs {n} bytes, {self.left} left")
-        raw = self.data[self.pos:self.pos + n]
+        raw = self.data[self.pos : self.pos + n]
         self.pos += n
         return raw
 
-    def section(self, nbytes: int, what: str) -> "_Reader":
+    def section(self, nbytes: int, what: str) -> _Reader:
         """A sub-reader of the next ``nbytes`` (a 4.1 byte count), advancing past them."""
         if nbytes < 0 or nbytes > self.left:
-            raise NatNetDecodeError(f"{what}: byte count {nbytes} at byte {self.pos - 4} exceeds the "
-                                    f"{self.left} bytes left")
+            raise NatNetDecodeError(
+                f"{what}: byte count {nbytes} at byte {self.pos - 4} exceeds the {self.left} bytes left"
+            )
         sub = _Reader(self.data, self.pos, self.pos + nbytes)
         self.pos += nbytes
         return sub
@@ -547,14 +579,26 @@ def _read_analog(r: _Reader, what: str) -> AnalogDevice:
 
 def _read_asset(r: _Reader) -> Asset:
     asset_id = r.i32("asset id")
-    rbs = tuple(AssetRigidBody(r.i32("asset rigid body id"), r.vec3("asset rigid body position"),
-                               r.quat("asset rigid body orientation"), r.f32("asset rigid body mean error"),
-                               r.i16("asset rigid body params"))
-                for _ in range(r.count("asset rigid bodies", 38)))
-    markers = tuple(AssetMarker(r.i32("asset marker id"), r.vec3("asset marker position"),
-                                r.f32("asset marker size"), r.i16("asset marker params"),
-                                r.f32("asset marker residual"))
-                    for _ in range(r.count("asset markers", 26)))
+    rbs = tuple(
+        AssetRigidBody(
+            r.i32("asset rigid body id"),
+            r.vec3("asset rigid body position"),
+            r.quat("asset rigid body orientation"),
+            r.f32("asset rigid body mean error"),
+            r.i16("asset rigid body params"),
+        )
+        for _ in range(r.count("asset rigid bodies", 38))
+    )
+    markers = tuple(
+        AssetMarker(
+            r.i32("asset marker id"),
+            r.vec3("asset marker position"),
+            r.f32("asset marker size"),
+            r.i16("asset marker params"),
+            r.f32("asset marker residual"),
+        )
+        for _ in range(r.count("asset markers", 26))
+    )
     return Asset(asset_id, rbs, markers)
 
 
@@ -573,37 +617,75 @@ def decode_frame(payload: bytes, version: Version | None) -> FrameOfData:
     v = check_stream_version(version)
     r = _Reader(payload)
     frame_number = r.i32("frame number")
-    marker_sets = _read_list(r, v, "marker sets", 5, lambda r: MarkerSet(
-        r.cstring("marker set name"),
-        tuple(r.vec3("marker set marker") for _ in range(r.count("marker set markers", 12)))))
+    marker_sets = _read_list(
+        r,
+        v,
+        "marker sets",
+        5,
+        lambda r: MarkerSet(
+            r.cstring("marker set name"),
+            tuple(r.vec3("marker set marker") for _ in range(r.count("marker set markers", 12))),
+        ),
+    )
     unlabeled = _read_list(r, v, "unlabeled markers", 12, lambda r: r.vec3("unlabeled marker"))
     rigid_bodies = _read_list(r, v, "rigid bodies", _rb_min_bytes(v), lambda r: _read_rigid_body(r, v))
     skeletons: tuple = ()
     if _at_least(v, 2, 1):
-        skeletons = _read_list(r, v, "skeletons", 8, lambda r: Skeleton(
-            r.i32("skeleton id"),
-            tuple(_read_rigid_body(r, v) for _ in range(r.count("skeleton rigid bodies", _rb_min_bytes(v))))))
+        skeletons = _read_list(
+            r,
+            v,
+            "skeletons",
+            8,
+            lambda r: Skeleton(
+                r.i32("skeleton id"),
+                tuple(_read_rigid_body(r, v) for _ in range(r.count("skeleton rigid bodies", _rb_min_bytes(v)))),
+            ),
+        )
     assets = _read_list(r, v, "assets", 12, _read_asset) if _at_least(v, 4, 1) else ()
-    labeled = (_read_list(r, v, "labeled markers", _labeled_min_bytes(v), lambda r: _read_labeled(r, v))
-               if _at_least(v, 2, 3) else ())
-    force_plates = (_read_list(r, v, "force plates", 8, lambda r: _read_analog(r, "force plate"))
-                    if _at_least(v, 2, 9) else ())
+    labeled = (
+        _read_list(r, v, "labeled markers", _labeled_min_bytes(v), lambda r: _read_labeled(r, v))
+        if _at_least(v, 2, 3)
+        else ()
+    )
+    force_plates = (
+        _read_list(r, v, "force plates", 8, lambda r: _read_analog(r, "force plate")) if _at_least(v, 2, 9) else ()
+    )
     devices = _read_list(r, v, "devices", 8, lambda r: _read_analog(r, "device")) if _at_least(v, 2, 11) else ()
     timecode, subframe = r.u32("timecode"), r.u32("timecode subframe")
     timestamp = r.f64("timestamp") if _at_least(v, 2, 7) else r.f32("timestamp")
     stamps: tuple[int | None, ...] = (None, None, None)
     if v.major >= 3:
-        stamps = (r.u64("camera mid-exposure timestamp"), r.u64("camera data received timestamp"),
-                  r.u64("transmit timestamp"))
+        stamps = (
+            r.u64("camera mid-exposure timestamp"),
+            r.u64("camera data received timestamp"),
+            r.u64("transmit timestamp"),
+        )
     precision: tuple[int | None, int | None] = (None, None)
     if v.major >= 4:
         precision = (r.u32("precision timestamp seconds"), r.u32("precision timestamp fraction"))
     params = r.i16("frame params")
     if r.left >= 4:
         r.i32("end-of-data tag")  # Motive ends a frame with a 32-bit zero
-    return FrameOfData(frame_number, marker_sets, unlabeled, rigid_bodies, skeletons, assets, labeled, force_plates,
-                       devices, timecode, subframe, timestamp, stamps[0], stamps[1], stamps[2], precision[0],
-                       precision[1], params)
+    return FrameOfData(
+        frame_number,
+        marker_sets,
+        unlabeled,
+        rigid_bodies,
+        skeletons,
+        assets,
+        labeled,
+        force_plates,
+        devices,
+        timecode,
+        subframe,
+        timestamp,
+        stamps[0],
+        stamps[1],
+        stamps[2],
+        precision[0],
+        precision[1],
+        params,
+    )
 
 
 def _read_rb_description(r: _Reader, v: Version) -> RigidBodyDescription:
@@ -638,8 +720,18 @@ def _read_description(r: _Reader, v: Version, data_type: int) -> Description:
         cal = tuple(tuple(r.f32("force plate calibration") for _ in range(12)) for _ in range(12))
         corners = tuple(r.vec3("force plate corner") for _ in range(4))
         plate_type, data_type_ = r.i32("force plate type"), r.i32("force plate channel data type")
-        return ForcePlateDescription(fp_id, serial, width, length, origin, cal, corners, plate_type, data_type_,
-                                     _read_names(r, "force plate channel names"))
+        return ForcePlateDescription(
+            fp_id,
+            serial,
+            width,
+            length,
+            origin,
+            cal,
+            corners,
+            plate_type,
+            data_type_,
+            _read_names(r, "force plate channel names"),
+        )
     if data_type == 4:
         dev_id, name, serial = r.i32("device id"), r.cstring("device name"), r.cstring("device serial")
         dev_type, data_type_ = r.i32("device type"), r.i32("device channel data type")
@@ -649,10 +741,16 @@ def _read_description(r: _Reader, v: Version, data_type: int) -> Description:
     if data_type == 6:
         name, asset_type, asset_id = r.cstring("asset name"), r.i32("asset type"), r.i32("asset id")
         rbs = tuple(_read_rb_description(r, v) for _ in range(r.count("asset rigid bodies", 21)))
-        markers = tuple(MarkerDescription(r.cstring("asset marker name"), r.i32("asset marker id"),
-                                          r.vec3("asset marker position"), r.f32("asset marker size"),
-                                          r.i16("asset marker params"))
-                        for _ in range(r.count("asset markers", 23)))
+        markers = tuple(
+            MarkerDescription(
+                r.cstring("asset marker name"),
+                r.i32("asset marker id"),
+                r.vec3("asset marker position"),
+                r.f32("asset marker size"),
+                r.i16("asset marker params"),
+            )
+            for _ in range(r.count("asset markers", 23))
+        )
         return AssetDescription(name, asset_type, asset_id, rbs, markers)
     if _at_least(v, 4, 1):
         return UnknownDescription(data_type, r.bytes(r.left, "unknown dataset"))
@@ -691,7 +789,7 @@ def decode_connect(payload: bytes) -> Connect:
         r = _Reader(payload)
         name = r.fixed_string(NAME_BYTES, "client name")
         app, natnet = r.version("client version"), r.version("client NatNet version")
-        return Connect(name, app, natnet, payload[r.pos:])
+        return Connect(name, app, natnet, payload[r.pos :])
     return Connect(payload.split(b"\0", 1)[0].decode("utf-8", "replace"), extra=b"")
 
 
@@ -706,13 +804,16 @@ def decode_packet(data: bytes | bytearray | memoryview, version: Version | None 
     if len(data) < HEADER.size:
         raise NatNetDecodeError(f"packet of {len(data)} bytes is shorter than the 4-byte header")
     if len(data) > HEADER.size + MAX_PAYLOAD:
-        raise NatNetDecodeError(f"packet of {len(data)} bytes exceeds the largest NatNet packet "
-                                f"({HEADER.size + MAX_PAYLOAD})")
+        raise NatNetDecodeError(
+            f"packet of {len(data)} bytes exceeds the largest NatNet packet ({HEADER.size + MAX_PAYLOAD})"
+        )
     message_id, size = HEADER.unpack_from(data)
     if size > len(data) - HEADER.size:
-        raise NatNetDecodeError(f"{message_name(message_id)}: header says {size} payload bytes, packet has "
-                                f"{len(data) - HEADER.size} (truncated)")
-    payload = data[HEADER.size:HEADER.size + size]
+        raise NatNetDecodeError(
+            f"{message_name(message_id)}: header says {size} payload bytes, packet has "
+            f"{len(data) - HEADER.size} (truncated)"
+        )
+    payload = data[HEADER.size : HEADER.size + size]
     try:
         return _decode_payload(message_id, payload, version)
     except NatNetDecodeError as exc:
@@ -854,11 +955,13 @@ def encode_frame(frame: FrameOfData, version: Version) -> bytes:
     _write_list(w, v, frame.unlabeled_markers, lambda w, p: w.put(_V3, *p))
     _write_list(w, v, frame.rigid_bodies, lambda w, rb: _write_rigid_body(w, rb, v))
     if _at_least(v, 2, 1):
+
         def skeleton(w: _Writer, sk: Skeleton) -> None:
             w.put(_I32, sk.id)
             w.put(_I32, len(sk.rigid_bodies))
             for rb in sk.rigid_bodies:
                 _write_rigid_body(w, rb, v)
+
         _write_list(w, v, frame.skeletons, skeleton)
     if _at_least(v, 4, 1):
         _write_list(w, v, frame.assets, _write_asset)
@@ -1044,4 +1147,3 @@ def message_name(message_id: int) -> str:
         return MessageId(message_id).name
     except ValueError:
         return f"UNKNOWN({message_id})"
-

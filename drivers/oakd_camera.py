@@ -50,20 +50,27 @@ def timedelta_to_ns(delta: datetime.timedelta) -> int:
 
 # -- calibration ---------------------------------------------------------------------------
 
+
 def _distortion(handler: Any, socket: Any, name: str) -> np.ndarray:
     import depthai as dai
 
     model = handler.getDistortionModel(socket)
     if model != dai.CameraModel.Perspective:
-        raise StereoCalibrationError(f"OAK calibration: the {name} camera ({socket}) uses the {model} lens model;"
-                                     " only the perspective (OpenCV rational) model is supported")
+        raise StereoCalibrationError(
+            f"OAK calibration: the {name} camera ({socket}) uses the {model} lens model;"
+            " only the perspective (OpenCV rational) model is supported"
+        )
     coefficients = np.asarray(handler.getDistortionCoefficients(socket), dtype=float)
     if coefficients.size < 5 or not np.all(np.isfinite(coefficients)):
-        raise StereoCalibrationError(f"OAK calibration: the {name} camera ({socket}) has distortion"
-                                     f" {coefficients.tolist()}, expected at least 5 finite coefficients")
+        raise StereoCalibrationError(
+            f"OAK calibration: the {name} camera ({socket}) has distortion"
+            f" {coefficients.tolist()}, expected at least 5 finite coefficients"
+        )
     if coefficients.size > 8 and np.any(coefficients[8:] != 0.0):
-        raise StereoCalibrationError(f"OAK calibration: the {name} camera ({socket}) has thin-prism or tilt terms"
-                                     f" {coefficients[8:].tolist()}, which this rectifier does not model")
+        raise StereoCalibrationError(
+            f"OAK calibration: the {name} camera ({socket}) has thin-prism or tilt terms"
+            f" {coefficients[8:].tolist()}, which this rectifier does not model"
+        )
     # k4..k6 (OpenCV's rational model) are kept when present: dropping them would change
     # the undistortion, not merely simplify it.
     if coefficients.size >= 8 and np.any(coefficients[5:8] != 0.0):
@@ -71,8 +78,9 @@ def _distortion(handler: Any, socket: Any, name: str) -> np.ndarray:
     return coefficients[:5]
 
 
-def calibration_from_handler(handler: Any, width: int, height: int,
-                             left_socket: Any = None, right_socket: Any = None) -> StereoCalibration:
+def calibration_from_handler(
+    handler: Any, width: int, height: int, left_socket: Any = None, right_socket: Any = None
+) -> StereoCalibration:
     """A ``dai.CalibrationHandler`` → :class:`StereoCalibration` for ``width``×``height`` outputs.
 
     The sockets default to ``CAM_B`` (left) and ``CAM_C`` (right), the OAK-D's mono pair.
@@ -86,16 +94,20 @@ def calibration_from_handler(handler: Any, width: int, height: int,
         K_right = np.asarray(handler.getCameraIntrinsics(right_socket, int(width), int(height)), dtype=float)
         extrinsics = np.asarray(handler.getCameraExtrinsics(left_socket, right_socket), dtype=float)
     except RuntimeError as exc:
-        raise StereoCalibrationError(f"OAK calibration has no usable data for {left_socket} / {right_socket}: {exc}") \
-            from exc
+        raise StereoCalibrationError(
+            f"OAK calibration has no usable data for {left_socket} / {right_socket}: {exc}"
+        ) from exc
     if extrinsics.shape != (4, 4):
-        raise StereoCalibrationError(f"OAK calibration: extrinsics {left_socket} → {right_socket} are"
-                                     f" {extrinsics.tolist()}, expected a 4x4 transform")
+        raise StereoCalibrationError(
+            f"OAK calibration: extrinsics {left_socket} → {right_socket} are"
+            f" {extrinsics.tolist()}, expected a 4x4 transform"
+        )
     D_left = _distortion(handler, left_socket, "left")
     D_right = _distortion(handler, right_socket, "right")
     try:
-        return StereoCalibration(int(width), int(height), K_left, D_left, K_right, D_right,
-                                 extrinsics[:3, :3], extrinsics[:3, 3] / 100.0)   # cm → m
+        return StereoCalibration(
+            int(width), int(height), K_left, D_left, K_right, D_right, extrinsics[:3, :3], extrinsics[:3, 3] / 100.0
+        )  # cm → m
     except StereoCalibrationError as exc:
         raise StereoCalibrationError(f"OAK calibration ({left_socket} → {right_socket}): {exc}") from exc
 
@@ -120,6 +132,7 @@ def calibration_from_json(eeprom: dict | str | os.PathLike, width: int, height: 
 
 
 # -- host-side pairing ---------------------------------------------------------------------
+
 
 class StereoPairer:
     """Pairs left and right frames by sequence number; unmatched older frames are dropped.
@@ -187,6 +200,7 @@ class ImuBuffer:
 
 # -- device --------------------------------------------------------------------------------
 
+
 def find_device(mxid: str | None, timeout_s: float = DEVICE_SEARCH_TIMEOUT_S) -> Any:
     """The ``dai.DeviceInfo`` of the OAK to open (the only one, or the one with ``mxid``),
     found within ``timeout_s`` — or a clear error."""
@@ -197,8 +211,11 @@ def find_device(mxid: str | None, timeout_s: float = DEVICE_SEARCH_TIMEOUT_S) ->
         devices = dai.Device.getAllAvailableDevices()
         if mxid is None and devices:
             if len(devices) > 1:
-                raise OakdCameraError("several OAK devices found ("
-                                      + ", ".join(d.getDeviceId() for d in devices) + "); give the mxid of one")
+                raise OakdCameraError(
+                    "several OAK devices found ("
+                    + ", ".join(d.getDeviceId() for d in devices)
+                    + "); give the mxid of one"
+                )
             return devices[0]
         for device in devices:
             if device.getDeviceId() == mxid or device.name == mxid:
@@ -206,9 +223,11 @@ def find_device(mxid: str | None, timeout_s: float = DEVICE_SEARCH_TIMEOUT_S) ->
         if time.monotonic() >= deadline:
             found = ", ".join(d.getDeviceId() for d in devices) or "none"
             wanted = f"OAK device {mxid}" if mxid else "any OAK device"
-            raise OakdCameraError(f"{wanted} not found within {timeout_s:.1f} s (found: {found}); is it plugged in,"
-                                  " powered, visible to this container (udev rules, /dev/bus/usb) and not in use"
-                                  " by another process?")
+            raise OakdCameraError(
+                f"{wanted} not found within {timeout_s:.1f} s (found: {found}); is it plugged in,"
+                " powered, visible to this container (udev rules, /dev/bus/usb) and not in use"
+                " by another process?"
+            )
         time.sleep(0.2)
 
 
@@ -224,7 +243,7 @@ def build_pipeline(pipeline: Any, width: int, height: int, fps: float, imu_rate_
     if imu_rate_hz:
         imu = pipeline.create(dai.node.IMU)
         imu.enableIMUSensor([dai.IMUSensor.ACCELEROMETER_RAW, dai.IMUSensor.GYROSCOPE_RAW], int(imu_rate_hz))
-        imu.setBatchReportThreshold(1)       # send every report at once: latency over USB efficiency
+        imu.setBatchReportThreshold(1)  # send every report at once: latency over USB efficiency
         imu.setMaxBatchReports(10)
         queues["imu"] = imu.out.createOutputQueue(maxSize=50, blocking=False)
     return queues
@@ -237,13 +256,22 @@ class OakdCamera:
     when none came; it raises :class:`OakdCameraError` when the device is gone.
     """
 
-    def __init__(self, mxid: str | None = None, resolution: str = "640x400", fps: float = 30, imu: bool = True,
-                 imu_rate_hz: int = 200, frame_timeout_s: float = 1.0,
-                 search_timeout_s: float = DEVICE_SEARCH_TIMEOUT_S) -> None:
+    def __init__(
+        self,
+        mxid: str | None = None,
+        resolution: str = "640x400",
+        fps: float = 30,
+        imu: bool = True,
+        imu_rate_hz: int = 200,
+        frame_timeout_s: float = 1.0,
+        search_timeout_s: float = DEVICE_SEARCH_TIMEOUT_S,
+    ) -> None:
         _, width, height = parse_resolution(resolution)
         if (width, height) not in OAKD_MONO_RESOLUTIONS:
-            raise ValueError(f"resolution {resolution!r} is not an OAK-D mono output; use one of "
-                             + ", ".join(f"{w}x{h}" for w, h in OAKD_MONO_RESOLUTIONS))
+            raise ValueError(
+                f"resolution {resolution!r} is not an OAK-D mono output; use one of "
+                + ", ".join(f"{w}x{h}" for w, h in OAKD_MONO_RESOLUTIONS)
+            )
         if not 0 < fps <= OAKD_MAX_FPS:
             raise ValueError(f"fps must be in (0, {OAKD_MAX_FPS}], got {fps}")
         if imu and not 0 < imu_rate_hz <= 500:
@@ -270,13 +298,15 @@ class OakdCamera:
             self._device = dai.Device(info)
             self.calibration = calibration_from_handler(self._device.readCalibration(), self.width, self.height)
             self._pipeline = dai.Pipeline(self._device)
-            self._queues = build_pipeline(self._pipeline, self.width, self.height, self.fps,
-                                          self.imu_rate_hz if self.imu else None)
+            self._queues = build_pipeline(
+                self._pipeline, self.width, self.height, self.fps, self.imu_rate_hz if self.imu else None
+            )
             self._pipeline.start()
         except RuntimeError as exc:
             self.close()
-            raise OakdCameraError(f"OAK device {info.getDeviceId()}: could not start the stereo pipeline: {exc}") \
-                from exc
+            raise OakdCameraError(
+                f"OAK device {info.getDeviceId()}: could not start the stereo pipeline: {exc}"
+            ) from exc
 
     def read(self) -> StereoFrame | None:
         import depthai as dai
@@ -308,13 +338,20 @@ class OakdCamera:
         left, right = pair
         t_ns = timedelta_to_ns(left.getTimestamp(dai.CameraExposureOffset.MIDDLE))
         imu = self._imu_buffer.take_until(t_ns * 1e-9) if self.imu else None
-        frame = StereoFrame(t_ns=t_ns, left=np.ascontiguousarray(left.getCvFrame()),
-                            right=np.ascontiguousarray(right.getCvFrame()), index=self._index, rectified=False,
-                            imu=imu)
+        frame = StereoFrame(
+            t_ns=t_ns,
+            left=np.ascontiguousarray(left.getCvFrame()),
+            right=np.ascontiguousarray(right.getCvFrame()),
+            index=self._index,
+            rectified=False,
+            imu=imu,
+        )
         for side, image in (("left", frame.left), ("right", frame.right)):
             if image.shape != (self.height, self.width) or image.dtype != np.uint8:
-                raise OakdCameraError(f"OAK {side} camera delivered {image.dtype} {image.shape}, expected uint8"
-                                      f" ({self.height}, {self.width})")
+                raise OakdCameraError(
+                    f"OAK {side} camera delivered {image.dtype} {image.shape}, expected uint8"
+                    f" ({self.height}, {self.width})"
+                )
         self._index += 1
         return frame
 
@@ -323,14 +360,14 @@ class OakdCamera:
             try:
                 self._pipeline.stop()
             except RuntimeError:
-                pass            # already stopped by a device loss; closing must still release the device
+                pass  # already stopped by a device loss; closing must still release the device
             self._pipeline = None
         if self._device is not None:
             self._device.close()
             self._device = None
         self._queues = {}
 
-    def __enter__(self) -> "OakdCamera":
+    def __enter__(self) -> OakdCamera:
         self.open()
         return self
 

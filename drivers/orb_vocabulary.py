@@ -24,14 +24,22 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable
 
 import numpy as np
 
-__all__ = ["OrbVocabulary", "VocabularyError", "extract_orb_descriptors", "train_vocabulary",
-           "save_vocabulary", "load_vocabulary", "check_vocabulary_file", "DESCRIPTOR_BYTES"]
+__all__ = [
+    "OrbVocabulary",
+    "VocabularyError",
+    "extract_orb_descriptors",
+    "train_vocabulary",
+    "save_vocabulary",
+    "load_vocabulary",
+    "check_vocabulary_file",
+    "DESCRIPTOR_BYTES",
+]
 
 DESCRIPTOR_BYTES = 32
 SCORING_L1 = 0
@@ -51,10 +59,10 @@ class OrbVocabulary:
 
     k: int
     levels: int
-    parent: np.ndarray        # (n_nodes,) int; parent[0] = -1
-    is_leaf: np.ndarray       # (n_nodes,) bool
-    descriptors: np.ndarray   # (n_nodes, 32) uint8; root's is zeros
-    weights: np.ndarray       # (n_nodes,) float; IDF for leaves, 0 elsewhere
+    parent: np.ndarray  # (n_nodes,) int; parent[0] = -1
+    is_leaf: np.ndarray  # (n_nodes,) bool
+    descriptors: np.ndarray  # (n_nodes, 32) uint8; root's is zeros
+    weights: np.ndarray  # (n_nodes,) float; IDF for leaves, 0 elsewhere
     scoring: int = SCORING_L1
     weighting: int = WEIGHTING_TF_IDF
 
@@ -68,7 +76,7 @@ class OrbVocabulary:
         children: dict[int, np.ndarray] = {}
         order = np.argsort(self.parent[1:], kind="stable") + 1
         for pid, start, count in zip(*np.unique(self.parent[order], return_index=True, return_counts=True)):
-            children[int(pid)] = order[start:start + count]
+            children[int(pid)] = order[start : start + count]
         word_of_node = np.full(len(self.parent), -1)
         word_of_node[np.nonzero(self.is_leaf)[0]] = np.arange(self.n_words)
         node = np.zeros(len(d), dtype=int)
@@ -90,8 +98,10 @@ class OrbVocabulary:
 def _as_descriptors(d, name: str) -> np.ndarray:
     a = np.asarray(d)
     if a.ndim != 2 or a.shape[1] != DESCRIPTOR_BYTES or a.dtype != np.uint8:
-        raise VocabularyError(f"{name} must be a (N, {DESCRIPTOR_BYTES}) uint8 array of ORB descriptors, "
-                              f"got shape {a.shape} dtype {a.dtype}")
+        raise VocabularyError(
+            f"{name} must be a (N, {DESCRIPTOR_BYTES}) uint8 array of ORB descriptors, "
+            f"got shape {a.shape} dtype {a.dtype}"
+        )
     return a
 
 
@@ -133,7 +143,7 @@ def _kmeans_pp_seeds(desc: np.ndarray, k: int, rng: np.random.Generator) -> np.n
     centres = [int(rng.integers(len(desc)))]
     nearest = _hamming(desc, desc[centres[0]][None, :])[:, 0].astype(float)
     while len(centres) < k:
-        p = nearest ** 2
+        p = nearest**2
         total = p.sum()
         if total <= 0:
             break  # all remaining descriptors equal a centre
@@ -159,8 +169,9 @@ def _k_majority(desc: np.ndarray, k: int, rng: np.random.Generator, max_iteratio
     return [np.nonzero(assignment == c)[0] for c in range(len(centres)) if np.any(assignment == c)]
 
 
-def train_vocabulary(descriptors: np.ndarray, image_index: np.ndarray, *, k: int = 10, levels: int = 4,
-                     seed: int = 0) -> OrbVocabulary:
+def train_vocabulary(
+    descriptors: np.ndarray, image_index: np.ndarray, *, k: int = 10, levels: int = 4, seed: int = 0
+) -> OrbVocabulary:
     """Hierarchical k-majority tree of ``descriptors``; leaf weight ``log(N_images / n_i)``.
 
     ``image_index[j]`` is the image descriptor ``j`` came from (for the IDF).  A node with
@@ -187,7 +198,7 @@ def train_vocabulary(descriptors: np.ndarray, image_index: np.ndarray, *, k: int
             is_leaf[node] = True
             continue
         if len(idx) <= k:
-            groups = [idx[i:i + 1] for i in range(len(idx))]
+            groups = [idx[i : i + 1] for i in range(len(idx))]
         else:
             groups = [idx[g] for g in _k_majority(desc[idx], k, rng)]
         # One group: the descriptors are all alike; its single child is a word at once.
@@ -202,8 +213,14 @@ def train_vocabulary(descriptors: np.ndarray, image_index: np.ndarray, *, k: int
             queue.append(len(parent) - 1)
     is_leaf_a = np.array(is_leaf)
     is_leaf_a[0] = False
-    vocabulary = OrbVocabulary(k=k, levels=levels, parent=np.array(parent), is_leaf=is_leaf_a,
-                               descriptors=np.array(node_desc, dtype=np.uint8), weights=np.zeros(len(parent)))
+    vocabulary = OrbVocabulary(
+        k=k,
+        levels=levels,
+        parent=np.array(parent),
+        is_leaf=is_leaf_a,
+        descriptors=np.array(node_desc, dtype=np.uint8),
+        weights=np.zeros(len(parent)),
+    )
     # IDF as DBoW2's setNodeWeights: over the words the descriptors are transformed to
     # (the tree descent), which can differ from the cluster a descriptor was trained in.
     words = vocabulary.transform(desc)
@@ -229,8 +246,11 @@ def save_vocabulary(vocabulary: OrbVocabulary, path: str | Path) -> None:
 # One node line as DBoW2's stream parser reads it without failing: a token it cannot parse
 # sets the stream's fail bit, and its `while (!f.eof())` loop then never ends.
 # DBoW2's own saveToTextFile puts two spaces before the weight; any blanks are accepted.
-_BAD_NODE_LINE = re.compile(rb"^(?![ \t]*\d+[ \t]+[01](?:[ \t]+\d{1,3}){32}[ \t]+"
-                            rb"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?[ \t]*\r?$).*$", re.MULTILINE)
+_BAD_NODE_LINE = re.compile(
+    rb"^(?![ \t]*\d+[ \t]+[01](?:[ \t]+\d{1,3}){32}[ \t]+"
+    rb"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?[ \t]*\r?$).*$",
+    re.MULTILINE,
+)
 
 
 def check_vocabulary_file(path: str | Path) -> None:
@@ -247,20 +267,28 @@ def check_vocabulary_file(path: str | Path) -> None:
     try:
         k, levels, scoring, weighting = (int(x) for x in head.decode("ascii").split())
     except (UnicodeDecodeError, ValueError):
-        raise VocabularyError(f"{path}:1: not a DBoW2 text vocabulary (first line must be 'k L scoring weighting', "
-                              f"got {head[:60]!r})") from None
-    if not (0 <= k <= _K_MAX and _L_MIN <= levels <= _L_MAX and 0 <= scoring <= _SCORING_MAX
-            and 0 <= weighting <= _WEIGHTING_MAX):
-        raise VocabularyError(f"{path}:1: header {head.decode().strip()!r} out of DBoW2's range (k 0..{_K_MAX}, "
-                              f"L {_L_MIN}..{_L_MAX}, scoring 0..{_SCORING_MAX}, weighting 0..{_WEIGHTING_MAX})")
+        raise VocabularyError(
+            f"{path}:1: not a DBoW2 text vocabulary (first line must be 'k L scoring weighting', got {head[:60]!r})"
+        ) from None
+    if not (
+        0 <= k <= _K_MAX
+        and _L_MIN <= levels <= _L_MAX
+        and 0 <= scoring <= _SCORING_MAX
+        and 0 <= weighting <= _WEIGHTING_MAX
+    ):
+        raise VocabularyError(
+            f"{path}:1: header {head.decode().strip()!r} out of DBoW2's range (k 0..{_K_MAX}, "
+            f"L {_L_MIN}..{_L_MAX}, scoring 0..{_SCORING_MAX}, weighting 0..{_WEIGHTING_MAX})"
+        )
     body = body[:-1] if body.endswith(b"\n") else body
     if not body:
         raise VocabularyError(f"{path}: no node lines after the header")
     bad = _BAD_NODE_LINE.search(body)
     if bad is not None:
         line = 2 + body.count(b"\n", 0, bad.start())
-        raise VocabularyError(f"{path}:{line}: not a node line 'parent_id is_leaf d0 ... d31 weight': "
-                              f"{bad.group(0)[:80]!r}")
+        raise VocabularyError(
+            f"{path}:{line}: not a node line 'parent_id is_leaf d0 ... d31 weight': {bad.group(0)[:80]!r}"
+        )
 
 
 def load_vocabulary(path: str | Path) -> OrbVocabulary:
@@ -281,12 +309,19 @@ def load_vocabulary(path: str | Path) -> OrbVocabulary:
     try:
         k, levels, scoring, weighting = (int(x) for x in head)
     except ValueError:
-        raise VocabularyError(f"{path}:1: header must be 4 integers 'k L scoring weighting', "
-                              f"got {lines[0]!r}") from None
-    if not (0 <= k <= _K_MAX and _L_MIN <= levels <= _L_MAX and 0 <= scoring <= _SCORING_MAX
-            and 0 <= weighting <= _WEIGHTING_MAX):
-        raise VocabularyError(f"{path}:1: header {lines[0]!r} out of range (k 0..{_K_MAX}, L {_L_MIN}..{_L_MAX}, "
-                              f"scoring 0..{_SCORING_MAX}, weighting 0..{_WEIGHTING_MAX})")
+        raise VocabularyError(
+            f"{path}:1: header must be 4 integers 'k L scoring weighting', got {lines[0]!r}"
+        ) from None
+    if not (
+        0 <= k <= _K_MAX
+        and _L_MIN <= levels <= _L_MAX
+        and 0 <= scoring <= _SCORING_MAX
+        and 0 <= weighting <= _WEIGHTING_MAX
+    ):
+        raise VocabularyError(
+            f"{path}:1: header {lines[0]!r} out of range (k 0..{_K_MAX}, L {_L_MIN}..{_L_MAX}, "
+            f"scoring 0..{_SCORING_MAX}, weighting 0..{_WEIGHTING_MAX})"
+        )
     n = len(lines)
     parent = np.full(n, -1)
     is_leaf = np.zeros(n, dtype=bool)
@@ -296,11 +331,13 @@ def load_vocabulary(path: str | Path) -> OrbVocabulary:
         parts = lines[node].split()
         where = f"{path}:{node + 1}"
         if len(parts) != DESCRIPTOR_BYTES + 3:
-            raise VocabularyError(f"{where}: expected {DESCRIPTOR_BYTES + 3} fields 'parent_id is_leaf d0 ... d31 "
-                                  f"weight', got {len(parts)}")
+            raise VocabularyError(
+                f"{where}: expected {DESCRIPTOR_BYTES + 3} fields 'parent_id is_leaf d0 ... d31 "
+                f"weight', got {len(parts)}"
+            )
         try:
             pid, leaf = int(parts[0]), int(parts[1])
-            values = [int(x) for x in parts[2:2 + DESCRIPTOR_BYTES]]
+            values = [int(x) for x in parts[2 : 2 + DESCRIPTOR_BYTES]]
             weight = float(parts[-1])
         except ValueError:
             raise VocabularyError(f"{where}: not an integer/number in {lines[node][:80]!r}") from None
@@ -317,5 +354,13 @@ def load_vocabulary(path: str | Path) -> OrbVocabulary:
         parent[node], is_leaf[node], desc[node], weights[node] = pid, bool(leaf), values, weight
     if not is_leaf.any():
         raise VocabularyError(f"{path}: no leaf nodes (words)")
-    return OrbVocabulary(k=k, levels=levels, parent=parent, is_leaf=is_leaf, descriptors=desc, weights=weights,
-                         scoring=scoring, weighting=weighting)
+    return OrbVocabulary(
+        k=k,
+        levels=levels,
+        parent=parent,
+        is_leaf=is_leaf,
+        descriptors=desc,
+        weights=weights,
+        scoring=scoring,
+        weighting=weighting,
+    )

@@ -46,9 +46,7 @@ def driver_class(type_name: str) -> type[Driver]:
                 cls = ep.load()
                 break
         else:
-            raise UnknownDriverError(
-                f"unknown driver type {type_name!r}; known types: {', '.join(available_types())}"
-            )
+            raise UnknownDriverError(f"unknown driver type {type_name!r}; known types: {', '.join(available_types())}")
     else:
         module_name, _, class_name = target.partition(":")
         cls = getattr(importlib.import_module(module_name), class_name)

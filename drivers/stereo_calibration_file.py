@@ -55,8 +55,9 @@ def _matrix(path: Path, doc: dict, key: str, shape: tuple[int, ...]) -> np.ndarr
     except (TypeError, ValueError) as exc:
         raise StereoCalibrationError(f"{path}: '{key}' must be numbers of shape {shape}, got {doc[key]!r}") from exc
     if values.size != int(np.prod(shape)) or not np.all(np.isfinite(values)):
-        raise StereoCalibrationError(f"{path}: '{key}' must be {int(np.prod(shape))} finite numbers"
-                                     f" (shape {shape}), got {doc[key]!r}")
+        raise StereoCalibrationError(
+            f"{path}: '{key}' must be {int(np.prod(shape))} finite numbers (shape {shape}), got {doc[key]!r}"
+        )
     return values.reshape(shape)
 
 
@@ -85,27 +86,37 @@ def load_stereo_calibration(path: str | os.PathLike) -> StereoCalibration:
         raise StereoCalibrationError(f"{path}: missing key{'s' if len(missing) > 1 else ''} {', '.join(missing)}")
     unknown = sorted(set(doc) - set(REQUIRED_KEYS) - set(OPTIONAL_KEYS))
     if unknown:
-        raise StereoCalibrationError(f"{path}: unknown key{'s' if len(unknown) > 1 else ''} {', '.join(unknown)}"
-                                     f" (expected {', '.join(REQUIRED_KEYS + OPTIONAL_KEYS)})")
+        raise StereoCalibrationError(
+            f"{path}: unknown key{'s' if len(unknown) > 1 else ''} {', '.join(unknown)}"
+            f" (expected {', '.join(REQUIRED_KEYS + OPTIONAL_KEYS)})"
+        )
     D = {}
     for key in ("D_left", "D_right"):
         count = np.asarray(doc[key], dtype=object).size
         if count not in (4, 5, 8):
-            raise StereoCalibrationError(f"{path}: '{key}' must hold 4, 5 or 8 coefficients (k1 k2 p1 p2 [k3 ...]),"
-                                         f" got {doc[key]!r}")
+            raise StereoCalibrationError(
+                f"{path}: '{key}' must hold 4, 5 or 8 coefficients (k1 k2 p1 p2 [k3 ...]), got {doc[key]!r}"
+            )
         D[key] = _matrix(path, doc, key, (count,))
     T_body_left = _matrix(path, doc, "T_body_left", (4, 4)) if "T_body_left" in doc else np.eye(4)
     for key in ("K_left", "K_right"):
         K = _matrix(path, doc, key, (3, 3))
         if K[0, 0] <= 0 or K[1, 1] <= 0 or K[0, 1] != 0 or np.any(K[2] != (0.0, 0.0, 1.0)) or np.any(K[1, 0] != 0):
-            raise StereoCalibrationError(f"{path}: '{key}' must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with"
-                                         f" fx, fy > 0, got {doc[key]!r}")
+            raise StereoCalibrationError(
+                f"{path}: '{key}' must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0, got {doc[key]!r}"
+            )
     try:
         return StereoCalibration(
-            width=_positive_int(path, doc, "width"), height=_positive_int(path, doc, "height"),
-            K_left=_matrix(path, doc, "K_left", (3, 3)), D_left=D["D_left"],
-            K_right=_matrix(path, doc, "K_right", (3, 3)), D_right=D["D_right"],
-            R=_matrix(path, doc, "R", (3, 3)), T=_matrix(path, doc, "T", (3,)), T_body_left=T_body_left)
+            width=_positive_int(path, doc, "width"),
+            height=_positive_int(path, doc, "height"),
+            K_left=_matrix(path, doc, "K_left", (3, 3)),
+            D_left=D["D_left"],
+            K_right=_matrix(path, doc, "K_right", (3, 3)),
+            D_right=D["D_right"],
+            R=_matrix(path, doc, "R", (3, 3)),
+            T=_matrix(path, doc, "T", (3,)),
+            T_body_left=T_body_left,
+        )
     except StereoCalibrationError as exc:
         if str(exc).startswith(str(path)):
             raise
@@ -114,18 +125,26 @@ def load_stereo_calibration(path: str | os.PathLike) -> StereoCalibration:
 
 def save_stereo_calibration(path: str | os.PathLike, calib: StereoCalibration) -> None:
     """Write ``calib`` in the project's YAML format; floats keep full precision."""
+
     def rows(a: np.ndarray) -> list:
         return np.asarray(a, dtype=float).tolist()
 
     doc = {
-        "width": int(calib.width), "height": int(calib.height),
-        "K_left": rows(calib.K_left), "D_left": rows(calib.D_left),
-        "K_right": rows(calib.K_right), "D_right": rows(calib.D_right),
-        "R": rows(calib.R), "T": rows(calib.T), "T_body_left": rows(calib.T_body_left),
+        "width": int(calib.width),
+        "height": int(calib.height),
+        "K_left": rows(calib.K_left),
+        "D_left": rows(calib.D_left),
+        "K_right": rows(calib.K_right),
+        "D_right": rows(calib.D_right),
+        "R": rows(calib.R),
+        "T": rows(calib.T),
+        "T_body_left": rows(calib.T_body_left),
     }
-    text = ("# hdlr-gateway stereo calibration: OpenCV conventions, p_right = R p_left + T (metres),\n"
-            "# distortion k1 k2 p1 p2 k3; T_body_left = left camera in the rig's body frame.\n"
-            + yaml.safe_dump(doc, sort_keys=False, default_flow_style=None))
+    text = (
+        "# hdlr-gateway stereo calibration: OpenCV conventions, p_right = R p_left + T (metres),\n"
+        "# distortion k1 k2 p1 p2 k3; T_body_left = left camera in the rig's body frame.\n"
+        + yaml.safe_dump(doc, sort_keys=False, default_flow_style=None)
+    )
     Path(path).write_text(text)
 
 
@@ -159,6 +178,7 @@ def load_calibration_file(path: str | os.PathLike, resolution: str | None = None
         except ValueError as exc:
             raise StereoCalibrationError(f"{path}: {exc}") from exc
         if (width, height) != (calib.width, calib.height):
-            raise StereoCalibrationError(f"{path}: calibrated for {calib.width}x{calib.height}, but the camera runs"
-                                         f" at {width}x{height}")
+            raise StereoCalibrationError(
+                f"{path}: calibrated for {calib.width}x{calib.height}, but the camera runs at {width}x{height}"
+            )
     return calib

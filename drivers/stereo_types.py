@@ -10,10 +10,13 @@ Every frame source (ZED, OAK-D, an EuRoC image sequence, the simulated camera) y
 from __future__ import annotations
 
 import enum
+from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import Iterator, Protocol
+from typing import Protocol
 
 import numpy as np
+
+from core.se3 import rotation_problem
 
 
 class StereoCalibrationError(ValueError):
@@ -49,16 +52,20 @@ class StereoCalibration:
         for name in ("D_left", "D_right"):
             a = np.asarray(getattr(self, name), dtype=float).reshape(-1)
             if a.size not in (4, 5, 8) or not np.all(np.isfinite(a)):
-                raise StereoCalibrationError(f"{name} must hold 4, 5 or 8 finite coefficients (k1 k2 p1 p2 [k3 ...])"
-                                             f", got {a.tolist()}")
+                raise StereoCalibrationError(
+                    f"{name} must hold 4, 5 or 8 finite coefficients (k1 k2 p1 p2 [k3 ...]), got {a.tolist()}"
+                )
             object.__setattr__(self, name, a)
         T = np.asarray(self.T, dtype=float).reshape(-1)
         if T.size != 3 or not np.all(np.isfinite(T)) or np.linalg.norm(T) <= 0:
-            raise StereoCalibrationError(f"T (stereo baseline) must be 3 finite numbers, not all zero; got {T.tolist()}")
+            raise StereoCalibrationError(
+                f"T (stereo baseline) must be 3 finite numbers, not all zero; got {T.tolist()}"
+            )
         object.__setattr__(self, "T", T)
         R = self.R
-        if np.abs(R.T @ R - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
-            raise StereoCalibrationError(f"R must be a rotation matrix, got {R.tolist()}")
+        problem = rotation_problem(R)
+        if problem is not None:
+            raise StereoCalibrationError(f"R must be a rotation matrix ({problem}), got {R.tolist()}")
         if int(self.width) <= 0 or int(self.height) <= 0:
             raise StereoCalibrationError(f"image size must be positive, got {self.width}x{self.height}")
         Tb = np.asarray(self.T_body_left, dtype=float)
@@ -71,16 +78,16 @@ class StereoCalibration:
         return float(np.linalg.norm(self.T))
 
     @classmethod
-    def ideal(cls, width: int, height: int, fx: float, baseline_m: float,
-              cx: float | None = None, cy: float | None = None) -> "StereoCalibration":
+    def ideal(
+        cls, width: int, height: int, fx: float, baseline_m: float, cx: float | None = None, cy: float | None = None
+    ) -> StereoCalibration:
         """A distortion-free, already rectified rig (the simulated camera's)."""
         cx = (width - 1) / 2.0 if cx is None else cx
         cy = (height - 1) / 2.0 if cy is None else cy
         K = np.array([[fx, 0.0, cx], [0.0, fx, cy], [0.0, 0.0, 1.0]])
-        return cls(width, height, K, np.zeros(5), K.copy(), np.zeros(5), np.eye(3),
-                   np.array([-baseline_m, 0.0, 0.0]))
+        return cls(width, height, K, np.zeros(5), K.copy(), np.zeros(5), np.eye(3), np.array([-baseline_m, 0.0, 0.0]))
 
-    def rectifier(self, alpha: float = 0.0) -> "StereoRectifier":
+    def rectifier(self, alpha: float = 0.0) -> StereoRectifier:
         return StereoRectifier(self, alpha)
 
 
@@ -98,8 +105,16 @@ class StereoRectifier:
 
         size = (int(calib.width), int(calib.height))
         R1, R2, P1, P2, _Q, _roi1, _roi2 = cv2.stereoRectify(
-            calib.K_left, calib.D_left, calib.K_right, calib.D_right, size, calib.R, calib.T.reshape(3, 1),
-            flags=cv2.CALIB_ZERO_DISPARITY, alpha=alpha)
+            calib.K_left,
+            calib.D_left,
+            calib.K_right,
+            calib.D_right,
+            size,
+            calib.R,
+            calib.T.reshape(3, 1),
+            flags=cv2.CALIB_ZERO_DISPARITY,
+            alpha=alpha,
+        )
         self.calib = calib
         self.R_left = R1
         self.K_rect = P1[:3, :3].copy()
@@ -110,15 +125,17 @@ class StereoRectifier:
     def rectify(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         import cv2
 
-        return (cv2.remap(left, *self._maps_left, cv2.INTER_LINEAR),
-                cv2.remap(right, *self._maps_right, cv2.INTER_LINEAR))
+        return (
+            cv2.remap(left, *self._maps_left, cv2.INTER_LINEAR),
+            cv2.remap(right, *self._maps_right, cv2.INTER_LINEAR),
+        )
 
 
 @dataclass
 class StereoFrame:
-    t_ns: int                    # acquisition (exposure middle) on the monotonic clock, or the sequence's stamp
-    left: np.ndarray             # uint8 (H, W)
-    right: np.ndarray            # uint8 (H, W)
+    t_ns: int  # acquisition (exposure middle) on the monotonic clock, or the sequence's stamp
+    left: np.ndarray  # uint8 (H, W)
+    right: np.ndarray  # uint8 (H, W)
     index: int = 0
     rectified: bool = False
     imu: np.ndarray | None = None  # (k, 7) [t_s, gx, gy, gz, ax, ay, az] since the previous frame, if any
@@ -130,7 +147,7 @@ class FrameSource(Protocol):
     calibration: StereoCalibration
 
     def open(self) -> None: ...
-    def read(self) -> StereoFrame | None: ...   # None: no frame now (timeout); raises on device loss
+    def read(self) -> StereoFrame | None: ...  # None: no frame now (timeout); raises on device loss
     def close(self) -> None: ...
 
 
@@ -147,7 +164,7 @@ class VoResult:
 
     T_vo_cam: np.ndarray | None
     state: TrackingState
-    quality: float = 0.0      # backend-specific: inliers / tracked map points
+    quality: float = 0.0  # backend-specific: inliers / tracked map points
     detail: str = ""
 
 

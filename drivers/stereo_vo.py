@@ -41,8 +41,12 @@ from core.se3 import pose_from_transform
 from drivers.base import Driver, DriverConfig, HealthState
 from drivers.stereo_types import FrameSource, StereoFrame, TrackingState, VisualOdometry
 
-_STATE_TEXT = {TrackingState.NOT_INITIALIZED: "initialising", TrackingState.OK: "tracking",
-               TrackingState.RECENTLY_LOST: "tracking recently lost", TrackingState.LOST: "tracking lost"}
+_STATE_TEXT = {
+    TrackingState.NOT_INITIALIZED: "initialising",
+    TrackingState.OK: "tracking",
+    TrackingState.RECENTLY_LOST: "tracking recently lost",
+    TrackingState.LOST: "tracking lost",
+}
 
 
 class MarkersConfig(BaseModel):
@@ -51,16 +55,16 @@ class MarkersConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
     dictionary: str = "DICT_4X4_50"
     refinement: Literal["apriltag", "edge", "subpix", "contour", "none"] = "apriltag"
-    size_m: float = Field(default=0.10, gt=0)            # side of the black square
+    size_m: float = Field(default=0.10, gt=0)  # side of the black square
     sizes_m: dict[int, float] = Field(default_factory=dict)  # per-id sizes where they differ
     tool_id: int = Field(default=0, ge=0)
     ooi_ids: list[int] = Field(default_factory=lambda: [1, 2, 3])
     average_frames: int = Field(default=10, ge=1, le=100)
-    every_n_frames: int = Field(default=1, ge=1)         # detect on every n-th frame only
-    max_age_ms: float = Field(default=200.0, gt=0)       # a marker unseen this long is not valid
+    every_n_frames: int = Field(default=1, ge=1)  # detect on every n-th frame only
+    max_age_ms: float = Field(default=200.0, gt=0)  # a marker unseen this long is not valid
 
     @model_validator(mode="after")
-    def _ids(self) -> "MarkersConfig":
+    def _ids(self) -> MarkersConfig:
         if self.tool_id in self.ooi_ids:
             raise ValueError(f"tool_id {self.tool_id} is also listed in ooi_ids {self.ooi_ids}")
         if len(set(self.ooi_ids)) != len(self.ooi_ids):
@@ -73,15 +77,15 @@ class MarkersConfig(BaseModel):
 
 class StereoVoConfig(DriverConfig):
     camera: Literal["zed", "oakd", "euroc"] = "zed"
-    device: str = "/dev/video0"                 # zed: the UVC device
-    resolution: str = "672x376"                 # per eye
+    device: str = "/dev/video0"  # zed: the UVC device
+    resolution: str = "672x376"  # per eye
     fps: float = Field(default=30.0, gt=0, le=120)
-    calibration_file: str | None = None         # zed: SN<serial>.conf or the project's stereo YAML
-    mxid: str | None = None                     # oakd: the device's id (None: the first found)
-    imu: bool = True                            # oakd: stream the IMU where present
-    sequence: str | None = None                 # euroc: the sequence folder (mav0/ inside)
+    calibration_file: str | None = None  # zed: SN<serial>.conf or the project's stereo YAML
+    mxid: str | None = None  # oakd: the device's id (None: the first found)
+    imu: bool = True  # oakd: stream the IMU where present
+    sequence: str | None = None  # euroc: the sequence folder (mav0/ inside)
     backend: Literal["opencv", "orbslam3"] = "opencv"
-    vocabulary: str | None = None               # orbslam3: DBoW2 text vocabulary (vo train-vocabulary)
+    vocabulary: str | None = None  # orbslam3: DBoW2 text vocabulary (vo train-vocabulary)
     features: int | None = Field(default=None, ge=100, le=10000)  # None: the backend's own (500 / 2000)
     # Image regions rigid with the camera (the tool, the boom tip) in pixels of the rectified
     # images: polygons [[u, v], ...]; features there would vote for "no motion".
@@ -90,15 +94,18 @@ class StereoVoConfig(DriverConfig):
     markers: MarkersConfig | None = None
 
     @model_validator(mode="after")
-    def _needs(self) -> "StereoVoConfig":
+    def _needs(self) -> StereoVoConfig:
         if self.backend == "orbslam3" and not self.vocabulary:
-            raise ValueError("backend orbslam3 needs `vocabulary:` (a DBoW2 text file; "
-                             "make one with `hdlr-gateway vo train-vocabulary`)")
+            raise ValueError(
+                "backend orbslam3 needs `vocabulary:` (a DBoW2 text file; "
+                "make one with `hdlr-gateway vo train-vocabulary`)"
+            )
         if self.camera == "euroc" and not self.sequence:
             raise ValueError("camera euroc needs `sequence:` (a folder in EuRoC layout)")
         if self.camera == "zed" and not self.calibration_file:
-            raise ValueError("camera zed needs `calibration_file:` (the factory SN<serial>.conf "
-                             "or a stereo calibration YAML)")
+            raise ValueError(
+                "camera zed needs `calibration_file:` (the factory SN<serial>.conf or a stereo calibration YAML)"
+            )
         return self
 
 
@@ -119,7 +126,7 @@ class StereoVo(Driver):
         self.target_count = 0
         self.anchors = 0
         self._backend_sessions: int | None = None
-        self.anchor = np.eye(4)       # T_vo_session: this VO session's origin in the vo frame
+        self.anchor = np.eye(4)  # T_vo_session: this VO session's origin in the vo frame
         self.last_good: np.ndarray | None = None
         self._needs_anchor = True
         self._last_frame_mono = 0.0
@@ -159,8 +166,17 @@ class StereoVo(Driver):
             from drivers.vo_orbslam3 import Orbslam3VO
 
             settings = {"ORBextractor.nFeatures": c.features} if c.features else None
-            return Orbslam3VO(K, baseline_m, width, height, c.vocabulary, settings=settings, fps=c.fps,
-                              frame_timeout_s=c.frame_timeout_ms / 1e3, static_mask=self.static_mask(width, height))
+            return Orbslam3VO(
+                K,
+                baseline_m,
+                width,
+                height,
+                c.vocabulary,
+                settings=settings,
+                fps=c.fps,
+                frame_timeout_s=c.frame_timeout_ms / 1e3,
+                static_mask=self.static_mask(width, height),
+            )
         from drivers.vo_opencv import OpenCvStereoVO
 
         kw = {"n_features": c.features} if c.features else {}
@@ -295,8 +311,15 @@ class StereoVo(Driver):
             T = self.last_good if self.last_good is not None else np.eye(4)
             p, q = pose_from_transform(T)
         self.samples += 1
-        self.ctx.output.write(t_ns, ok, position=p, quaternion=q, quality=float(result.quality),
-                              latency_ns=max(0, now - t_ns), count=self.samples)
+        self.ctx.output.write(
+            t_ns,
+            ok,
+            position=p,
+            quaternion=q,
+            quality=float(result.quality),
+            latency_ns=max(0, now - t_ns),
+            count=self.samples,
+        )
         detail = _STATE_TEXT[result.state] + (f": {result.detail}" if result.detail else "")
         self.set_health(HealthState.OK if ok else HealthState.DEGRADED, detail, last_sample_ns=now)
         if self._markers is not None and self.frames % self.config.markers.every_n_frames == 0:
@@ -308,9 +331,14 @@ class StereoVo(Driver):
 
         m = self.config.markers
         # the images are rectified: the rectified K, no distortion
-        detector = MarkerDetector(K, np.zeros(5), dictionary=m.dictionary, refinement=m.refinement,
-                                  marker_sizes={int(k): float(v) for k, v in m.sizes_m.items()},
-                                  default_size_m=m.size_m)
+        detector = MarkerDetector(
+            K,
+            np.zeros(5),
+            dictionary=m.dictionary,
+            refinement=m.refinement,
+            marker_sizes={int(k): float(v) for k, v in m.sizes_m.items()},
+            default_size_m=m.size_m,
+        )
         averager = MarkerPoseAverager(window=m.average_frames)
         estimator = TargetEstimator(m.tool_id, list(m.ooi_ids), max_age_ns=int(m.max_age_ms * 1e6))
         return detector, averager, estimator

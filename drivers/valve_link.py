@@ -60,8 +60,8 @@ class ChannelScale(_Strict):
     """Signed scaling of one valve channel: ``full_scale`` counts are +100 % spool opening."""
 
     full_scale: int = Field(default=10000, ge=1, le=32767)
-    invert: bool = False        # spool mounted the other way round: + command = - counts
-    joint: str | None = None    # optional: the joint this channel drives (checked at start)
+    invert: bool = False  # spool mounted the other way round: + command = - counts
+    joint: str | None = None  # optional: the joint this channel drives (checked at start)
 
     def counts(self, fraction: float) -> int:
         value = int(round(min(max(fraction, -1.0), 1.0) * self.full_scale))
@@ -76,11 +76,11 @@ class ChannelScale(_Strict):
 class StatusBits(_Strict):
     """How the controller's status word is read (bit masks on the first status value)."""
 
-    every: int = Field(default=1, ge=1, le=1000)             # read status every n-th cycle
-    enabled_mask: int = Field(default=0x0001, ge=0, le=0xFFFF)   # outputs live
+    every: int = Field(default=1, ge=1, le=1000)  # read status every n-th cycle
+    enabled_mask: int = Field(default=0x0001, ge=0, le=0xFFFF)  # outputs live
     watchdog_mask: int = Field(default=0x0002, ge=0, le=0xFFFF)  # its comms watchdog tripped
-    fault_mask: int = Field(default=0x0004, ge=0, le=0xFFFF)     # controller fault
-    enable_grace_cycles: int = Field(default=3, ge=1, le=100)    # cycles an enable may take
+    fault_mask: int = Field(default=0x0004, ge=0, le=0xFFFF)  # controller fault
+    enable_grace_cycles: int = Field(default=3, ge=1, le=100)  # cycles an enable may take
 
 
 class ValveLinkConfig(DriverConfig):
@@ -115,10 +115,18 @@ class CyclicValveSink(ValveSink):
         self._enable_misses = 0
         self._backoff = Backoff(self.config.reconnect_min_ms / 1000.0, self.config.reconnect_max_ms / 1000.0)
         self._next_connect = 0.0
-        self._last_written_safe = True   # the last write the controller accepted was zero/disabled
+        self._last_written_safe = True  # the last write the controller accepted was zero/disabled
         self.status_words: list[int] = []
-        self.counters = {"cycles": 0, "writes": 0, "safe_writes": 0, "rejected": 0, "link_errors": 0,
-                         "connects": 0, "status_faults": 0, "watchdog_trips_seen": 0}
+        self.counters = {
+            "cycles": 0,
+            "writes": 0,
+            "safe_writes": 0,
+            "rejected": 0,
+            "link_errors": 0,
+            "connects": 0,
+            "status_faults": 0,
+            "watchdog_trips_seen": 0,
+        }
         self._health.counters = self.counters
 
     # -- what a protocol module provides --------------------------------------------------
@@ -160,14 +168,18 @@ class CyclicValveSink(ValveSink):
             raise RuntimeError(f"{self.name}: a valve sink needs the command mailbox (ctx.commands)")
         n = len(cmd["valves"])
         if n != len(self.channels):
-            raise ValueError(f"{self.name}: the config maps {len(self.channels)} valve channels "
-                             f"but the core commands {n} valves (one per joint); list one channel per joint")
+            raise ValueError(
+                f"{self.name}: the config maps {len(self.channels)} valve channels "
+                f"but the core commands {n} valves (one per joint); list one channel per joint"
+            )
         names = self.ctx.joint_names
         for i, ch in enumerate(self.channels):
             if ch.joint is not None and names and (i >= len(names) or ch.joint != names[i]):
-                raise ValueError(f"{self.name}: channels[{i}].joint = {ch.joint!r}, but joint {i} is "
-                                 f"{names[i] if i < len(names) else None!r}; channels follow the joint order "
-                                 f"{list(names)}")
+                raise ValueError(
+                    f"{self.name}: channels[{i}].joint = {ch.joint!r}, but joint {i} is "
+                    f"{names[i] if i < len(names) else None!r}; channels follow the joint order "
+                    f"{list(names)}"
+                )
 
     async def start(self) -> None:
         self._check_channels()
@@ -191,7 +203,7 @@ class CyclicValveSink(ValveSink):
             period = 1.0 / self.config.rate_hz
             try:
                 await asyncio.wait_for(asyncio.shield(self._task), timeout=period + 2 * self._timeout_s() + 0.1)
-            except (asyncio.TimeoutError, Exception):
+            except (TimeoutError, Exception):
                 await cancel_and_wait(self._task)
             self._task = None
         safe = False
@@ -201,8 +213,11 @@ class CyclicValveSink(ValveSink):
         self._connected = False
         self.output_path_ok = False
         self.outputs_safe = safe or self._last_written_safe
-        detail = ("outputs zero, disabled" if self.outputs_safe else
-                  "stopped; outputs NOT confirmed zero (controller unreachable; its comms watchdog zeroes them)")
+        detail = (
+            "outputs zero, disabled"
+            if self.outputs_safe
+            else "stopped; outputs NOT confirmed zero (controller unreachable; its comms watchdog zeroes them)"
+        )
         self.set_health(HealthState.STOPPED, detail)
 
     async def safe_state(self) -> None:
@@ -290,8 +305,9 @@ class CyclicValveSink(ValveSink):
             return False
         self._next_connect = loop.time()
         self.output_path_ok = True
-        self.set_health(HealthState.OK, f"connected to {self.endpoint()}; outputs zero",
-                        last_sample_ns=self.ctx.clock_ns())
+        self.set_health(
+            HealthState.OK, f"connected to {self.endpoint()}; outputs zero", last_sample_ns=self.ctx.clock_ns()
+        )
         return True
 
     async def _link_down(self, reason: str) -> None:
@@ -451,8 +467,9 @@ class CyclicValveSink(ValveSink):
             if self._enable_misses >= bits.enable_grace_cycles:
                 self._enable_misses = 0
                 self._rearm = True
-                self.set_health(HealthState.DEGRADED, f"controller did not enable its outputs (status {text}); "
-                                "re-arming")
+                self.set_health(
+                    HealthState.DEGRADED, f"controller did not enable its outputs (status {text}); re-arming"
+                )
                 return "not enabled"
         else:
             self._enable_misses = 0

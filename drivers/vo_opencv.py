@@ -46,8 +46,8 @@ __all__ = ["OpenCvStereoVO", "static_masks"]
 @dataclass
 class _Keyframe:
     T_vo_cam: np.ndarray
-    points_vo: np.ndarray     # (n, 3) map points that have descriptors
-    descriptors: np.ndarray   # (n, 32) ORB
+    points_vo: np.ndarray  # (n, 3) map points that have descriptors
+    descriptors: np.ndarray  # (n, 32) ORB
 
 
 def static_masks(static_mask, width: int, height: int) -> tuple[np.ndarray, np.ndarray] | None:
@@ -65,8 +65,10 @@ def static_masks(static_mask, width: int, height: int) -> tuple[np.ndarray, np.n
     for side, m in zip(("left", "right"), pair):
         a = np.asarray(m)
         if a.shape != (height, width) or not (a.dtype == bool or np.issubdtype(a.dtype, np.integer)):
-            raise ValueError(f"static_mask ({side}) must be a boolean or integer ({height}, {width}) array, "
-                             f"got shape {a.shape} dtype {a.dtype}")
+            raise ValueError(
+                f"static_mask ({side}) must be a boolean or integer ({height}, {width}) array, "
+                f"got shape {a.shape} dtype {a.dtype}"
+            )
         out.append(a != 0)
     return out[0], out[1]
 
@@ -96,36 +98,64 @@ class OpenCvStereoVO:
     quality of a result is the number of PnP inliers.
     """
 
-    def __init__(self, K, baseline_m: float, width: int, height: int, *, n_features: int = 500,
-                 min_distance_px: int = 12, max_depth_baselines: float = 60.0, min_inliers: int = 25,
-                 keyframe_inlier_ratio: float = 0.6, keyframe_motion_ratio: float = 0.08,
-                 ransac_reprojection_px: float = 2.0, klt_window_px: int = 21, klt_levels: int = 3,
-                 recently_lost_frames: int = 10, reanchor_after_frames: int = 30, max_keyframes: int = 200,
-                 relocalisation_candidates: int = 6, static_mask=None) -> None:
+    def __init__(
+        self,
+        K,
+        baseline_m: float,
+        width: int,
+        height: int,
+        *,
+        n_features: int = 500,
+        min_distance_px: int = 12,
+        max_depth_baselines: float = 60.0,
+        min_inliers: int = 25,
+        keyframe_inlier_ratio: float = 0.6,
+        keyframe_motion_ratio: float = 0.08,
+        ransac_reprojection_px: float = 2.0,
+        klt_window_px: int = 21,
+        klt_levels: int = 3,
+        recently_lost_frames: int = 10,
+        reanchor_after_frames: int = 30,
+        max_keyframes: int = 200,
+        relocalisation_candidates: int = 6,
+        static_mask=None,
+    ) -> None:
         K = np.asarray(K, dtype=float)
         if K.shape != (3, 3) or not np.all(np.isfinite(K)):
             raise ValueError(f"K must be a finite 3x3 matrix, got shape {K.shape}")
         if K[0, 0] <= 0 or K[1, 1] <= 0 or abs(K[2, 2] - 1.0) > 1e-9 or K[1, 0] or K[2, 0] or K[2, 1]:
-            raise ValueError(f"K must be a pinhole matrix [[fx,s,cx],[0,fy,cy],[0,0,1]] with fx, fy > 0, "
-                             f"got {K.tolist()}")
+            raise ValueError(
+                f"K must be a pinhole matrix [[fx,s,cx],[0,fy,cy],[0,0,1]] with fx, fy > 0, got {K.tolist()}"
+            )
         if not np.isfinite(baseline_m) or baseline_m <= 0:
             raise ValueError(f"baseline_m must be a positive finite number of metres, got {baseline_m}")
         if int(width) != width or int(height) != height or width < 32 or height < 32:
             raise ValueError(f"image size must be integers of at least 32x32 pixels, got {width}x{height}")
         if n_features < 2 * min_inliers or min_inliers < 6:
-            raise ValueError(f"need min_inliers >= 6 and n_features >= 2 min_inliers, got n_features={n_features}, "
-                             f"min_inliers={min_inliers}")
-        for name, value in (("keyframe_inlier_ratio", keyframe_inlier_ratio),
-                            ("keyframe_motion_ratio", keyframe_motion_ratio)):
+            raise ValueError(
+                f"need min_inliers >= 6 and n_features >= 2 min_inliers, got n_features={n_features}, "
+                f"min_inliers={min_inliers}"
+            )
+        for name, value in (
+            ("keyframe_inlier_ratio", keyframe_inlier_ratio),
+            ("keyframe_motion_ratio", keyframe_motion_ratio),
+        ):
             if not 0 < value < 1:
                 raise ValueError(f"{name} must be within (0, 1), got {value}")
         if ransac_reprojection_px <= 0 or klt_window_px < 5 or klt_levels < 0 or max_depth_baselines <= 0:
-            raise ValueError("ransac_reprojection_px and max_depth_baselines must be positive, klt_window_px >= 5, "
-                             "klt_levels >= 0")
-        if recently_lost_frames < 1 or reanchor_after_frames < recently_lost_frames or max_keyframes < 1 \
-                or relocalisation_candidates < 1:
-            raise ValueError("need recently_lost_frames >= 1, reanchor_after_frames >= recently_lost_frames, "
-                             "max_keyframes >= 1 and relocalisation_candidates >= 1")
+            raise ValueError(
+                "ransac_reprojection_px and max_depth_baselines must be positive, klt_window_px >= 5, klt_levels >= 0"
+            )
+        if (
+            recently_lost_frames < 1
+            or reanchor_after_frames < recently_lost_frames
+            or max_keyframes < 1
+            or relocalisation_candidates < 1
+        ):
+            raise ValueError(
+                "need recently_lost_frames >= 1, reanchor_after_frames >= recently_lost_frames, "
+                "max_keyframes >= 1 and relocalisation_candidates >= 1"
+            )
         self._static = static_masks(static_mask, int(width), int(height))
         self.K = K
         self.baseline_m, self.width, self.height = float(baseline_m), int(width), int(height)
@@ -154,7 +184,7 @@ class OpenCvStereoVO:
         self._points_px = np.empty((0, 2), np.float32)
         self._prev_left = None
         self._T_vo_cam: np.ndarray | None = None
-        self._velocity = np.eye(4)          # T_prev_cur of the last two tracked frames
+        self._velocity = np.eye(4)  # T_prev_cur of the last two tracked frames
         self._T_vo_keyframe = np.eye(4)
         self._keyframe_points = 0
         self._scene_depth = 1.0
@@ -178,8 +208,10 @@ class OpenCvStereoVO:
     def _check_image(self, name: str, image) -> np.ndarray:
         a = np.asarray(image)
         if a.dtype != np.uint8 or a.shape != (self.height, self.width):
-            raise ValueError(f"{name} must be a rectified grey uint8 image of shape ({self.height}, {self.width}), "
-                             f"got shape {a.shape} dtype {a.dtype}")
+            raise ValueError(
+                f"{name} must be a rectified grey uint8 image of shape ({self.height}, {self.width}), "
+                f"got shape {a.shape} dtype {a.dtype}"
+            )
         return a
 
     def _stereo_points(self, left: np.ndarray, right: np.ndarray, keep_px: np.ndarray):
@@ -198,15 +230,34 @@ class OpenCvStereoVO:
         pl = corners.reshape(-1, 2).astype(np.float32)
         guess = pl.copy()
         guess[:, 0] -= self._disparity_guess
-        pr, st, _ = cv2.calcOpticalFlowPyrLK(left, right, pl, guess.copy(), winSize=self._klt_window,
-                                             maxLevel=self._klt_levels, criteria=self._klt_criteria,
-                                             flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
-        back, st2, _ = cv2.calcOpticalFlowPyrLK(right, left, pr, pl.copy(), winSize=self._klt_window,
-                                                maxLevel=self._klt_levels, criteria=self._klt_criteria,
-                                                flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+        pr, st, _ = cv2.calcOpticalFlowPyrLK(
+            left,
+            right,
+            pl,
+            guess.copy(),
+            winSize=self._klt_window,
+            maxLevel=self._klt_levels,
+            criteria=self._klt_criteria,
+            flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+        )
+        back, st2, _ = cv2.calcOpticalFlowPyrLK(
+            right,
+            left,
+            pr,
+            pl.copy(),
+            winSize=self._klt_window,
+            maxLevel=self._klt_levels,
+            criteria=self._klt_criteria,
+            flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+        )
         disparity = pl[:, 0] - pr[:, 0]
-        ok = ((st[:, 0] == 1) & (st2[:, 0] == 1) & (np.abs(pr[:, 1] - pl[:, 1]) < 1.0)
-              & (np.linalg.norm(back - pl, axis=1) < 0.5) & (disparity > self.min_disparity_px))
+        ok = (
+            (st[:, 0] == 1)
+            & (st2[:, 0] == 1)
+            & (np.abs(pr[:, 1] - pl[:, 1]) < 1.0)
+            & (np.linalg.norm(back - pl, axis=1) < 0.5)
+            & (disparity > self.min_disparity_px)
+        )
         if self._static is not None:
             ok &= ~self._in_mask(self._static[1], pr)
         pl, disparity = pl[ok], disparity[ok].astype(float)
@@ -222,16 +273,24 @@ class OpenCvStereoVO:
         y = np.clip(np.rint(px[:, 1]).astype(int), 0, self.height - 1)
         return mask[y, x]
 
-    def _refine_stereo(self, T_cam_vo: np.ndarray, points_vo: np.ndarray, px_left: np.ndarray,
-                       left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    def _refine_stereo(
+        self, T_cam_vo: np.ndarray, points_vo: np.ndarray, px_left: np.ndarray, left: np.ndarray, right: np.ndarray
+    ) -> np.ndarray:
         """Motion-only refinement on left + right reprojections (Huber), for a keyframe's pose."""
         fx, fy, cx, cy, b = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2], self.baseline_m
         p_cam = points_vo @ T_cam_vo[:3, :3].T + T_cam_vo[:3, 3]
         guess = px_left.copy()
         guess[:, 0] -= (fx * b / np.maximum(p_cam[:, 2], 1e-6)).astype(np.float32)
-        pr, st, _ = cv2.calcOpticalFlowPyrLK(left, right, px_left, guess,
-                                             winSize=self._klt_window, maxLevel=1, criteria=self._klt_criteria,
-                                             flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+        pr, st, _ = cv2.calcOpticalFlowPyrLK(
+            left,
+            right,
+            px_left,
+            guess,
+            winSize=self._klt_window,
+            maxLevel=1,
+            criteria=self._klt_criteria,
+            flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+        )
         ok = (st[:, 0] == 1) & (np.abs(pr[:, 1] - px_left[:, 1]) < 1.0) & (p_cam[:, 2] > 0)
         if ok.sum() < self.min_inliers:
             return T_cam_vo
@@ -279,14 +338,30 @@ class OpenCvStereoVO:
         img = np.ascontiguousarray(px, dtype=np.float64)
         if T_cam_vo_guess is not None:
             rvec, tvec = _pose_to_rt(T_cam_vo_guess)
-            ok, rvec, tvec, inliers = cv2.solvePnPRansac(obj, img, self.K, None, rvec, tvec, useExtrinsicGuess=True,
-                                                         iterationsCount=100,
-                                                         reprojectionError=self.ransac_reprojection_px,
-                                                         confidence=0.99, flags=cv2.SOLVEPNP_ITERATIVE)
+            ok, rvec, tvec, inliers = cv2.solvePnPRansac(
+                obj,
+                img,
+                self.K,
+                None,
+                rvec,
+                tvec,
+                useExtrinsicGuess=True,
+                iterationsCount=100,
+                reprojectionError=self.ransac_reprojection_px,
+                confidence=0.99,
+                flags=cv2.SOLVEPNP_ITERATIVE,
+            )
         else:
-            ok, rvec, tvec, inliers = cv2.solvePnPRansac(obj, img, self.K, None, iterationsCount=300,
-                                                         reprojectionError=self.ransac_reprojection_px,
-                                                         confidence=0.999, flags=cv2.SOLVEPNP_SQPNP)
+            ok, rvec, tvec, inliers = cv2.solvePnPRansac(
+                obj,
+                img,
+                self.K,
+                None,
+                iterationsCount=300,
+                reprojectionError=self.ransac_reprojection_px,
+                confidence=0.999,
+                flags=cv2.SOLVEPNP_SQPNP,
+            )
         if not ok or inliers is None or len(inliers) < self.min_inliers:
             return None
         inliers = inliers.ravel()
@@ -308,8 +383,7 @@ class OpenCvStereoVO:
         if not self.keyframes:
             return None
         mask = None if self._static is None else np.where(self._static[0], 0, 255).astype(np.uint8)
-        corners = cv2.goodFeaturesToTrack(left, self.n_features, 0.005, self.min_distance_px, mask=mask,
-                                          blockSize=5)
+        corners = cv2.goodFeaturesToTrack(left, self.n_features, 0.005, self.min_distance_px, mask=mask, blockSize=5)
         if corners is None:
             return None
         keypoints = [cv2.KeyPoint(float(x), float(y), 19.0) for x, y in corners.reshape(-1, 2)]
@@ -320,8 +394,8 @@ class OpenCvStereoVO:
         distance = [np.linalg.norm(kf.T_vo_cam[:3, 3] - self._last_good[:3, 3]) for kf in self.keyframes]
         order = np.argsort(distance)
         if self.state == TrackingState.RECENTLY_LOST:
-            order = order[:max(2, self.relocalisation_candidates // 2)]
-        for i in order[:self.relocalisation_candidates]:
+            order = order[: max(2, self.relocalisation_candidates // 2)]
+        for i in order[: self.relocalisation_candidates]:
             kf = self.keyframes[int(i)]
             pairs = self._matcher.knnMatch(descriptors, kf.descriptors, k=2)
             good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < 0.8 * p[1].distance and p[0].distance < 64]
@@ -348,26 +422,40 @@ class OpenCvStereoVO:
         if self.state in (TrackingState.RECENTLY_LOST, TrackingState.LOST):
             return self._recover(left, right)
         T_cam_vo_guess = _invert(self._T_vo_cam @ self._velocity)
-        tracked, st, _ = cv2.calcOpticalFlowPyrLK(self._prev_left, left, self._points_px, None,
-                                                  winSize=self._klt_window, maxLevel=self._klt_levels,
-                                                  criteria=self._klt_criteria)
-        inside = ((st[:, 0] == 1) & (tracked[:, 0] >= 0) & (tracked[:, 1] >= 0)
-                  & (tracked[:, 0] <= self.width - 1) & (tracked[:, 1] <= self.height - 1))
+        tracked, st, _ = cv2.calcOpticalFlowPyrLK(
+            self._prev_left,
+            left,
+            self._points_px,
+            None,
+            winSize=self._klt_window,
+            maxLevel=self._klt_levels,
+            criteria=self._klt_criteria,
+        )
+        inside = (
+            (st[:, 0] == 1)
+            & (tracked[:, 0] >= 0)
+            & (tracked[:, 1] >= 0)
+            & (tracked[:, 0] <= self.width - 1)
+            & (tracked[:, 1] <= self.height - 1)
+        )
         if self._static is not None:  # a point behind the tool is occluded, not seen
             inside &= ~self._in_mask(self._static[0], tracked)
         self._prev_left = left
         found = self._pnp(self._points_vo[inside], tracked[inside], T_cam_vo_guess)
         if found is None:
-            return self._start_loss(f"tracking failed ({int(inside.sum())} KLT tracks, < {self.min_inliers} "
-                                    f"PnP inliers)")
+            return self._start_loss(
+                f"tracking failed ({int(inside.sum())} KLT tracks, < {self.min_inliers} PnP inliers)"
+            )
         T_cam_vo, inl = found
         idx = np.nonzero(inside)[0][inl]
         self._points_vo, self._points_px = self._points_vo[idx], tracked[idx]
         T_vo_cam = _invert(T_cam_vo)
         moved = np.linalg.norm(T_vo_cam[:3, 3] - self._T_vo_keyframe[:3, 3])
         detail = f"{len(idx)} inliers"
-        if (len(idx) < self.keyframe_inlier_ratio * self._keyframe_points
-                or moved > self.keyframe_motion_ratio * self._scene_depth):
+        if (
+            len(idx) < self.keyframe_inlier_ratio * self._keyframe_points
+            or moved > self.keyframe_motion_ratio * self._scene_depth
+        ):
             right = self._clahe.apply(right)
             T_cam_vo = self._refine_stereo(T_cam_vo, self._points_vo, self._points_px, left, right)
             T_vo_cam = _invert(T_cam_vo)
@@ -413,13 +501,21 @@ class OpenCvStereoVO:
             self.state = TrackingState.OK
             self._lost_frames = 0
             self.n_relocalisations += 1
-            return VoResult(T_vo_cam.copy(), TrackingState.OK, float(len(pts)),
-                            f"relocalised on a stored keyframe ({len(pts)} inliers)")
+            return VoResult(
+                T_vo_cam.copy(),
+                TrackingState.OK,
+                float(len(pts)),
+                f"relocalised on a stored keyframe ({len(pts)} inliers)",
+            )
         self._lost_frames += 1
         if self._lost_frames >= self.reanchor_after_frames:
-            result = self._initialise(left, right, self._last_good.copy(),
-                                      f"re-anchored on the last good pose after {self._lost_frames} lost frames "
-                                      f"(the motion meanwhile is drift)")
+            result = self._initialise(
+                left,
+                right,
+                self._last_good.copy(),
+                f"re-anchored on the last good pose after {self._lost_frames} lost frames "
+                f"(the motion meanwhile is drift)",
+            )
             if result.state == TrackingState.OK:
                 self.n_reanchors += 1
             return result

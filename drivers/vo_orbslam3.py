@@ -20,16 +20,17 @@ temporary directory removed on :meth:`close`.
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import importlib.util
+import multiprocessing as mp
 import os
 import shutil
 import signal
 import tempfile
 import time
 import weakref
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -59,16 +60,24 @@ def _check_intrinsics(K, baseline_m: float, width: int, height: int) -> np.ndarr
     return K
 
 
-def orbslam3_settings(K, baseline_m: float, width: int, height: int, fps: float = 30.0,
-                      overrides: Mapping[str, Any] | None = None) -> dict[str, Any]:
+def orbslam3_settings(
+    K, baseline_m: float, width: int, height: int, fps: float = 30.0, overrides: Mapping[str, Any] | None = None
+) -> dict[str, Any]:
     """The settings for a rectified stereo pair (keys of ORB-SLAM2/3's classic settings format)."""
     K = _check_intrinsics(K, baseline_m, width, height)
     settings: dict[str, Any] = {
         "Camera.type": "PinHole",
-        "Camera.fx": float(K[0, 0]), "Camera.fy": float(K[1, 1]),
-        "Camera.cx": float(K[0, 2]), "Camera.cy": float(K[1, 2]),
-        "Camera.k1": 0.0, "Camera.k2": 0.0, "Camera.p1": 0.0, "Camera.p2": 0.0,
-        "Camera.width": int(width), "Camera.height": int(height), "Camera.fps": float(fps),
+        "Camera.fx": float(K[0, 0]),
+        "Camera.fy": float(K[1, 1]),
+        "Camera.cx": float(K[0, 2]),
+        "Camera.cy": float(K[1, 2]),
+        "Camera.k1": 0.0,
+        "Camera.k2": 0.0,
+        "Camera.p1": 0.0,
+        "Camera.p2": 0.0,
+        "Camera.width": int(width),
+        "Camera.height": int(height),
+        "Camera.fps": float(fps),
         "Camera.bf": float(K[0, 0] * baseline_m),
         "Camera.RGB": 1,
         # Close points (depth < ThDepth baselines) are triangulated from one stereo frame;
@@ -79,9 +88,16 @@ def orbslam3_settings(K, baseline_m: float, width: int, height: int, fps: float 
         "ORBextractor.nLevels": 8,
         "ORBextractor.iniThFAST": 20,
         "ORBextractor.minThFAST": 7,
-        "Viewer.KeyFrameSize": 0.05, "Viewer.KeyFrameLineWidth": 1.0, "Viewer.GraphLineWidth": 0.9,
-        "Viewer.PointSize": 2.0, "Viewer.CameraSize": 0.08, "Viewer.CameraLineWidth": 3.0,
-        "Viewer.ViewpointX": 0.0, "Viewer.ViewpointY": -0.7, "Viewer.ViewpointZ": -1.8, "Viewer.ViewpointF": 500.0,
+        "Viewer.KeyFrameSize": 0.05,
+        "Viewer.KeyFrameLineWidth": 1.0,
+        "Viewer.GraphLineWidth": 0.9,
+        "Viewer.PointSize": 2.0,
+        "Viewer.CameraSize": 0.08,
+        "Viewer.CameraLineWidth": 3.0,
+        "Viewer.ViewpointX": 0.0,
+        "Viewer.ViewpointY": -0.7,
+        "Viewer.ViewpointZ": -1.8,
+        "Viewer.ViewpointF": 500.0,
     }
     for key, value in (overrides or {}).items():
         if not isinstance(value, (int, float, str)) or isinstance(value, bool):
@@ -128,8 +144,7 @@ def _worker_main(conn, vocabulary_path: str, settings_path: str, log_path: str) 
                 r = slam.track_stereo(left, right, t_s)
                 elapsed = time.perf_counter() - t0
                 pose = np.asarray(r.pose_wc, dtype=float) if r.pose_valid else None
-                conn.send(("result", int(r.state), pose, int(r.num_tracked_points), bool(slam.map_changed()),
-                           elapsed))
+                conn.send(("result", int(r.state), pose, int(r.num_tracked_points), bool(slam.map_changed()), elapsed))
             elif message[0] == "reset":
                 slam.reset()
                 conn.send(("done",))
@@ -143,15 +158,26 @@ def _worker_main(conn, vocabulary_path: str, settings_path: str, log_path: str) 
 
 # ORB-SLAM3 Tracking::eTrackingState values (pyorbslam3.TrackingState)
 _OS3_NOT_READY, _OS3_NO_IMAGES, _OS3_NOT_INITIALIZED, _OS3_OK, _OS3_RECENTLY_LOST, _OS3_LOST, _OS3_OK_KLT = range(-1, 6)
-_OS3_TO_STATE = {_OS3_NOT_READY: TrackingState.NOT_INITIALIZED, _OS3_NO_IMAGES: TrackingState.NOT_INITIALIZED,
-                 _OS3_NOT_INITIALIZED: TrackingState.NOT_INITIALIZED, _OS3_OK: TrackingState.OK,
-                 _OS3_OK_KLT: TrackingState.OK, _OS3_RECENTLY_LOST: TrackingState.RECENTLY_LOST,
-                 _OS3_LOST: TrackingState.LOST}
+_OS3_TO_STATE = {
+    _OS3_NOT_READY: TrackingState.NOT_INITIALIZED,
+    _OS3_NO_IMAGES: TrackingState.NOT_INITIALIZED,
+    _OS3_NOT_INITIALIZED: TrackingState.NOT_INITIALIZED,
+    _OS3_OK: TrackingState.OK,
+    _OS3_OK_KLT: TrackingState.OK,
+    _OS3_RECENTLY_LOST: TrackingState.RECENTLY_LOST,
+    _OS3_LOST: TrackingState.LOST,
+}
 
 
-_OS3_NAMES = {_OS3_NOT_READY: "SYSTEM_NOT_READY", _OS3_NO_IMAGES: "NO_IMAGES_YET",
-              _OS3_NOT_INITIALIZED: "NOT_INITIALIZED", _OS3_OK: "OK", _OS3_RECENTLY_LOST: "RECENTLY_LOST",
-              _OS3_LOST: "LOST", _OS3_OK_KLT: "OK_KLT"}
+_OS3_NAMES = {
+    _OS3_NOT_READY: "SYSTEM_NOT_READY",
+    _OS3_NO_IMAGES: "NO_IMAGES_YET",
+    _OS3_NOT_INITIALIZED: "NOT_INITIALIZED",
+    _OS3_OK: "OK",
+    _OS3_RECENTLY_LOST: "RECENTLY_LOST",
+    _OS3_LOST: "LOST",
+    _OS3_OK_KLT: "OK_KLT",
+}
 
 
 def _finalize(process, tmpdir: str) -> None:
@@ -164,17 +190,28 @@ def _finalize(process, tmpdir: str) -> None:
 class Orbslam3VO:
     """:class:`~drivers.stereo_types.VisualOdometry` by ORB-SLAM3 Stereo in a watched worker process.
 
-    ``K`` is the rectified left camera's matrix, ``baseline_m`` the rectified baseline;
-    images given to :meth:`track` must be rectified grey ``uint8`` of ``width`` x ``height``.
-    ``settings`` overrides entries of :func:`orbslam3_settings` (e.g. ``{"ThDepth": 60.0}``).
-``static_mask`` (one (H, W) array or a (left, right) pair, nonzero = rigid with the
-camera: tool, boom) is blurred out of the images before ORB-SLAM3 sees them.
-    The constructor blocks until the worker has loaded the vocabulary (``start_timeout_s``).
+        ``K`` is the rectified left camera's matrix, ``baseline_m`` the rectified baseline;
+        images given to :meth:`track` must be rectified grey ``uint8`` of ``width`` x ``height``.
+        ``settings`` overrides entries of :func:`orbslam3_settings` (e.g. ``{"ThDepth": 60.0}``).
+    ``static_mask`` (one (H, W) array or a (left, right) pair, nonzero = rigid with the
+    camera: tool, boom) is blurred out of the images before ORB-SLAM3 sees them.
+        The constructor blocks until the worker has loaded the vocabulary (``start_timeout_s``).
     """
 
-    def __init__(self, K, baseline_m: float, width: int, height: int, vocabulary_path: str | os.PathLike, *,
-                 settings: Mapping[str, Any] | None = None, fps: float = 30.0, frame_timeout_s: float = 2.0,
-                 start_timeout_s: float = 300.0, static_mask=None) -> None:
+    def __init__(
+        self,
+        K,
+        baseline_m: float,
+        width: int,
+        height: int,
+        vocabulary_path: str | os.PathLike,
+        *,
+        settings: Mapping[str, Any] | None = None,
+        fps: float = 30.0,
+        frame_timeout_s: float = 2.0,
+        start_timeout_s: float = 300.0,
+        static_mask=None,
+    ) -> None:
         self.K = _check_intrinsics(K, baseline_m, width, height)
         self.baseline_m, self.width, self.height = float(baseline_m), int(width), int(height)
         if not (np.isfinite(frame_timeout_s) and frame_timeout_s > 0):
@@ -182,8 +219,10 @@ camera: tool, boom) is blurred out of the images before ORB-SLAM3 sees them.
         if not (np.isfinite(start_timeout_s) and start_timeout_s > 0):
             raise ValueError(f"start_timeout_s must be positive, got {start_timeout_s}")
         if importlib.util.find_spec("pyorbslam3") is None:  # else the worker dies with only an ImportError in its log
-            raise Orbslam3Error("the orbslam3 backend needs pyorbslam3 (GPL-3.0-only): "
-                                "pip install 'hdlr-gateway[orbslam3]', or use backend: opencv")
+            raise Orbslam3Error(
+                "the orbslam3 backend needs pyorbslam3 (GPL-3.0-only): "
+                "pip install 'hdlr-gateway[orbslam3]', or use backend: opencv"
+            )
         from drivers.vo_opencv import static_masks
 
         self._static = static_masks(static_mask, self.width, self.height)
@@ -204,12 +243,12 @@ camera: tool, boom) is blurred out of the images before ORB-SLAM3 sees them.
         self._ready = False
         self._finalizer = weakref.finalize(self, _finalize, None, self._tmpdir)
         self.restarts = 0
-        self.sessions = 0               # ORB-SLAM3 maps started (each with its own origin)
-        self._failures = 0              # consecutive, for the backoff
+        self.sessions = 0  # ORB-SLAM3 maps started (each with its own origin)
+        self._failures = 0  # consecutive, for the backoff
         self._next_start_s = 0.0
-        self._anchor = np.eye(4)        # T_vo_world of the current ORB-SLAM3 map
+        self._anchor = np.eye(4)  # T_vo_world of the current ORB-SLAM3 map
         self._last_good: np.ndarray | None = None
-        self._need_anchor = True        # the next pose starts a new ORB-SLAM3 map
+        self._need_anchor = True  # the next pose starts a new ORB-SLAM3 map
         self._last_os3_state = _OS3_NO_IMAGES
         self.last_track_s = float("nan")  # the worker's own time in track_stereo for the last frame
         self._spawn()
@@ -226,9 +265,12 @@ camera: tool, boom) is blurred out of the images before ORB-SLAM3 sees them.
 
     def _spawn(self) -> None:
         parent_conn, child_conn = self._ctx.Pipe(duplex=True)
-        self._process = self._ctx.Process(target=_worker_main, name="orbslam3-worker", daemon=True,
-                                          args=(child_conn, str(self.vocabulary_path), str(self.settings_path),
-                                                str(self.log_path)))
+        self._process = self._ctx.Process(
+            target=_worker_main,
+            name="orbslam3-worker",
+            daemon=True,
+            args=(child_conn, str(self.vocabulary_path), str(self.settings_path), str(self.log_path)),
+        )
         self._process.start()
         child_conn.close()
         self._conn = parent_conn
@@ -299,16 +341,22 @@ camera: tool, boom) is blurred out of the images before ORB-SLAM3 sees them.
         self.restarts += 1
         self._need_anchor = True
         self._last_os3_state = _OS3_NO_IMAGES
-        return VoResult(None, TrackingState.LOST, 0.0,
-                        f"ORB-SLAM3 worker pid {pid} {reason}; restarting it (poses re-anchored on the last good one)")
+        return VoResult(
+            None,
+            TrackingState.LOST,
+            0.0,
+            f"ORB-SLAM3 worker pid {pid} {reason}; restarting it (poses re-anchored on the last good one)",
+        )
 
     # -- VisualOdometry -----------------------------------------------------------------------
 
     def _check_image(self, name: str, image) -> np.ndarray:
         a = np.asarray(image)
         if a.dtype != np.uint8 or a.shape != (self.height, self.width):
-            raise ValueError(f"{name} must be a rectified grey uint8 image of shape ({self.height}, {self.width}), "
-                             f"got shape {a.shape} dtype {a.dtype}")
+            raise ValueError(
+                f"{name} must be a rectified grey uint8 image of shape ({self.height}, {self.width}), "
+                f"got shape {a.shape} dtype {a.dtype}"
+            )
         return np.ascontiguousarray(a)
 
     @staticmethod
@@ -330,14 +378,22 @@ camera: tool, boom) is blurred out of the images before ORB-SLAM3 sees them.
         if not self._ready and not self.wait_until_ready(0.0):
             why = self._failure_reason
             if self._process is not None and not why:
-                return VoResult(None, TrackingState.LOST, 0.0,
-                                f"ORB-SLAM3 worker pid {self.worker_pid} restarting (loading the vocabulary)")
+                return VoResult(
+                    None,
+                    TrackingState.LOST,
+                    0.0,
+                    f"ORB-SLAM3 worker pid {self.worker_pid} restarting (loading the vocabulary)",
+                )
             if why:
                 self._failure_reason = ""
                 self.restarts += 1
             wait = max(0.0, self._next_start_s - time.monotonic())
-            return VoResult(None, TrackingState.LOST, 0.0,
-                            f"ORB-SLAM3 worker not running{': ' + why if why else ''}; next start in {wait:.1f} s")
+            return VoResult(
+                None,
+                TrackingState.LOST,
+                0.0,
+                f"ORB-SLAM3 worker not running{': ' + why if why else ''}; next start in {wait:.1f} s",
+            )
         try:
             self._conn.send(("track", float(t_s), left, right))
             if not self._conn.poll(self.frame_timeout_s):
@@ -357,8 +413,7 @@ camera: tool, boom) is blurred out of the images before ORB-SLAM3 sees them.
         if pose_wc is None or state in (TrackingState.NOT_INITIALIZED, TrackingState.LOST):
             if state != TrackingState.RECENTLY_LOST and previous in (_OS3_OK, _OS3_OK_KLT, _OS3_RECENTLY_LOST):
                 self._need_anchor = True  # ORB-SLAM3 will start a new map with its own world
-            return VoResult(None, state if state != TrackingState.OK else TrackingState.LOST, float(n_points),
-                            detail)
+            return VoResult(None, state if state != TrackingState.OK else TrackingState.LOST, float(n_points), detail)
         if previous in (_OS3_LOST, _OS3_NOT_INITIALIZED, _OS3_NO_IMAGES, _OS3_NOT_READY):
             self._need_anchor = True
         if self._need_anchor:
@@ -402,7 +457,7 @@ camera: tool, boom) is blurred out of the images before ORB-SLAM3 sees them.
         self._process, self._conn, self._ready = None, None, False
         self._finalizer()
 
-    def __enter__(self) -> "Orbslam3VO":
+    def __enter__(self) -> Orbslam3VO:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -28,8 +28,9 @@ from __future__ import annotations
 import configparser
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -49,6 +50,7 @@ class ZedWrongImageError(ZedCameraError):
 
 
 # -- factory calibration -------------------------------------------------------------------
+
 
 def _section(parser: configparser.ConfigParser, path: Path, name: str) -> configparser.SectionProxy:
     # Section names are case-sensitive in configparser; the factory files are upper case but
@@ -95,8 +97,10 @@ def load_zed_conf(path: str | os.PathLike, resolution: str = "672x376") -> Stere
     except ValueError as exc:
         raise StereoCalibrationError(f"{path}: {exc}") from exc
     if mode is None:
-        raise StereoCalibrationError(f"{path}: {width}x{height} is not a ZED resolution; the factory file covers"
-                                     f" {', '.join(f'{m} {w}x{h}' for m, (w, h) in ZED_RESOLUTIONS.items())}")
+        raise StereoCalibrationError(
+            f"{path}: {width}x{height} is not a ZED resolution; the factory file covers"
+            f" {', '.join(f'{m} {w}x{h}' for m, (w, h) in ZED_RESOLUTIONS.items())}"
+        )
     parser = configparser.ConfigParser(interpolation=None, strict=False)
     try:
         with path.open() as handle:
@@ -113,18 +117,21 @@ def load_zed_conf(path: str | os.PathLike, resolution: str = "672x376") -> Stere
         raise StereoCalibrationError(f"{path}: [STEREO] Baseline must be positive (mm), got {baseline_mm}")
     ty_mm = _value(path, stereo, f"TY_{mode}", _value(path, stereo, "TY", 0.0))
     tz_mm = _value(path, stereo, f"TZ_{mode}", _value(path, stereo, "TZ", 0.0))
-    rotation_vector = np.array([_value(path, stereo, f"RX_{mode}"), _value(path, stereo, f"CV_{mode}"),
-                                _value(path, stereo, f"RZ_{mode}")])
+    rotation_vector = np.array(
+        [_value(path, stereo, f"RX_{mode}"), _value(path, stereo, f"CV_{mode}"), _value(path, stereo, f"RZ_{mode}")]
+    )
     R_left_right, _ = cv2.Rodrigues(rotation_vector)
     t_left_right = np.array([baseline_mm, ty_mm, tz_mm]) * 1e-3
     try:
-        return StereoCalibration(width, height, K_left, D_left, K_right, D_right,
-                                 R_left_right.T, -R_left_right.T @ t_left_right)
+        return StereoCalibration(
+            width, height, K_left, D_left, K_right, D_right, R_left_right.T, -R_left_right.T @ t_left_right
+        )
     except StereoCalibrationError as exc:
         raise StereoCalibrationError(f"{path}: {exc}") from exc
 
 
 # -- the camera ----------------------------------------------------------------------------
+
 
 def _default_capture_factory(device: str | int, api: int) -> Any:
     import cv2
@@ -144,13 +151,24 @@ class ZedCamera:
     return ``None``; after ``max_reopen_failures`` re-opens in a row fail, ``read`` raises.
     """
 
-    def __init__(self, device: str | int = "/dev/video0", resolution: str = "672x376", fps: int = 30, *,
-                 calibration_file: str | os.PathLike, capture_factory: Callable[[Any, int], Any] | None = None,
-                 latency_ns: int = 0, max_reopen_failures: int = 10, reopen_interval_s: float = 0.5) -> None:
+    def __init__(
+        self,
+        device: str | int = "/dev/video0",
+        resolution: str = "672x376",
+        fps: int = 30,
+        *,
+        calibration_file: str | os.PathLike,
+        capture_factory: Callable[[Any, int], Any] | None = None,
+        latency_ns: int = 0,
+        max_reopen_failures: int = 10,
+        reopen_interval_s: float = 0.5,
+    ) -> None:
         mode, width, height = parse_resolution(resolution)
         if mode is None:
-            raise ValueError(f"resolution {resolution!r} is not a ZED mode; use one of "
-                             + ", ".join(f"{w}x{h} ({m})" for m, (w, h) in ZED_RESOLUTIONS.items()))
+            raise ValueError(
+                f"resolution {resolution!r} is not a ZED mode; use one of "
+                + ", ".join(f"{w}x{h} ({m})" for m, (w, h) in ZED_RESOLUTIONS.items())
+            )
         if fps not in ZED_FRAME_RATES[mode]:
             raise ValueError(f"the ZED runs {mode} ({width}x{height}) at {ZED_FRAME_RATES[mode]} fps, not {fps}")
         if max_reopen_failures < 1:
@@ -200,7 +218,7 @@ class ZedCamera:
             self._capture.release()
             self._capture = None
 
-    def __enter__(self) -> "ZedCamera":
+    def __enter__(self) -> ZedCamera:
         self.open()
         return self
 
@@ -209,9 +227,11 @@ class ZedCamera:
 
     # frames
     def _size_message(self, width: int, height: int) -> str:
-        return (f"{self.device} delivers {width}x{height} images, but a ZED in {self.mode} gives"
-                f" {2 * self.width}x{self.height} (two {self.width}x{self.height} eyes side by side);"
-                " is this device a ZED, and is the mode supported?")
+        return (
+            f"{self.device} delivers {width}x{height} images, but a ZED in {self.mode} gives"
+            f" {2 * self.width}x{self.height} (two {self.width}x{self.height} eyes side by side);"
+            " is this device a ZED, and is the mode supported?"
+        )
 
     def split(self, side_by_side: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """One side-by-side UVC image → (left, right) uint8 grey, each (height, width)."""
@@ -219,8 +239,9 @@ class ZedCamera:
 
         image = np.asarray(side_by_side)
         if image.ndim not in (2, 3) or image.shape[:2] != (self.height, 2 * self.width):
-            raise ZedWrongImageError(self._size_message(image.shape[1] if image.ndim >= 2 else 0,
-                                                    image.shape[0] if image.ndim >= 1 else 0))
+            raise ZedWrongImageError(
+                self._size_message(image.shape[1] if image.ndim >= 2 else 0, image.shape[0] if image.ndim >= 1 else 0)
+            )
         if image.dtype != np.uint8:
             raise ZedWrongImageError(f"{self.device} delivers {image.dtype} images, expected 8-bit")
         if image.ndim == 3:
@@ -229,13 +250,15 @@ class ZedCamera:
                 image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
             elif channels == 4:
                 image = cv2.cvtColor(image, cv2.COLOR_BGRA2GRAY)
-            elif channels == 2:          # raw YUYV (CAP_PROP_CONVERT_RGB off): luma is channel 0
+            elif channels == 2:  # raw YUYV (CAP_PROP_CONVERT_RGB off): luma is channel 0
                 image = image[:, :, 0]
             elif channels == 1:
                 image = image[:, :, 0]
             else:
-                raise ZedWrongImageError(f"{self.device} delivers {channels}-channel images, expected grey, BGR or YUYV")
-        return (np.ascontiguousarray(image[:, : self.width]), np.ascontiguousarray(image[:, self.width:]))
+                raise ZedWrongImageError(
+                    f"{self.device} delivers {channels}-channel images, expected grey, BGR or YUYV"
+                )
+        return (np.ascontiguousarray(image[:, : self.width]), np.ascontiguousarray(image[:, self.width :]))
 
     def read(self) -> StereoFrame | None:
         if not self._started:
@@ -268,12 +291,13 @@ class ZedCamera:
         try:
             self._open_capture()
         except ZedWrongImageError:
-            raise                # a wrong device does not get better by retrying
+            raise  # a wrong device does not get better by retrying
         except ZedCameraError as exc:
             self._reopen_failures += 1
             if self._reopen_failures >= self.max_reopen_failures:
-                raise ZedCameraError(f"the ZED at {self.device} is lost: {self._reopen_failures} re-opens failed"
-                                     f" in a row ({exc})") from exc
+                raise ZedCameraError(
+                    f"the ZED at {self.device} is lost: {self._reopen_failures} re-opens failed in a row ({exc})"
+                ) from exc
             return
         self._reopen_failures = 0
         self.reopens += 1

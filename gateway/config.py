@@ -23,9 +23,9 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationErr
 from core.kinematics import DHChain, DHJoint, JointType
 from core.se3 import transform_from_pose
 from drivers.base import DriverConfig
-from sim_drivers.natnet_server import NatNetServerConfig
 from sim_drivers.can_config import SimCanConfig
 from sim_drivers.modbus_valve_server import ModbusValveDeviceConfig
+from sim_drivers.natnet_server import NatNetServerConfig
 
 
 class ConfigError(ValueError):
@@ -74,7 +74,7 @@ class JointConfig(Strict):
     upper: FiniteFloat = math.pi
 
     @model_validator(mode="after")
-    def _limits(self) -> "JointConfig":
+    def _limits(self) -> JointConfig:
         if self.lower >= self.upper:
             raise ValueError(f"joint {self.name!r}: lower limit {self.lower} must be below upper {self.upper}")
         return self
@@ -123,8 +123,16 @@ class ProcessesConfig(Strict):
 
 
 PUBLISHED_KEYS = ("joints", "tcp/kinematic", "tcp/slam", "tcp/marker", "tcp/fused", "fusion", "health", "target")
-DEFAULT_RATES_HZ = {"joints": 50.0, "tcp/kinematic": 50.0, "tcp/slam": 50.0, "tcp/marker": 50.0,
-                    "tcp/fused": 50.0, "fusion": 10.0, "health": 2.0, "target": 10.0}
+DEFAULT_RATES_HZ = {
+    "joints": 50.0,
+    "tcp/kinematic": 50.0,
+    "tcp/slam": 50.0,
+    "tcp/marker": 50.0,
+    "tcp/fused": 50.0,
+    "fusion": 10.0,
+    "health": 2.0,
+    "target": 10.0,
+}
 
 
 class ZenohConfig(Strict):
@@ -257,7 +265,7 @@ class FusionConfig(Strict):
     noise_min_samples: int = Field(default=30, ge=5)
 
     @model_validator(mode="after")
-    def _ranges(self) -> "FusionConfig":
+    def _ranges(self) -> FusionConfig:
         if self.N_min > self.N_max:
             raise ValueError(f"N_min ({self.N_min}) must not exceed N_max ({self.N_max})")
         if self.t2 <= self.t1:
@@ -299,10 +307,10 @@ class CalibrationConfig(Strict):
     # Where ``cmd/calibration/apply`` writes the extrinsics YAML (the systemd unit's
     # StateDirectory: the only writable place under ProtectSystem=strict).
     output_dir: str = "/var/lib/hdlr-gateway/calibration"
-    max_duration_s: FiniteFloat = Field(default=300.0, gt=0, le=3600)   # a recording stops by itself
-    robot_rate_hz: FiniteFloat = Field(default=100.0, gt=0, le=1000)    # kinematic TCP subsampling
-    min_poses: int = Field(default=50, ge=10)                           # per trajectory, for stop
-    method: Literal["robust", "hmm", "cpd", "lsq", "icp"] = "robust"    # stop's default method
+    max_duration_s: FiniteFloat = Field(default=300.0, gt=0, le=3600)  # a recording stops by itself
+    robot_rate_hz: FiniteFloat = Field(default=100.0, gt=0, le=1000)  # kinematic TCP subsampling
+    min_poses: int = Field(default=50, ge=10)  # per trajectory, for stop
+    method: Literal["robust", "hmm", "cpd", "lsq", "icp"] = "robust"  # stop's default method
 
 
 class GatewayConfig(Strict):
@@ -360,6 +368,7 @@ def _loc(loc: tuple[Any, ...]) -> str:
 
 def _model_at(model: Any, path: tuple[Any, ...]) -> type[BaseModel] | None:
     """The pydantic model found at ``path`` below ``model``, or None."""
+
     def unwrap(t: Any) -> Any:
         while True:
             origin = typing.get_origin(t)
@@ -392,8 +401,9 @@ def _model_at(model: Any, path: tuple[Any, ...]) -> type[BaseModel] | None:
     return t if isinstance(t, type) and issubclass(t, BaseModel) else None
 
 
-def _format_pydantic(err: ValidationError, prefix: tuple[Any, ...] = (),
-                     model: type[BaseModel] | None = None) -> list[str]:
+def _format_pydantic(
+    err: ValidationError, prefix: tuple[Any, ...] = (), model: type[BaseModel] | None = None
+) -> list[str]:
     """One line per pydantic error: key path, value, expectation.  ``model`` is the model
     validated at ``prefix``, used to list the allowed keys when a key is unknown."""
     problems = []
@@ -411,8 +421,11 @@ def _format_pydantic(err: ValidationError, prefix: tuple[Any, ...] = (),
             problems.append(f"{_loc(loc)}: required key is missing")
         elif e["type"] == "extra_forbidden":
             parent = _model_at(model, rel[:-1]) if model is not None else None
-            expected = (f"expected one of: {', '.join(parent.model_fields)}" if parent is not None
-                        else "check the spelling against the README")
+            expected = (
+                f"expected one of: {', '.join(parent.model_fields)}"
+                if parent is not None
+                else "check the spelling against the README"
+            )
             problems.append(f"{_loc(loc)}: unknown key (value {shown}); {expected}")
         else:
             problems.append(f"{_loc(loc)} = {shown}: {msg}")
@@ -425,8 +438,10 @@ def validate_driver_block(where: tuple[Any, ...], block: Any) -> tuple[DriverCon
     if not isinstance(block, dict) or "type" not in block:
         return None, [f"{_loc(where)}: a driver block needs a 'type' key naming the driver"]
     if not isinstance(block["type"], str):
-        return None, [f"{_loc(where + ('type',))} = {block['type']!r}: expected a driver type name; "
-                      f"known types: {', '.join(available_types())}"]
+        return None, [
+            f"{_loc(where + ('type',))} = {block['type']!r}: expected a driver type name; "
+            f"known types: {', '.join(available_types())}"
+        ]
     try:
         cls = driver_class(block["type"])
     except UnknownDriverError as exc:
@@ -454,8 +469,13 @@ def _raw_driver_blocks(data: dict[str, Any]) -> list[tuple[tuple[str, ...], Any]
 
 def parse_config(data: Any, path: str = "<config>") -> GatewayConfig:
     if data is None:
-        raise ConfigError(path, ["(top level): the file is empty; expected a mapping of keys "
-                                 "(machine, boom, kinematics, encoders, sources, valves, ...)"])
+        raise ConfigError(
+            path,
+            [
+                "(top level): the file is empty; expected a mapping of keys "
+                "(machine, boom, kinematics, encoders, sources, valves, ...)"
+            ],
+        )
     if not isinstance(data, dict):
         raise ConfigError(path, [f"(top level) = {type(data).__name__}: expected a mapping of keys"])
     # Driver blocks are checked by their driver's own model, also when the schema fails,
@@ -512,12 +532,9 @@ def _load_extrinsics_files(cfg: GatewayConfig, base_dir: Path, path: str) -> Non
         raise ConfigError(path, problems)
 
 
-_CALIB_ROTATION_TOL = 1e-4  # orthonormality of a calibration file's rotation (written rounded)
-
-
 def extrinsics_from_calibration(doc: Any) -> dict[str, Any]:
     """Read the calibration YAML (4x4 ``T_tcp_sensor``, ``T_base_world``, ``epsilon_calib``)."""
-    from core.se3 import pose_from_transform
+    from core.se3 import check_rigid_transform, pose_from_transform
 
     if not isinstance(doc, dict):
         raise ValueError("expected a mapping with T_tcp_sensor and T_base_world")
@@ -529,15 +546,7 @@ def extrinsics_from_calibration(doc: Any) -> dict[str, Any]:
             T = np.asarray(doc[key], dtype=float)
         except (TypeError, ValueError):
             raise ValueError(f"{key} must be a finite 4x4 matrix of numbers, got {doc[key]!r}"[:200]) from None
-        if T.shape != (4, 4):
-            raise ValueError(f"{key} must be a finite 4x4 matrix, got shape {T.shape}")
-        if not np.all(np.isfinite(T)):
-            raise ValueError(f"{key} must be a finite 4x4 matrix, got NaN or infinite entries")
-        R = T[:3, :3]
-        ortho = float(np.abs(R.T @ R - np.eye(3)).max())
-        if np.abs(T[3] - (0.0, 0.0, 0.0, 1.0)).max() > 1e-9 or ortho > _CALIB_ROTATION_TOL or np.linalg.det(R) < 0:
-            raise ValueError(f"{key} must be a rigid transform [R p; 0 0 0 1] with R a rotation "
-                             f"(last row {T[3].tolist()}, |RᵀR − I| = {ortho:.2e}, det R = {np.linalg.det(R):.3f})")
+        T = check_rigid_transform(T, key)
         p, q = pose_from_transform(T)
         out[key] = {"position": p.tolist(), "quaternion": q.tolist()}
     if "epsilon_calib" in doc:

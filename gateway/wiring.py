@@ -5,8 +5,8 @@ from __future__ import annotations
 import math
 
 from core.fusion import FusionParams, Prefilter
-from gateway.config import FusionConfig, GatewayConfig
 from core.pipeline import ControllerParams, PipelineParams, SourceParams
+from gateway.config import FusionConfig, GatewayConfig
 
 SOURCE_ORDER = ("slam", "marker")
 
@@ -19,27 +19,33 @@ def pipeline_params(cfg: GatewayConfig) -> PipelineParams:
     sources = []
     for name in source_names(cfg):
         src = cfg.sources[name]
-        sources.append(SourceParams(
-            name=name,
-            timeout_ns=int(src.timeout_ms * 1e6),
-            max_deviation_m=src.max_deviation_m,
-            T_base_world=src.extrinsics.T_base_world.matrix(),
-            T_tcp_sensor=src.extrinsics.T_tcp_sensor.matrix(),
-            max_quality=src.max_quality,
-            epsilon_calib=src.extrinsics.epsilon_calib,
-            prefilter=prefilter(cfg.pipeline.fusion, name),
-        ))
+        sources.append(
+            SourceParams(
+                name=name,
+                timeout_ns=int(src.timeout_ms * 1e6),
+                max_deviation_m=src.max_deviation_m,
+                T_base_world=src.extrinsics.T_base_world.matrix(),
+                T_tcp_sensor=src.extrinsics.T_tcp_sensor.matrix(),
+                max_quality=src.max_quality,
+                epsilon_calib=src.extrinsics.epsilon_calib,
+                prefilter=prefilter(cfg.pipeline.fusion, name),
+            )
+        )
     preferred = (cfg.pipeline.preferred_source,) + tuple(
-        n for n in SOURCE_ORDER if n != cfg.pipeline.preferred_source and n in cfg.sources)
+        n for n in SOURCE_ORDER if n != cfg.pipeline.preferred_source and n in cfg.sources
+    )
     c = cfg.pipeline.controller
     return PipelineParams(
         chain=cfg.kinematics.chain(),
         encoder_timeout_ns=int(cfg.encoders.timeout_ms * 1e6),
         sources=tuple(sources),
         preferred=tuple(n for n in preferred if n in cfg.sources),
-        controller=ControllerParams(kp=c.kp, max_command=c.max_command,
-                                    deadband_compensation=c.deadband_compensation,
-                                    goto_tolerance=c.goto_tolerance),
+        controller=ControllerParams(
+            kp=c.kp,
+            max_command=c.max_command,
+            deadband_compensation=c.deadband_compensation,
+            goto_tolerance=c.goto_tolerance,
+        ),
         fusion=fusion_params(cfg.pipeline.fusion, cfg.loop.rate_hz),
     )
 
@@ -52,17 +58,39 @@ def prefilter(f: FusionConfig, name: str) -> Prefilter | None:
 def fusion_params(f: FusionConfig, rate_hz: float) -> FusionParams:
     """``pipeline.fusion`` as core parameters; Ts (Table 1) is the loop period."""
     return FusionParams(
-        orientation=f.orientation, N_min=f.N_min, N_max=f.N_max, k_N=f.k_N, k_epsilon=f.k_epsilon,
-        t1=f.t1, t2=f.t2, Ts=1.0 / rate_hz, smoothing=f.smoothing,
+        orientation=f.orientation,
+        N_min=f.N_min,
+        N_max=f.N_max,
+        k_N=f.k_N,
+        k_epsilon=f.k_epsilon,
+        t1=f.t1,
+        t2=f.t2,
+        Ts=1.0 / rate_hz,
+        smoothing=f.smoothing,
         epsilon_calib_orientation=math.radians(f.epsilon_calib_orientation_deg),
-        gate=f.gate.enabled, gate_probability=f.gate.probability, gate_max_consecutive=f.gate.max_consecutive,
-        gate_floor_m=f.gate.floor_m, gate_floor_rad=math.radians(f.gate.floor_deg),
+        gate=f.gate.enabled,
+        gate_probability=f.gate.probability,
+        gate_max_consecutive=f.gate.max_consecutive,
+        gate_floor_m=f.gate.floor_m,
+        gate_floor_rad=math.radians(f.gate.floor_deg),
         noise_min_samples=f.noise_min_samples,
     )
 
 
-RESTART_ONLY_KEYS = ("machine", "boom", "loop", "processes", "kinematics", "sim", "zenoh.mode", "zenoh.listen",
-                     "zenoh.connect", "zenoh.multicast_scouting", "encoders.driver", "valves.driver")
+RESTART_ONLY_KEYS = (
+    "machine",
+    "boom",
+    "loop",
+    "processes",
+    "kinematics",
+    "sim",
+    "zenoh.mode",
+    "zenoh.listen",
+    "zenoh.connect",
+    "zenoh.multicast_scouting",
+    "encoders.driver",
+    "valves.driver",
+)
 
 
 def restart_only_changes(old: GatewayConfig, new: GatewayConfig) -> list[str]:

@@ -30,7 +30,8 @@ import logging
 import struct
 import threading
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -60,15 +61,19 @@ class AdsValveDeviceConfig(BaseModel):
     reject_error_code: int = Field(default=ADSERR_DEVICE_INVALIDACCESS, ge=0x700, le=0x73F)
 
 
-def _make_handler(device: "AdsValveDevice") -> Any:
+def _make_handler(device: AdsValveDevice) -> Any:
     import_pyads()
     from pyads import constants
     from pyads.testserver import AdvancedHandler
     from pyads.testserver.handler import AmsResponseData
 
     writes = {constants.ADSCOMMAND_WRITE, constants.ADSCOMMAND_READWRITE}
-    lookups = {constants.ADSIGRP_SYM_HNDBYNAME, constants.ADSIGRP_SYM_INFOBYNAMEEX, constants.ADSIGRP_SYM_RELEASEHND,
-               constants.ADSIGRP_SUMUP_READ}
+    lookups = {
+        constants.ADSIGRP_SYM_HNDBYNAME,
+        constants.ADSIGRP_SYM_INFOBYNAMEEX,
+        constants.ADSIGRP_SYM_RELEASEHND,
+        constants.ADSIGRP_SUMUP_READ,
+    }
 
     class ValveHandler(AdvancedHandler):
         """AdvancedHandler with the controller's faults and PLC-like error answers."""
@@ -109,12 +114,19 @@ def _make_handler(device: "AdsValveDevice") -> Any:
 class AdsValveDevice:
     """A TwinCAT-like valve controller behind pyads' ADS test server, in its own threads."""
 
-    def __init__(self, symbol_map: AdsValvesConfig | dict[str, Any], apply: Apply | None = None, *,
-                 host: str = "127.0.0.1", port: int = ADS_TCP_PORT,
-                 config: AdsValveDeviceConfig | dict[str, Any] | None = None) -> None:
+    def __init__(
+        self,
+        symbol_map: AdsValvesConfig | dict[str, Any],
+        apply: Apply | None = None,
+        *,
+        host: str = "127.0.0.1",
+        port: int = ADS_TCP_PORT,
+        config: AdsValveDeviceConfig | dict[str, Any] | None = None,
+    ) -> None:
         self.map = symbol_map if isinstance(symbol_map, AdsValvesConfig) else AdsValvesConfig.model_validate(symbol_map)
-        self.cfg = (config if isinstance(config, AdsValveDeviceConfig)
-                    else AdsValveDeviceConfig.model_validate(config or {}))
+        self.cfg = (
+            config if isinstance(config, AdsValveDeviceConfig) else AdsValveDeviceConfig.model_validate(config or {})
+        )
         if host not in ("127.0.0.1", "localhost"):
             raise ValueError(f"the simulated ADS valve controller listens on loopback only, not {host!r}")
         self.host, self.port = host, port
@@ -139,8 +151,12 @@ class AdsValveDevice:
         self._stop = threading.Event()
 
     @classmethod
-    def from_config(cls, driver_block: AdsValvesConfig | dict[str, Any],
-                    device: AdsValveDeviceConfig | dict[str, Any] | None, apply: Apply | None) -> "AdsValveDevice":
+    def from_config(
+        cls,
+        driver_block: AdsValvesConfig | dict[str, Any],
+        device: AdsValveDeviceConfig | dict[str, Any] | None,
+        apply: Apply | None,
+    ) -> AdsValveDevice:
         return cls(driver_block, apply, config=device)
 
     # -- the PLC variables ------------------------------------------------------------------
@@ -209,7 +225,7 @@ class AdsValveDevice:
             self._outputs[:] = 0.0
         self._apply(time.monotonic_ns())
 
-    def __enter__(self) -> "AdsValveDevice":
+    def __enter__(self) -> AdsValveDevice:
         self.start()
         return self
 
@@ -264,10 +280,17 @@ class AdsValveDevice:
 
     def outputs(self) -> ValveOutputs:
         with self._lock:
-            return ValveOutputs(t_ns=time.monotonic_ns(), valves=self._outputs.copy(), enabled=self._live,
-                                status_word=self._status_word(), watchdog_trips=self._trips,
-                                heartbeat=int(self._last_heartbeat or 0), writes=self._writes,
-                                rejected=self._rejected, dropped=self._dropped)
+            return ValveOutputs(
+                t_ns=time.monotonic_ns(),
+                valves=self._outputs.copy(),
+                enabled=self._live,
+                status_word=self._status_word(),
+                watchdog_trips=self._trips,
+                heartbeat=int(self._last_heartbeat or 0),
+                writes=self._writes,
+                rejected=self._rejected,
+                dropped=self._dropped,
+            )
 
     # -- the controller's logic ---------------------------------------------------------------
     def _tick_main(self) -> None:
@@ -292,8 +315,9 @@ class AdsValveDevice:
     def _evaluate(self, now_ns: int) -> None:
         m = self.map
         with self._lock:
-            fresh = (self._last_feed_ns is not None
-                     and now_ns - self._last_feed_ns <= int(self.cfg.watchdog_timeout_ms * 1e6))
+            fresh = self._last_feed_ns is not None and now_ns - self._last_feed_ns <= int(
+                self.cfg.watchdog_timeout_ms * 1e6
+            )
             enable_word = self._value(m.enable_symbol) == m.enable_value
             if self._last_feed_ns is not None and not fresh and not self._tripped:
                 self._tripped = True

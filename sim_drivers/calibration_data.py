@@ -22,37 +22,38 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
 from core.kinematics import DHChain
 from core.se3 import so3_exp, transform_inverse
-from sim_drivers.plant import G, BendingParams, Plant, ScriptedMotion, plant_params_from_dict
+from sim_drivers.plant import BendingParams, G, Plant, ScriptedMotion, plant_params_from_dict
 
 # A 14-bit single-turn absolute encoder per joint (the bundled CiA 406 nodes' 16384 counts
 # per revolution).
 ENCODER_RESOLUTION_RAD = 2.0 * math.pi / 16384
 PLANT_STEP_S = 0.002  # the plant's integration step (the simulator process runs at 500 Hz)
-SPEED_MARGIN = 0.8    # scripted speeds stay below this fraction of each joint's max speed
+SPEED_MARGIN = 0.8  # scripted speeds stay below this fraction of each joint's max speed
 # Cycles of each joint's two sinusoids over the data set: distinct, non-harmonic counts so
 # that the TCP turns about several axes at once and never repeats a pose exactly.
 _CYCLES_PRIMARY = (1.0, 1.5, 2.0, 2.5, 3.0, 3.5)
 _CYCLES_SECONDARY = (2.3, 3.7, 4.1, 5.3, 6.1, 7.3)
-OUTLIER_POSITION_M = (0.1, 0.5)       # gross outliers: position jump range
-OUTLIER_ROTATION_DEG = (5.0, 30.0)    # and rotation jump range
+OUTLIER_POSITION_M = (0.1, 0.5)  # gross outliers: position jump range
+OUTLIER_ROTATION_DEG = (5.0, 30.0)  # and rotation jump range
 
 
 @dataclass(frozen=True)
 class CalibrationDataOptions:
-    poses: int = 3000                    # sensor poses per sensor
-    rate_hz: float = 30.0                # sensor rate
-    robot_rate_hz: float = 100.0         # joint readings / kinematic TCP rate
-    position_noise_m: float = 0.01       # per-axis standard deviation
-    orientation_noise_deg: float = 0.5   # per-axis standard deviation of the rotation vector
-    outliers: float = 0.03               # fraction of sensor poses replaced by gross outliers
-    time_offset_s: float = 0.04          # δ: sensor stamp minus the true instant
+    poses: int = 3000  # sensor poses per sensor
+    rate_hz: float = 30.0  # sensor rate
+    robot_rate_hz: float = 100.0  # joint readings / kinematic TCP rate
+    position_noise_m: float = 0.01  # per-axis standard deviation
+    orientation_noise_deg: float = 0.5  # per-axis standard deviation of the rotation vector
+    outliers: float = 0.03  # fraction of sensor poses replaced by gross outliers
+    time_offset_s: float = 0.04  # δ: sensor stamp minus the true instant
     bending: bool = True
     dh_errors: bool = False
     seed: int = 0
@@ -67,9 +68,15 @@ class CalibrationDataOptions:
             "outliers": 0 <= self.outliers < 0.5,
             "time_offset_s": abs(self.time_offset_s) < 1.0 and math.isfinite(self.time_offset_s),
         }
-        wanted = {"poses": "at least 20", "rate_hz": "in (0, 1000] Hz", "robot_rate_hz": "in (0, 1000] Hz",
-                  "position_noise_m": "in [0, 1) m", "orientation_noise_deg": "in [0, 45) deg",
-                  "outliers": "a fraction in [0, 0.5)", "time_offset_s": "below 1 s in magnitude"}
+        wanted = {
+            "poses": "at least 20",
+            "rate_hz": "in (0, 1000] Hz",
+            "robot_rate_hz": "in (0, 1000] Hz",
+            "position_noise_m": "in [0, 1) m",
+            "orientation_noise_deg": "in [0, 45) deg",
+            "outliers": "a fraction in [0, 0.5)",
+            "time_offset_s": "below 1 s in magnitude",
+        }
         for key, ok in checks.items():
             if not ok:
                 raise ValueError(f"calibration data: {key} = {getattr(self, key)!r}, expected {wanted[key]}")
@@ -78,15 +85,15 @@ class CalibrationDataOptions:
 @dataclass
 class CalibrationData:
     joint_names: tuple[str, ...]
-    t_robot: np.ndarray          # (M,) s
-    q_robot: np.ndarray          # (M, n) quantised encoder readings
-    T_base_tcp: np.ndarray       # (M, 4, 4) nominal chain at q_robot
+    t_robot: np.ndarray  # (M,) s
+    q_robot: np.ndarray  # (M, n) quantised encoder readings
+    T_base_tcp: np.ndarray  # (M, 4, 4) nominal chain at q_robot
     T_base_tcp_true: np.ndarray  # (M, 4, 4) the true bent TCP
-    t_sensor: np.ndarray         # (N,) sensor stamps (true instant + δ)
-    t_sensor_true: np.ndarray    # (N,) the true instants of the sensor poses
-    T_vo_cam: np.ndarray         # (N, 4, 4) measured (noise, outliers)
-    T_mocap_rb: np.ndarray       # (N, 4, 4) measured
-    T_vo_cam_true: np.ndarray    # (N, 4, 4) noise-free, at t_sensor_true
+    t_sensor: np.ndarray  # (N,) sensor stamps (true instant + δ)
+    t_sensor_true: np.ndarray  # (N,) the true instants of the sensor poses
+    T_vo_cam: np.ndarray  # (N, 4, 4) measured (noise, outliers)
+    T_mocap_rb: np.ndarray  # (N, 4, 4) measured
+    T_vo_cam_true: np.ndarray  # (N, 4, 4) noise-free, at t_sensor_true
     T_mocap_rb_true: np.ndarray
     T_base_tcp_true_at_sensor: np.ndarray  # (N, 4, 4) the true TCP at t_sensor_true
     camera_outliers: np.ndarray  # (N,) bool
@@ -94,8 +101,9 @@ class CalibrationData:
     truth: dict[str, Any] = field(default_factory=dict)
 
 
-def rich_motion(chain: DHChain, centre: np.ndarray, amplitude: np.ndarray, max_speed: np.ndarray,
-                duration_s: float) -> ScriptedMotion:
+def rich_motion(
+    chain: DHChain, centre: np.ndarray, amplitude: np.ndarray, max_speed: np.ndarray, duration_s: float
+) -> ScriptedMotion:
     """Two sinusoids per joint with distinct cycle counts over ``duration_s``, amplitudes cut
     so that speeds stay below ``SPEED_MARGIN · max_speed`` and positions inside the limits."""
     n = chain.n_joints
@@ -120,8 +128,9 @@ def rich_motion(chain: DHChain, centre: np.ndarray, amplitude: np.ndarray, max_s
     return ScriptedMotion(centre, amplitude2, periods, phase)
 
 
-def _perturb(T: np.ndarray, rng: np.random.Generator, position_sigma: float, rotation_sigma_rad: float,
-             outlier_fraction: float) -> tuple[np.ndarray, np.ndarray]:
+def _perturb(
+    T: np.ndarray, rng: np.random.Generator, position_sigma: float, rotation_sigma_rad: float, outlier_fraction: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Noise on every pose (position in the world frame, rotation in the sensor frame) and
     gross outliers on a random ``outlier_fraction`` of them."""
     out = T.copy()
@@ -144,9 +153,13 @@ def _perturb(T: np.ndarray, rng: np.random.Generator, position_sigma: float, rot
     return out, is_outlier
 
 
-def simulate_calibration_data(chain: DHChain, plant: Mapping[str, Any], T_base_vo: np.ndarray,
-                              T_base_mocap: np.ndarray,
-                              options: CalibrationDataOptions = CalibrationDataOptions()) -> CalibrationData:
+def simulate_calibration_data(
+    chain: DHChain,
+    plant: Mapping[str, Any],
+    T_base_vo: np.ndarray,
+    T_base_mocap: np.ndarray,
+    options: CalibrationDataOptions = CalibrationDataOptions(),
+) -> CalibrationData:
     """Run the plant offline through :func:`rich_motion` and sample the sensors.
 
     ``chain`` is the gateway's nominal chain, ``plant`` the ``sim.plant`` mapping (its script
@@ -162,13 +175,19 @@ def simulate_calibration_data(chain: DHChain, plant: Mapping[str, Any], T_base_v
         params = dataclasses.replace(params, dh_errors=[{} for _ in range(chain.n_joints)])
     if not options.bending:
         b = params.bending
-        params = dataclasses.replace(params, bending=BendingParams(0.0, 0.0, b.boom_mass_kg, b.payload_kg,
-                                                                   b.lift_joint, b.tilt_joint))
+        params = dataclasses.replace(
+            params, bending=BendingParams(0.0, 0.0, b.boom_mass_kg, b.payload_kg, b.lift_joint, b.tilt_joint)
+        )
     margin_s = 1.0 + abs(options.time_offset_s)  # the robot covers the sensors with a margin
     duration = options.poses / options.rate_hz + 2 * margin_s
     vmax = np.array([a.max_speed for a in params.actuators])
-    script = rich_motion(chain, params.script.centre, params.script.amplitude[:, 0]
-                         if params.script.amplitude.ndim == 2 else params.script.amplitude, vmax, duration)
+    script = rich_motion(
+        chain,
+        params.script.centre,
+        params.script.amplitude[:, 0] if params.script.amplitude.ndim == 2 else params.script.amplitude,
+        vmax,
+        duration,
+    )
     params = dataclasses.replace(params, script=script)
     sim = Plant(params, seed=options.seed)
     sim.reset(np.clip(script.position(0.0), sim.lower, sim.upper))
@@ -214,10 +233,15 @@ def simulate_calibration_data(chain: DHChain, plant: Mapping[str, Any], T_base_v
         "T_tcp_rb": params.T_tcp_rb.tolist(),
         "T_base_mocap": np.asarray(T_base_mocap, float).tolist(),
         "time_offset_s": float(options.time_offset_s),
-        "bending": {"enabled": bool(options.bending), "compliance_lift": float(b.compliance_lift),
-                    "compliance_tilt": float(b.compliance_tilt), "boom_mass_kg": float(b.boom_mass_kg),
-                    "payload_kg": float(b.payload_kg), "lift_joint": int(b.lift_joint),
-                    "tilt_joint": None if b.tilt_joint is None else int(b.tilt_joint)},
+        "bending": {
+            "enabled": bool(options.bending),
+            "compliance_lift": float(b.compliance_lift),
+            "compliance_tilt": float(b.compliance_tilt),
+            "boom_mass_kg": float(b.boom_mass_kg),
+            "payload_kg": float(b.payload_kg),
+            "lift_joint": int(b.lift_joint),
+            "tilt_joint": None if b.tilt_joint is None else int(b.tilt_joint),
+        },
         # what core.calibration.deflection estimates: compliance times the lumped weight
         "deflection_parameters": {"lift": float(b.compliance_lift * weight), "tilt": float(b.compliance_tilt * weight)},
         "dh_errors": [dict(e) for e in params.dh_errors],
@@ -228,8 +252,19 @@ def simulate_calibration_data(chain: DHChain, plant: Mapping[str, Any], T_base_v
         "script": script.to_dict(),
     }
     return CalibrationData(
-        joint_names=tuple(chain.names), t_robot=t_robot, q_robot=q_robot, T_base_tcp=T_kinematic,
-        T_base_tcp_true=T_true_robot, t_sensor=t_sensor_true + options.time_offset_s,
-        t_sensor_true=t_sensor_true, T_vo_cam=T_vo_cam, T_mocap_rb=T_mocap_rb, T_vo_cam_true=T_vo_cam_true,
-        T_mocap_rb_true=T_mocap_rb_true, T_base_tcp_true_at_sensor=T_true_sensor, camera_outliers=cam_out,
-        rigid_body_outliers=rb_out, truth=truth)
+        joint_names=tuple(chain.names),
+        t_robot=t_robot,
+        q_robot=q_robot,
+        T_base_tcp=T_kinematic,
+        T_base_tcp_true=T_true_robot,
+        t_sensor=t_sensor_true + options.time_offset_s,
+        t_sensor_true=t_sensor_true,
+        T_vo_cam=T_vo_cam,
+        T_mocap_rb=T_mocap_rb,
+        T_vo_cam_true=T_vo_cam_true,
+        T_mocap_rb_true=T_mocap_rb_true,
+        T_base_tcp_true_at_sensor=T_true_sensor,
+        camera_outliers=cam_out,
+        rigid_body_outliers=rb_out,
+        truth=truth,
+    )

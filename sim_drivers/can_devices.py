@@ -21,7 +21,8 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 from sim_drivers.can_config import SimCanConfig, SimNodeConfig
 from sim_drivers.can_hub import TCP, CanHub
@@ -35,15 +36,18 @@ GATEWAY_FAULTS = ("bus_off", "drop_connection", "wire_garbage")
 class CanEncoderDevices:
     """The hub and one CiA 406 node per configured joint; ``start``/``stop``/``set_fault``."""
 
-    def __init__(self, config_block: SimCanConfig | dict[str, Any], joint_names: tuple[str, ...] | list[str],
-                 truth_fn: TruthFn) -> None:
-        self.config = config_block if isinstance(config_block, SimCanConfig) \
-            else SimCanConfig.model_validate(config_block)
+    def __init__(
+        self, config_block: SimCanConfig | dict[str, Any], joint_names: tuple[str, ...] | list[str], truth_fn: TruthFn
+    ) -> None:
+        self.config = (
+            config_block if isinstance(config_block, SimCanConfig) else SimCanConfig.model_validate(config_block)
+        )
         self.joint_names = tuple(joint_names)
         unknown = [n.joint for n in self.config.nodes if n.joint not in self.joint_names]
         if unknown:
-            raise ValueError(f"sim.can.nodes: joint(s) {unknown} not in the kinematics "
-                             f"(joints: {', '.join(self.joint_names)})")
+            raise ValueError(
+                f"sim.can.nodes: joint(s) {unknown} not in the kinematics (joints: {', '.join(self.joint_names)})"
+            )
         self.truth_fn = truth_fn
         self._truth_lock = threading.Lock()
         self.truth_errors = 0
@@ -66,8 +70,7 @@ class CanEncoderDevices:
                 self.truth_errors += 1
                 if time.monotonic() - self._truth_logged > 5.0:
                     self._truth_logged = time.monotonic()
-                    log.warning("CAN encoders: no truth (%s: %s); the nodes hold their values",
-                                type(exc).__name__, exc)
+                    log.warning("CAN encoders: no truth (%s: %s); the nodes hold their values", type(exc).__name__, exc)
                 return None
 
     @property
@@ -75,7 +78,7 @@ class CanEncoderDevices:
         """The TCP port the hub listens on (useful with ``port: 0``)."""
         return self.hub.port if self.hub is not None else None
 
-    def start(self) -> "CanEncoderDevices":
+    def start(self) -> CanEncoderDevices:
         cfg = self.config
         self.hub = CanHub(cfg.host, cfg.port, cfg.channel).start()
         try:
@@ -111,8 +114,10 @@ class CanEncoderDevices:
         for node in self.nodes.values():
             if node_or_joint in (node.id, node.cfg.joint):
                 return node
-        raise KeyError(f"no simulated encoder node {node_or_joint!r}; nodes: "
-                       + ", ".join(f"{n.id} ({n.cfg.joint})" for n in self.nodes.values()))
+        raise KeyError(
+            f"no simulated encoder node {node_or_joint!r}; nodes: "
+            + ", ".join(f"{n.id} ({n.cfg.joint})" for n in self.nodes.values())
+        )
 
     def set_fault(self, node_or_joint: int | str, fault: str, on: bool = True) -> None:
         """Inject or clear a fault of one node (by node id or joint name); see ``FAULTS``."""
@@ -137,16 +142,31 @@ class CanEncoderDevices:
 
     def status(self) -> dict[str, Any]:
         hub = self.hub
-        return {"port": self.port, "clients": hub.n_clients if hub else 0, "hub": dict(hub.stats) if hub else {},
-                "truth_errors": self.truth_errors,
-                "nodes": {n.id: {"joint": n.cfg.joint, "state": n.node.nmt.state, "pdos": n.pdos_sent,
-                                 "faults": sorted(n.faults), "heartbeat_ms": n.heartbeat_ms,
-                                 "tpdo": {"cob_id": n.tpdo.cob_id, "enabled": n.tpdo.enabled,
-                                          "trans_type": n.tpdo.trans_type, "event_timer_ms": n.tpdo.event_timer_ms,
-                                          "mapping": [f"{i:04X}:{s}" for i, s, _ in n.tpdo.entries]}}
-                          for n in self.nodes.values()}}
+        return {
+            "port": self.port,
+            "clients": hub.n_clients if hub else 0,
+            "hub": dict(hub.stats) if hub else {},
+            "truth_errors": self.truth_errors,
+            "nodes": {
+                n.id: {
+                    "joint": n.cfg.joint,
+                    "state": n.node.nmt.state,
+                    "pdos": n.pdos_sent,
+                    "faults": sorted(n.faults),
+                    "heartbeat_ms": n.heartbeat_ms,
+                    "tpdo": {
+                        "cob_id": n.tpdo.cob_id,
+                        "enabled": n.tpdo.enabled,
+                        "trans_type": n.tpdo.trans_type,
+                        "event_timer_ms": n.tpdo.event_timer_ms,
+                        "mapping": [f"{i:04X}:{s}" for i, s, _ in n.tpdo.entries],
+                    },
+                }
+                for n in self.nodes.values()
+            },
+        }
 
-    def __enter__(self) -> "CanEncoderDevices":
+    def __enter__(self) -> CanEncoderDevices:
         return self.start()
 
     def __exit__(self, *exc: object) -> None:

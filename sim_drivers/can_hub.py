@@ -44,7 +44,7 @@ import logging
 import queue
 import threading
 import time
-from typing import Callable, Iterable
+from collections.abc import Callable, Iterable
 
 import can
 
@@ -104,7 +104,7 @@ class _Port:
 class HubPort(can.BusABC, _Port):
     """A local port of the hub: a python-can bus for a device simulated in this process."""
 
-    def __init__(self, hub: "CanHub", name: str, accept: Callable[[int], bool] | None = None) -> None:
+    def __init__(self, hub: CanHub, name: str, accept: Callable[[int], bool] | None = None) -> None:
         self._hub = hub
         self.name = name
         self._accept = accept
@@ -117,12 +117,29 @@ class HubPort(can.BusABC, _Port):
         accept = self._accept
         for can_id, ext, data in frames:
             if accept is None or accept(can_id):
-                self._rx.put(can.Message(timestamp=t_s, arbitration_id=can_id, is_extended_id=ext,
-                                         data=data, is_rx=True, channel=self.name))
+                self._rx.put(
+                    can.Message(
+                        timestamp=t_s,
+                        arbitration_id=can_id,
+                        is_extended_id=ext,
+                        data=data,
+                        is_rx=True,
+                        channel=self.name,
+                    )
+                )
 
     def deliver_error(self, err_class: int, t_s: float) -> None:
-        self._rx.put(can.Message(timestamp=t_s, arbitration_id=err_class, is_error_frame=True,
-                                 is_extended_id=True, data=bytes(8), is_rx=True, channel=self.name))
+        self._rx.put(
+            can.Message(
+                timestamp=t_s,
+                arbitration_id=err_class,
+                is_error_frame=True,
+                is_extended_id=True,
+                data=bytes(8),
+                is_rx=True,
+                channel=self.name,
+            )
+        )
 
     # device side (any thread)
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
@@ -144,7 +161,7 @@ class HubPort(can.BusABC, _Port):
 class _TcpClient(asyncio.Protocol, _Port):
     """One socketcand client connection."""
 
-    def __init__(self, hub: "CanHub") -> None:
+    def __init__(self, hub: CanHub) -> None:
         self.hub = hub
         self.transport: asyncio.Transport | None = None
         self.state = "hi"
@@ -184,8 +201,8 @@ class _TcpClient(asyncio.Protocol, _Port):
                 else:
                     self.buf = self.buf[start:]
                 break
-            body = self.buf[start + 1:end].strip()
-            self.buf = self.buf[end + 1:]
+            body = self.buf[start + 1 : end].strip()
+            self.buf = self.buf[end + 1 :]
             frame = self._command(body)
             if frame is not None:
                 frames.append(frame)
@@ -264,8 +281,14 @@ class _TcpClient(asyncio.Protocol, _Port):
 class CanHub:
     """The bus and its socketcand server, run in a thread of its own (``start``/``stop``)."""
 
-    def __init__(self, host: str = "127.0.0.1", port: int = 29536, channel: str = "can0",
-                 activation_grace_s: float = 0.05, max_client_buffer: int = 1 << 16) -> None:
+    def __init__(
+        self,
+        host: str = "127.0.0.1",
+        port: int = 29536,
+        channel: str = "can0",
+        activation_grace_s: float = 0.05,
+        max_client_buffer: int = 1 << 16,
+    ) -> None:
         if host not in LOOPBACK:
             raise ValueError(f"the simulated CAN hub listens on loopback only, not {host!r}")
         self.host, self.requested_port, self.channel = host, port, channel
@@ -283,22 +306,24 @@ class CanHub:
         self._start_error: BaseException | None = None
 
     # -- lifecycle ----------------------------------------------------------------------
-    def start(self, timeout_s: float = 5.0) -> "CanHub":
+    def start(self, timeout_s: float = 5.0) -> CanHub:
         self._thread = threading.Thread(target=self._run, name=f"can-hub:{self.requested_port}", daemon=True)
         self._thread.start()
         if not self._ready.wait(timeout_s):
             raise TimeoutError("CAN hub did not start")
         if self._start_error is not None:
             self._thread.join(timeout_s)
-            raise OSError(f"CAN hub cannot listen on {self.host}:{self.requested_port}: "
-                          f"{self._start_error}") from self._start_error
+            raise OSError(
+                f"CAN hub cannot listen on {self.host}:{self.requested_port}: {self._start_error}"
+            ) from self._start_error
         return self
 
     def _run(self) -> None:
         loop = self._loop = asyncio.new_event_loop()
         try:
-            self._server = loop.run_until_complete(loop.create_server(
-                lambda: _TcpClient(self), self.host, self.requested_port, reuse_address=True))
+            self._server = loop.run_until_complete(
+                loop.create_server(lambda: _TcpClient(self), self.host, self.requested_port, reuse_address=True)
+            )
             self.port = self._server.sockets[0].getsockname()[1]
         except OSError as exc:
             self._start_error = exc
@@ -409,7 +434,7 @@ class CanHub:
         """TCP clients past their handshake, receiving frames."""
         return sum(1 for c in list(self._clients) if c.active)
 
-    def __enter__(self) -> "CanHub":
+    def __enter__(self) -> CanHub:
         return self.start()
 
     def __exit__(self, *exc: object) -> None:

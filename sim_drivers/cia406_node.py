@@ -28,8 +28,8 @@ import logging
 import random
 import threading
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
 
 import canopen
 from canopen.objectdictionary import SIGNED_TYPES, import_od
@@ -58,8 +58,9 @@ class _Tpdo:
 
 
 class Cia406Node:
-    def __init__(self, cfg: SimNodeConfig, hub: CanHub, port: HubPort, joint_index: int, truth_fn: TruthFn,
-                 seed: int = 0) -> None:
+    def __init__(
+        self, cfg: SimNodeConfig, hub: CanHub, port: HubPort, joint_index: int, truth_fn: TruthFn, seed: int = 0
+    ) -> None:
         self.cfg = cfg
         self.id = cfg.node_id
         self.hub, self.port = hub, port
@@ -125,7 +126,7 @@ class Cia406Node:
                 self.network.unsubscribe(self._sync_cob, self._on_sync)
             self._sync_cob = self._value(od406.COB_ID_SYNC, 0) & 0x7FF
             self.network.subscribe(self._sync_cob, self._on_sync)
-            nmt.send_command(od406.NMT_RESET_NODE)   # state INITIALISING: sends the boot-up message
+            nmt.send_command(od406.NMT_RESET_NODE)  # state INITIALISING: sends the boot-up message
             nmt.send_command(od406.NMT_ENTER_PREOP)  # and starts the heartbeat at 0x1017
             if "stop_heartbeat" in self.faults:
                 nmt.stop_heartbeat()
@@ -143,8 +144,11 @@ class Cia406Node:
         if od406.od_variable(self.od, od406.TPDO_COMM, 1) is None:
             return _Tpdo()
         cob = self._value(od406.TPDO_COMM, 1, pending)
-        t = _Tpdo(cob_id=cob & 0x7FF, enabled=not cob & od406.PDO_DISABLED,
-                  trans_type=self._value(od406.TPDO_COMM, 2, pending))
+        t = _Tpdo(
+            cob_id=cob & 0x7FF,
+            enabled=not cob & od406.PDO_DISABLED,
+            trans_type=self._value(od406.TPDO_COMM, 2, pending),
+        )
         if od406.od_variable(self.od, od406.TPDO_COMM, 5) is not None:
             t.event_timer_ms = self._value(od406.TPDO_COMM, 5, pending)
         for k in range(1, self._value(od406.TPDO_MAP, 0, pending) + 1):
@@ -273,8 +277,13 @@ class Cia406Node:
     def _garbage(self) -> tuple[int, bool, bytes]:
         k = self._garbage_k = self._garbage_k + 1
         cob = self.tpdo.cob_id
-        choices = [(cob, False, b"\x01\x02"), (cob, False, b""), (0x700 + self.id, False, b""),
-                   (0x700 + self.id, False, b"\x42"), (0x80 + self.id, False, b"\x00\x81\x11")]
+        choices = [
+            (cob, False, b"\x01\x02"),
+            (cob, False, b""),
+            (0x700 + self.id, False, b""),
+            (0x700 + self.id, False, b"\x42"),
+            (0x80 + self.id, False, b"\x00\x81\x11"),
+        ]
         return choices[k % len(choices)]
 
     def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
@@ -333,15 +342,20 @@ class Cia406Node:
             self.hub.set_bus_off(self.port.name, on)
             if not on:  # back on the bus: say so, then clear the error
                 emcy = 0x80 + self.id
-                self.hub.submit([(self.port, (emcy, False, od406.EMCY_STRUCT.pack(0x8140, 0x11, b""))),
-                                 (self.port, (emcy, False, od406.EMCY_STRUCT.pack(0x0000, 0x00, b"")))])
+                self.hub.submit(
+                    [
+                        (self.port, (emcy, False, od406.EMCY_STRUCT.pack(0x8140, 0x11, b""))),
+                        (self.port, (emcy, False, od406.EMCY_STRUCT.pack(0x0000, 0x00, b""))),
+                    ]
+                )
 
 
 class PdoScheduler:
     """Event-timer TPDOs of all nodes from one thread, to absolute deadlines."""
 
-    def __init__(self, nodes: list[Cia406Node], hub: CanHub, truth_fn: TruthFn, idle_s: float = 0.005,
-                 window_s: float = 0.0003) -> None:
+    def __init__(
+        self, nodes: list[Cia406Node], hub: CanHub, truth_fn: TruthFn, idle_s: float = 0.005, window_s: float = 0.0003
+    ) -> None:
         self.nodes, self.hub, self.truth_fn, self.idle_s = nodes, hub, truth_fn, idle_s
         # A thread wakes some 0.1-0.5 ms after it asked to: nodes due within this window are
         # sent together, so that six unsynchronised 1 kHz timers do not need 6000 wake-ups/s.

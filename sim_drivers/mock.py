@@ -37,8 +37,10 @@ class _PeriodicSource(Driver):
 
     async def start(self) -> None:
         if self.sim is None:
-            raise RuntimeError(f"{self.name}: simulated driver {self.config.type!r} needs the simulation "
-                               "(sim: section in the config, or `hdlr-gateway sim` running)")
+            raise RuntimeError(
+                f"{self.name}: simulated driver {self.config.type!r} needs the simulation "
+                "(sim: section in the config, or `hdlr-gateway sim` running)"
+            )
         self.set_health(HealthState.STARTING, "waiting for the simulation")
         self._task = asyncio.create_task(self._run(), name=f"driver-{self.name}")
 
@@ -90,8 +92,9 @@ class SimEncoders(_PeriodicSource):
     def _emit(self, truth: Any, faults: Any) -> None:
         now = self.ctx.clock_ns()
         if faults["stop_encoders"]:
-            self.set_health(HealthState.FAULT, "no encoder samples (injected fault)",
-                            last_sample_ns=self._health.last_sample_ns)
+            self.set_health(
+                HealthState.FAULT, "no encoder samples (injected fault)", last_sample_ns=self._health.last_sample_ns
+            )
             return
         q = np.asarray(truth["q_link"], dtype=float)
         res = 2 * math.pi / self.config.counts_per_rev
@@ -99,8 +102,9 @@ class SimEncoders(_PeriodicSource):
         step = np.where(prismatic, self.config.linear_resolution_m, res)
         measured = np.round(q / step) * step
         self.samples += 1
-        self.ctx.output.write(now, np.ones(len(q), bool), positions=measured, velocities=truth["qd"],
-                              count=self.samples)
+        self.ctx.output.write(
+            now, np.ones(len(q), bool), positions=measured, velocities=truth["qd"], count=self.samples
+        )
         self.set_health(HealthState.OK, f"{len(q)} joints", last_sample_ns=now)
 
 
@@ -113,16 +117,23 @@ class SimPoseConfig(DriverConfig):
     seed: int = 0
 
 
-def _noisy_pose(rng: np.random.Generator, p: np.ndarray, q: np.ndarray, sigma_p: float,
-                sigma_deg: float) -> tuple[np.ndarray, np.ndarray]:
+def _noisy_pose(
+    rng: np.random.Generator, p: np.ndarray, q: np.ndarray, sigma_p: float, sigma_deg: float
+) -> tuple[np.ndarray, np.ndarray]:
     p = p + rng.normal(0.0, sigma_p, 3)
     half = 0.5 * np.radians(rng.normal(0.0, sigma_deg, 3))
     dq = np.array([1.0, half[0], half[1], half[2]])
     dq /= np.linalg.norm(dq)
     w1, x1, y1, z1 = q
     w2, x2, y2, z2 = dq
-    qn = np.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                   w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+    qn = np.array(
+        [
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        ]
+    )
     return p, qn / np.linalg.norm(qn)
 
 
@@ -140,14 +151,26 @@ class _SimPoseSource(_PeriodicSource):
             self._health.counters["dropouts"] = self._health.counters.get("dropouts", 0) + 1
             return
         pose = truth[self.truth_field]
-        p, q = _noisy_pose(self._rng, np.asarray(pose["position"]), np.asarray(pose["quaternion"]),
-                           self.config.position_noise_m, self.config.orientation_noise_deg)
+        p, q = _noisy_pose(
+            self._rng,
+            np.asarray(pose["position"]),
+            np.asarray(pose["quaternion"]),
+            self.config.position_noise_m,
+            self.config.orientation_noise_deg,
+        )
         valid = not bool(faults[self.invalid_flag])
         latency_ns = int(self.config.latency_ms * 1e6)
         self.samples += 1
         # The acquisition time is when the sensor saw the pose, i.e. before its latency.
-        self.ctx.output.write(now - latency_ns, valid, position=p, quaternion=q,
-                              quality=self._quality(), latency_ns=latency_ns, count=self.samples)
+        self.ctx.output.write(
+            now - latency_ns,
+            valid,
+            position=p,
+            quaternion=q,
+            quality=self._quality(),
+            latency_ns=latency_ns,
+            count=self.samples,
+        )
         state = HealthState.OK if valid else HealthState.DEGRADED
         self.set_health(state, "tracking" if valid else "tracking lost (injected fault)", last_sample_ns=now)
 

@@ -35,8 +35,9 @@ import asyncio
 import logging
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -67,14 +68,14 @@ class ValveOutputs:
     """What the simulated controller drives, as the plant sees it."""
 
     t_ns: int
-    valves: np.ndarray          # fraction per channel, -1..1 (zero unless live)
-    enabled: bool               # outputs live
+    valves: np.ndarray  # fraction per channel, -1..1 (zero unless live)
+    enabled: bool  # outputs live
     status_word: int
     watchdog_trips: int
     heartbeat: int
-    writes: int                 # accepted write requests
-    rejected: int               # write requests answered with an exception
-    dropped: int                # requests left unanswered (stop_answering)
+    writes: int  # accepted write requests
+    rejected: int  # write requests answered with an exception
+    dropped: int  # requests left unanswered (stop_answering)
 
 
 def _int16(v: int) -> int:
@@ -85,13 +86,25 @@ def _int16(v: int) -> int:
 class ModbusValveDevice:
     """A Modbus TCP valve controller in its own thread and asyncio loop."""
 
-    def __init__(self, register_map: ModbusValvesConfig | dict[str, Any], apply: Apply | None = None, *,
-                 host: str = "127.0.0.1", port: int | None = None,
-                 config: ModbusValveDeviceConfig | dict[str, Any] | None = None) -> None:
-        self.map = (register_map if isinstance(register_map, ModbusValvesConfig)
-                    else ModbusValvesConfig.model_validate(register_map))
-        self.cfg = (config if isinstance(config, ModbusValveDeviceConfig)
-                    else ModbusValveDeviceConfig.model_validate(config or {}))
+    def __init__(
+        self,
+        register_map: ModbusValvesConfig | dict[str, Any],
+        apply: Apply | None = None,
+        *,
+        host: str = "127.0.0.1",
+        port: int | None = None,
+        config: ModbusValveDeviceConfig | dict[str, Any] | None = None,
+    ) -> None:
+        self.map = (
+            register_map
+            if isinstance(register_map, ModbusValvesConfig)
+            else ModbusValvesConfig.model_validate(register_map)
+        )
+        self.cfg = (
+            config
+            if isinstance(config, ModbusValveDeviceConfig)
+            else ModbusValveDeviceConfig.model_validate(config or {})
+        )
         if host not in ("127.0.0.1", "localhost", "::1"):
             raise ValueError(f"the simulated valve controller listens on loopback only, not {host!r}")
         self.host = host
@@ -124,9 +137,12 @@ class ModbusValveDevice:
         self._start_error: BaseException | None = None
 
     @classmethod
-    def from_config(cls, driver_block: ModbusValvesConfig | dict[str, Any],
-                    device: ModbusValveDeviceConfig | dict[str, Any] | None,
-                    apply: Apply | None) -> "ModbusValveDevice":
+    def from_config(
+        cls,
+        driver_block: ModbusValvesConfig | dict[str, Any],
+        device: ModbusValveDeviceConfig | dict[str, Any] | None,
+        apply: Apply | None,
+    ) -> ModbusValveDevice:
         """The controller the gateway's ``valves.driver`` block (``type: modbus_valves``) talks to."""
         return cls(driver_block, apply, host="127.0.0.1", config=device)
 
@@ -142,8 +158,9 @@ class ModbusValveDevice:
         if self._start_error is not None:
             self._thread.join(timeout_s)
             self._thread = None
-            raise RuntimeError(f"simulated Modbus valve controller cannot listen on {self.host}:{self.port}: "
-                               f"{self._start_error}")
+            raise RuntimeError(
+                f"simulated Modbus valve controller cannot listen on {self.host}:{self.port}: {self._start_error}"
+            )
 
     def stop(self, timeout_s: float = 10.0) -> None:
         if self._thread is None:
@@ -171,12 +188,19 @@ class ModbusValveDevice:
 
     def outputs(self) -> ValveOutputs:
         with self._lock:
-            return ValveOutputs(t_ns=time.monotonic_ns(), valves=self._outputs.copy(), enabled=self._live,
-                                status_word=self._status_word(), watchdog_trips=self._trips,
-                                heartbeat=int(self._written[self.map.heartbeat_address]), writes=self._writes,
-                                rejected=self._rejected, dropped=self._dropped)
+            return ValveOutputs(
+                t_ns=time.monotonic_ns(),
+                valves=self._outputs.copy(),
+                enabled=self._live,
+                status_word=self._status_word(),
+                watchdog_trips=self._trips,
+                heartbeat=int(self._written[self.map.heartbeat_address]),
+                writes=self._writes,
+                rejected=self._rejected,
+                dropped=self._dropped,
+            )
 
-    def __enter__(self) -> "ModbusValveDevice":
+    def __enter__(self) -> ModbusValveDevice:
         self.start()
         return self
 
@@ -219,7 +243,7 @@ class ModbusValveDevice:
                     deadline = now
                 try:
                     await asyncio.wait_for(self._stop_evt.wait(), timeout=max(deadline - now, 0.0))
-                except asyncio.TimeoutError:
+                except TimeoutError:
                     pass
         finally:
             await self._unlisten()
@@ -260,12 +284,20 @@ class ModbusValveDevice:
         from pymodbus.simulator import DataType, SimData, SimDevice
 
         blocks = [SimData(address=a, values=0, datatype=DataType.REGISTERS) for a in sorted(self._written)]
-        blocks.append(SimData(address=self.status_address, count=self.status_count, values=0,
-                              datatype=DataType.REGISTERS, readonly=True))
+        blocks.append(
+            SimData(
+                address=self.status_address,
+                count=self.status_count,
+                values=0,
+                datatype=DataType.REGISTERS,
+                readonly=True,
+            )
+        )
         return SimDevice(id=self.map.unit_id, simdata=blocks, action=self._action)
 
-    async def _action(self, function_code: int, start_address: int, address: int, count: int,
-                      registers: list[int], set_values: Any) -> Any:
+    async def _action(
+        self, function_code: int, start_address: int, address: int, count: int, registers: list[int], set_values: Any
+    ) -> Any:
         """pymodbus calls this for every register access, before it reads or writes."""
         from pymodbus.constants import ExcCodes
         from pymodbus.exceptions import NoSuchIdException
@@ -325,8 +357,9 @@ class ModbusValveDevice:
     def _evaluate(self, now_ns: int) -> None:
         m = self.map
         with self._lock:
-            fresh = (self._last_feed_ns is not None
-                     and now_ns - self._last_feed_ns <= int(self.cfg.watchdog_timeout_ms * 1e6))
+            fresh = self._last_feed_ns is not None and now_ns - self._last_feed_ns <= int(
+                self.cfg.watchdog_timeout_ms * 1e6
+            )
             enable_word = self._written[m.enable_address] == m.enable_value
             if self._last_feed_ns is not None and not fresh and not self._tripped:
                 self._tripped = True

@@ -29,15 +29,33 @@ import struct
 import threading
 import time
 from collections import deque
-from typing import Callable, Literal, Mapping
+from collections.abc import Callable, Mapping
+from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from drivers.natnet_protocol import (Connect, Control, EchoRequest, EchoResponse, FrameOfData, LabeledMarker,
-                                     MarkerSetDescription, MessageId, ModelDef, NatNetDecodeError, Request,
-                                     Response, RigidBody, RigidBodyDescription, RigidBodyMarkerDescription,
-                                     ServerInfo, Version, decode_packet, encode_packet)
+from drivers.natnet_protocol import (
+    Connect,
+    Control,
+    EchoRequest,
+    EchoResponse,
+    FrameOfData,
+    LabeledMarker,
+    MarkerSetDescription,
+    MessageId,
+    ModelDef,
+    NatNetDecodeError,
+    Request,
+    Response,
+    RigidBody,
+    RigidBodyDescription,
+    RigidBodyMarkerDescription,
+    ServerInfo,
+    Version,
+    decode_packet,
+    encode_packet,
+)
 
 log = logging.getLogger("hdlr.sim.natnet")
 
@@ -96,16 +114,26 @@ def _quat_times_small_rotation(q: np.ndarray, half: np.ndarray) -> np.ndarray:
     w1, x1, y1, z1 = q
     n = np.sqrt(1.0 + half @ half)
     w2, x2, y2, z2 = 1.0 / n, half[0] / n, half[1] / n, half[2] / n
-    out = np.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                    w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+    out = np.array(
+        [
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        ]
+    )
     return out / np.sqrt(out @ out)
 
 
 def _rotation(q: np.ndarray) -> np.ndarray:
     w, x, y, z = q
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def _ticks(t_ns: int) -> int:
@@ -115,9 +143,13 @@ def _ticks(t_ns: int) -> int:
 class NatNetServer:
     """One simulated Motive.  ``open()`` binds, ``start()`` serves in a thread, ``close()``."""
 
-    def __init__(self, cfg: NatNetServerConfig, pose_source: Callable[[], PoseSample | None],
-                 faults: Callable[[], Mapping[str, bool]] | None = None,
-                 clock_ns: Callable[[], int] = time.monotonic_ns) -> None:
+    def __init__(
+        self,
+        cfg: NatNetServerConfig,
+        pose_source: Callable[[], PoseSample | None],
+        faults: Callable[[], Mapping[str, bool]] | None = None,
+        clock_ns: Callable[[], int] = time.monotonic_ns,
+    ) -> None:
         self.cfg = cfg
         self.version = cfg.version
         self.pose_source = pose_source
@@ -130,9 +162,21 @@ class NatNetServer:
         self._malformed_pending = 0
         self._lock = threading.Lock()
         self.clients: dict[tuple[str, int], int] = {}
-        self.stats = dict.fromkeys(("frames_sent", "frames_dropped", "frames_occluded", "frames_invalid",
-                                    "malformed_sent", "connects", "modeldefs", "keepalives", "bad_commands",
-                                    "clients_timed_out"), 0)
+        self.stats = dict.fromkeys(
+            (
+                "frames_sent",
+                "frames_dropped",
+                "frames_occluded",
+                "frames_invalid",
+                "malformed_sent",
+                "connects",
+                "modeldefs",
+                "keepalives",
+                "bad_commands",
+                "clients_timed_out",
+            ),
+            0,
+        )
         self.frame_number = 0
         self._history: deque[PoseSample] = deque(maxlen=4096)
         self._occluded_left = 0
@@ -146,7 +190,7 @@ class NatNetServer:
         self._stop = threading.Event()
 
     # -- lifecycle --------------------------------------------------------------------------
-    def open(self) -> "NatNetServer":
+    def open(self) -> NatNetServer:
         cfg = self.cfg
         socks = []
         try:
@@ -158,12 +202,14 @@ class NatNetServer:
         except OSError as exc:
             for s in socks:
                 s.close()
-            raise OSError(exc.errno, f"simulated Motive cannot bind {cfg.address} ports {cfg.command_port}/"
-                                     f"{cfg.data_port}: {exc.strerror}") from None
+            raise OSError(
+                exc.errno,
+                f"simulated Motive cannot bind {cfg.address} ports {cfg.command_port}/{cfg.data_port}: {exc.strerror}",
+            ) from None
         self._cmd, self._data = socks
         return self
 
-    def start(self) -> "NatNetServer":
+    def start(self) -> NatNetServer:
         if self._cmd is None:
             self.open()
         self._stop.clear()
@@ -181,7 +227,7 @@ class NatNetServer:
                 s.close()
         self._cmd = self._data = None
 
-    def __enter__(self) -> "NatNetServer":
+    def __enter__(self) -> NatNetServer:
         return self.start()
 
     def __exit__(self, *exc: object) -> None:
@@ -270,19 +316,28 @@ class NatNetServer:
 
     def server_info(self) -> ServerInfo:
         app = Version(3, 1, 0, 0) if self.version >= (4, 0) else Version(2, 1, 0, 0)
-        return ServerInfo("Motive", app, Version(self.version.major, self.version.minor, 0, 0), CLOCK_HZ,
-                          self.cfg.data_port, False, "239.255.42.99")
+        return ServerInfo(
+            "Motive",
+            app,
+            Version(self.version.major, self.version.minor, 0, 0),
+            CLOCK_HZ,
+            self.cfg.data_port,
+            False,
+            "239.255.42.99",
+        )
 
     def model_def(self) -> ModelDef:
         cfg = self.cfg
         names = tuple(f"Marker{i + 1}" for i in range(len(MARKER_OFFSETS)))
         markers = tuple(RigidBodyMarkerDescription(tuple(map(float, o)), 0, n) for o, n in zip(MARKER_OFFSETS, names))
-        return ModelDef((
-            RigidBodyDescription(cfg.rigid_body_name, cfg.rigid_body_id, -1, (0.0, 0.0, 0.0), markers),
-            RigidBodyDescription("wand", cfg.rigid_body_id + 1, -1, (0.0, 0.0, 0.0), ()),
-            MarkerSetDescription(cfg.rigid_body_name, names),
-            MarkerSetDescription("all", tuple(f"{cfg.rigid_body_name}_{i + 1}" for i in range(len(names)))),
-        ))
+        return ModelDef(
+            (
+                RigidBodyDescription(cfg.rigid_body_name, cfg.rigid_body_id, -1, (0.0, 0.0, 0.0), markers),
+                RigidBodyDescription("wand", cfg.rigid_body_id + 1, -1, (0.0, 0.0, 0.0), ()),
+                MarkerSetDescription(cfg.rigid_body_name, names),
+                MarkerSetDescription("all", tuple(f"{cfg.rigid_body_name}_{i + 1}" for i in range(len(names)))),
+            )
+        )
 
     # -- data stream ------------------------------------------------------------------------
     def _exposure_sample(self, now: int) -> PoseSample | None:
@@ -352,24 +407,36 @@ class NatNetServer:
             p = np.asarray(p_true, float) + noise[:3]
             q = _quat_times_small_rotation(np.asarray(q_true, float), noise[3:])
             mean_error = abs(float(noise[6])) if cfg.mean_error_m > 0 else 0.0
-            bodies.append(RigidBody(cfg.rigid_body_id, tuple(p.tolist()),
-                                    (float(q[1]), float(q[2]), float(q[3]), float(q[0])), mean_error, 1))
+            bodies.append(
+                RigidBody(
+                    cfg.rigid_body_id,
+                    tuple(p.tolist()),
+                    (float(q[1]), float(q[2]), float(q[3]), float(q[0])),
+                    mean_error,
+                    1,
+                )
+            )
             world = p + MARKER_OFFSETS @ _rotation(q).T
             for k, m in enumerate(world.tolist()):
-                labeled.append(LabeledMarker((cfg.rigid_body_id << 16) | (k + 1), tuple(m), MARKER_SIZE_M, 0x0A,
-                                             mean_error))
+                labeled.append(
+                    LabeledMarker((cfg.rigid_body_id << 16) | (k + 1), tuple(m), MARKER_SIZE_M, 0x0A, mean_error)
+                )
         bodies.append(RigidBody(cfg.rigid_body_id + 1, WAND_POSITION, (0.0, 0.0, 0.0, 1.0), 0.0002, 1))
         wall = time.time()
         precise = (int(wall), int((wall % 1.0) * 2**32)) if self.version >= (4, 0) else (None, None)
         hires = self.version.major >= 3
         return FrameOfData(
-            frame_number=self.frame_number, unlabeled_markers=tuple(m.position for m in labeled),
-            rigid_bodies=tuple(bodies), labeled_markers=tuple(labeled),
+            frame_number=self.frame_number,
+            unlabeled_markers=tuple(m.position for m in labeled),
+            rigid_bodies=tuple(bodies),
+            labeled_markers=tuple(labeled),
             timestamp=(t_exposure - self._t0) / 1e9,
             camera_mid_exposure=_ticks(t_exposure) if hires else None,
             camera_data_received=_ticks(t_exposure + (now - t_exposure) // 3) if hires else None,
             transmit=_ticks(now) if hires else None,
-            precision_timestamp_s=precise[0], precision_timestamp_frac=precise[1])
+            precision_timestamp_s=precise[0],
+            precision_timestamp_frac=precise[1],
+        )
 
     def malformed_packet(self, frame: FrameOfData) -> bytes:
         """A packet no NatNet decoder may accept: truncated, lying, huge counts or garbage."""
@@ -382,7 +449,7 @@ class NatNetServer:
         if kind == 2:  # a count of 2**31 - 1 markers in the legacy marker list
             bad = bytearray(good)
             at = 4 + 4 + 4 + (4 if self.version >= (4, 1) else 0)  # frame number, marker sets [, bytes]
-            bad[at:at + 4] = struct.pack("<i", 0x7FFFFFFF)
+            bad[at : at + 4] = struct.pack("<i", 0x7FFFFFFF)
             return bytes(bad)
         garbage = self.rng.integers(0, 256, int(self.rng.integers(8, 200)), dtype=np.uint8).tobytes()
         packet = struct.pack("<HH", MessageId.FRAMEOFDATA, len(garbage)) + garbage
@@ -397,8 +464,13 @@ class MovingPose:
     """A pose source for tests and stand-alone runs: a circle in the mocap frame, a function
     of the clock, so a client can check the acquisition time it derived (``at(t_ns)``)."""
 
-    def __init__(self, centre=(1.0, 1.2, -0.5), radius_m: float = 0.3, period_s: float = 4.0,
-                 clock_ns: Callable[[], int] = time.monotonic_ns) -> None:
+    def __init__(
+        self,
+        centre=(1.0, 1.2, -0.5),
+        radius_m: float = 0.3,
+        period_s: float = 4.0,
+        clock_ns: Callable[[], int] = time.monotonic_ns,
+    ) -> None:
         self.centre, self.radius, self.omega = np.asarray(centre, float), radius_m, 2 * np.pi / period_s
         self.clock_ns = clock_ns
 
@@ -438,7 +510,8 @@ def serve_standalone(config: dict, control=None, duration_s: float = 60.0) -> No
                 server.tracking_invalid = bool(cmd["tracking_invalid"])
             if "malformed" in cmd:
                 server.inject_malformed(int(cmd["malformed"]))
-            control.send({"stats": dict(server.stats), "frame_number": server.frame_number,
-                          "clients": len(server.clients)})
+            control.send(
+                {"stats": dict(server.stats), "frame_number": server.frame_number, "clients": len(server.clients)}
+            )
     finally:
         server.close()

@@ -30,13 +30,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
 from core.kinematics import DHChain, DHJoint, JointType
-from core.se3 import make_transform, pose_from_transform, so3_exp, transform_from_pose
+from core.se3 import check_rigid_transform, make_transform, pose_from_transform, so3_exp, transform_from_pose
 
 G = 9.81  # m/s^2
 
@@ -68,8 +69,14 @@ class HydraulicJointParams:
     speed_noise: float = 0.0
 
     def __post_init__(self) -> None:
-        _check_fields(self, max_speed=(">", 0.0), deadband=("[0,1)", None), time_constant_s=(">", 0.0),
-                      backlash=(">=", 0.0), speed_noise=(">=", 0.0))
+        _check_fields(
+            self,
+            max_speed=(">", 0.0),
+            deadband=("[0,1)", None),
+            time_constant_s=(">", 0.0),
+            backlash=(">=", 0.0),
+            speed_noise=(">=", 0.0),
+        )
 
 
 @dataclass
@@ -101,8 +108,13 @@ class BendingParams:
     tilt_joint: int | None = 2
 
     def __post_init__(self) -> None:
-        _check_fields(self, compliance_lift=(">=", 0.0), compliance_tilt=(">=", 0.0),
-                      boom_mass_kg=(">=", 0.0), payload_kg=(">=", 0.0))
+        _check_fields(
+            self,
+            compliance_lift=(">=", 0.0),
+            compliance_tilt=(">=", 0.0),
+            boom_mass_kg=(">=", 0.0),
+            payload_kg=(">=", 0.0),
+        )
         if self.tilt_joint is not None and self.tilt_joint == self.lift_joint:
             raise ValueError(f"BendingParams: tilt_joint and lift_joint are the same joint ({self.lift_joint})")
 
@@ -166,9 +178,11 @@ class ScriptedMotion:
         """``(position, velocity, acceleration)`` at ``t_s`` in one pass."""
         arg = self._omega * t_s + self.phase
         a_sin = self.amplitude * np.sin(arg)
-        return (self.centre + a_sin.sum(axis=1),
-                (self.amplitude * self._omega * np.cos(arg)).sum(axis=1),
-                -(a_sin * self._omega**2).sum(axis=1))
+        return (
+            self.centre + a_sin.sum(axis=1),
+            (self.amplitude * self._omega * np.cos(arg)).sum(axis=1),
+            -(a_sin * self._omega**2).sum(axis=1),
+        )
 
     def peak_speed(self) -> np.ndarray:
         """Upper bound of |velocity| per joint."""
@@ -177,8 +191,12 @@ class ScriptedMotion:
     def to_dict(self) -> dict:
         squeeze = self.amplitude.shape[1] == 1
         f = (lambda a: a[:, 0].tolist()) if squeeze else (lambda a: a.tolist())
-        return {"centre": self.centre.tolist(), "amplitude": f(self.amplitude),
-                "period_s": f(self.period_s), "phase": f(self.phase)}
+        return {
+            "centre": self.centre.tolist(),
+            "amplitude": f(self.amplitude),
+            "period_s": f(self.period_s),
+            "phase": f(self.phase),
+        }
 
 
 @dataclass
@@ -265,8 +283,9 @@ class Plant:
         bad = np.flatnonzero((q0 < self.lower) | (q0 > self.upper))
         if bad.size:
             i = int(bad[0])
-            raise ValueError(f"q_initial[{i}] = {q0[i]} outside joint {joints[i].name!r} limits "
-                             f"[{self.lower[i]}, {self.upper[i]}]")
+            raise ValueError(
+                f"q_initial[{i}] = {q0[i]} outside joint {joints[i].name!r} limits [{self.lower[i]}, {self.upper[i]}]"
+            )
         self.rng = np.random.default_rng(seed)
         self.t_s = 0.0
         self.q_actuator = q0.copy()
@@ -409,10 +428,26 @@ def _axis_rotation(z: np.ndarray, o: np.ndarray, angle: float) -> np.ndarray:
     r00, r01, r02 = c + v * x * x, v * x * y - s * w, v * x * w + s * y
     r10, r11, r12 = v * x * y + s * w, c + v * y * y, v * y * w - s * x
     r20, r21, r22 = v * x * w - s * y, v * y * w + s * x, c + v * w * w
-    return np.array((r00, r01, r02, ox - (r00 * ox + r01 * oy + r02 * oz),
-                     r10, r11, r12, oy - (r10 * ox + r11 * oy + r12 * oz),
-                     r20, r21, r22, oz - (r20 * ox + r21 * oy + r22 * oz),
-                     0.0, 0.0, 0.0, 1.0)).reshape(4, 4)
+    return np.array(
+        (
+            r00,
+            r01,
+            r02,
+            ox - (r00 * ox + r01 * oy + r02 * oz),
+            r10,
+            r11,
+            r12,
+            oy - (r10 * ox + r11 * oy + r12 * oz),
+            r20,
+            r21,
+            r22,
+            oz - (r20 * ox + r21 * oy + r22 * oz),
+            0.0,
+            0.0,
+            0.0,
+            1.0,
+        )
+    ).reshape(4, 4)
 
 
 # --------------------------------------------------------------------------------------
@@ -422,14 +457,16 @@ def hiab033_nominal_chain() -> DHChain:
     """The nominal HIAB033 + 3-DOF wrist chain of docs/methods.md §1 with our chosen values
     (a1 0.2, d1 1.0, a2 2.5, a3 0.3, d3 2.0, d4 0.2, d6 0.15 m; tilt offset +π/2)."""
     R, hp = JointType.REVOLUTE, math.pi / 2
-    return DHChain([
-        DHJoint("rotation", R, alpha=hp, a=0.2, d=1.0, lower=-2.8, upper=2.8),
-        DHJoint("lift", R, alpha=0.0, a=2.5, lower=-0.35, upper=1.3),
-        DHJoint("tilt", R, alpha=hp, a=0.3, d=2.0, offset=hp, lower=-2.4, upper=0.6),
-        DHJoint("wrist1", R, alpha=hp, d=0.2, lower=-math.pi, upper=math.pi),
-        DHJoint("wrist2", R, alpha=-hp, lower=-2.0, upper=2.0),
-        DHJoint("wrist3", R, alpha=0.0, d=0.15, lower=-math.pi, upper=math.pi),
-    ])
+    return DHChain(
+        [
+            DHJoint("rotation", R, alpha=hp, a=0.2, d=1.0, lower=-2.8, upper=2.8),
+            DHJoint("lift", R, alpha=0.0, a=2.5, lower=-0.35, upper=1.3),
+            DHJoint("tilt", R, alpha=hp, a=0.3, d=2.0, offset=hp, lower=-2.4, upper=0.6),
+            DHJoint("wrist1", R, alpha=hp, d=0.2, lower=-math.pi, upper=math.pi),
+            DHJoint("wrist2", R, alpha=-hp, lower=-2.0, upper=2.0),
+            DHJoint("wrist3", R, alpha=0.0, d=0.15, lower=-math.pi, upper=math.pi),
+        ]
+    )
 
 
 _DEFAULT_DH_ERRORS = (  # true - nominal: rad, m (0.06-0.46°, 1-8 mm)
@@ -478,8 +515,10 @@ def default_hiab033_params(**overrides) -> PlantParams:
         actuators=[HydraulicJointParams(v, db, tau, bl) for v, db, tau, bl in _DEFAULT_ACTUATORS],
         bending=BendingParams(compliance_lift=1.0e-6, compliance_tilt=1.0e-6, boom_mass_kg=400.0, payload_kg=100.0),
         q_initial=q0,
-        T_tcp_cam=make_transform(so3_exp(np.array([0.0, 0.0, math.pi / 2])) @ so3_exp(np.array([0.015, -0.01, 0.0])),
-                                 np.array([0.0, 0.05, 0.02])),
+        T_tcp_cam=make_transform(
+            so3_exp(np.array([0.0, 0.0, math.pi / 2])) @ so3_exp(np.array([0.015, -0.01, 0.0])),
+            np.array([0.0, 0.05, 0.02]),
+        ),
         T_tcp_rb=make_transform(so3_exp(np.array([0.0, 0.0, 0.3])), np.array([0.1, 0.0, 0.0])),
         T_tcp_tool=make_transform(np.eye(3), np.array([0.0, 0.0, 0.25])),
         script=ScriptedMotion(q0, _DEFAULT_SCRIPT_AMPLITUDE, _DEFAULT_SCRIPT_PERIOD_S),
@@ -507,8 +546,10 @@ def plant_params_to_dict(params: PlantParams) -> dict:
     return {
         "dh_errors": [{k: float(e.get(k, 0.0)) for k in _DH_KEYS} for e in params.dh_errors],
         "actuators": [{k: float(getattr(a, k)) for k in _ACTUATOR_KEYS} for a in params.actuators],
-        "bending": {k: (getattr(params.bending, k) if k.endswith("_joint") else float(getattr(params.bending, k)))
-                    for k in _BENDING_KEYS},
+        "bending": {
+            k: (getattr(params.bending, k) if k.endswith("_joint") else float(getattr(params.bending, k)))
+            for k in _BENDING_KEYS
+        },
         "q_initial": [float(x) for x in np.asarray(params.q_initial, dtype=float)],
         "T_tcp_cam": _pose_dict(params.T_tcp_cam),
         "T_tcp_rb": _pose_dict(params.T_tcp_rb),
@@ -527,10 +568,21 @@ def _mapping(v: Any, where: str, allowed: Sequence[str]) -> Mapping:
     return v
 
 
-def _number(v: Any, where: str, *, gt: float | None = None, ge: float | None = None, lt: float | None = None,
-            allow_inf: bool = False) -> float:
-    if (isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)) or math.isnan(v)
-            or (math.isinf(v) and not (allow_inf and v > 0))):
+def _number(
+    v: Any,
+    where: str,
+    *,
+    gt: float | None = None,
+    ge: float | None = None,
+    lt: float | None = None,
+    allow_inf: bool = False,
+) -> float:
+    if (
+        isinstance(v, bool)
+        or not isinstance(v, (int, float, np.floating, np.integer))
+        or math.isnan(v)
+        or (math.isinf(v) and not (allow_inf and v > 0))
+    ):
         raise ValueError(f"{where}: expected a finite number, got {v!r}")
     v = float(v)
     if gt is not None and not v > gt:
@@ -559,7 +611,9 @@ def _per_joint(v: Any, where: str, n: int, names: Sequence[str]) -> list:
             raise ValueError(f"{where}: unknown joint {unknown[0]!r} (joints are {list(names)})")
         return [v.get(nm) for nm in names]
     if isinstance(v, (str, bytes)) or not hasattr(v, "__len__") or len(v) != n:
-        raise ValueError(f"{where}: expected a list of {n} entries (one per joint) or a mapping by joint name, got {v!r}")
+        raise ValueError(
+            f"{where}: expected a list of {n} entries (one per joint) or a mapping by joint name, got {v!r}"
+        )
     return list(v)
 
 
@@ -569,18 +623,19 @@ def _pose(v: Any, where: str) -> np.ndarray:
         p = _vector(v.get("position", [0.0, 0.0, 0.0]), f"{where}.position", 3)
         q = _vector(v.get("quaternion", [1.0, 0.0, 0.0, 0.0]), f"{where}.quaternion", 4)
         if abs(np.linalg.norm(q) - 1.0) > 1e-3:
-            raise ValueError(f"{where}.quaternion: expected a unit quaternion [w, x, y, z], norm is {np.linalg.norm(q):.6f}")
+            raise ValueError(
+                f"{where}.quaternion: expected a unit quaternion [w, x, y, z], norm is {np.linalg.norm(q):.6f}"
+            )
         return transform_from_pose(p, q)
     try:
         T = np.array([_vector(row, f"{where}[{i}]", 4) for i, row in enumerate(v)])
     except TypeError:
         T = np.zeros(0)
     if T.shape != (4, 4):
-        raise ValueError(f"{where}: expected {{position: [x, y, z], quaternion: [w, x, y, z]}} or a 4x4 matrix, got {v!r}")
-    R = T[:3, :3]
-    if np.abs(R.T @ R - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0 or np.abs(T[3] - [0, 0, 0, 1]).max() > 0:
-        raise ValueError(f"{where}: not a rigid transform (rotation part not orthonormal or last row not [0 0 0 1])")
-    return T
+        raise ValueError(
+            f"{where}: expected {{position: [x, y, z], quaternion: [w, x, y, z]}} or a 4x4 matrix, got {v!r}"
+        )
+    return check_rigid_transform(T, where)
 
 
 def plant_params_from_dict(d: Mapping, nominal: DHChain) -> PlantParams:
@@ -615,7 +670,9 @@ def plant_params_from_dict(d: Mapping, nominal: DHChain) -> PlantParams:
     else:
         missing = [k for k in ("dh_errors", "actuators", "q_initial", "script") if k not in d]
         if missing:
-            raise ValueError(f"{missing[0]}: required for a {n}-joint chain (defaults exist only for the 6-joint HIAB033)")
+            raise ValueError(
+                f"{missing[0]}: required for a {n}-joint chain (defaults exist only for the 6-joint HIAB033)"
+            )
         base = None
 
     kw: dict[str, Any] = {"nominal": nominal}
@@ -638,13 +695,15 @@ def plant_params_from_dict(d: Mapping, nominal: DHChain) -> PlantParams:
             e = _mapping(e, where, _ACTUATOR_KEYS)
             if "max_speed" not in e:
                 raise ValueError(f"{where}.max_speed: required")
-            acts.append(HydraulicJointParams(
-                max_speed=_number(e["max_speed"], f"{where}.max_speed", gt=0.0),
-                deadband=_number(e.get("deadband", 0.05), f"{where}.deadband", ge=0.0, lt=1.0),
-                time_constant_s=_number(e.get("time_constant_s", 0.15), f"{where}.time_constant_s", gt=0.0),
-                backlash=_number(e.get("backlash", 0.0), f"{where}.backlash", ge=0.0),
-                speed_noise=_number(e.get("speed_noise", 0.0), f"{where}.speed_noise", ge=0.0),
-            ))
+            acts.append(
+                HydraulicJointParams(
+                    max_speed=_number(e["max_speed"], f"{where}.max_speed", gt=0.0),
+                    deadband=_number(e.get("deadband", 0.05), f"{where}.deadband", ge=0.0, lt=1.0),
+                    time_constant_s=_number(e.get("time_constant_s", 0.15), f"{where}.time_constant_s", gt=0.0),
+                    backlash=_number(e.get("backlash", 0.0), f"{where}.backlash", ge=0.0),
+                    speed_noise=_number(e.get("speed_noise", 0.0), f"{where}.speed_noise", ge=0.0),
+                )
+            )
         kw["actuators"] = acts
     if "bending" in d:
         b = _mapping(d["bending"], "bending", _BENDING_KEYS)
@@ -688,10 +747,15 @@ def plant_params_from_dict(d: Mapping, nominal: DHChain) -> PlantParams:
             v = s[k]
             if isinstance(v, (str, bytes, Mapping)) or not hasattr(v, "__len__") or len(v) != n:
                 raise ValueError(f"script.{k}: expected a list of {n} entries (one per joint), got {v!r}")
-            rows = [[_number(x, f"script.{k}[{i}][{m}]", **({"gt": 0.0, "allow_inf": True} if k == "period_s" else {}))
-                     for m, x in enumerate(row)] if hasattr(row, "__len__") and not isinstance(row, str)
-                    else [_number(row, f"script.{k}[{i}]", **({"gt": 0.0, "allow_inf": True} if k == "period_s" else {}))]
-                    for i, row in enumerate(v)]
+            rows = [
+                [
+                    _number(x, f"script.{k}[{i}][{m}]", **({"gt": 0.0, "allow_inf": True} if k == "period_s" else {}))
+                    for m, x in enumerate(row)
+                ]
+                if hasattr(row, "__len__") and not isinstance(row, str)
+                else [_number(row, f"script.{k}[{i}]", **({"gt": 0.0, "allow_inf": True} if k == "period_s" else {}))]
+                for i, row in enumerate(v)
+            ]
             if len({len(r) for r in rows}) != 1:
                 raise ValueError(f"script.{k}: rows have different lengths")
             return np.array(rows)
@@ -710,6 +774,8 @@ def plant_params_from_dict(d: Mapping, nominal: DHChain) -> PlantParams:
     if "q_initial" not in d:
         for i, j in enumerate(nominal.joints):
             if not j.lower <= params.q_initial[i] <= j.upper:
-                raise ValueError(f"q_initial: the default {params.q_initial[i]} for joint {j.name!r} is outside its "
-                                 f"limits [{j.lower}, {j.upper}]; give q_initial (and script) explicitly")
+                raise ValueError(
+                    f"q_initial: the default {params.q_initial[i]} for joint {j.name!r} is outside its "
+                    f"limits [{j.lower}, {j.upper}]; give q_initial (and script) explicitly"
+                )
     return params

@@ -18,7 +18,8 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -36,15 +37,25 @@ class SimStereoCamera:
     :class:`StereoFrame` stamped with the pose's ``t_ns``.  ``read()`` returns None while
     the pose source has no pose (simulator not running yet)."""
 
-    def __init__(self, renderer: StereoRenderer, pose_source: PoseSource, rate_hz: float, *,
-                 clock_ns: Callable[[], int] = time.monotonic_ns,
-                 sleep: Callable[[float], None] = time.sleep) -> None:
+    def __init__(
+        self,
+        renderer: StereoRenderer,
+        pose_source: PoseSource,
+        rate_hz: float,
+        *,
+        clock_ns: Callable[[], int] = time.monotonic_ns,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
         if not isinstance(renderer, StereoRenderer):
             raise TypeError(f"renderer must be a StereoRenderer, got {type(renderer).__name__}")
         if not callable(pose_source):
             raise TypeError("pose_source must be a callable returning (t_ns, T_base_cam) or None")
-        if isinstance(rate_hz, bool) or not isinstance(rate_hz, (int, float)) or not math.isfinite(rate_hz) \
-                or not 0 < rate_hz <= 1000:
+        if (
+            isinstance(rate_hz, bool)
+            or not isinstance(rate_hz, (int, float))
+            or not math.isfinite(rate_hz)
+            or not 0 < rate_hz <= 1000
+        ):
             raise ValueError(f"rate_hz must be in (0, 1000], got {rate_hz!r}")
         self.renderer = renderer
         self.calibration = renderer.calibration
@@ -81,7 +92,7 @@ class SimStereoCamera:
         t_ns, T_base_cam = pose
         t_ns = int(t_ns)
         if self._last_t_ns is not None and t_ns <= self._last_t_ns:
-            return None          # the simulation has not advanced: no new exposure
+            return None  # the simulation has not advanced: no new exposure
         left, right = self.renderer.render(np.asarray(T_base_cam, dtype=float), t_ns * 1e-9)
         self._last_t_ns = t_ns
         frame = StereoFrame(t_ns=t_ns, left=left, right=right, index=self._index, rectified=True)
@@ -117,8 +128,9 @@ def truth_pose_source(sim_link: Any) -> PoseSource:
         p = np.asarray(_field(cam, "position"), dtype=float).reshape(-1)
         q = np.asarray(_field(cam, "quaternion"), dtype=float).reshape(-1)
         if p.size != 3 or q.size != 4 or not (np.all(np.isfinite(p)) and np.all(np.isfinite(q))):
-            raise ValueError(f"sim truth camera pose must be 3 + 4 finite numbers, got position {p.tolist()} "
-                             f"quaternion {q.tolist()}")
+            raise ValueError(
+                f"sim truth camera pose must be 3 + 4 finite numbers, got position {p.tolist()} quaternion {q.tolist()}"
+            )
         return t_ns, transform_from_pose(p, q)
 
     return pose

@@ -36,10 +36,10 @@ class SimStereoVoConfig(StereoVoConfig):
     camera: Literal["sim"] = "sim"  # type: ignore[assignment]
     width: int = Field(default=672, ge=64, le=4096)
     height: int = Field(default=376, ge=48, le=4096)
-    fx: float = Field(default=350.0, gt=0)          # the ZED at VGA
+    fx: float = Field(default=350.0, gt=0)  # the ZED at VGA
     baseline_m: float = Field(default=0.12, gt=0)
     fps: float = Field(default=30.0, gt=0, le=120)
-    preset: Literal["easy", "hard"] = "easy"        # image effects of sim_drivers/stereo_sequence.py
+    preset: Literal["easy", "hard"] = "easy"  # image effects of sim_drivers/stereo_sequence.py
     seed: int = 1
     wall_distance_m: float = Field(default=2.5, gt=0.3, le=20.0)
     # big enough that the default script's slewing (±34°) keeps the wall in view throughout
@@ -49,8 +49,9 @@ class SimStereoVoConfig(StereoVoConfig):
     tool_marker_size_m: float = Field(default=0.04, gt=0)
     # OOI markers on the wall: (id, size_m, x_m, y_m, angle_rad) in the wall plane, centred
     # on the camera's start view; 25 cm squares are ~35 px at 2.5 m on the VGA ZED.
-    ooi_markers: list[tuple[int, float, float, float, float]] = Field(default_factory=lambda: [
-        (1, 0.25, -0.9, 0.45, 0.0), (2, 0.25, 0.8, -0.35, 0.4), (3, 0.25, 0.35, 0.75, -0.3)])
+    ooi_markers: list[tuple[int, float, float, float, float]] = Field(
+        default_factory=lambda: [(1, 0.25, -0.9, 0.45, 0.0), (2, 0.25, 0.8, -0.35, 0.4), (3, 0.25, 0.35, 0.75, -0.3)]
+    )
 
 
 def _pose(rec: Any, name: str) -> np.ndarray:
@@ -61,7 +62,7 @@ class _SimCameraWithFaults:
     """The simulated camera with the ``sim/fault`` flags applied, and the true pose in the vo
     frame of each rendered frame kept for the anchor."""
 
-    def __init__(self, driver: "SimStereoVo") -> None:
+    def __init__(self, driver: SimStereoVo) -> None:
         self.driver = driver
         self.camera = None
         self.calibration: StereoCalibration | None = None
@@ -93,12 +94,22 @@ class _SimCameraWithFaults:
         T_base_vo = T_base_cam @ transform_inverse(_pose(rec, "camera_in_vo"))
         T_tcp_cam = transform_inverse(T_base_tcp) @ T_base_cam
         T_tcp_tool = transform_inverse(T_base_tcp) @ _pose(rec, "tool")
-        marker_kw = dict(T_tcp_cam=T_tcp_cam, T_tcp_tool=T_tcp_tool, tool_marker_size_m=c.tool_marker_size_m) \
-            if c.tool_marker else {}
+        marker_kw = (
+            dict(T_tcp_cam=T_tcp_cam, T_tcp_tool=T_tcp_tool, tool_marker_size_m=c.tool_marker_size_m)
+            if c.tool_marker
+            else {}
+        )
         tool_id = c.markers.tool_id if c.markers is not None else 0
-        scene = Scene.facing_camera(T_base_vo, distance_m=c.wall_distance_m, texel_m=c.texel_m, seed=c.seed,
-                                    wall_size_m=tuple(c.wall_size_m),
-                                    ooi=[tuple(m) for m in c.ooi_markers], tool_marker_id=tool_id, **marker_kw)
+        scene = Scene.facing_camera(
+            T_base_vo,
+            distance_m=c.wall_distance_m,
+            texel_m=c.texel_m,
+            seed=c.seed,
+            wall_size_m=tuple(c.wall_size_m),
+            ooi=[tuple(m) for m in c.ooi_markers],
+            tool_marker_id=tool_id,
+            **marker_kw,
+        )
         calib = StereoCalibration.ideal(c.width, c.height, c.fx, c.baseline_m)
         renderer = StereoRenderer(scene, calib, seed=c.seed, effects=preset(c.preset)["effects"])
         self.camera = SimStereoCamera(renderer, self._pose_source, c.fps)
@@ -131,8 +142,10 @@ class SimStereoVo(StereoVo):
 
     def make_source(self):
         if self.sim is None:
-            raise RuntimeError(f"{self.name}: sim_stereo_vo needs the simulation (a sim: section in the config, "
-                               "or `hdlr-gateway sim` running)")
+            raise RuntimeError(
+                f"{self.name}: sim_stereo_vo needs the simulation (a sim: section in the config, "
+                "or `hdlr-gateway sim` running)"
+            )
         self._sim_source = _SimCameraWithFaults(self)
         return self._sim_source
 

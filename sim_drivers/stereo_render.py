@@ -43,13 +43,13 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
-from core.se3 import se3_exp, se3_log
+from core.se3 import check_rigid_transform, se3_exp, se3_log
 from drivers.stereo_types import StereoCalibration
-from sim_drivers.stereo_scene import DEFAULT_DICTIONARY, MarkerSpec, Scene, check_transform, marker_cells
+from sim_drivers.stereo_scene import DEFAULT_DICTIONARY, MarkerSpec, Scene, marker_cells
 
-MARKER_BLACK = 20.0    # albedo of the printed black, in grey levels at gain 1
+MARKER_BLACK = 20.0  # albedo of the printed black, in grey levels at gain 1
 MARKER_WHITE = 230.0
-_LEVEL_GRID = 8        # mip level evaluated every 8 px and interpolated (it varies slowly)
+_LEVEL_GRID = 8  # mip level evaluated every 8 px and interpolated (it varies slowly)
 _MAX_MARKER_SAMPLES = 4_000_000
 
 
@@ -75,9 +75,14 @@ class RenderEffects:
     def __post_init__(self) -> None:
         def check(name: str, ok) -> None:
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) \
-                    or not math.isfinite(v) or not ok(v):
+            if (
+                isinstance(v, bool)
+                or not isinstance(v, (int, float, np.integer, np.floating))
+                or not math.isfinite(v)
+                or not ok(v)
+            ):
                 raise ValueError(f"RenderEffects.{name}: out of range, got {v!r}")
+
         check("noise_sigma", lambda v: v >= 0)
         check("exposure_time_s", lambda v: 0 <= v <= 1.0)
         check("max_blur_samples", lambda v: v >= 1 and int(v) == v)
@@ -107,8 +112,8 @@ class _MarkerPatch:
 
     rows: slice
     cols: slice
-    keep: np.ndarray     # 1 - coverage, float32
-    value: np.ndarray    # coverage-weighted grey, float32
+    keep: np.ndarray  # 1 - coverage, float32
+    value: np.ndarray  # coverage-weighted grey, float32
 
     def apply(self, img: np.ndarray) -> None:
         roi = img[self.rows, self.cols]
@@ -116,8 +121,15 @@ class _MarkerPatch:
         roi += self.value
 
 
-def _marker_patch(shape: tuple[int, int], K: np.ndarray, T_cam_marker: np.ndarray, cells: np.ndarray,
-                  size_m: float, margin: float, supersample: int) -> _MarkerPatch | None:
+def _marker_patch(
+    shape: tuple[int, int],
+    K: np.ndarray,
+    T_cam_marker: np.ndarray,
+    cells: np.ndarray,
+    size_m: float,
+    margin: float,
+    supersample: int,
+) -> _MarkerPatch | None:
     """One marker plate in an image of ``shape``, box-filtered over ``S×S`` samples per
     pixel (see the module docstring for the sample positions); None when not in view.
 
@@ -126,13 +138,19 @@ def _marker_patch(shape: tuple[int, int], K: np.ndarray, T_cam_marker: np.ndarra
     by ``cv2.resize(INTER_AREA)``, an exact box filter for an integer factor."""
     h_img, w_img = shape
     R, t = T_cam_marker[:3, :3], T_cam_marker[:3, 3]
-    if float(R[:, 2] @ t) >= 0.0:          # the face looks away from the camera
+    if float(R[:, 2] @ t) >= 0.0:  # the face looks away from the camera
         return None
     half_plate = 0.5 * size_m * (1.0 + 2.0 * margin)
-    plate = np.array([[-half_plate, half_plate, 0.0], [half_plate, half_plate, 0.0],
-                      [half_plate, -half_plate, 0.0], [-half_plate, -half_plate, 0.0]])
+    plate = np.array(
+        [
+            [-half_plate, half_plate, 0.0],
+            [half_plate, half_plate, 0.0],
+            [half_plate, -half_plate, 0.0],
+            [-half_plate, -half_plate, 0.0],
+        ]
+    )
     pc = plate @ R.T + t
-    if np.any(pc[:, 2] <= 1e-3):           # (partly) behind the camera: not rendered
+    if np.any(pc[:, 2] <= 1e-3):  # (partly) behind the camera: not rendered
         return None
     uv = (pc @ K.T)[:, :2] / pc[:, 2:3]
     u0 = max(0, int(math.floor(uv[:, 0].min() - 0.5)))
@@ -148,16 +166,19 @@ def _marker_patch(shape: tuple[int, int], K: np.ndarray, T_cam_marker: np.ndarra
     H_roi2m = np.linalg.inv(K @ np.column_stack([R[:, 0], R[:, 1], t])) @ A_roi
     n_cells = cells.shape[0]
     # marker (x, y) -> cell image: cell c covers [c - 1/2, c + 1/2] around its centre c
-    A_cells = np.array([[n_cells / size_m, 0.0, 0.5 * n_cells - 0.5], [0.0, -n_cells / size_m, 0.5 * n_cells - 0.5],
-                        [0.0, 0.0, 1.0]])
+    A_cells = np.array(
+        [[n_cells / size_m, 0.0, 0.5 * n_cells - 0.5], [0.0, -n_cells / size_m, 0.5 * n_cells - 0.5], [0.0, 0.0, 1.0]]
+    )
     A_plate = np.array([[0.5 / half_plate, 0.0, 0.0], [0.0, -0.5 / half_plate, 0.0], [0.0, 0.0, 1.0]])
     grey, white_plate = _marker_sources(cells)
     size = (nu * s, nv * s)
     flags = cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP
-    value = cv2.warpPerspective(grey, A_cells @ H_roi2m, size, flags=flags, borderMode=cv2.BORDER_CONSTANT,
-                                borderValue=MARKER_WHITE)
-    alpha = cv2.warpPerspective(white_plate, A_plate @ H_roi2m, size, flags=flags,
-                                borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    value = cv2.warpPerspective(
+        grey, A_cells @ H_roi2m, size, flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=MARKER_WHITE
+    )
+    alpha = cv2.warpPerspective(
+        white_plate, A_plate @ H_roi2m, size, flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=0
+    )
     value = cv2.bitwise_and(value, alpha)
     if s > 1:
         value = cv2.resize(value.astype(np.float32), (nu, nv), interpolation=cv2.INTER_AREA)
@@ -167,8 +188,15 @@ def _marker_patch(shape: tuple[int, int], K: np.ndarray, T_cam_marker: np.ndarra
     return _MarkerPatch(slice(v0, v1 + 1), slice(u0, u1 + 1), np.float32(1.0) - alpha * np.float32(1.0 / 255.0), value)
 
 
-def _composite_marker(img: np.ndarray, K: np.ndarray, T_cam_marker: np.ndarray, cells: np.ndarray,
-                      size_m: float, margin: float, supersample: int) -> None:
+def _composite_marker(
+    img: np.ndarray,
+    K: np.ndarray,
+    T_cam_marker: np.ndarray,
+    cells: np.ndarray,
+    size_m: float,
+    margin: float,
+    supersample: int,
+) -> None:
     """Draw one marker plate into ``img`` (float32, in place)."""
     patch = _marker_patch(img.shape, K, T_cam_marker, cells, size_m, margin, supersample)
     if patch is not None:
@@ -178,12 +206,21 @@ def _composite_marker(img: np.ndarray, K: np.ndarray, T_cam_marker: np.ndarray, 
 def _check_ideal(calibration: StereoCalibration) -> tuple[np.ndarray, float]:
     c = calibration
     K = c.K_left
-    if (np.any(c.D_left != 0) or np.any(c.D_right != 0) or np.abs(c.R - np.eye(3)).max() > 1e-12
-            or np.abs(c.K_left - c.K_right).max() > 1e-12 or abs(c.T[1]) > 1e-12 or abs(c.T[2]) > 1e-12
-            or c.T[0] >= 0 or K[0, 1] != 0):
-        raise ValueError("StereoRenderer renders rectified ideal pinhole pairs: the calibration must have zero "
-                         "distortion, R = I, K_left = K_right without skew and T = (-baseline, 0, 0) "
-                         "(use StereoCalibration.ideal)")
+    if (
+        np.any(c.D_left != 0)
+        or np.any(c.D_right != 0)
+        or np.abs(c.R - np.eye(3)).max() > 1e-12
+        or np.abs(c.K_left - c.K_right).max() > 1e-12
+        or abs(c.T[1]) > 1e-12
+        or abs(c.T[2]) > 1e-12
+        or c.T[0] >= 0
+        or K[0, 1] != 0
+    ):
+        raise ValueError(
+            "StereoRenderer renders rectified ideal pinhole pairs: the calibration must have zero "
+            "distortion, R = I, K_left = K_right without skew and T = (-baseline, 0, 0) "
+            "(use StereoCalibration.ideal)"
+        )
     return K, c.baseline_m
 
 
@@ -194,7 +231,7 @@ class _Rays:
     inv_dz: np.ndarray
     front: np.ndarray
     abc: tuple
-    rx_relief: np.ndarray | None   # on the half-resolution grid, in relief texels per albedo texel
+    rx_relief: np.ndarray | None  # on the half-resolution grid, in relief texels per albedo texel
     ry_relief: np.ndarray | None
 
 
@@ -206,9 +243,17 @@ class StereoRenderer:
     hit.
     """
 
-    def __init__(self, scene: Scene, calibration: StereoCalibration, seed: int = 0,
-                 effects: RenderEffects | None = None, *, supersample: int = 4, brightness: float = 1.0,
-                 background: float = 40.0) -> None:
+    def __init__(
+        self,
+        scene: Scene,
+        calibration: StereoCalibration,
+        seed: int = 0,
+        effects: RenderEffects | None = None,
+        *,
+        supersample: int = 4,
+        brightness: float = 1.0,
+        background: float = 40.0,
+    ) -> None:
         if not isinstance(scene, Scene):
             raise TypeError(f"scene must be a stereo_scene.Scene, got {type(scene).__name__}")
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
@@ -277,7 +322,7 @@ class StereoRenderer:
             ry[~front] = far
         return rx, ry, inv_dz, front, (a, b, c)
 
-    def _rays(self, R_base_cam: np.ndarray) -> "_Rays":
+    def _rays(self, R_base_cam: np.ndarray) -> _Rays:
         """The rays of every pixel, shared by both cameras (same K and orientation), and of
         the half-resolution grid the relief is solved on (see :meth:`_texture_coords`)."""
         rx, ry, inv_dz, front, abc = self._ray_ratios(R_base_cam, self._u, self._v)
@@ -291,7 +336,7 @@ class StereoRenderer:
         Tw = self.scene.T_base_wall
         return Tw[:3, :3].T @ (T_base_cam[:3, 3] - Tw[:3, 3])
 
-    def _texture_coords(self, cw: np.ndarray, rays: "_Rays"):
+    def _texture_coords(self, cw: np.ndarray, rays: _Rays):
         """Level-0 texel coordinates (col, row) of each pixel's hit on the relief, and the
         relief height there (None for a flat wall).
 
@@ -316,12 +361,19 @@ class StereoRenderer:
         q = f32(q0)
         h_half = None
         for _ in range(2):
-            h_half = cv2.remap(self._relief, C0r + rays.rx_relief * q, R0r - rays.ry_relief * q, cv2.INTER_LINEAR,
-                               borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+            h_half = cv2.remap(
+                self._relief,
+                C0r + rays.rx_relief * q,
+                R0r - rays.ry_relief * q,
+                cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_CONSTANT,
+                borderValue=0.0,
+            )
             q = h_half * f32(1.0 / texel) + f32(q0)
         # block centre j sits at pixel 2j + 1/2: exactly cv2.resize's convention for a factor 2
-        h = cv2.resize(h_half, (2 * h_half.shape[1], 2 * h_half.shape[0]),
-                       interpolation=cv2.INTER_LINEAR)[:self.height, :self.width]
+        h = cv2.resize(h_half, (2 * h_half.shape[1], 2 * h_half.shape[0]), interpolation=cv2.INTER_LINEAR)[
+            : self.height, : self.width
+        ]
         q = h * f32(1.0 / texel) + f32(q0)
         return f32(C0) + rays.rx * q, f32(R0) - rays.ry * q, h
 
@@ -339,13 +391,13 @@ class StereoRenderer:
         dy = a[1] * u + b[1] * v + c[1]
         dz = a[2] * u + b[2] * v + c[2]
         dz = np.where(dz < -1e-9, dz, -1e-9)
-        s = -cw[2] / self.scene.texel_m    # col = const + s·dx/dz, row = const - s·dy/dz
+        s = -cw[2] / self.scene.texel_m  # col = const + s·dx/dz, row = const - s·dy/dz
         inv2 = 1.0 / (dz * dz)
         dcol_du = s * (a[0] * dz - a[2] * dx) * inv2
         dcol_dv = s * (b[0] * dz - b[2] * dx) * inv2
         drow_du = s * (a[1] * dz - a[2] * dy) * inv2
         drow_dv = s * (b[1] * dz - b[2] * dy) * inv2
-        foot2 = np.maximum(dcol_du ** 2 + drow_du ** 2, dcol_dv ** 2 + drow_dv ** 2)
+        foot2 = np.maximum(dcol_du**2 + drow_du**2, dcol_dv**2 + drow_dv**2)
         level = np.clip(0.5 * np.log2(np.maximum(foot2, 1e-12)), 0.0, len(self._mips) - 1)
         p5, p95 = np.percentile(level, (5.0, 95.0))
         lo = min(int(math.floor(p5)), len(self._mips) - 2)
@@ -353,7 +405,7 @@ class StereoRenderer:
             return max(lo, 0), None, None
         frac = np.clip(level - lo, 0.0, 1.0).astype(np.float32)
         size = (frac.shape[1] * _LEVEL_GRID, frac.shape[0] * _LEVEL_GRID)
-        w_hi = cv2.resize(frac, size, interpolation=cv2.INTER_LINEAR)[:self.height, :self.width]
+        w_hi = cv2.resize(frac, size, interpolation=cv2.INTER_LINEAR)[: self.height, : self.width]
         return lo, np.ascontiguousarray(np.float32(1.0) - w_hi), np.ascontiguousarray(w_hi)
 
     def _sample_wall(self, col, row, weights) -> np.ndarray:
@@ -362,14 +414,17 @@ class StereoRenderer:
         # 1-channel lookup, more than the second lookup at half the scale costs)
         lo, w_lo, w_hi = weights
         imgs = []
-        for k in ((lo,) if w_lo is None else (lo, lo + 1)):
+        for k in (lo,) if w_lo is None else (lo, lo + 1):
             if k == 0:
                 mx, my = col, row
             else:
                 scale = np.float32(1.0 / (1 << k))
                 mx, my = col * scale, row * scale
-            imgs.append(cv2.remap(self._mips[k], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                                  borderValue=self.background))
+            imgs.append(
+                cv2.remap(
+                    self._mips[k], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=self.background
+                )
+            )
         blended = imgs[0] if w_lo is None else cv2.blendLinear(imgs[0], imgs[1], w_lo, w_hi)
         return blended.astype(np.float32)
 
@@ -386,9 +441,15 @@ class StereoRenderer:
             return
         if view not in self._tool_patches:
             T_view_left = np.eye(4) if view == 0 else np.linalg.inv(self._T_cam_right)
-            self._tool_patches[view] = _marker_patch(img.shape, self.K, T_view_left @ tool.T_ref_marker,
-                                                     self.scene.cells[tool.marker_id], tool.size_m, tool.margin,
-                                                     self.supersample)
+            self._tool_patches[view] = _marker_patch(
+                img.shape,
+                self.K,
+                T_view_left @ tool.T_ref_marker,
+                self.scene.cells[tool.marker_id],
+                tool.size_m,
+                tool.margin,
+                self.supersample,
+            )
         if self._tool_patches[view] is not None:
             self._tool_patches[view].apply(img)
 
@@ -401,11 +462,11 @@ class StereoRenderer:
         views = []
         for view, T_view in enumerate((T_base_cam, T_base_right)[:n_views]):
             cw = self._wall_centre(T_view)
-            if cw[2] <= 0:   # behind the wall: it shows its back, drawn as background
+            if cw[2] <= 0:  # behind the wall: it shows its back, drawn as background
                 img = np.full((self.height, self.width), self.background, np.float32)
             else:
                 col, row, _h = self._texture_coords(cw, rays)
-                if weights is None:   # the right camera's footprint differs negligibly (12 cm of 2.5 m)
+                if weights is None:  # the right camera's footprint differs negligibly (12 cm of 2.5 m)
                     weights = self._mip_weights(cw, rays.abc)
                 img = self._sample_wall(col, row, weights)
             self._draw_markers(img, T_view, view)
@@ -416,14 +477,14 @@ class StereoRenderer:
     def render_depth(self, T_base_cam: np.ndarray) -> np.ndarray:
         """Left camera z-depth [m] of the wall (relief included, markers not), float32;
         ``inf`` where the wall is not hit."""
-        T = check_transform(T_base_cam, "T_base_cam")
+        T = check_rigid_transform(T_base_cam, "T_base_cam")
         rays = self._rays(T[:3, :3])
         cw = self._wall_centre(T)
         if cw[2] <= 0:
             return np.full((self.height, self.width), np.inf, np.float32)
         col, row, h = self._texture_coords(cw, rays)
         hh = np.float32(0) if h is None else h
-        z = (hh - np.float32(cw[2])) * rays.inv_dz     # λ along d, whose camera z is 1
+        z = (hh - np.float32(cw[2])) * rays.inv_dz  # λ along d, whose camera z is 1
         h_px, w_px = self.scene.texture_shape
         inside = rays.front & (col >= -0.5) & (col <= w_px - 0.5) & (row >= -0.5) & (row <= h_px - 0.5)
         return np.where(inside, z, np.float32(np.inf)).astype(np.float32)
@@ -437,17 +498,19 @@ class StereoRenderer:
         self._last_pose = None
 
     def render(self, T_base_cam: np.ndarray, t_s: float) -> tuple[np.ndarray, np.ndarray]:
-        T = check_transform(T_base_cam, "T_base_cam")
+        T = check_rigid_transform(T_base_cam, "T_base_cam")
         if not math.isfinite(t_s):
             raise ValueError(f"t_s must be finite, got {t_s!r}")
         fx_ = self.effects
         last, self._last_pose = self._last_pose, (T.copy(), float(t_s))
         n_sub = 1
         if fx_.exposure_time_s > 0 and last is not None and t_s > last[1]:
-            twist = se3_log(np.linalg.inv(last[0]) @ T) / (t_s - last[1])   # body twist [v, w]
+            twist = se3_log(np.linalg.inv(last[0]) @ T) / (t_s - last[1])  # body twist [v, w]
             cw = self._wall_centre(T)
             dist = max(0.3, abs(cw[2]))
-            blur_px = fx_.exposure_time_s * self.K[0, 0] * (np.linalg.norm(twist[:3]) / dist + np.linalg.norm(twist[3:]))
+            blur_px = (
+                fx_.exposure_time_s * self.K[0, 0] * (np.linalg.norm(twist[:3]) / dist + np.linalg.norm(twist[3:]))
+            )
             n_sub = int(min(fx_.max_blur_samples, max(1, math.ceil(blur_px))))
         if n_sub == 1:
             left, right = self._render_pair_linear(T)
@@ -470,8 +533,10 @@ class StereoRenderer:
             noise = (np.empty_like(left), np.empty_like(right))
             cv2.randn(noise[0], 0.0, fx_.noise_sigma)
             cv2.randn(noise[1], 0.0, fx_.noise_sigma)
-        return (_to_uint8(left, g, None if noise is None else noise[0]),
-                _to_uint8(right, g * np.float32(fx_.right_gain), None if noise is None else noise[1]))
+        return (
+            _to_uint8(left, g, None if noise is None else noise[0]),
+            _to_uint8(right, g * np.float32(fx_.right_gain), None if noise is None else noise[1]),
+        )
 
 
 def _to_uint8(img: np.ndarray, gain: float = 1.0, noise: np.ndarray | None = None) -> np.ndarray:
@@ -484,28 +549,56 @@ def _to_uint8(img: np.ndarray, gain: float = 1.0, noise: np.ndarray | None = Non
 
 
 @lru_cache(maxsize=8)
-def _marker_scene(marker_id: int, size_m: float, margin: float, seed: int, dictionary: int,
-                  texel_m: float) -> Scene:
+def _marker_scene(marker_id: int, size_m: float, margin: float, seed: int, dictionary: int, texel_m: float) -> Scene:
     # wall = marker plane, base = marker frame: the camera pose is T_cam_marker⁻¹
     side = min(40.0, max(1.0, 2000 * texel_m))
-    return Scene(np.eye(4), wall_size_m=(side, side * 0.75), texel_m=texel_m, relief_m=0.0, seed=seed,
-                 markers=[MarkerSpec(marker_id, size_m, np.eye(4), margin)], dictionary=dictionary)
+    return Scene(
+        np.eye(4),
+        wall_size_m=(side, side * 0.75),
+        texel_m=texel_m,
+        relief_m=0.0,
+        seed=seed,
+        markers=[MarkerSpec(marker_id, size_m, np.eye(4), margin)],
+        dictionary=dictionary,
+    )
 
 
 @lru_cache(maxsize=4)
-def _marker_renderer(marker_id: int, size_m: float, margin: float, seed: int, dictionary: int, texel_m: float,
-                     K: tuple, width: int, height: int, supersample: int) -> StereoRenderer:
+def _marker_renderer(
+    marker_id: int,
+    size_m: float,
+    margin: float,
+    seed: int,
+    dictionary: int,
+    texel_m: float,
+    K: tuple,
+    width: int,
+    height: int,
+    supersample: int,
+) -> StereoRenderer:
     scene = _marker_scene(marker_id, size_m, margin, seed, dictionary, texel_m)
     K_arr = np.array(K, dtype=float).reshape(3, 3)
-    calib = StereoCalibration(width, height, K_arr, np.zeros(5), K_arr.copy(), np.zeros(5), np.eye(3),
-                              np.array([-0.1, 0.0, 0.0]))
+    calib = StereoCalibration(
+        width, height, K_arr, np.zeros(5), K_arr.copy(), np.zeros(5), np.eye(3), np.array([-0.1, 0.0, 0.0])
+    )
     return StereoRenderer(scene, calib, seed, supersample=supersample, background=128.0)
 
 
-def render_marker_view(K: np.ndarray, T_cam_marker: np.ndarray, marker_id: int, size_m: float,
-                       width: int, height: int, *, background: str | float = "plain", margin: float = 0.25,
-                       supersample: int = 8, dictionary: int = DEFAULT_DICTIONARY, noise_sigma: float = 0.0,
-                       seed: int = 0) -> np.ndarray:
+def render_marker_view(
+    K: np.ndarray,
+    T_cam_marker: np.ndarray,
+    marker_id: int,
+    size_m: float,
+    width: int,
+    height: int,
+    *,
+    background: str | float = "plain",
+    margin: float = 0.25,
+    supersample: int = 8,
+    dictionary: int = DEFAULT_DICTIONARY,
+    noise_sigma: float = 0.0,
+    seed: int = 0,
+) -> np.ndarray:
     """One ArUco marker seen by a pinhole camera ``K`` (no distortion), ``uint8`` (H, W).
 
     ``T_cam_marker`` is the marker in the camera frame (OpenCV marker frame, see
@@ -517,14 +610,23 @@ def render_marker_view(K: np.ndarray, T_cam_marker: np.ndarray, marker_id: int, 
     K = np.asarray(K, dtype=float)
     if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[2, 0] != 0 or K[2, 1] != 0 or K[2, 2] != 1:
         raise ValueError(f"K must be a finite 3x3 pinhole matrix with last row (0, 0, 1), got {K.tolist()}")
-    T = check_transform(T_cam_marker, "T_cam_marker")
-    if isinstance(width, bool) or not isinstance(width, (int, np.integer)) or width < 8 \
-            or not isinstance(height, (int, np.integer)) or height < 8:
+    T = check_rigid_transform(T_cam_marker, "T_cam_marker")
+    if (
+        isinstance(width, bool)
+        or not isinstance(width, (int, np.integer))
+        or width < 8
+        or not isinstance(height, (int, np.integer))
+        or height < 8
+    ):
         raise ValueError(f"width and height must be integers >= 8, got {width!r} x {height!r}")
     if not (isinstance(size_m, (int, float)) and math.isfinite(size_m) and size_m > 0):
         raise ValueError(f"size_m must be > 0, got {size_m!r}")
-    if isinstance(noise_sigma, bool) or not isinstance(noise_sigma, (int, float)) or not math.isfinite(noise_sigma) \
-            or noise_sigma < 0:
+    if (
+        isinstance(noise_sigma, bool)
+        or not isinstance(noise_sigma, (int, float))
+        or not math.isfinite(noise_sigma)
+        or noise_sigma < 0
+    ):
         raise ValueError(f"noise_sigma must be a finite number >= 0 (grey levels), got {noise_sigma!r}")
     cells = marker_cells(marker_id, dictionary)
     if background == "texture":
@@ -532,8 +634,18 @@ def render_marker_view(K: np.ndarray, T_cam_marker: np.ndarray, marker_id: int, 
         # texel ≈ the pixel footprint, on a half-octave ladder so nearby poses share one
         # cached wall (building a wall costs ~0.1-0.5 s)
         texel = max(0.0005, 2.0 ** (round(2.0 * math.log2(dist / K[0, 0])) / 2.0))
-        renderer = _marker_renderer(int(marker_id), float(size_m), float(margin), int(seed), int(dictionary), texel,
-                                    tuple(K.ravel().tolist()), int(width), int(height), int(supersample))
+        renderer = _marker_renderer(
+            int(marker_id),
+            float(size_m),
+            float(margin),
+            int(seed),
+            int(dictionary),
+            texel,
+            tuple(K.ravel().tolist()),
+            int(width),
+            int(height),
+            int(supersample),
+        )
         (img,) = renderer._render_pair_linear(np.linalg.inv(T), n_views=1)
     else:
         if background == "plain":

@@ -32,13 +32,13 @@ coordinates ``x = (col - (W-1)/2)·texel_m``, ``y = -(row - (H-1)/2)·texel_m``.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import cv2
 import numpy as np
 
-from core.se3 import make_transform, so3_exp
+from core.se3 import check_rigid_transform, make_transform, so3_exp
 
 DEFAULT_DICTIONARY = cv2.aruco.DICT_4X4_50
 
@@ -47,18 +47,13 @@ DEFAULT_DICTIONARY = cv2.aruco.DICT_4X4_50
 _R_FLIP_X = np.diag([1.0, -1.0, -1.0])
 
 
-def check_transform(T, name: str) -> np.ndarray:
-    a = np.asarray(T, dtype=float)
-    if a.shape != (4, 4) or not np.all(np.isfinite(a)):
-        raise ValueError(f"{name} must be a finite 4x4 transform, got shape {a.shape}")
-    R = a[:3, :3]
-    if np.abs(R.T @ R - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0 or np.any(a[3] != (0, 0, 0, 1)):
-        raise ValueError(f"{name} must be a rigid transform (rotation + translation), got {a.tolist()}")
-    return a
-
-
 def _positive(v, name: str) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not math.isfinite(v) or v <= 0:
+    if (
+        isinstance(v, bool)
+        or not isinstance(v, (int, float, np.integer, np.floating))
+        or not math.isfinite(v)
+        or v <= 0
+    ):
         raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
     return float(v)
 
@@ -95,8 +90,12 @@ class MarkerSpec:
     def __post_init__(self) -> None:
         _positive(self.size_m, f"marker {self.marker_id} size_m")
         if not (isinstance(self.margin, (int, float)) and math.isfinite(self.margin) and 0.0 <= self.margin <= 2.0):
-            raise ValueError(f"marker {self.marker_id} margin must be in [0, 2] (fraction of size_m), got {self.margin!r}")
-        object.__setattr__(self, "T_ref_marker", check_transform(self.T_ref_marker, f"marker {self.marker_id} pose"))
+            raise ValueError(
+                f"marker {self.marker_id} margin must be in [0, 2] (fraction of size_m), got {self.margin!r}"
+            )
+        object.__setattr__(
+            self, "T_ref_marker", check_rigid_transform(self.T_ref_marker, f"marker {self.marker_id} pose")
+        )
 
     def corners(self) -> np.ndarray:
         """(4, 3) black-square corners in the reference frame (TL, TR, BR, BL)."""
@@ -111,15 +110,19 @@ class MarkerSpec:
 
 def tool_marker_pose_in_cam(T_tcp_cam: np.ndarray, T_tcp_tool: np.ndarray) -> np.ndarray:
     """``T_cam_marker`` of a marker on the tool tip whose face looks back at the camera."""
-    T_tcp_cam = check_transform(T_tcp_cam, "T_tcp_cam")
-    T_tcp_tool = check_transform(T_tcp_tool, "T_tcp_tool")
+    T_tcp_cam = check_rigid_transform(T_tcp_cam, "T_tcp_cam")
+    T_tcp_tool = check_rigid_transform(T_tcp_tool, "T_tcp_tool")
     flip = make_transform(_R_FLIP_X, np.zeros(3))
     return np.linalg.inv(T_tcp_cam) @ T_tcp_tool @ flip
 
 
 # Default OOI markers: (id, size [m], x, y [m] in the wall frame, in-plane rotation [rad])
-DEFAULT_OOI = ((1, 0.15, -0.9, 0.45, 0.0), (2, 0.12, 0.7, -0.35, 0.4), (3, 0.15, 0.25, 0.8, -0.3),
-               (4, 0.10, -0.4, -0.7, 0.0))
+DEFAULT_OOI = (
+    (1, 0.15, -0.9, 0.45, 0.0),
+    (2, 0.12, 0.7, -0.35, 0.4),
+    (3, 0.15, 0.25, 0.8, -0.3),
+    (4, 0.10, -0.4, -0.7, 0.0),
+)
 
 
 def _value_noise(shape: tuple[int, int], cell_px: float, rng: np.random.Generator, interpolation: int) -> np.ndarray:
@@ -144,11 +147,20 @@ class Scene:
     # up to three times per pixel, so a small array (cache-resident) matters more than detail
     RELIEF_DOWNSAMPLE = 4
 
-    def __init__(self, T_base_wall: np.ndarray, *, wall_size_m: tuple[float, float] = (12.0, 8.0),
-                 texel_m: float = 0.003, relief_m: float = 0.08, seed: int = 0,
-                 markers: Sequence[MarkerSpec] = (), tool_marker: MarkerSpec | None = None,
-                 dictionary: int = DEFAULT_DICTIONARY, light_dir_wall: Sequence[float] = (-0.5, 0.6, 0.8)) -> None:
-        self.T_base_wall = check_transform(T_base_wall, "T_base_wall")
+    def __init__(
+        self,
+        T_base_wall: np.ndarray,
+        *,
+        wall_size_m: tuple[float, float] = (12.0, 8.0),
+        texel_m: float = 0.003,
+        relief_m: float = 0.08,
+        seed: int = 0,
+        markers: Sequence[MarkerSpec] = (),
+        tool_marker: MarkerSpec | None = None,
+        dictionary: int = DEFAULT_DICTIONARY,
+        light_dir_wall: Sequence[float] = (-0.5, 0.6, 0.8),
+    ) -> None:
+        self.T_base_wall = check_rigid_transform(T_base_wall, "T_base_wall")
         if len(wall_size_m) != 2:
             raise ValueError(f"wall_size_m must be (width, height), got {wall_size_m!r}")
         self.wall_size_m = (_positive(wall_size_m[0], "wall width"), _positive(wall_size_m[1], "wall height"))
@@ -163,21 +175,24 @@ class Scene:
         w_px = int(round(self.wall_size_m[0] / self.texel_m))
         h_px = int(round(self.wall_size_m[1] / self.texel_m))
         if w_px < 16 or h_px < 16 or w_px * h_px > 40_000_000:
-            raise ValueError(f"wall texture would be {w_px}x{h_px} texels; choose wall_size_m/texel_m for "
-                             f"16..40e6 texels")
+            raise ValueError(
+                f"wall texture would be {w_px}x{h_px} texels; choose wall_size_m/texel_m for 16..40e6 texels"
+            )
         self.texture_shape = (h_px, w_px)
         light = np.asarray(light_dir_wall, dtype=float)
         if light.shape != (3,) or not np.all(np.isfinite(light)) or light[2] <= 0:
-            raise ValueError(f"light_dir_wall must be 3 finite numbers with z > 0 (lit from the front), "
-                             f"got {light_dir_wall!r}")
+            raise ValueError(
+                f"light_dir_wall must be 3 finite numbers with z > 0 (lit from the front), got {light_dir_wall!r}"
+            )
         self._light = light / np.linalg.norm(light)
 
         rng = np.random.default_rng([self.seed, 0x5EED])
         relief_full = self._relief(rng)
-        self.albedo = self._albedo(rng, relief_full)          # uint8 (H, W)
+        self.albedo = self._albedo(rng, relief_full)  # uint8 (H, W)
         ds = self.RELIEF_DOWNSAMPLE
-        self.relief = cv2.resize(relief_full, (max(2, w_px // ds), max(2, h_px // ds)),
-                                 interpolation=cv2.INTER_AREA).astype(np.float32)  # metres along wall z
+        self.relief = cv2.resize(
+            relief_full, (max(2, w_px // ds), max(2, h_px // ds)), interpolation=cv2.INTER_AREA
+        ).astype(np.float32)  # metres along wall z
         # relief texel (i, j) centre ↔ albedo texel ((i + 0.5)·s - 0.5): resize's convention
         self.relief_scale = (w_px / self.relief.shape[1], h_px / self.relief.shape[0])
 
@@ -190,15 +205,23 @@ class Scene:
 
     # ------------------------------------------------------------------ construction
     @classmethod
-    def facing_camera(cls, T_base_cam0: np.ndarray, *, distance_m: float = 2.5,
-                      ooi: Sequence[tuple[int, float, float, float, float]] = DEFAULT_OOI,
-                      T_tcp_cam: np.ndarray | None = None, T_tcp_tool: np.ndarray | None = None,
-                      tool_marker_id: int = 0, tool_marker_size_m: float = 0.04, **kwargs) -> "Scene":
+    def facing_camera(
+        cls,
+        T_base_cam0: np.ndarray,
+        *,
+        distance_m: float = 2.5,
+        ooi: Sequence[tuple[int, float, float, float, float]] = DEFAULT_OOI,
+        T_tcp_cam: np.ndarray | None = None,
+        T_tcp_tool: np.ndarray | None = None,
+        tool_marker_id: int = 0,
+        tool_marker_size_m: float = 0.04,
+        **kwargs,
+    ) -> Scene:
         """The wall square-on to the camera's start pose, ``distance_m`` ahead on its optical
         axis, wall x along the camera's x and wall y up the image; OOI markers given as
         ``(id, size_m, x_m, y_m, angle_rad)`` in the wall plane; the tool marker when both
         ``T_tcp_cam`` and ``T_tcp_tool`` are given."""
-        T0 = check_transform(T_base_cam0, "T_base_cam0")
+        T0 = check_rigid_transform(T_base_cam0, "T_base_cam0")
         d = _positive(distance_m, "distance_m")
         R0 = T0[:3, :3]
         R_wall = np.column_stack([R0[:, 0], -R0[:, 1], -R0[:, 2]])
@@ -214,8 +237,9 @@ class Scene:
         if (T_tcp_cam is None) != (T_tcp_tool is None):
             raise ValueError("give both T_tcp_cam and T_tcp_tool for a tool marker, or neither")
         if T_tcp_cam is not None:
-            tool = MarkerSpec(tool_marker_id, tool_marker_size_m, tool_marker_pose_in_cam(T_tcp_cam, T_tcp_tool),
-                              margin=0.2)
+            tool = MarkerSpec(
+                tool_marker_id, tool_marker_size_m, tool_marker_pose_in_cam(T_tcp_cam, T_tcp_tool), margin=0.2
+            )
         return cls(T_base_wall, markers=markers, tool_marker=tool, **kwargs)
 
     def _relief(self, rng: np.random.Generator) -> np.ndarray:
@@ -260,8 +284,14 @@ class Scene:
             heading = rng.uniform(0, 2 * np.pi) + np.cumsum(rng.normal(0.0, 0.35, n_seg))
             start = rng.uniform((0, 0), (w_px, h_px))
             pts = start + np.cumsum(np.column_stack([np.cos(heading), np.sin(heading)]) * step_px, axis=0)
-            cv2.polylines(crack_mask, [np.round(pts).astype(np.int32)], False, 255,
-                          thickness=int(rng.integers(1, 4)), lineType=cv2.LINE_8)
+            cv2.polylines(
+                crack_mask,
+                [np.round(pts).astype(np.int32)],
+                False,
+                255,
+                thickness=int(rng.integers(1, 4)),
+                lineType=cv2.LINE_8,
+            )
         tex[crack_mask > 0] *= 0.45
         # Lambertian shading of the relief (gradient -> normal), fixed light in the wall frame
         if self.relief_m > 0:
@@ -279,9 +309,11 @@ class Scene:
                 return m
         if self.tool_marker is not None and self.tool_marker.marker_id == marker_id:
             return self.tool_marker
-        raise KeyError(f"no marker with id {marker_id} in the scene "
-                       f"(OOI {[m.marker_id for m in self.markers]}, tool "
-                       f"{None if self.tool_marker is None else self.tool_marker.marker_id})")
+        raise KeyError(
+            f"no marker with id {marker_id} in the scene "
+            f"(OOI {[m.marker_id for m in self.markers]}, tool "
+            f"{None if self.tool_marker is None else self.tool_marker.marker_id})"
+        )
 
     def marker_corners_base(self, marker_id: int, T_base_cam: np.ndarray | None = None) -> np.ndarray:
         """(4, 3) true corners of the black square in base, OpenCV order (TL, TR, BR, BL).
@@ -290,7 +322,7 @@ class Scene:
         if m is self.tool_marker:
             if T_base_cam is None:
                 raise ValueError(f"marker {marker_id} is the tool marker (fixed in the camera frame): give T_base_cam")
-            T = check_transform(T_base_cam, "T_base_cam")
+            T = check_rigid_transform(T_base_cam, "T_base_cam")
             return m.corners() @ T[:3, :3].T + T[:3, 3]
         return m.corners()
 
@@ -299,7 +331,7 @@ class Scene:
         if m is self.tool_marker:
             if T_base_cam is None:
                 raise ValueError(f"marker {marker_id} is the tool marker (fixed in the camera frame): give T_base_cam")
-            return check_transform(T_base_cam, "T_base_cam") @ m.T_ref_marker
+            return check_rigid_transform(T_base_cam, "T_base_cam") @ m.T_ref_marker
         return m.T_ref_marker.copy()
 
     def wall_point_base(self, x_m: float, y_m: float) -> np.ndarray:
@@ -307,8 +339,9 @@ class Scene:
         return self.T_base_wall[:3, :3] @ np.array([x_m, y_m, 0.0]) + self.T_base_wall[:3, 3]
 
 
-def marker_plate_masks(T_cam_marker: np.ndarray, half_side_m: float, calibration, dilate_px: int) -> \
-        tuple[np.ndarray, np.ndarray]:
+def marker_plate_masks(
+    T_cam_marker: np.ndarray, half_side_m: float, calibration, dilate_px: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Left/right uint8 masks (1 inside) of a square plate of half side ``half_side_m``
     at ``T_cam_marker`` in the left camera of an ideal rectified rig (the right camera at
     ``(baseline, 0, 0)``), grown by ``dilate_px``: the tool marker's plate, rigid with the
@@ -325,4 +358,3 @@ def marker_plate_masks(T_cam_marker: np.ndarray, half_side_m: float, calibration
         cv2.fillConvexPoly(m, np.round(uv).astype(np.int32), 1)
         masks.append(cv2.dilate(m, np.ones((dilate_px, dilate_px), np.uint8)))
     return masks[0], masks[1]
-

@@ -26,8 +26,8 @@ from __future__ import annotations
 import argparse
 import math
 import os
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import yaml
@@ -39,17 +39,29 @@ from sim_drivers.plant import Plant, PlantParams, ScriptedMotion, default_hiab03
 from sim_drivers.stereo_render import RenderEffects, StereoRenderer
 from sim_drivers.stereo_scene import Scene
 
-ZED_FX_AT_672 = 350.0     # ZED at VGA (672×376): fx ≈ 350 px, 12 cm baseline
+ZED_FX_AT_672 = 350.0  # ZED at VGA (672×376): fx ≈ 350 px, 12 cm baseline
 ZED_BASELINE_M = 0.12
 WALL_DISTANCE_M = 2.5
-T0_NS = 1_000_000_000     # first stamp: 1 s, so no file is called 0.png
+T0_NS = 1_000_000_000  # first stamp: 1 s, so no file is called 0.png
 
 PRESETS: dict[str, dict] = {
     "easy": {"width": 672, "height": 376, "rate_hz": 30.0, "effects": RenderEffects()},
-    "hard": {"width": 672, "height": 376, "rate_hz": 30.0,
-             "effects": RenderEffects(noise_sigma=3.0, exposure_time_s=0.015, max_blur_samples=6,
-                                      gain_ramp_amplitude=0.2, gain_ramp_period_s=6.0, gain_step=0.15,
-                                      gain_step_interval_s=2.5, right_gain=0.88, vignetting=0.25)},
+    "hard": {
+        "width": 672,
+        "height": 376,
+        "rate_hz": 30.0,
+        "effects": RenderEffects(
+            noise_sigma=3.0,
+            exposure_time_s=0.015,
+            max_blur_samples=6,
+            gain_ramp_amplitude=0.2,
+            gain_ramp_period_s=6.0,
+            gain_step=0.15,
+            gain_step_interval_s=2.5,
+            right_gain=0.88,
+            vignetting=0.25,
+        ),
+    },
 }
 
 # The crane's script (sim_drivers/plant.py) runs 15-40 s periods with amplitudes up to 0.6 rad;
@@ -67,8 +79,9 @@ def preset(name: str) -> dict:
     return dict(PRESETS[name])
 
 
-def crane_motion(params: PlantParams | None = None, speedup: float = SPEEDUP,
-                 amplitude=SEQUENCE_AMPLITUDE) -> Callable[[float], np.ndarray]:
+def crane_motion(
+    params: PlantParams | None = None, speedup: float = SPEEDUP, amplitude=SEQUENCE_AMPLITUDE
+) -> Callable[[float], np.ndarray]:
     """``t_s -> T_base_cam``: the true plant (kinematic errors, bending) placed on the
     sped-up script at each instant (the script's joint path itself, not the servo's lag,
     so the trajectory is a pure function of time)."""
@@ -100,11 +113,22 @@ def _pose_entry(T: np.ndarray) -> dict:
     return {"position": [_clean(x) for x in p], "quaternion_wxyz": [_clean(x) for x in q]}
 
 
-def write_sequence(out_dir: str | os.PathLike, n_frames: int, rate_hz: float = 30.0, width: int = 672,
-                   height: int = 376, effects: RenderEffects | None = None, seed: int = 0, *,
-                   motion: Callable[[float], np.ndarray] | None = None, scene: Scene | None = None,
-                   fx: float | None = None, baseline_m: float = ZED_BASELINE_M,
-                   texel_m: float | None = None, tool_marker: bool = True) -> dict:
+def write_sequence(
+    out_dir: str | os.PathLike,
+    n_frames: int,
+    rate_hz: float = 30.0,
+    width: int = 672,
+    height: int = 376,
+    effects: RenderEffects | None = None,
+    seed: int = 0,
+    *,
+    motion: Callable[[float], np.ndarray] | None = None,
+    scene: Scene | None = None,
+    fx: float | None = None,
+    baseline_m: float = ZED_BASELINE_M,
+    texel_m: float | None = None,
+    tool_marker: bool = True,
+) -> dict:
     """Render ``n_frames`` along ``motion`` (``t_s -> T_base_cam``, default
     :func:`crane_motion`) into ``out_dir`` (see the module docstring).  ``scene`` defaults to
     the rock wall facing the first pose at 2.5 m with the default OOI markers and the plant's
@@ -125,7 +149,11 @@ def write_sequence(out_dir: str | os.PathLike, n_frames: int, rate_hz: float = 3
     if scene is None:
         params = getattr(motion, "params", None)
         texel = texel_m if texel_m is not None else min(0.02, max(0.002, WALL_DISTANCE_M / fx / 2.0))
-        tool = {} if params is None or not tool_marker else {"T_tcp_cam": params.T_tcp_cam, "T_tcp_tool": params.T_tcp_tool}
+        tool = (
+            {}
+            if params is None or not tool_marker
+            else {"T_tcp_cam": params.T_tcp_cam, "T_tcp_tool": params.T_tcp_tool}
+        )
         scene = Scene.facing_camera(T_base_cam0, distance_m=WALL_DISTANCE_M, texel_m=texel, seed=seed, **tool)
     renderer = StereoRenderer(scene, calibration, seed=seed, effects=effects)
 
@@ -147,29 +175,46 @@ def write_sequence(out_dir: str | os.PathLike, n_frames: int, rate_hz: float = 3
             coverage.append(renderer.wall_coverage(T_base_cam))
             p, q = pose_from_transform(T_vo_base @ T_base_cam)
             p, q = [_clean(x) for x in p], [_clean(x) for x in q]
-            tum_lines.append(f"{t_ns * 1e-9:.9f} {p[0]:.9f} {p[1]:.9f} {p[2]:.9f} "
-                             f"{q[1]:.9f} {q[2]:.9f} {q[3]:.9f} {q[0]:.9f}")
+            tum_lines.append(
+                f"{t_ns * 1e-9:.9f} {p[0]:.9f} {p[1]:.9f} {p[2]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f} {q[0]:.9f}"
+            )
             if tool is not None:
                 frames_yaml.append({"t_ns": t_ns, "tool_marker_in_cam": _pose_entry(tool.T_ref_marker)})
-    (out / "groundtruth.tum").write_text("# t tx ty tz qx qy qz qw: left camera in vo (the first frame)\n"
-                                         + "\n".join(tum_lines) + "\n")
+    (out / "groundtruth.tum").write_text(
+        "# t tx ty tz qx qy qz qw: left camera in vo (the first frame)\n" + "\n".join(tum_lines) + "\n"
+    )
     markers_doc = {
         "frame": "vo (the left camera optical frame at the first image)",
         "dictionary": "DICT_4X4_50",
         "corner_order": "top-left, top-right, bottom-right, bottom-left of the marker image (OpenCV)",
-        "markers": [dict({"id": m.marker_id, "size_m": m.size_m}, **_pose_entry(T_vo_base @ m.T_ref_marker),
-                         corners=[[_clean(x) for x in c] for c in
-                                  (m.corners() @ T_vo_base[:3, :3].T + T_vo_base[:3, 3])])
-                    for m in scene.markers],
-        "tool_marker": None if tool is None else dict({"id": tool.marker_id, "size_m": tool.size_m,
-                                                      "frame": "cam (fixed: camera and tool are rigid on the TCP)"},
-                                                     **_pose_entry(tool.T_ref_marker)),
+        "markers": [
+            dict(
+                {"id": m.marker_id, "size_m": m.size_m},
+                **_pose_entry(T_vo_base @ m.T_ref_marker),
+                corners=[[_clean(x) for x in c] for c in (m.corners() @ T_vo_base[:3, :3].T + T_vo_base[:3, 3])],
+            )
+            for m in scene.markers
+        ],
+        "tool_marker": None
+        if tool is None
+        else dict(
+            {"id": tool.marker_id, "size_m": tool.size_m, "frame": "cam (fixed: camera and tool are rigid on the TCP)"},
+            **_pose_entry(tool.T_ref_marker),
+        ),
         "frames": frames_yaml,
     }
     (out / "markers.yaml").write_text(yaml.safe_dump(markers_doc, sort_keys=False))
-    return {"out_dir": str(out), "frames": int(n_frames), "width": int(width), "height": int(height),
-            "rate_hz": float(rate_hz), "fx": fx, "baseline_m": float(baseline_m),
-            "wall_coverage_min": float(min(coverage)), "wall_coverage_mean": float(np.mean(coverage))}
+    return {
+        "out_dir": str(out),
+        "frames": int(n_frames),
+        "width": int(width),
+        "height": int(height),
+        "rate_hz": float(rate_hz),
+        "fx": fx,
+        "baseline_m": float(baseline_m),
+        "wall_coverage_min": float(min(coverage)),
+        "wall_coverage_mean": float(np.mean(coverage)),
+    }
 
 
 def _add_arguments(p: argparse.ArgumentParser) -> None:
@@ -184,21 +229,32 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
 
 def cmd_stereo_sequence(args: argparse.Namespace) -> int:
     cfg = preset(args.preset)
-    summary = write_sequence(args.out, args.frames, rate_hz=args.rate_hz or cfg["rate_hz"],
-                             width=args.width or cfg["width"], height=args.height or cfg["height"],
-                             effects=cfg["effects"], seed=args.seed)
-    print(f"wrote {summary['frames']} stereo pairs {summary['width']}x{summary['height']} at "
-          f"{summary['rate_hz']:g} Hz to {summary['out_dir']} (wall coverage min {summary['wall_coverage_min']:.2f},"
-          f" mean {summary['wall_coverage_mean']:.2f})")
+    summary = write_sequence(
+        args.out,
+        args.frames,
+        rate_hz=args.rate_hz or cfg["rate_hz"],
+        width=args.width or cfg["width"],
+        height=args.height or cfg["height"],
+        effects=cfg["effects"],
+        seed=args.seed,
+    )
+    print(
+        f"wrote {summary['frames']} stereo pairs {summary['width']}x{summary['height']} at "
+        f"{summary['rate_hz']:g} Hz to {summary['out_dir']} (wall coverage min {summary['wall_coverage_min']:.2f},"
+        f" mean {summary['wall_coverage_mean']:.2f})"
+    )
     return 0
 
 
 def register_stereo_sequence(sim_subparsers) -> argparse.ArgumentParser:
     """Add ``stereo-sequence`` to the ``sim`` sub-command's sub-parsers
     (``hdlr-gateway sim stereo-sequence --out DIR --frames N [--preset easy|hard] ...``)."""
-    p = sim_subparsers.add_parser("stereo-sequence", help="render a synthetic stereo sequence (EuRoC layout) "
-                                  "with ground truth", description=__doc__,
-                                  formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = sim_subparsers.add_parser(
+        "stereo-sequence",
+        help="render a synthetic stereo sequence (EuRoC layout) with ground truth",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     _add_arguments(p)
     p.set_defaults(func=cmd_stereo_sequence)
     return p

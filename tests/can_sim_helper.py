@@ -16,8 +16,10 @@ from typing import Any
 def truth_value(spec: dict[str, Any], t_s: float) -> list[float]:
     """The true joint values at monotonic time ``t_s`` (seconds)."""
     if spec["kind"] == "sine":
-        return [c + a * math.sin(2 * math.pi * t_s / p) for c, a, p in zip(spec["centre"], spec["amplitude"],
-                                                                          spec["period_s"])]
+        return [
+            c + a * math.sin(2 * math.pi * t_s / p)
+            for c, a, p in zip(spec["centre"], spec["amplitude"], spec["period_s"])
+        ]
     if spec["kind"] == "ramp":  # q = (t - t0) * rate: the value tells when it was sampled
         return [(t_s - spec["t0_s"]) * spec["rate"]] * spec["n"]
     raise ValueError(f"unknown truth kind {spec['kind']!r}")
@@ -68,11 +70,12 @@ class CanSimProcess:
         self.conn = None
         self.port: int | None = None
 
-    def start(self, timeout_s: float = 20.0) -> "CanSimProcess":
+    def start(self, timeout_s: float = 20.0) -> CanSimProcess:
         ctx = mp.get_context("spawn")
         parent, child = ctx.Pipe()
-        self.proc = ctx.Process(target=_child, args=(child, self.config, self.joint_names, self.spec),
-                                name="can-sim", daemon=True)
+        self.proc = ctx.Process(
+            target=_child, args=(child, self.config, self.joint_names, self.spec), name="can-sim", daemon=True
+        )
         self.proc.start()
         child.close()
         self.conn = parent

@@ -12,8 +12,9 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import yaml
 import zenoh
@@ -59,12 +60,19 @@ def free_udp_ports(n: int) -> list[int]:
 # The in-process mock of the eye-in-hand source: rendering and tracking at camera rate
 # would double the CPU load of every integration test on a 2-core CI machine; the tests of
 # the camera path ask for it with ``camera="rendered"``.
-MOCK_CAMERA = {"type": "sim_camera", "rate_hz": 40, "position_noise_m": 0.003, "orientation_noise_deg": 0.3,
-               "latency_ms": 25, "seed": 1}
+MOCK_CAMERA = {
+    "type": "sim_camera",
+    "rate_hz": 40,
+    "position_noise_m": 0.003,
+    "orientation_noise_deg": 0.3,
+    "latency_ms": 25,
+    "seed": 1,
+}
 
 
-def make_config(tmp_path: Path, mutate: Callable[[dict], None] | None = None, name: str = "gw.yaml",
-                camera: str = "mock") -> tuple[Path, dict]:
+def make_config(
+    tmp_path: Path, mutate: Callable[[dict], None] | None = None, name: str = "gw.yaml", camera: str = "mock"
+) -> tuple[Path, dict]:
     """default.yaml on a free loopback port, with its own simulation segment name, and the
     simulated devices (Motive/NatNet, the CAN bus, the Modbus valve controller) on free
     ports that the drivers are pointed at; the eye-in-hand source is the mock unless
@@ -112,7 +120,7 @@ def wait_for_port(endpoint: str, timeout: float) -> None:
                 return
         except OSError:
             if time.monotonic() > deadline:
-                raise AssertionError(f"nothing listens on {endpoint} after {timeout} s")
+                raise AssertionError(f"nothing listens on {endpoint} after {timeout} s") from None
             time.sleep(0.1)
 
 
@@ -132,7 +140,7 @@ class Probe:
         self._sub = self.session.declare_subscriber(f"{root}/**", self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        key = str(sample.key_expr)[len(self.root) + 1:]
+        key = str(sample.key_expr)[len(self.root) + 1 :]
         try:
             msg = json.loads(sample.payload.to_string())
         except ValueError:
@@ -186,16 +194,18 @@ class Probe:
 class GatewayProcess:
     """``hdlr-gateway run`` as a subprocess (the real console entry point)."""
 
-    def __init__(self, config: Path, duration: float | None = None, env: dict | None = None,
-                 log_dir: Path | None = None) -> None:
+    def __init__(
+        self, config: Path, duration: float | None = None, env: dict | None = None, log_dir: Path | None = None
+    ) -> None:
         args = [sys.executable, "-m", "gateway.cli", "run", "--config", str(config)]
         if duration is not None:
             args += ["--duration", str(duration)]
         log_dir = log_dir or config.parent
         self.log_path = log_dir / f"{config.stem}.log"
         self._log = open(self.log_path, "wb")
-        self.proc = subprocess.Popen(args, stdout=self._log, stderr=subprocess.STDOUT, cwd=REPO,
-                                     env={**os.environ, **(env or {})})
+        self.proc = subprocess.Popen(
+            args, stdout=self._log, stderr=subprocess.STDOUT, cwd=REPO, env={**os.environ, **(env or {})}
+        )
 
     @property
     def pid(self) -> int:
@@ -212,7 +222,9 @@ class GatewayProcess:
             return self.proc.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
             self.kill_all()
-            raise AssertionError(f"gateway did not stop within {timeout} s after signal {sig}:\n{self.log()[-3000:]}")
+            raise AssertionError(
+                f"gateway did not stop within {timeout} s after signal {sig}:\n{self.log()[-3000:]}"
+            ) from None
 
     def kill_all(self) -> None:
         for pid in children_of(self.proc.pid):

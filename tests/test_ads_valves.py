@@ -17,14 +17,15 @@ import time
 import numpy as np
 import pytest
 from pydantic import ValidationError
+from valve_rig import DeviceProcess, FakeCore, run_async, wait_until, zero_and_disabled
 
 from drivers.ads_valves import AdsValves, AdsValvesConfig, classify_ads_error
 from drivers.base import HealthState
 from drivers.valve_link import LinkDown, MapMismatch, Rejected, fractions_resolution
-from valve_rig import DeviceProcess, FakeCore, run_async, wait_until, zero_and_disabled
 
-needs_pyads = pytest.mark.skipif(importlib.util.find_spec("pyads") is None,
-                                 reason="pyads (the optional 'ads' extra) is not installed")
+needs_pyads = pytest.mark.skipif(
+    importlib.util.find_spec("pyads") is None, reason="pyads (the optional 'ads' extra) is not installed"
+)
 
 JOINTS = ("rotation", "lift", "tilt", "wrist1", "wrist2", "wrist3")
 COMMAND_TIMEOUT_S = 0.050
@@ -37,10 +38,18 @@ DEVICE_CFG = {"watchdog_timeout_ms": WATCHDOG_S * 1000, "apply_rate_hz": 500}
 def driver_block(port: int = 48898, **over) -> dict:
     channels = [{"symbol": f"GVL_Valves.aSetpoint[{i + 1}]", "joint": JOINTS[i]} for i in range(6)]
     channels[2].update(full_scale=1000, invert=True)
-    block = {"type": "ads_valves", "ams_net_id": "127.0.0.1.1.1", "ams_port": 851,
-             "ip_address": f"127.0.0.1:{port}",
-             "rate_hz": 200, "connect_timeout_ms": 500, "request_timeout_ms": 50, "reconnect_min_ms": 50,
-             "reconnect_max_ms": 400, "channels": channels}
+    block = {
+        "type": "ads_valves",
+        "ams_net_id": "127.0.0.1.1.1",
+        "ams_port": 851,
+        "ip_address": f"127.0.0.1:{port}",
+        "rate_hz": 200,
+        "connect_timeout_ms": 500,
+        "request_timeout_ms": 50,
+        "reconnect_min_ms": 50,
+        "reconnect_max_ms": 400,
+        "channels": channels,
+    }
     block.update(over)
     return block
 
@@ -80,7 +89,9 @@ def scenario(body, **driver_over):
                 await drv.stop()
                 await core.stop()
                 core.close()
+
         return main
+
     return make
 
 
@@ -105,10 +116,10 @@ def test_ads_error_codes_map_to_link_down_rejected_and_map_mismatch():
             super().__init__(f"code {code}")
             self.err_code, self.msg = code, f"code {code}"
 
-    assert isinstance(classify_ads_error(FakeADSError(1861), "write"), LinkDown)      # timeout elapsed
-    assert isinstance(classify_ads_error(FakeADSError(6), "write"), LinkDown)         # target port not found
-    assert isinstance(classify_ads_error(FakeADSError(-1), "write"), LinkDown)        # socket gone
-    assert isinstance(classify_ads_error(FakeADSError(0x704), "write"), Rejected)     # not permitted
+    assert isinstance(classify_ads_error(FakeADSError(1861), "write"), LinkDown)  # timeout elapsed
+    assert isinstance(classify_ads_error(FakeADSError(6), "write"), LinkDown)  # target port not found
+    assert isinstance(classify_ads_error(FakeADSError(-1), "write"), LinkDown)  # socket gone
+    assert isinstance(classify_ads_error(FakeADSError(0x704), "write"), Rejected)  # not permitted
     assert isinstance(classify_ads_error(FakeADSError(0x710), "write"), MapMismatch)  # symbol not found
     assert isinstance(classify_ads_error(FakeADSError(0x711), "write"), MapMismatch)  # online change
 
@@ -125,6 +136,7 @@ def test_missing_pyads_fails_start_with_the_install_hint(monkeypatch):
                 await drv.start()
         finally:
             core.close()
+
     run_async(main)
 
 
@@ -140,6 +152,7 @@ def test_commands_reach_the_plc_within_the_scaling_resolution(device):
         await asyncio.sleep(0.5)
         rate = (drv.counters["writes"] - w0) / (time.monotonic() - t0)
         assert 0.4 * 200 <= rate <= 1.1 * 200, rate
+
     run_async(scenario(body)(device))
 
 
@@ -163,6 +176,7 @@ def test_halt_stale_and_core_lost_zero_outputs_within_command_timeout(device):
         await drv.safe_state()
         assert zero_and_disabled(await device.aoutputs()) and drv.outputs_safe
         await wait_until(lambda: drv.health().detail == "outputs zero: core process lost", 1.0, "health says why")
+
     run_async(scenario(body)(device))
 
 
@@ -180,6 +194,7 @@ def test_plc_watchdog_zeroes_outputs_when_the_driver_stalls_then_it_rearms(devic
 
         await wait_until(live_again, 2.0, "outputs live again after re-arming")
         assert drv.counters["watchdog_trips_seen"] >= 1
+
     run_async(scenario(body)(device))
 
 
@@ -197,19 +212,24 @@ def test_fault_gives_documented_health_output_path_down_and_recovers(device, fau
     async def body(core, device, drv):
         await driving(core, device, drv)
         await device.aset_fault(fault, True)
-        await wait_until(lambda: FAULT_HEALTH[fault] in drv.health().detail, 3.0,
-                         f"health for {fault} (last: {drv.health().detail!r})")
+        await wait_until(
+            lambda: FAULT_HEALTH[fault] in drv.health().detail,
+            3.0,
+            f"health for {fault} (last: {drv.health().detail!r})",
+        )
         assert drv.health().state == HealthState.FAULT and not drv.output_path_ok
         took = await wait_until(lambda: zero_and_disabled(device.outputs()), 2.0, "outputs zero")
         assert took <= WATCHDOG_S + MARGIN_S, f"zero after {took * 1e3:.0f} ms"
         await asyncio.sleep(0.3)
         assert not drv.output_path_ok and drv.health().state == HealthState.FAULT
         await device.aset_fault(fault, False)
-        await wait_until(lambda: drv.health().detail == "driving", 3.0,
-                         f"recovery after {fault} (last: {drv.health().detail!r})")
+        await wait_until(
+            lambda: drv.health().detail == "driving", 3.0, f"recovery after {fault} (last: {drv.health().detail!r})"
+        )
         assert drv.output_path_ok
         out = await device.aoutputs()
         assert out.enabled and np.allclose(out.valves, COMMAND, atol=1e-3)
+
     run_async(scenario(body)(device))
 
 
@@ -229,6 +249,7 @@ def test_stop_leaves_outputs_zero_and_disabled(device):
             await drv.stop()
             await core.stop()
             core.close()
+
     run_async(main)
 
 
@@ -243,4 +264,5 @@ def test_symbol_the_plc_lacks_fails_start_with_a_clear_error(device):
         finally:
             await drv.stop()
             core.close()
+
     run_async(main)

@@ -186,7 +186,8 @@ def test_distortion_is_taken_into_account():
     o = detector.estimate_pose(7, distorted.reshape(4, 2), SIZE_M)
     assert np.allclose(o.T_cam_marker, T, atol=1e-6)
     no_distortion = MarkerDetector(K, refinement="none", corner_bias=CornerBias()).estimate_pose(
-        7, distorted.reshape(4, 2), SIZE_M)
+        7, distorted.reshape(4, 2), SIZE_M
+    )
     assert np.linalg.norm(no_distortion.T_cam_marker[:3, 3] - T[:3, 3]) > 1e-3
 
 
@@ -202,8 +203,11 @@ def test_frontal_far_marker_is_ambiguous_and_tilted_near_one_is_not():
 def test_several_markers_with_their_own_sizes_and_unknown_ids_ignored():
     # in-plane rotations keep the edges off the pixel rows and columns, where one frame's
     # corners can be 0.5 px off (edge phase) and a 48-pixel marker 1 % off in depth
-    T_small, T_big, T_other = (pose((10, 0, 25), (-0.3, 0.0, 1.5)), pose((0, 15, -30), (0.3, 0.0, 1.5)),
-                               pose((0, 0, 40), (0.0, 0.25, 1.5)))
+    T_small, T_big, T_other = (
+        pose((10, 0, 25), (-0.3, 0.0, 1.5)),
+        pose((0, 15, -30), (0.3, 0.0, 1.5)),
+        pose((0, 0, 40), (0.0, 0.25, 1.5)),
+    )
     image = render_several([(T_small, 3, 0.08), (T_big, 11, 0.15), (T_other, 20, 0.1)])
     detector = MarkerDetector(K, marker_sizes={3: 0.08, 11: 0.15}, default_size_m=None)
     observations = detector.detect(image)
@@ -220,20 +224,23 @@ def test_image_without_markers_gives_empty_list():
     assert MarkerDetector(K).detect(np.zeros((HEIGHT, WIDTH), np.uint8)) == []
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    (dict(K=np.eye(4)), r"K \(camera matrix\) must have shape \(3, 3\)"),
-    (dict(K=np.where(np.eye(3) > 0, np.nan, 0.0)), r"K \(camera matrix\) must be finite"),
-    (dict(K=np.diag([-900.0, 900.0, 1.0])), r"fx, fy > 0"),
-    (dict(dist=[0.1, np.nan, 0, 0, 0]), r"dist must hold .* finite"),
-    (dict(dist=[0.1, 0.2]), r"dist must hold 4, 5"),
-    (dict(dictionary="DICT_9X9_50"), r"unknown ArUco dictionary 'DICT_9X9_50'.*DICT_4X4_50"),
-    (dict(dictionary="getPredefinedDictionary"), r"unknown ArUco dictionary"),
-    (dict(refinement="subpixel"), r"unknown corner refinement 'subpixel'.*apriltag"),
-    (dict(default_size_m=float("nan")), r"default_size_m must be a positive, finite"),
-    (dict(marker_sizes={4: -0.1}), r"marker_sizes\[4\] must be a positive"),
-    (dict(marker_sizes=None, default_size_m=None), r"give marker_sizes or default_size_m"),
-    (dict(corner_bias=(0.5, 0.5)), r"corner_bias must be a CornerBias"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(K=np.eye(4)), r"K \(camera matrix\) must have shape \(3, 3\)"),
+        (dict(K=np.where(np.eye(3) > 0, np.nan, 0.0)), r"K \(camera matrix\) must be finite"),
+        (dict(K=np.diag([-900.0, 900.0, 1.0])), r"fx, fy > 0"),
+        (dict(dist=[0.1, np.nan, 0, 0, 0]), r"dist must hold .* finite"),
+        (dict(dist=[0.1, 0.2]), r"dist must hold 4, 5"),
+        (dict(dictionary="DICT_9X9_50"), r"unknown ArUco dictionary 'DICT_9X9_50'.*DICT_4X4_50"),
+        (dict(dictionary="getPredefinedDictionary"), r"unknown ArUco dictionary"),
+        (dict(refinement="subpixel"), r"unknown corner refinement 'subpixel'.*apriltag"),
+        (dict(default_size_m=float("nan")), r"default_size_m must be a positive, finite"),
+        (dict(marker_sizes={4: -0.1}), r"marker_sizes\[4\] must be a positive"),
+        (dict(marker_sizes=None, default_size_m=None), r"give marker_sizes or default_size_m"),
+        (dict(corner_bias=(0.5, 0.5)), r"corner_bias must be a CornerBias"),
+    ],
+)
 def test_bad_detector_configuration_is_refused(kwargs, match):
     args = dict(K=K)
     args.update(kwargs)
@@ -241,13 +248,16 @@ def test_bad_detector_configuration_is_refused(kwargs, match):
         MarkerDetector(args.pop("K"), args.pop("dist", None), **args)
 
 
-@pytest.mark.parametrize("image, match", [
-    (np.zeros((HEIGHT, WIDTH, 3), np.uint8), r"must be grey \(H, W\), got shape \(720, 1280, 3\).*cvtColor"),
-    (np.zeros((HEIGHT, WIDTH), np.float32), r"must be uint8 grey levels, got dtype float32"),
-    (np.full((HEIGHT, WIDTH), np.nan), r"must be uint8"),
-    ([[0, 1], [2, 3]], r"must be a numpy array, got list"),
-    (np.zeros((4, 4), np.uint8), r"too small"),
-])
+@pytest.mark.parametrize(
+    "image, match",
+    [
+        (np.zeros((HEIGHT, WIDTH, 3), np.uint8), r"must be grey \(H, W\), got shape \(720, 1280, 3\).*cvtColor"),
+        (np.zeros((HEIGHT, WIDTH), np.float32), r"must be uint8 grey levels, got dtype float32"),
+        (np.full((HEIGHT, WIDTH), np.nan), r"must be uint8"),
+        ([[0, 1], [2, 3]], r"must be a numpy array, got list"),
+        (np.zeros((4, 4), np.uint8), r"too small"),
+    ],
+)
 def test_bad_image_is_refused(image, match):
     with pytest.raises(ValueError, match=match):
         MarkerDetector(K).detect(image)
@@ -273,7 +283,7 @@ def test_averaging_over_ten_frames_reduces_noise():
     rng = np.random.default_rng(3)
     T = POSES[2]
     single, averaged = [], []
-    for trial in range(40):
+    for _trial in range(40):
         averager = MarkerPoseAverager(window=10)
         for N in _noisy_poses(T, 10, rng):
             result = averager.update({7: N})
@@ -303,10 +313,10 @@ def test_averaging_is_sign_invariant_and_restarts_on_loss_and_jump():
     for _ in range(3):
         averager.update({7: T, 8: POSES[1]})
     assert averager.count(7) == 3 and averager.count(8) == 3
-    averager.update({7: T})                       # marker 8 lost: its window is gone
+    averager.update({7: T})  # marker 8 lost: its window is gone
     assert averager.count(8) == 0 and averager.count(7) == 4
     averager.update({7: T, 8: POSES[1]})
-    assert averager.count(8) == 1 and averager.count(7) == 4   # window full: oldest dropped
+    assert averager.count(8) == 1 and averager.count(7) == 4  # window full: oldest dropped
     moved = T.copy()
     moved[0, 3] += 0.08
     result = averager.update({7: moved})
@@ -327,9 +337,16 @@ def test_averaging_is_sign_invariant_and_restarts_on_loss_and_jump():
 
 
 def _observation(T, *, ambiguous=False, alternative=None, marker_id=7):
-    return MarkerObservation(id=marker_id, corners=np.zeros((4, 2)), T_cam_marker=T, reprojection_error_px=0.1,
-                             ambiguous=ambiguous, size_m=SIZE_M, alternative_error_px=0.2,
-                             T_cam_marker_alternative=alternative)
+    return MarkerObservation(
+        id=marker_id,
+        corners=np.zeros((4, 2)),
+        T_cam_marker=T,
+        reprojection_error_px=0.1,
+        ambiguous=ambiguous,
+        size_m=SIZE_M,
+        alternative_error_px=0.2,
+        T_cam_marker_alternative=alternative,
+    )
 
 
 def test_averager_takes_the_alternative_of_an_ambiguous_flip():
@@ -405,8 +422,11 @@ def test_target_offset_in_camera_and_tool_frames():
 def test_target_with_several_ooi_markers_aims_at_their_middle_and_waits_for_all():
     estimator = TargetEstimator(tool_id=0, ooi_ids=[2, 3, 4])
     T_cam_tool = _transform((180, 0, 0), (0.0, 0.0, 1.0))
-    ooi = {2: _transform((180, 0, 0), (0.3, 0.0, 2.0)), 3: _transform((180, 0, 0), (-0.3, 0.0, 2.0)),
-           4: _transform((180, 0, 0), (0.0, 0.3, 2.0))}
+    ooi = {
+        2: _transform((180, 0, 0), (0.3, 0.0, 2.0)),
+        3: _transform((180, 0, 0), (-0.3, 0.0, 2.0)),
+        4: _transform((180, 0, 0), (0.0, 0.3, 2.0)),
+    }
     partial = estimator.update(10, {0: T_cam_tool, 2: ooi[2], 3: ooi[3]})
     assert not partial.valid and partial.offset_cam is None
     message = estimator.to_message(10)
@@ -446,7 +466,14 @@ def test_target_refuses_bad_configuration_and_time():
 
 
 def test_observation_is_what_update_takes():
-    o = MarkerObservation(id=2, corners=np.zeros((4, 2)), T_cam_marker=_transform((0, 0, 0), (0, 0, 1)),
-                          reprojection_error_px=0.1, ambiguous=False, size_m=0.1, alternative_error_px=1.0)
+    o = MarkerObservation(
+        id=2,
+        corners=np.zeros((4, 2)),
+        T_cam_marker=_transform((0, 0, 0), (0, 0, 1)),
+        reprojection_error_px=0.1,
+        ambiguous=False,
+        size_m=0.1,
+        alternative_error_px=1.0,
+    )
     state = TargetEstimator(1, [2]).update(5, [o])
     assert state.ooi[0].valid and not state.tool.valid and state.tool.age_ns is None

@@ -12,10 +12,10 @@ import yaml
 
 from core.calibration.degeneracy import rotation_spread_deg
 from core.se3 import transform_inverse
-from gateway.cli.calibrate import data_main, main, register, register_calibration_data
-from gateway.tools.progress import ProgressBar
 from gateway.calibration.files import read_extrinsics, read_joints_csv, read_tum
+from gateway.cli.calibrate import data_main, main, register, register_calibration_data
 from gateway.config import default_config_path, load_config
+from gateway.tools.progress import ProgressBar
 from sim_drivers.calibration_data import CalibrationDataOptions, simulate_calibration_data
 
 POSES = 300  # 10 s at 30 Hz: enough rotation for every method, seconds per solve
@@ -39,8 +39,9 @@ def test_simulated_data_obeys_the_calibration_model():
     cfg = load_config(default_config_path())
     chain = cfg.kinematics.chain()
     T_vo, T_mocap = cfg.sim.T_base_vo.matrix(), cfg.sim.T_base_mocap.matrix()
-    opts = CalibrationDataOptions(poses=200, position_noise_m=0.01, orientation_noise_deg=0.5, outliers=0.05,
-                                  time_offset_s=0.03, seed=5)
+    opts = CalibrationDataOptions(
+        poses=200, position_noise_m=0.01, orientation_noise_deg=0.5, outliers=0.05, time_offset_s=0.03, seed=5
+    )
     d = simulate_calibration_data(chain, cfg.sim.plant, T_vo, T_mocap, opts)
     X_cam = np.asarray(d.truth["T_tcp_cam"])
     X_rb = np.asarray(d.truth["T_tcp_rb"])
@@ -69,8 +70,13 @@ def test_simulated_data_obeys_the_calibration_model():
 
 def test_no_bending_makes_the_kinematic_tcp_the_truth():
     cfg = load_config(default_config_path())
-    d = simulate_calibration_data(cfg.kinematics.chain(), cfg.sim.plant, cfg.sim.T_base_vo.matrix(),
-                                  cfg.sim.T_base_mocap.matrix(), CalibrationDataOptions(poses=30, bending=False))
+    d = simulate_calibration_data(
+        cfg.kinematics.chain(),
+        cfg.sim.plant,
+        cfg.sim.T_base_vo.matrix(),
+        cfg.sim.T_base_mocap.matrix(),
+        CalibrationDataOptions(poses=30, bending=False),
+    )
     err = np.linalg.norm(d.T_base_tcp[:, :3, 3] - d.T_base_tcp_true[:, :3, 3], axis=1)
     assert err.max() < 0.004  # the encoders' quantisation only
     assert d.truth["bending"]["enabled"] is False
@@ -108,17 +114,29 @@ def test_the_sim_subcommand_registers_on_a_parser(tmp_path):
     args = parser.parse_args(["sim", "calibration-data", "--out", str(tmp_path), "--poses", "40", "--no-bending"])
     assert args.func(args) == 0
     assert yaml.safe_load((tmp_path / "truth.yaml").read_text())["bending"]["enabled"] is False
-    args = parser.parse_args(["calibrate", "--robot", "r", "--sensor", "s", "--kind", "eye-to-hand",
-                              "--out", "o.yaml"])
+    args = parser.parse_args(["calibrate", "--robot", "r", "--sensor", "s", "--kind", "eye-to-hand", "--out", "o.yaml"])
     assert args.method == "robust"
 
 
-@pytest.mark.parametrize("method, extra", [("robust", []), ("hmm", ["--correspondence"]), ("hmm", []),
-                                           ("cpd", []), ("lsq", []), ("icp", [])])
+@pytest.mark.parametrize(
+    "method, extra", [("robust", []), ("hmm", ["--correspondence"]), ("hmm", []), ("cpd", []), ("lsq", []), ("icp", [])]
+)
 def test_each_method_writes_loadable_extrinsics(dataset, tmp_path, capsys, method, extra):
     out = tmp_path / "ext.yaml"
-    rc, stdout, stderr = _run(capsys, "--robot", str(dataset / "robot_tcp.tum"), "--sensor", str(dataset / "camera.tum"),
-                              "--kind", "eye-in-hand", "--method", method, *extra, "--out", str(out))
+    rc, stdout, stderr = _run(
+        capsys,
+        "--robot",
+        str(dataset / "robot_tcp.tum"),
+        "--sensor",
+        str(dataset / "camera.tum"),
+        "--kind",
+        "eye-in-hand",
+        "--method",
+        method,
+        *extra,
+        "--out",
+        str(out),
+    )
     assert rc == 0, stderr
     assert "position RMSE" in stdout and f"wrote {out}" in stdout
     assert "\r" in stderr  # the progress bar
@@ -134,9 +152,22 @@ def test_each_method_writes_loadable_extrinsics(dataset, tmp_path, capsys, metho
 
 def test_robust_with_delay_recovers_the_time_offset_and_deflection_writes_it(dataset, tmp_path, capsys):
     out = tmp_path / "ext.yaml"
-    rc, stdout, stderr = _run(capsys, "--robot", str(dataset / "robot_tcp.tum"), "--sensor", str(dataset / "camera.tum"),
-                              "--kind", "eye-in-hand", "--estimate-delay", "--estimate-deflection",
-                              "--joints", str(dataset / "joints.csv"), "--out", str(out), "--quiet")
+    rc, stdout, stderr = _run(
+        capsys,
+        "--robot",
+        str(dataset / "robot_tcp.tum"),
+        "--sensor",
+        str(dataset / "camera.tum"),
+        "--kind",
+        "eye-in-hand",
+        "--estimate-delay",
+        "--estimate-deflection",
+        "--joints",
+        str(dataset / "joints.csv"),
+        "--out",
+        str(out),
+        "--quiet",
+    )
     assert rc == 0, stderr
     doc = read_extrinsics(out)
     assert doc["time_offset_s"] == pytest.approx(DELTA_S, abs=0.005)
@@ -150,8 +181,19 @@ def test_robust_with_delay_recovers_the_time_offset_and_deflection_writes_it(dat
 
 def test_eye_to_hand_with_the_rigid_body(dataset, tmp_path, capsys):
     out = tmp_path / "ext.yaml"
-    rc, _, stderr = _run(capsys, "--robot", str(dataset / "robot_tcp.tum"), "--sensor", str(dataset / "rigid_body.tum"),
-                         "--kind", "eye-to-hand", "--estimate-delay", "--out", str(out), "--quiet")
+    rc, _, stderr = _run(
+        capsys,
+        "--robot",
+        str(dataset / "robot_tcp.tum"),
+        "--sensor",
+        str(dataset / "rigid_body.tum"),
+        "--kind",
+        "eye-to-hand",
+        "--estimate-delay",
+        "--out",
+        str(out),
+        "--quiet",
+    )
     assert rc == 0, stderr
     doc = read_extrinsics(out)
     truth = yaml.safe_load((dataset / "truth.yaml").read_text())
@@ -161,9 +203,22 @@ def test_eye_to_hand_with_the_rigid_body(dataset, tmp_path, capsys):
 
 def test_report_writes_the_figures(dataset, tmp_path, capsys):
     report = tmp_path / "figures"
-    rc, stdout, stderr = _run(capsys, "--robot", str(dataset / "robot_tcp.tum"), "--sensor", str(dataset / "camera.tum"),
-                              "--kind", "eye-in-hand", "--method", "lsq", "--out", str(tmp_path / "e.yaml"),
-                              "--report", str(report), "--quiet")
+    rc, stdout, stderr = _run(
+        capsys,
+        "--robot",
+        str(dataset / "robot_tcp.tum"),
+        "--sensor",
+        str(dataset / "camera.tum"),
+        "--kind",
+        "eye-in-hand",
+        "--method",
+        "lsq",
+        "--out",
+        str(tmp_path / "e.yaml"),
+        "--report",
+        str(report),
+        "--quiet",
+    )
     assert rc == 0, stderr
     pngs = sorted(p.name for p in report.iterdir())
     assert pngs == ["histograms.png", "orientation_residuals.png", "position_residuals.png", "trajectories.png"]
@@ -184,8 +239,20 @@ def test_bad_input_exits_2_with_one_line_and_no_output(dataset, tmp_path, capsys
         (["--robot", robot, "--sensor", camera, "--estimate-deflection"], "needs --joints"),
         (["--robot", robot, "--sensor", camera, "--method", "hmm", "--estimate-delay"], "--estimate-delay needs"),
         (["--robot", robot, "--sensor", camera, "--method", "lsq", "--correspondence"], "--correspondence"),
-        (["--robot", robot, "--sensor", str(dataset / "robot_tcp.tum"), "--method", "robust",
-          "--estimate-deflection", "--joints", str(broken)], "broken.tum:1: expected a header"),
+        (
+            [
+                "--robot",
+                robot,
+                "--sensor",
+                str(dataset / "robot_tcp.tum"),
+                "--method",
+                "robust",
+                "--estimate-deflection",
+                "--joints",
+                str(broken),
+            ],
+            "broken.tum:1: expected a header",
+        ),
     ]
     for argv, needle in cases:
         rc, _, stderr = _run(capsys, *argv, "--kind", "eye-in-hand", "--out", str(out), "--quiet")
@@ -193,8 +260,17 @@ def test_bad_input_exits_2_with_one_line_and_no_output(dataset, tmp_path, capsys
         lines = [ln for ln in stderr.splitlines() if ln.strip()]
         assert len(lines) == 1 and needle in lines[0], (needle, stderr)
         assert out.read_text() == "previous: result\n"
-    rc, _, stderr = _run(capsys, "--robot", robot, "--sensor", camera, "--kind", "eye-in-hand",
-                         "--out", str(tmp_path / "missing" / "e.yaml"))
+    rc, _, stderr = _run(
+        capsys,
+        "--robot",
+        robot,
+        "--sensor",
+        camera,
+        "--kind",
+        "eye-in-hand",
+        "--out",
+        str(tmp_path / "missing" / "e.yaml"),
+    )
     assert rc == 2 and "does not exist" in stderr
 
 
@@ -206,8 +282,18 @@ def test_degenerate_motion_exits_2(tmp_path, capsys):
     T[:, 0, 3] = t  # pure translation: no rotation at all
     write_tum(tmp_path / "r.tum", t, T)
     write_tum(tmp_path / "s.tum", t, T)
-    rc, _, stderr = _run(capsys, "--robot", str(tmp_path / "r.tum"), "--sensor", str(tmp_path / "s.tum"),
-                         "--kind", "eye-in-hand", "--out", str(tmp_path / "e.yaml"), "--quiet")
+    rc, _, stderr = _run(
+        capsys,
+        "--robot",
+        str(tmp_path / "r.tum"),
+        "--sensor",
+        str(tmp_path / "s.tum"),
+        "--kind",
+        "eye-in-hand",
+        "--out",
+        str(tmp_path / "e.yaml"),
+        "--quiet",
+    )
     assert rc == 2 and "rotation" in stderr
     assert not (tmp_path / "e.yaml").exists()
 
@@ -228,8 +314,21 @@ def test_report_without_matplotlib_is_refused_before_solving(dataset, tmp_path, 
 
     monkeypatch.setitem(sys.modules, "matplotlib", None)  # as on an install without the figures extra
     out = tmp_path / "e.yaml"
-    rc, stdout, stderr = _run(capsys, "--robot", str(dataset / "robot_tcp.tum"), "--sensor", str(dataset / "camera.tum"),
-                              "--kind", "eye-in-hand", "--method", "lsq", "--out", str(out),
-                              "--report", str(tmp_path / "figures"), "--quiet")
+    rc, stdout, stderr = _run(
+        capsys,
+        "--robot",
+        str(dataset / "robot_tcp.tum"),
+        "--sensor",
+        str(dataset / "camera.tum"),
+        "--kind",
+        "eye-in-hand",
+        "--method",
+        "lsq",
+        "--out",
+        str(out),
+        "--report",
+        str(tmp_path / "figures"),
+        "--quiet",
+    )
     assert rc == 2 and "hdlr-gateway[figures]" in stderr
     assert not out.exists()

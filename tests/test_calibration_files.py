@@ -10,9 +10,17 @@ import pytest
 import yaml
 
 from core.calibration.trajectory import CalibrationResult
-from core.se3 import so3_exp, make_transform
-from gateway.calibration.files import (CalibrationFileError, extrinsics_document, read_extrinsics, read_joints_csv,
-                                       read_tum, write_extrinsics, write_joints_csv, write_tum)
+from core.se3 import make_transform, so3_exp
+from gateway.calibration.files import (
+    CalibrationFileError,
+    extrinsics_document,
+    read_extrinsics,
+    read_joints_csv,
+    read_tum,
+    write_extrinsics,
+    write_joints_csv,
+    write_tum,
+)
 from gateway.config import ConfigError, default_config_path, load_config
 
 
@@ -26,10 +34,17 @@ def _poses(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
 def _result() -> CalibrationResult:
     X = make_transform(so3_exp(np.array([0.1, -0.2, 1.5])), np.array([0.02, 0.05, 0.1]))
     Z = make_transform(so3_exp(np.array([1.0, 0.3, -0.4])), np.array([4.5, -0.1, 0.9]))
-    return CalibrationResult("robust", X, Z, time_offset_s=0.041, residual_position_m=np.array([0.001, -0.004, 0.002]),
-                             residual_orientation_rad=np.radians([0.1, 0.2, 0.05]),
-                             deflection={"lift": 1.2e-3}, uncertainty={"T_tcp_sensor": [1e-4, 2e-4]},
-                             warnings=["little rotation about one axis"])
+    return CalibrationResult(
+        "robust",
+        X,
+        Z,
+        time_offset_s=0.041,
+        residual_position_m=np.array([0.001, -0.004, 0.002]),
+        residual_orientation_rad=np.radians([0.1, 0.2, 0.05]),
+        deflection={"lift": 1.2e-3},
+        uncertainty={"T_tcp_sensor": [1e-4, 2e-4]},
+        warnings=["little rotation about one axis"],
+    )
 
 
 def test_tum_round_trip_keeps_poses_and_stamps(tmp_path):
@@ -45,21 +60,25 @@ def test_tum_round_trip_keeps_poses_and_stamps(tmp_path):
 def test_tum_order_is_scalar_last(tmp_path):
     path = tmp_path / "one.tum"
     # 90° about z: (qx qy qz qw) = (0 0 sin45 cos45)
-    path.write_text("# comment\n1.0 1 2 3 0 0 0.7071067811865476 0.7071067811865476  # trailing comment\n"
-                    "2.0 1 2 3 0 0 0 1\n")
+    path.write_text(
+        "# comment\n1.0 1 2 3 0 0 0.7071067811865476 0.7071067811865476  # trailing comment\n2.0 1 2 3 0 0 0 1\n"
+    )
     traj = read_tum(path)
     np.testing.assert_allclose(traj.T[0, :3, :3], so3_exp(np.array([0, 0, np.pi / 2])), atol=1e-12)
     np.testing.assert_allclose(traj.T[0, :3, 3], [1, 2, 3])
 
 
-@pytest.mark.parametrize("content, needle", [
-    ("1.0 1 2 3 0 0 0\n", "one.tum:1: expected 8 numbers"),
-    ("1.0 1 2 3 0 0 0 1\n2.0 1 2 x 0 0 0 1\n", "one.tum:2: not a number"),
-    ("1.0 1 2 nan 0 0 0 1\n", "one.tum:1: NaN"),
-    ("1.0 1 2 3 0 0 0 1\n1.0 1 2 3 0 0 0 1\n", "one.tum:2: time stamp"),
-    ("1.0 1 2 3 0 0 0 2\n", "one.tum:1: quaternion"),
-    ("# only a comment\n", "no poses"),
-])
+@pytest.mark.parametrize(
+    "content, needle",
+    [
+        ("1.0 1 2 3 0 0 0\n", "one.tum:1: expected 8 numbers"),
+        ("1.0 1 2 3 0 0 0 1\n2.0 1 2 x 0 0 0 1\n", "one.tum:2: not a number"),
+        ("1.0 1 2 nan 0 0 0 1\n", "one.tum:1: NaN"),
+        ("1.0 1 2 3 0 0 0 1\n1.0 1 2 3 0 0 0 1\n", "one.tum:2: time stamp"),
+        ("1.0 1 2 3 0 0 0 2\n", "one.tum:1: quaternion"),
+        ("# only a comment\n", "no poses"),
+    ],
+)
 def test_tum_errors_name_file_and_line(tmp_path, content, needle):
     path = tmp_path / "one.tum"
     path.write_text(content)
@@ -105,8 +124,22 @@ def test_extrinsics_yaml_has_every_documented_key(tmp_path):
     robot.write_text("1 0 0 0 0 0 0 1\n")
     path = write_extrinsics(tmp_path / "ext.yaml", _result(), "eye-in-hand", {"robot": robot})
     doc = yaml.safe_load(path.read_text())
-    for key in ("T_tcp_sensor", "T_base_world", "tcp_sensor", "base_world", "time_offset_s", "residuals",
-                "epsilon_calib", "method", "kind", "date", "inputs", "uncertainty", "deflection", "warnings"):
+    for key in (
+        "T_tcp_sensor",
+        "T_base_world",
+        "tcp_sensor",
+        "base_world",
+        "time_offset_s",
+        "residuals",
+        "epsilon_calib",
+        "method",
+        "kind",
+        "date",
+        "inputs",
+        "uncertainty",
+        "deflection",
+        "warnings",
+    ):
         assert key in doc, key
     assert doc["inputs"]["robot"]["sha256"] == hashlib.sha256(robot.read_bytes()).hexdigest()
     assert doc["epsilon_calib"] == pytest.approx(0.004)

@@ -95,7 +95,7 @@ def test_noise_free_extrinsics_are_recovered(name):
 @pytest.mark.parametrize("name", ["hmm", "cpd"])
 def test_correspondence_free_methods_take_trajectories_of_different_lengths(name):
     robot, sensor = trajectories()
-    slower_sensor = sensor.sliced(slice(0, None, 3))     # a 3x slower camera, same clock
+    slower_sensor = sensor.sliced(slice(0, None, 3))  # a 3x slower camera, same clock
     result = METHODS[name](robot, slower_sensor)
     position, rotation, mount = errors(result)
     assert position < 1e-6 and rotation < 1e-6 and mount < 1e-6
@@ -111,12 +111,12 @@ def test_registration_with_a_robot_log_that_starts_earlier_than_the_sensor(name)
 
 
 def test_hmm_with_the_posterior_truncated_to_the_nearest_points(monkeypatch):
-    correspondence = False   # the time-correspondence posterior is truncated by design
+    correspondence = False  # the time-correspondence posterior is truncated by design
     import core.calibration.hmm as hmm
 
     robot, sensor = trajectories(seed=3)
     dense = calibrate_hmm(robot, corrupted(sensor, seed=3), correspondence=correspondence)
-    monkeypatch.setattr(hmm, "DENSE_PAIR_LIMIT", 0)       # forces the k-nearest path from here on
+    monkeypatch.setattr(hmm, "DENSE_PAIR_LIMIT", 0)  # forces the k-nearest path from here on
     result = calibrate_hmm(robot, sensor, correspondence=correspondence)
     position, rotation, mount = errors(result)
     assert position < 1e-6 and rotation < 1e-6 and mount < 1e-6
@@ -139,9 +139,19 @@ def test_result_does_not_depend_on_the_length_unit(name):
 
 
 def _hmm_with(robot, sensor, h_weighting):
-    return calibrate_mixture(robot, sensor, oriented=True, correspondence=False, outlier_weight=0.1,
-                             max_iterations=100, tol=1e-6, max_points=1000, progress=None, method="hmm",
-                             h_weighting=h_weighting)
+    return calibrate_mixture(
+        robot,
+        sensor,
+        oriented=True,
+        correspondence=False,
+        outlier_weight=0.1,
+        max_iterations=100,
+        tol=1e-6,
+        max_points=1000,
+        progress=None,
+        method="hmm",
+        h_weighting=h_weighting,
+    )
 
 
 def test_printed_h_of_eq_12_depends_on_the_length_unit_and_the_likelihood_one_does_not():
@@ -155,8 +165,7 @@ def test_printed_h_of_eq_12_depends_on_the_length_unit_and_the_likelihood_one_do
     assert shift > 5e-3 and np.degrees(turn) > 0.3, (shift, np.degrees(turn))
     consistent_m = _hmm_with(robot, sensor, "likelihood")
     consistent_mm = _hmm_with(robot.scaled(1000.0), sensor.scaled(1000.0), "likelihood")
-    np.testing.assert_allclose(consistent_mm.T_base_world[:3, 3] / 1000.0, consistent_m.T_base_world[:3, 3],
-                               atol=1e-9)
+    np.testing.assert_allclose(consistent_mm.T_base_world[:3, 3] / 1000.0, consistent_m.T_base_world[:3, 3], atol=1e-9)
 
 
 def mapped_rmse(result, clean: PoseTrajectory) -> float:
@@ -164,7 +173,7 @@ def mapped_rmse(result, clean: PoseTrajectory) -> float:
     the estimated and the true T_base_world: the calibration error where the data are."""
     T = result.T_base_world
     d = (clean.positions @ T[:3, :3].T + T[:3, 3]) - (clean.positions @ T_BASE_WORLD[:3, :3].T + T_BASE_WORLD[:3, 3])
-    return float(np.sqrt(np.mean(np.sum(d ** 2, axis=1))))
+    return float(np.sqrt(np.mean(np.sum(d**2, axis=1))))
 
 
 def test_hmm_resists_noise_and_outliers_that_hurt_least_squares():
@@ -172,12 +181,17 @@ def test_hmm_resists_noise_and_outliers_that_hurt_least_squares():
     sensor = corrupted(clean, seed=0, sigma_m=0.01, sigma_deg=0.5, outlier_fraction=0.03)
     lsq = calibrate_lsq(robot, sensor)
     lsq_rmse, (_, lsq_rotation, _) = mapped_rmse(lsq, clean), errors(lsq)
-    assert lsq_rmse > 5e-3 and np.degrees(lsq_rotation) > 0.3      # the jumps pull least squares off
+    assert lsq_rmse > 5e-3 and np.degrees(lsq_rotation) > 0.3  # the jumps pull least squares off
     for correspondence in (False, True):
         result = calibrate_hmm(robot, sensor, correspondence=correspondence)
         rmse, (_, rotation, mount) = mapped_rmse(result, clean), errors(result)
         assert rmse < 0.3 * lsq_rmse and rotation < 0.3 * lsq_rotation, (
-            correspondence, rmse, lsq_rmse, np.degrees(rotation), np.degrees(lsq_rotation))
+            correspondence,
+            rmse,
+            lsq_rmse,
+            np.degrees(rotation),
+            np.degrees(lsq_rotation),
+        )
         assert rmse < 3e-3 and np.degrees(rotation) < 0.2 and np.degrees(mount) < 0.2
         # the jumped poses (3 %) are the ones the posterior gives to the outlier term
         assert result.extra["inlier_fraction"] == pytest.approx(0.97, abs=0.01)
@@ -212,7 +226,7 @@ def test_fit_rigid_recovers_a_transform_and_ignores_zero_weight_points():
     P = rng.normal(size=(20, 3))
     R_true = Rotation.from_euler("xyz", [20, -50, 110], degrees=True).as_matrix()
     Q = P @ R_true.T + [1.0, 2.0, -3.0]
-    Q[:4] += 5.0                                   # gross outliers, weighted out
+    Q[:4] += 5.0  # gross outliers, weighted out
     weights = np.ones(20)
     weights[:4] = 0.0
     R, t = fit_rigid(P, Q, weights)
@@ -240,7 +254,7 @@ def test_pair_by_time_keeps_nearest_stamps_within_the_gap():
 @pytest.mark.parametrize("name", METHODS)
 def test_too_few_poses_are_refused_with_the_count(name):
     robot, sensor = trajectories(n=300)
-    if name == "lsq":   # paired: equal lengths first, then the count
+    if name == "lsq":  # paired: equal lengths first, then the count
         robot = robot.sliced(slice(0, 2))
     short = "robot" if name == "lsq" else "sensor"
     with pytest.raises(CalibrationInputError, match=rf"{short}: 2 poses, at least \d+ are needed"):

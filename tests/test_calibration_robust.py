@@ -36,9 +36,9 @@ def transform(rotvec, translation) -> np.ndarray:
     return T
 
 
-X_TRUE = transform([0.1, -0.2, 0.3], [0.3, 0.05, 0.1])          # camera 0.3 m off the TCP axis
+X_TRUE = transform([0.1, -0.2, 0.3], [0.3, 0.05, 0.1])  # camera 0.3 m off the TCP axis
 Z_TRUE = transform([0.2, -0.1, 1.2], [3.0, -1.0, 1.5])
-BEND_TRUE = np.array([3.0e-3, 1.5e-3])                            # c·W [rad/m]: ~3 cm droop at 3 m
+BEND_TRUE = np.array([3.0e-3, 1.5e-3])  # c·W [rad/m]: ~3 cm droop at 3 m
 
 
 def joint_positions(t, active=slice(None)) -> np.ndarray:
@@ -83,7 +83,10 @@ def add_noise(sensor: PoseTrajectory, pos_sigma, rot_sigma_deg, outlier_fraction
         direction = rng.normal(size=3)
         T[i, :3, 3] += rng.uniform(0.3, 0.6) * direction / np.linalg.norm(direction)
         axis = rng.normal(size=3)
-        T[i, :3, :3] = Rotation.from_rotvec(math.radians(rng.uniform(10, 20)) * axis / np.linalg.norm(axis)).as_matrix() @ T[i, :3, :3]
+        T[i, :3, :3] = (
+            Rotation.from_rotvec(math.radians(rng.uniform(10, 20)) * axis / np.linalg.norm(axis)).as_matrix()
+            @ T[i, :3, :3]
+        )
     return PoseTrajectory(sensor.t, T, sensor.name)
 
 
@@ -115,7 +118,8 @@ def test_closed_form_agrees_with_opencv(method):
     A, B = paired()
     Bi, Ai = np.linalg.inv(B), np.linalg.inv(A)
     R_bw, t_bw, R_gc, t_gc = cv2.calibrateRobotWorldHandEye(
-        list(Bi[:, :3, :3]), list(Bi[:, :3, 3:4]), list(Ai[:, :3, :3]), list(Ai[:, :3, 3:4]), method=method)
+        list(Bi[:, :3, :3]), list(Bi[:, :3, 3:4]), list(Ai[:, :3, :3]), list(Ai[:, :3, 3:4]), method=method
+    )
     Z_cv = np.linalg.inv(transform(Rotation.from_matrix(R_bw).as_rotvec(), t_bw.ravel()))
     X_cv = np.linalg.inv(transform(Rotation.from_matrix(R_gc).as_rotvec(), t_gc.ravel()))
     X, Z = solve_ax_zb(A, B)
@@ -338,19 +342,31 @@ def test_sensor_poses_outside_the_robot_span_are_dropped_and_counted():
 @pytest.mark.parametrize("bending", [False, True])
 def test_analytic_jacobian_matches_finite_differences(estimate_delay, bending):
     from core.calibration.robust import _Problem  # the solver's inner problem: its Jacobian is hand-derived
+
     robot, sensor, joints = make_data(bend=BEND_TRUE, delay=0.03, n_sensor=40)
     inside = (sensor.t > 1.0) & (sensor.t < DURATION_S - 1.0)
-    problem = _Problem(sensor.t[inside], sensor.T[inside], PoseInterpolant(robot), 1.3, estimate_delay,
-                       GravityDeflection(CHAIN) if bending else None,
-                       SeriesInterpolant(*joints) if bending else None)
+    problem = _Problem(
+        sensor.t[inside],
+        sensor.T[inside],
+        PoseInterpolant(robot),
+        1.3,
+        estimate_delay,
+        GravityDeflection(CHAIN) if bending else None,
+        SeriesInterpolant(*joints) if bending else None,
+    )
     X0 = X_TRUE @ transform([0.02, 0.01, -0.03], [0.01, 0.02, 0.0])
     x = np.random.default_rng(3).normal(0, 0.05, problem.n)  # away from zero: J_r, J_l ≠ I
     if estimate_delay:
         x[12] = 0.02
     J = problem.jacobian(x, X0, Z_TRUE)
     h = 1e-6
-    J_fd = np.stack([(problem.residuals(x + h * e, X0, Z_TRUE) - problem.residuals(x - h * e, X0, Z_TRUE)) / (2 * h)
-                     for e in np.eye(problem.n)], axis=1)
+    J_fd = np.stack(
+        [
+            (problem.residuals(x + h * e, X0, Z_TRUE) - problem.residuals(x - h * e, X0, Z_TRUE)) / (2 * h)
+            for e in np.eye(problem.n)
+        ],
+        axis=1,
+    )
     # the δ column with bending takes D's rate from a forward difference: looser there
     tol = np.full(problem.n, 1e-7)
     if estimate_delay and bending:

@@ -12,11 +12,11 @@ import yaml
 
 from core.calibration.trajectory import CalibrationResult
 from core.se3 import pose_from_transform, transform_inverse
+from gateway.bus.session import CommandError
 from gateway.calibration.files import read_extrinsics
 from gateway.calibration.service import CalibrationService, ProcessSolveJob, solve_recording
 from gateway.config import default_config_path, load_config, parse_config
 from gateway.ipc.records import POSE_SAMPLE, telemetry_dtype
-from gateway.bus.session import CommandError
 from sim_drivers.calibration_data import CalibrationDataOptions, simulate_calibration_data
 
 
@@ -82,10 +82,19 @@ def _records(t_ns: np.ndarray, T: np.ndarray, valid=True) -> np.ndarray:
 @pytest.fixture(scope="module")
 def motion():
     cfg = load_config(default_config_path())
-    opts = CalibrationDataOptions(poses=240, rate_hz=30.0, robot_rate_hz=1000.0, position_noise_m=0.002,
-                                  orientation_noise_deg=0.1, outliers=0.0, time_offset_s=0.0, bending=False)
-    return simulate_calibration_data(cfg.kinematics.chain(), cfg.sim.plant, cfg.sim.T_base_vo.matrix(),
-                                     cfg.sim.T_base_mocap.matrix(), opts)
+    opts = CalibrationDataOptions(
+        poses=240,
+        rate_hz=30.0,
+        robot_rate_hz=1000.0,
+        position_noise_m=0.002,
+        orientation_noise_deg=0.1,
+        outliers=0.0,
+        time_offset_s=0.0,
+        bending=False,
+    )
+    return simulate_calibration_data(
+        cfg.kinematics.chain(), cfg.sim.plant, cfg.sim.T_base_vo.matrix(), cfg.sim.T_base_mocap.matrix(), opts
+    )
 
 
 def _feed(svc, slot, d, sensor="camera"):
@@ -97,7 +106,7 @@ def _feed(svc, slot, d, sensor="camera"):
     T_sensor = d.T_vo_cam if sensor == "camera" else d.T_mocap_rb
     j = 0
     for i in range(0, len(robot_ns), 5):
-        svc.on_telemetry(_records(robot_ns[i:i + 5], d.T_base_tcp[i:i + 5]))
+        svc.on_telemetry(_records(robot_ns[i : i + 5], d.T_base_tcp[i : i + 5]))
         while j < len(sensor_ns) and sensor_ns[j] <= robot_ns[min(i + 4, len(robot_ns) - 1)]:
             slot.publish(int(sensor_ns[j]), T_sensor[j])
             j += 1
@@ -243,8 +252,11 @@ def test_live_calibration_on_a_running_gateway(tmp_path):
     probe = None
     try:
         probe = Probe(data["zenoh"]["listen"][0], f"hdlr/{data['machine']}/{data['boom']}")
-        probe.wait_for(lambda: (h := probe.latest("health")) and h["mode"] in {"MARKER_ONLY", "FUSED"}, 60.0,
-                       f"the gateway up (last health: {probe.latest('health')})")
+        probe.wait_for(
+            lambda: (h := probe.latest("health")) and h["mode"] in {"MARKER_ONLY", "FUSED"},
+            60.0,
+            f"the gateway up (last health: {probe.latest('health')})",
+        )
         generation = probe.latest("health")["config_generation"]
         ok, msg = probe.query("cmd/calibration/apply", {})
         assert not ok and "no calibration result" in msg["error"]
@@ -258,8 +270,11 @@ def test_live_calibration_on_a_running_gateway(tmp_path):
         assert msg["poses"]["kinematic"] > 300 and msg["poses"]["sensor"] > 300, msg
         # io keeps publishing health while the worker solves
         before = probe.count("health")
-        status = probe.wait_for(lambda: (r := probe.query("cmd/calibration/status", timeout=15.0)[1])["state"] in ("done", "failed")
-                                and r, 60.0, "the calibration result")
+        status = probe.wait_for(
+            lambda: (r := probe.query("cmd/calibration/status", timeout=15.0)[1])["state"] in ("done", "failed") and r,
+            60.0,
+            "the calibration result",
+        )
         assert status["state"] == "done", status
         assert probe.count("health") > before
         # the kinematic TCP is the nominal chain and the plant has DH errors and bending: the
@@ -271,10 +286,16 @@ def test_live_calibration_on_a_running_gateway(tmp_path):
         assert msg["generation"] == generation + 1
         assert (out_dir / msg["file"].rsplit("/", 1)[1]).exists()
         read_extrinsics(msg["file"])
-        probe.wait_for(lambda: probe.latest("health")["config_generation"] == generation + 1, 10.0,
-                       "health's config_generation to increase")
-        probe.wait_for(lambda: probe.latest("health")["mode"] in {"MARKER_ONLY", "FUSED"}, 20.0,
-                       "the gateway up again after the new extrinsics")
+        probe.wait_for(
+            lambda: probe.latest("health")["config_generation"] == generation + 1,
+            10.0,
+            "health's config_generation to increase",
+        )
+        probe.wait_for(
+            lambda: probe.latest("health")["mode"] in {"MARKER_ONLY", "FUSED"},
+            20.0,
+            "the gateway up again after the new extrinsics",
+        )
     finally:
         if probe is not None:
             probe.close()

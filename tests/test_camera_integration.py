@@ -10,7 +10,6 @@ import time
 
 import numpy as np
 import pytest
-
 from harness import GatewayProcess, Probe, children_of, make_config
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(300)]
@@ -28,12 +27,14 @@ def _wait_tracking(probe: Probe, timeout: float, what: str) -> dict:
     def check():
         h = probe.latest("health")
         return h if h and h["mode"] == "FUSED" and h["drivers"].get("slam", {}).get("state") == "OK" else None
+
     try:
         return probe.wait_for(check, timeout, what)
     except AssertionError as exc:
         h = probe.latest("health") or {}
-        raise AssertionError(f"{exc}; last health: mode {h.get('mode')}, slam {h.get('drivers', {}).get('slam')}") \
-            from None
+        raise AssertionError(
+            f"{exc}; last health: mode {h.get('mode')}, slam {h.get('drivers', {}).get('slam')}"
+        ) from None
 
 
 def _camera_config(tmp_path, timeout_ms: float | None = None, **driver):
@@ -42,6 +43,7 @@ def _camera_config(tmp_path, timeout_ms: float | None = None, **driver):
         d.update(fps=10, **driver)
         if timeout_ms is not None:
             data["sources"]["slam"]["timeout_ms"] = timeout_ms
+
     return make_config(tmp_path, mutate, camera="rendered")
 
 
@@ -54,8 +56,9 @@ def test_rendered_camera_is_tracked_and_published_with_the_markers(tmp_path):
         probe = Probe(data["zenoh"]["listen"][0], f"hdlr/{data['machine']}/{data['boom']}")
         _wait_tracking(probe, 90, "FUSED with the VO tracking")
         t0 = time.monotonic()
-        probe.wait_for(lambda: len([m for m in probe.since("tcp/slam", t0) if m["valid"]]) >= 20, 30,
-                       "20 valid tcp/slam messages")
+        probe.wait_for(
+            lambda: len([m for m in probe.since("tcp/slam", t0) if m["valid"]]) >= 20, 30, "20 valid tcp/slam messages"
+        )
         errors = []
         for msg in [m for m in probe.since("tcp/slam", t0) if m["valid"]]:
             truth = _nearest_truth(probe, msg)
@@ -69,8 +72,7 @@ def test_rendered_camera_is_tracked_and_published_with_the_markers(tmp_path):
         assert counters["frames"] >= counters["tracked"] > 0
         target = probe.wait_for(lambda: probe.latest("target"), 30, "a target message")
         assert target["frame"] == "cam" and target["tool"]["id"] == 0
-        assert probe.wait_for(lambda: (t := probe.latest("target")) and t["tool"]["valid"], 30,
-                              "the tool marker seen")
+        assert probe.wait_for(lambda: (t := probe.latest("target")) and t["tool"]["valid"], 30, "the tool marker seen")
         assert gw.stop() == 0
         assert "Traceback" not in gw.log()
     finally:
@@ -115,16 +117,25 @@ def _worker_pid(camera_pid: int) -> int | None:
 def test_killed_orbslam3_worker_makes_slam_unavailable_and_is_restarted(tmp_path, vocabulary):
     # ORB-SLAM3 with its mapping threads shares these 2 cores with the whole gateway: a pose
     # arrives up to ~0.5 s after its frame here, so the source's freshness bound is relaxed
-    path, data = _camera_config(tmp_path, timeout_ms=1500, backend="orbslam3", vocabulary=str(vocabulary),
-                                features=1000)
+    path, data = _camera_config(
+        tmp_path, timeout_ms=1500, backend="orbslam3", vocabulary=str(vocabulary), features=1000
+    )
     gw = GatewayProcess(path)
     probe = None
     try:
         probe = Probe(data["zenoh"]["listen"][0], f"hdlr/{data['machine']}/{data['boom']}")
         # ORB-SLAM3 on these loaded cores drifts by centimetres and the fusion's gate drops
         # some of its poses, so FUSED comes and goes: what matters is that it tracks
-        probe.wait_for(lambda: (h := probe.latest("health")) and h["drivers"].get("slam", {}).get("state") == "OK"
-                       and (m := probe.latest("tcp/slam")) and m["valid"], 150, "ORB-SLAM3 tracking")
+        probe.wait_for(
+            lambda: (
+                (h := probe.latest("health"))
+                and h["drivers"].get("slam", {}).get("state") == "OK"
+                and (m := probe.latest("tcp/slam"))
+                and m["valid"]
+            ),
+            150,
+            "ORB-SLAM3 tracking",
+        )
         status = probe.query("cmd/status")[1]
         camera_pid = status["processes"]["camera"]["pid"]
         ticks_before = status["loop"]["ticks"]
@@ -132,14 +143,25 @@ def test_killed_orbslam3_worker_makes_slam_unavailable_and_is_restarted(tmp_path
         os.kill(worker, signal.SIGKILL)
         t_kill = time.monotonic()
         # the source becomes unavailable: tcp/slam invalid, the marker carries on alone
-        probe.wait_for(lambda: any(not m["valid"] for m in probe.since("tcp/slam", t_kill)), 20,
-                       "tcp/slam invalid after the kill")
-        probe.wait_for(lambda: any(h["mode"] == "MARKER_ONLY" for h in probe.since("health", t_kill)), 20,
-                       "MARKER_ONLY while ORB-SLAM3 restarts")
+        probe.wait_for(
+            lambda: any(not m["valid"] for m in probe.since("tcp/slam", t_kill)), 20, "tcp/slam invalid after the kill"
+        )
+        probe.wait_for(
+            lambda: any(h["mode"] == "MARKER_ONLY" for h in probe.since("health", t_kill)),
+            20,
+            "MARKER_ONLY while ORB-SLAM3 restarts",
+        )
         # ... and is back with a new worker, re-anchored in the same vo frame
-        h = probe.wait_for(lambda: (h := probe.latest("health")) and h["drivers"]["slam"]["state"] == "OK"
-                           and h["drivers"]["slam"]["counters"].get("vo_restarts", 0) >= 1 and h, 150,
-                           "the restarted worker tracking again")
+        probe.wait_for(
+            lambda: (
+                (h := probe.latest("health"))
+                and h["drivers"]["slam"]["state"] == "OK"
+                and h["drivers"]["slam"]["counters"].get("vo_restarts", 0) >= 1
+                and h
+            ),
+            150,
+            "the restarted worker tracking again",
+        )
         new_worker = _worker_pid(camera_pid)
         assert new_worker is not None and new_worker != worker
         t_back = time.monotonic()

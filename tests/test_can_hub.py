@@ -65,7 +65,7 @@ class RawClient:
         while text not in buf and time.monotonic() < deadline:
             try:
                 chunk = self.sock.recv(4096)
-            except socket.timeout:
+            except TimeoutError:
                 continue
             if not chunk:
                 break
@@ -99,15 +99,20 @@ def test_clients_exchange_frames_like_one_bus(hub):
     a, b, c = client(hub), client(hub), client(hub)
     try:
         settle(hub, 3)
-        frames = [can.Message(arbitration_id=0x181, is_extended_id=False, data=bytes(range(1, 9))),
-                  can.Message(arbitration_id=0x080, is_extended_id=False, data=b""),  # SYNC: zero length
-                  can.Message(arbitration_id=0x1ABCDE0, is_extended_id=True, data=b"\x00\xff\x10")]
+        frames = [
+            can.Message(arbitration_id=0x181, is_extended_id=False, data=bytes(range(1, 9))),
+            can.Message(arbitration_id=0x080, is_extended_id=False, data=b""),  # SYNC: zero length
+            can.Message(arbitration_id=0x1ABCDE0, is_extended_id=True, data=b"\x00\xff\x10"),
+        ]
         for f in frames:
             a.send(f)
         for bus in (b, c):
             got = recv_all(bus, 3)
-            assert [(m.arbitration_id, m.is_extended_id, bytes(m.data), m.dlc) for m in got] == \
-                [(0x181, False, bytes(range(1, 9)), 8), (0x080, False, b"", 0), (0x1ABCDE0, True, b"\x00\xff\x10", 3)]
+            assert [(m.arbitration_id, m.is_extended_id, bytes(m.data), m.dlc) for m in got] == [
+                (0x181, False, bytes(range(1, 9)), 8),
+                (0x080, False, b"", 0),
+                (0x1ABCDE0, True, b"\x00\xff\x10", 3),
+            ]
         assert recv_all(a, 1, timeout_s=0.3) == []  # no echo to the sender
         b.send(can.Message(arbitration_id=0x701, is_extended_id=False, data=b"\x05"))
         assert [bytes(m.data) for m in recv_all(a, 1)] == [b"\x05"]
@@ -143,8 +148,15 @@ def test_send_command_parsing():
     assert parse_send("send 123 2 1 ab") == (0x123, False, b"\x01\xab")
     assert parse_send("send 080 0") == (0x80, False, b"")
     assert parse_send("send 00012345 1 ff") == (0x12345, True, b"\xff")
-    for bad in ("send 123 2 1", "send 123 9 1 2 3 4 5 6 7 8 9", "send 800 0", "send zz 0", "send 123 1 100",
-                "frame 123 0", "send 123456789 0"):
+    for bad in (
+        "send 123 2 1",
+        "send 123 9 1 2 3 4 5 6 7 8 9",
+        "send 800 0",
+        "send zz 0",
+        "send 123 1 100",
+        "frame 123 0",
+        "send 123456789 0",
+    ):
         with pytest.raises(ValueError):
             parse_send(bad)
     assert format_frame(0x7FF, False, b"", 12.5) == "< frame 7FF 12.500000  >"
@@ -157,8 +169,10 @@ def test_malformed_input_is_dropped_and_the_bus_carries_on(hub):
     raw = RawClient(hub)
     try:
         settle(hub, 2)
-        raw.sock.sendall(b"< send zz 1 01 >< send 123 3 1 2 >< send 123 1 1ff >noise< what >"
-                         b"\xff\xfe< send 124 1 \x80 >" + b"<" + b"x" * 300)
+        raw.sock.sendall(
+            b"< send zz 1 01 >< send 123 3 1 2 >< send 123 1 1ff >noise< what >"
+            b"\xff\xfe< send 124 1 \x80 >" + b"<" + b"x" * 300
+        )
         raw.sock.sendall(b">< send 125 1 7 >")  # the overlong message was discarded; this one is fine
         got = []
         deadline = time.monotonic() + 2.0

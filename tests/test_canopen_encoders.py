@@ -14,15 +14,16 @@ import asyncio
 import math
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import can
 import numpy as np
 import pytest
+from can_sim_helper import CanSimProcess, truth_value
 from pydantic import ValidationError
 
-from can_sim_helper import CanSimProcess, truth_value
 from drivers.base import DriverContext, HealthState
 from drivers.canopen_encoders import CanopenEncoders, WrongDeviceError
 from gateway.ipc.links import SlotWriter
@@ -33,18 +34,32 @@ EDS = str(Path(__file__).parent / "data" / "cia406_multiturn.eds")
 JOINTS = ["rotation", "lift", "tilt", "telescope"]
 SCALING: dict[str, dict[str, Any]] = {
     # multi-turn rotary through a 3:1 pinion, counting the other way round
-    "rotation": {"node_id": 1, "counts_per_rev": 16384, "revolutions": 4096, "gear_ratio": 3.0,
-                 "direction": -1, "offset": 0.1},
+    "rotation": {
+        "node_id": 1,
+        "counts_per_rev": 16384,
+        "revolutions": 4096,
+        "gear_ratio": 3.0,
+        "direction": -1,
+        "offset": 0.1,
+    },
     # a linear encoder on the lift cylinder: the joint angle by the law of cosines
-    "lift": {"node_id": 2, "counts_per_metre": 1e5, "offset": -1.0,
-             "cylinder": {"a": 0.6, "b": 1.2, "length_at_zero": 0.7}},
+    "lift": {
+        "node_id": 2,
+        "counts_per_metre": 1e5,
+        "offset": -1.0,
+        "cylinder": {"a": 0.6, "b": 1.2, "length_at_zero": 0.7},
+    },
     # the hand-written multi-turn EDS (8192 x 4096), zero in the middle of the range
     "tilt": {"node_id": 3, "counts_per_rev": 8192, "revolutions": 4096, "zero_counts": 1 << 24, "eds": EDS},
     # a prismatic joint with a linear encoder
     "telescope": {"node_id": 4, "counts_per_metre": 1e5},
 }
-SPEC = {"kind": "sine", "centre": [0.2, 0.6, -0.4, 0.5], "amplitude": [0.3, 0.25, 0.3, 0.2],
-        "period_s": [4.0, 5.0, 4.5, 6.0]}
+SPEC = {
+    "kind": "sine",
+    "centre": [0.2, 0.6, -0.4, 0.5],
+    "amplitude": [0.3, 0.25, 0.3, 0.2],
+    "period_s": [4.0, 5.0, 4.5, 6.0],
+}
 EVENT_TIMER_MS, HEARTBEAT_MS, HB_TIMEOUT_MS, PDO_TIMEOUT_MS, SILENCE_MS = 5, 50, 250, 100, 400
 SLACK_S = 0.4  # scheduling slack on a loaded, shared two-core machine, added to every timeout
 
@@ -54,11 +69,18 @@ def sim_config(port: int = 0) -> dict[str, Any]:
 
 
 def driver_config(port: int, **over: Any) -> dict[str, Any]:
-    return {"type": "canopen_encoders", "bus": {"interface": "socketcand", "host": "127.0.0.1", "port": port},
-            "nodes": [{"joint": j} | SCALING[j] for j in JOINTS],
-            "tpdo": {"mode": "event_timer", "event_timer_ms": EVENT_TIMER_MS},
-            "heartbeat_ms": HEARTBEAT_MS, "heartbeat_timeout_ms": HB_TIMEOUT_MS, "pdo_timeout_ms": PDO_TIMEOUT_MS,
-            "bus_silence_ms": SILENCE_MS, "reconnect_min_s": 0.2, "reconnect_max_s": 1.0} | over
+    return {
+        "type": "canopen_encoders",
+        "bus": {"interface": "socketcand", "host": "127.0.0.1", "port": port},
+        "nodes": [{"joint": j} | SCALING[j] for j in JOINTS],
+        "tpdo": {"mode": "event_timer", "event_timer_ms": EVENT_TIMER_MS},
+        "heartbeat_ms": HEARTBEAT_MS,
+        "heartbeat_timeout_ms": HB_TIMEOUT_MS,
+        "pdo_timeout_ms": PDO_TIMEOUT_MS,
+        "bus_silence_ms": SILENCE_MS,
+        "reconnect_min_s": 0.2,
+        "reconnect_max_s": 1.0,
+    } | over
 
 
 class DriverRunner:
@@ -70,8 +92,9 @@ class DriverRunner:
         self.segment = SharedSegment(layout, create=True)
         self.slot = self.segment.slot("joints")
         cfg = CanopenEncoders.Config.model_validate(config)
-        self.driver = CanopenEncoders(cfg, DriverContext(name="encoders", output=SlotWriter(self.slot),
-                                                         joint_names=tuple(joints)))
+        self.driver = CanopenEncoders(
+            cfg, DriverContext(name="encoders", output=SlotWriter(self.slot), joint_names=tuple(joints))
+        )
         self.loop = asyncio.new_event_loop()
         self.thread = threading.Thread(target=self.loop.run_forever, name="test-io-loop", daemon=True)
         self.thread.start()
@@ -141,10 +164,15 @@ def test_encoder_values_reach_the_joints_mailbox_through_socketcand_and_canopen(
     assert h.detail == "4/4 joints valid"
     # the nodes were configured over SDO as the config asks (the EDS node too)
     nodes = sim.status()["nodes"]
-    for nid, joint in ((1, "rotation"), (3, "tilt")):
+    for nid in (1, 3):
         assert nodes[nid]["state"] == "OPERATIONAL" and nodes[nid]["heartbeat_ms"] == HEARTBEAT_MS
-        assert nodes[nid]["tpdo"] == {"cob_id": 0x180 + nid, "enabled": True, "trans_type": 254,
-                                      "event_timer_ms": EVENT_TIMER_MS, "mapping": ["6004:0", "6030:1"]}
+        assert nodes[nid]["tpdo"] == {
+            "cob_id": 0x180 + nid,
+            "enabled": True,
+            "trans_type": 254,
+            "event_timer_ms": EVENT_TIMER_MS,
+            "mapping": ["6004:0", "6030:1"],
+        }
     # every sample says what the plant's truth was when it arrived (within motion over a few ms)
     count0 = int(runner.record()["count"])
     worst_q, worst_v, n_valid = 0.0, 0.0, 0
@@ -152,8 +180,9 @@ def test_encoder_values_reach_the_joints_mailbox_through_socketcand_and_canopen(
         rec = runner.record()
         t_s = time.monotonic()
         q_true = truth_value(SPEC, t_s)
-        dq_true = [a * 2 * math.pi / p * math.cos(2 * math.pi * t_s / p)
-                   for a, p in zip(SPEC["amplitude"], SPEC["period_s"])]
+        dq_true = [
+            a * 2 * math.pi / p * math.cos(2 * math.pi * t_s / p) for a, p in zip(SPEC["amplitude"], SPEC["period_s"])
+        ]
         time.sleep(0.02)
         if not all(rec["valid"]):  # a stall of this machine longer than the PDO timeout
             continue
@@ -164,15 +193,14 @@ def test_encoder_values_reach_the_joints_mailbox_through_socketcand_and_canopen(
         worst_q = max(worst_q, float(np.max(np.abs(rec["positions"] - q_true))))
         worst_v = max(worst_v, float(np.max(np.abs(rec["velocities"] - dq_true))))
     assert n_valid >= 30, n_valid
-    assert worst_q < 0.02, worst_q   # a wrong gear, direction, offset or wrap is off by > 0.1
+    assert worst_q < 0.02, worst_q  # a wrong gear, direction, offset or wrap is off by > 0.1
     assert worst_v < 0.15, worst_v
     rate = (int(runner.record()["count"]) - count0) / 0.8
     assert rate > 0.5 * len(JOINTS) * 1000 / EVENT_TIMER_MS  # one write per received PDO
     assert h.counters["bad_frames"] == 0 and h.counters["config_failures"] == 0
 
 
-def _fault_cycle(rig, node: int, fault: str, timeout_ms: float, expect_detail: str,
-                 min_ms: float = 0.0) -> None:
+def _fault_cycle(rig, node: int, fault: str, timeout_ms: float, expect_detail: str, min_ms: float = 0.0) -> None:
     """Inject ``fault``; the node's joint must turn invalid within ``timeout_ms`` (+ slack) and
     not before ``min_ms``, the others stay valid; clear it; all valid and OK again."""
     runner, sim = rig["runner"], rig["sim"]
@@ -185,8 +213,9 @@ def _fault_cycle(rig, node: int, fault: str, timeout_ms: float, expect_detail: s
         assert t_invalid * 1000 >= min_ms, f"invalid after {t_invalid * 1000:.0f} ms, before its timeout"
         others = lambda: all(v for k, v in enumerate(runner.valid()) if k != j)  # noqa: E731
         assert wait_for(others, SLACK_S) is not None, runner.valid()  # (a machine stall may flap them)
-        assert wait_for(lambda: expect_detail in runner.driver.health().detail, 1.0) is not None, \
+        assert wait_for(lambda: expect_detail in runner.driver.health().detail, 1.0) is not None, (
             runner.driver.health().detail
+        )
         assert runner.driver.health().state == HealthState.DEGRADED
     finally:
         sim.fault(node, fault, False)
@@ -234,8 +263,12 @@ def test_frozen_encoder_stays_valid_at_the_can_level(rig):
         assert runner.driver.health().state == HealthState.OK
     finally:
         sim.fault("rotation", "freeze", False)
-    assert wait_for(lambda: abs(float(runner.record()["positions"][0]) - truth_value(SPEC, time.monotonic())[0])
-                    < 0.02, 1.0) is not None, runner.record()["positions"][0]
+    assert (
+        wait_for(
+            lambda: abs(float(runner.record()["positions"][0]) - truth_value(SPEC, time.monotonic())[0]) < 0.02, 1.0
+        )
+        is not None
+    ), runner.record()["positions"][0]
 
 
 def test_garbage_frames_are_counted_and_ignored(rig):
@@ -294,8 +327,7 @@ def test_node_whose_tpdo_another_master_disabled_is_configured_again(rig):
     assert c1["restarts"] == c0["restarts"] + 1 and c1["configs"] == c0["configs"] + 1
 
 
-def _bus_fault_cycle(rig, inject: Callable[[], None], clear: Callable[[], None], within_s: float,
-                     expect: str) -> None:
+def _bus_fault_cycle(rig, inject: Callable[[], None], clear: Callable[[], None], within_s: float, expect: str) -> None:
     runner = rig["runner"]
     assert wait_for(lambda: healthy(runner), 5.0) is not None, runner.driver.health()
     reconnects = runner.driver.counters["reconnects"]
@@ -303,8 +335,9 @@ def _bus_fault_cycle(rig, inject: Callable[[], None], clear: Callable[[], None],
         inject()
         # every joint invalid (the PDO timeouts come first), and the bus reported down
         assert wait_for(lambda: not any(runner.valid()), within_s + SLACK_S) is not None, runner.valid()
-        assert wait_for(lambda: runner.driver.health().detail.startswith("bus down:"), within_s + SLACK_S) \
-            is not None, runner.driver.health().detail
+        assert (
+            wait_for(lambda: runner.driver.health().detail.startswith("bus down:"), within_s + SLACK_S) is not None
+        ), runner.driver.health().detail
         h = runner.driver.health()
         assert h.state == HealthState.FAULT and expect in h.detail, h.detail
         assert wait_for(lambda: runner.driver.counters["reconnects"] > reconnects, 2.0) is not None
@@ -316,15 +349,17 @@ def _bus_fault_cycle(rig, inject: Callable[[], None], clear: Callable[[], None],
 
 def test_bus_off_of_the_gateway_side_reconnects_with_backoff(rig):
     sim = rig["sim"]
-    _bus_fault_cycle(rig, lambda: sim.gateway_fault("bus_off", True), lambda: sim.gateway_fault("bus_off", False),
-                     0.05, "bus-off")
+    _bus_fault_cycle(
+        rig, lambda: sim.gateway_fault("bus_off", True), lambda: sim.gateway_fault("bus_off", False), 0.05, "bus-off"
+    )
     assert rig["runner"].driver.counters["bus_off"] >= 1
 
 
 def test_dropped_connection_is_found_by_silence_and_reconnected(rig):
     sim = rig["sim"]
-    _bus_fault_cycle(rig, lambda: sim.gateway_fault("drop_connection", True), lambda: None,
-                     SILENCE_MS / 1000, "no frame for")
+    _bus_fault_cycle(
+        rig, lambda: sim.gateway_fault("drop_connection", True), lambda: None, SILENCE_MS / 1000, "no frame for"
+    )
 
 
 def test_killed_hub_process_then_a_new_one_on_the_same_port(rig):
@@ -343,7 +378,9 @@ def test_wrong_device_is_refused_at_start(rig):
     bad["nodes"][0] = bad["nodes"][0] | {"counts_per_rev": 4096}  # the node has 16384
     runner = DriverRunner(bad)
     try:
-        with pytest.raises(WrongDeviceError, match=r"rotation#1: 0x6001 = 16384 units/rev, config counts_per_rev = 4096"):
+        with pytest.raises(
+            WrongDeviceError, match=r"rotation#1: 0x6001 = 16384 units/rev, config counts_per_rev = 4096"
+        ):
             runner.call(runner.driver.start())
     finally:
         runner.close()
@@ -354,8 +391,9 @@ def test_wrong_device_is_refused_at_start(rig):
 def test_sync_mode_with_the_drivers_own_sync_producer():
     """TPDOs on every 2nd SYNC of a 2 ms SYNC the driver produces: one PDO per node per 4 ms."""
     sim = CanSimProcess(sim_config(), JOINTS, SPEC).start()
-    runner = DriverRunner(driver_config(sim.port, tpdo={"mode": "sync", "sync_every": 2},
-                                        sync={"producer": True, "period_ms": 2.0}))
+    runner = DriverRunner(
+        driver_config(sim.port, tpdo={"mode": "sync", "sync_every": 2}, sync={"producer": True, "period_ms": 2.0})
+    )
     try:
         runner.call(runner.driver.start())
         assert wait_for(lambda: healthy(runner), 5.0) is not None, runner.driver.health()
@@ -385,9 +423,15 @@ def test_literal_frames_on_a_python_can_virtual_bus_decode_to_joint_values():
     node = canopen.LocalNode(3, canopen.import_od(EDS, 3))
     net.add_node(node)
     node.nmt.send_command(0x80)  # PRE-OPERATIONAL
-    cfg = {"type": "canopen_encoders", "bus": {"interface": "virtual", "channel": "hdlr-test-vbus"},
-           "nodes": [{"joint": "tilt"} | SCALING["tilt"]], "tpdo": {"event_timer_ms": 5},
-           "heartbeat_ms": 50, "heartbeat_timeout_ms": 5000, "pdo_timeout_ms": 2000}
+    cfg = {
+        "type": "canopen_encoders",
+        "bus": {"interface": "virtual", "channel": "hdlr-test-vbus"},
+        "nodes": [{"joint": "tilt"} | SCALING["tilt"]],
+        "tpdo": {"event_timer_ms": 5},
+        "heartbeat_ms": 50,
+        "heartbeat_timeout_ms": 5000,
+        "pdo_timeout_ms": 2000,
+    }
     runner = DriverRunner(cfg, ["tilt"])
     try:
         runner.call(runner.driver.start())
@@ -406,8 +450,9 @@ def test_literal_frames_on_a_python_can_virtual_bus_decode_to_joint_values():
             net.send_message(can_id, bytes.fromhex(data))  # short PDO, empty ones, bad NMT state, short EMCY
         net.send_message(0x83, bytes.fromhex("1081110000000000"))  # EMCY 0x8110 CAN overrun, register 0x11
         st = lambda: runner.driver.status()["nodes"]["tilt"]  # noqa: E731
-        assert wait_for(lambda: st()["counters"]["bad_frames"] == 5 and st()["counters"]["emcy"] == 1, 1.0) \
-            is not None, st()
+        assert (
+            wait_for(lambda: st()["counters"]["bad_frames"] == 5 and st()["counters"]["emcy"] == 1, 1.0) is not None
+        ), st()
         assert st()["emcy_active"] == 0x8110 and "CAN overrun" in st()["emcy_last"]
         assert runner.record()["positions"][0] == pytest.approx(-math.pi)  # the short PDO was not used
         assert "tilt#3 EMCY 0x8110" in runner.driver.health().detail
@@ -417,17 +462,35 @@ def test_literal_frames_on_a_python_can_virtual_bus_decode_to_joint_values():
         # one stamped by another clock (more than 5 s off) is taken at its receipt time
         raw_bus = can.Bus(interface="virtual", channel="hdlr-test-vbus", preserve_timestamps=True)
         try:
-            raw_bus.send(can.Message(arbitration_id=0x183, is_extended_id=False, data=bytes.fromhex("002000010000"),
-                                     timestamp=time.time() - 5.5))
+            raw_bus.send(
+                can.Message(
+                    arbitration_id=0x183,
+                    is_extended_id=False,
+                    data=bytes.fromhex("002000010000"),
+                    timestamp=time.time() - 5.5,
+                )
+            )
             assert wait_for(lambda: st()["counters"]["bad_timestamps"] == 1, 1.0) is not None, st()
             assert wait_for(lambda: runner.record()["positions"][0] == pytest.approx(2 * math.pi), 1.0) is not None
             time.sleep(0.1)
-            raw_bus.send(can.Message(arbitration_id=0x183, is_extended_id=False, data=bytes.fromhex("00F0FF000000"),
-                                     timestamp=time.time() - 0.02))  # 20 ms in a queue: used, dated back
+            raw_bus.send(
+                can.Message(
+                    arbitration_id=0x183,
+                    is_extended_id=False,
+                    data=bytes.fromhex("00F0FF000000"),
+                    timestamp=time.time() - 0.02,
+                )
+            )  # 20 ms in a queue: used, dated back
             assert wait_for(lambda: runner.record()["positions"][0] == pytest.approx(-math.pi), 1.0) is not None
             assert time.monotonic_ns() - int(runner.record()["t_ns"]) >= 20_000_000
-            raw_bus.send(can.Message(arbitration_id=0x183, is_extended_id=False, data=bytes.fromhex("002000010000"),
-                                     timestamp=time.time() - 3.0))  # 3 s late: a backlog
+            raw_bus.send(
+                can.Message(
+                    arbitration_id=0x183,
+                    is_extended_id=False,
+                    data=bytes.fromhex("002000010000"),
+                    timestamp=time.time() - 3.0,
+                )
+            )  # 3 s late: a backlog
             assert wait_for(lambda: st()["counters"]["late_frames"] == 1, 1.0) is not None, st()
             assert runner.record()["positions"][0] == pytest.approx(-math.pi)
             assert "tilt#3 late frames" in runner.driver.health().detail
@@ -466,7 +529,8 @@ def test_config_errors_name_the_key():
         asyncio.run(drv.start())
     speed_on = base | {"nodes": [n | {"tpdo": {"speed": "on"}} for n in base["nodes"]]}
     speed_on["nodes"][3]["eds"] = str(Path(__file__).parent / "data" / "missing.eds")
-    drv = CanopenEncoders(CanopenEncoders.Config.model_validate(speed_on),
-                          DriverContext(name="encoders", joint_names=tuple(JOINTS)))
+    drv = CanopenEncoders(
+        CanopenEncoders.Config.model_validate(speed_on), DriverContext(name="encoders", joint_names=tuple(JOINTS))
+    )
     with pytest.raises(ValueError, match="missing.eds' not found"):
         asyncio.run(drv.start())

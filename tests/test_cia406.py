@@ -12,8 +12,15 @@ from hypothesis import strategies as st
 from pydantic import ValidationError
 
 from drivers import cia406 as od406
-from drivers.cia406 import (EncoderScaling, Unwrapper, counts_to_joint, joint_to_counts, raw_position,
-                            relative_counts, speed_to_joint_velocity)
+from drivers.cia406 import (
+    EncoderScaling,
+    Unwrapper,
+    counts_to_joint,
+    joint_to_counts,
+    raw_position,
+    relative_counts,
+    speed_to_joint_velocity,
+)
 
 EDS = Path(__file__).parent / "data" / "cia406_multiturn.eds"
 TWO_PI = 2 * math.pi
@@ -139,11 +146,22 @@ def test_scaling_rejects_what_cannot_be_an_encoder():
 
 rotary_scalings = st.builds(
     lambda cpr, revs, gear, d, off, zf, wrap: EncoderScaling(
-        counts_per_rev=cpr, revolutions=revs, gear_ratio=gear, direction=d, offset=off,
-        zero_counts=int(zf * cpr * revs) % (cpr * revs), wrap=wrap),
-    st.sampled_from([360, 1024, 4096, 8192, 1 << 14, 1 << 16]), st.sampled_from([1, 16, 4096]),
-    st.floats(0.1, 50.0), st.sampled_from([1, -1]), st.floats(-3.0, 3.0), st.floats(0.0, 1.0),
-    st.sampled_from(["signed", "continuous"]))
+        counts_per_rev=cpr,
+        revolutions=revs,
+        gear_ratio=gear,
+        direction=d,
+        offset=off,
+        zero_counts=int(zf * cpr * revs) % (cpr * revs),
+        wrap=wrap,
+    ),
+    st.sampled_from([360, 1024, 4096, 8192, 1 << 14, 1 << 16]),
+    st.sampled_from([1, 16, 4096]),
+    st.floats(0.1, 50.0),
+    st.sampled_from([1, -1]),
+    st.floats(-3.0, 3.0),
+    st.floats(0.0, 1.0),
+    st.sampled_from(["signed", "continuous"]),
+)
 
 
 @settings(max_examples=300, deadline=None)
@@ -159,12 +177,12 @@ def test_rotary_round_trip_within_half_a_count(s: EncoderScaling, frac: float):
 
 
 @settings(max_examples=200, deadline=None)
-@given(st.floats(0.3, 2.8), st.floats(0.3, 1.5), st.floats(0.3, 1.5), st.sampled_from([1, -1]),
-       st.floats(-1.0, 1.0))
+@given(st.floats(0.3, 2.8), st.floats(0.3, 1.5), st.floats(0.3, 1.5), st.sampled_from([1, -1]), st.floats(-1.0, 1.0))
 def test_cylinder_round_trip(gamma: float, a: float, b: float, d: int, offset: float):
     L0 = 0.5 * abs(a - b) + 0.05  # shorter than any reachable length: the stroke stays positive
-    s = EncoderScaling(counts_per_metre=1e6, cylinder={"a": a, "b": b, "length_at_zero": L0},
-                       direction=d, offset=offset)
+    s = EncoderScaling(
+        counts_per_metre=1e6, cylinder={"a": a, "b": b, "length_at_zero": L0}, direction=d, offset=offset
+    )
     q = d * gamma + offset
     raw = raw_position(joint_to_counts(q, s), s)
     back = counts_to_joint(relative_counts(raw, s), s)

@@ -13,9 +13,9 @@ from pathlib import Path
 import pytest
 import yaml
 
+from drivers.registry import available_types
 from gateway.cli import main as cli_main
 from gateway.config import ConfigError, GatewayConfig, default_config_path, load_config
-from drivers.registry import available_types
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_YAML = REPO / "config" / "default.yaml"
@@ -33,8 +33,14 @@ HIAB033_DRIVERS = {
 def check_config(*args: str, cwd: Path = REPO) -> subprocess.CompletedProcess[str]:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH")]))
-    return subprocess.run([sys.executable, "-m", "gateway.cli", "check-config", *args], cwd=cwd, env=env,
-                          capture_output=True, text=True, timeout=60)
+    return subprocess.run(
+        [sys.executable, "-m", "gateway.cli", "check-config", *args],
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
 
 
 def assert_refused(result: subprocess.CompletedProcess[str], path: Path, *parts: str) -> None:
@@ -51,16 +57,17 @@ def test_check_config_accepts_the_repository_default():
     result = check_config("config/default.yaml")
     assert result.returncode == 0, result.stderr
     assert result.stderr == ""
-    assert result.stdout == ("config/default.yaml: OK (6 joints, key root hdlr/sim/boom1, drivers: "
-                             "encoders=canopen_encoders, valves=modbus_valves, slam=sim_stereo_vo, marker=natnet)\n")
+    assert result.stdout == (
+        "config/default.yaml: OK (6 joints, key root hdlr/sim/boom1, drivers: "
+        "encoders=canopen_encoders, valves=modbus_valves, slam=sim_stereo_vo, marker=natnet)\n"
+    )
 
 
 def test_check_config_without_argument_checks_the_bundled_default(tmp_path):
     # Through the installed console script where there is one, from another directory.
     script = Path(sys.executable).with_name("hdlr-gateway")
     if script.exists():
-        result = subprocess.run([str(script), "check-config"], cwd=tmp_path, capture_output=True, text=True,
-                                timeout=60)
+        result = subprocess.run([str(script), "check-config"], cwd=tmp_path, capture_output=True, text=True, timeout=60)
     else:
         result = check_config(cwd=tmp_path)
     assert result.returncode == 0, result.stderr
@@ -77,10 +84,14 @@ def test_check_config_reports_every_problem_on_stderr_and_exits_2(tmp_path):
     path = tmp_path / "broken.yaml"
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     result = check_config(str(path))
-    assert_refused(result, path,
-                   "  - loop.rate_hzz: unknown key (value 1000); expected one of: rate_hz,",
-                   "  - sources.marker.driver.noise: unknown key (value 0.1)",
-                   "  - zenoh.rates_hz = {", "unknown keys ['jionts']")
+    assert_refused(
+        result,
+        path,
+        "  - loop.rate_hzz: unknown key (value 1000); expected one of: rate_hz,",
+        "  - sources.marker.driver.noise: unknown key (value 0.1)",
+        "  - zenoh.rates_hz = {",
+        "unknown keys ['jionts']",
+    )
     assert len(re.findall(r"^  - ", result.stderr, re.M)) == 3
 
 
@@ -115,8 +126,9 @@ def test_check_config_odd_values_never_crash(tmp_path, capsys):
     data["valves"]["driver"]["type"] = ["sim_valves"]
     path = tmp_path / "odd.yaml"
     path.write_text(yaml.safe_dump(data))
-    assert_refused(run_main(capsys, str(path)), path,
-                   "valves.driver.type = ['sim_valves']: expected a driver type name")
+    assert_refused(
+        run_main(capsys, str(path)), path, "valves.driver.type = ['sim_valves']: expected a driver type name"
+    )
 
 
 # ------------------------------------------------------------------- config/hiab033.yaml
@@ -178,10 +190,12 @@ def test_hiab033_is_the_default_crane_with_real_drivers():
         ours, theirs = hiab["sources"][name], default["sources"][name]
         assert set(ours) == set(theirs)
         assert {k: v for k, v in ours.items() if k != "driver"} == {k: v for k, v in theirs.items() if k != "driver"}
-    assert {k: v for k, v in hiab["encoders"].items() if k != "driver"} == \
-        {k: v for k, v in default["encoders"].items() if k != "driver"}
-    assert {k: v for k, v in hiab["valves"].items() if k != "driver"} == \
-        {k: v for k, v in default["valves"].items() if k != "driver"}
+    assert {k: v for k, v in hiab["encoders"].items() if k != "driver"} == {
+        k: v for k, v in default["encoders"].items() if k != "driver"
+    }
+    assert {k: v for k, v in hiab["valves"].items() if k != "driver"} == {
+        k: v for k, v in default["valves"].items() if k != "driver"
+    }
 
     assert cfg.zenoh.mode == "peer"
     assert cfg.zenoh.listen == ["tcp/0.0.0.0:7447"]
@@ -197,12 +211,24 @@ def test_hiab033_is_the_default_crane_with_real_drivers():
     assert enc["sync"]["producer"] is True and enc["sync"]["period_ms"] > 0
 
     natnet = hiab["sources"]["marker"]["driver"]
-    assert natnet == {"type": "natnet", "server_address": "192.168.1.10", "local_address": "192.168.1.2",
-                      "command_port": 1510, "data_port": 1511, "rigid_body": "boom_tip", "multicast": False}
+    assert natnet == {
+        "type": "natnet",
+        "server_address": "192.168.1.10",
+        "local_address": "192.168.1.2",
+        "command_port": 1510,
+        "data_port": 1511,
+        "rigid_body": "boom_tip",
+        "multicast": False,
+    }
 
     slam = hiab["sources"]["slam"]["driver"]
-    assert {k: slam[k] for k in ("type", "camera", "device", "resolution", "backend")} == \
-        {"type": "stereo_vo", "camera": "zed", "device": "/dev/video0", "resolution": "672x376", "backend": "opencv"}
+    assert {k: slam[k] for k in ("type", "camera", "device", "resolution", "backend")} == {
+        "type": "stereo_vo",
+        "camera": "zed",
+        "device": "/dev/video0",
+        "resolution": "672x376",
+        "backend": "opencv",
+    }
     assert slam["calibration_file"].endswith(".conf")  # the ZED's factory calibration
     assert slam["markers"]["tool_id"] not in slam["markers"]["ooi_ids"]
 
@@ -212,9 +238,11 @@ def test_hiab033_is_the_default_crane_with_real_drivers():
 
 
 def test_hiab033_header_says_which_issue_brings_each_driver():
-    header = "".join(line for line in HIAB033_YAML.read_text().splitlines(keepends=True)
-                     if line.startswith("#"))
-    for type_name, where in (("canopen_encoders", "drivers/canopen_encoders.py"),
-                             ("modbus_valves", "drivers/modbus_valves.py"), ("natnet", "drivers/natnet.py"),
-                             ("stereo_vo", "drivers/stereo_vo.py")):
+    header = "".join(line for line in HIAB033_YAML.read_text().splitlines(keepends=True) if line.startswith("#"))
+    for type_name, where in (
+        ("canopen_encoders", "drivers/canopen_encoders.py"),
+        ("modbus_valves", "drivers/modbus_valves.py"),
+        ("natnet", "drivers/natnet.py"),
+        ("stereo_vo", "drivers/stereo_vo.py"),
+    ):
         assert type_name in header and where in header, f"{type_name}: the header does not say where it comes from"

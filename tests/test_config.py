@@ -11,13 +11,15 @@ from __future__ import annotations
 import copy
 import math
 import os
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import pytest
 import yaml
 
+from drivers.registry import available_types
 from gateway.config import (
     DEFAULT_RATES_HZ,
     ConfigError,
@@ -27,7 +29,6 @@ from gateway.config import (
     load_config,
     parse_config,
 )
-from drivers.registry import available_types
 from gateway.wiring import pipeline_params, restart_only_changes
 
 REPO = Path(__file__).resolve().parents[1]
@@ -95,8 +96,7 @@ def test_default_config_loads_with_the_values_of_the_file():
     assert cfg.zenoh.listen == ["tcp/127.0.0.1:7447"]
     assert cfg.zenoh.connect == []
     assert cfg.zenoh.multicast_scouting is False
-    assert cfg.zenoh.rates_hz == {"joints": 50, "tcp/kinematic": 50, "tcp/slam": 50, "tcp/marker": 50,
-                                  "health": 2}
+    assert cfg.zenoh.rates_hz == {"joints": 50, "tcp/kinematic": 50, "tcp/slam": 50, "tcp/marker": 50, "health": 2}
     # Keys the file leaves out take the defaults.
     assert cfg.rate_hz("joints") == 50.0
     assert cfg.rate_hz("health") == 2.0
@@ -116,7 +116,11 @@ def test_default_config_loads_with_the_values_of_the_file():
 
     assert cfg.encoders.timeout_ms == 50
     assert {k: v["type"] for k, v in cfg.driver_blocks().items()} == {
-        "encoders": "canopen_encoders", "valves": "modbus_valves", "slam": "sim_stereo_vo", "marker": "natnet"}
+        "encoders": "canopen_encoders",
+        "valves": "modbus_valves",
+        "slam": "sim_stereo_vo",
+        "marker": "natnet",
+    }
     assert [n["counts_per_rev"] for n in cfg.encoders.driver["nodes"] if "counts_per_rev" in n] == [16384] * 5
     assert set(cfg.sources) == {"slam", "marker"}
     marker, slam = cfg.sources["marker"], cfg.sources["slam"]
@@ -170,6 +174,7 @@ def _set(*path_and_value: Any) -> Callable[[dict], None]:
         for key in path[:-1]:
             d = d[key]
         d[path[-1]] = value
+
     return mutate
 
 
@@ -178,6 +183,7 @@ def _delete(*path: Any) -> Callable[[dict], None]:
         for key in path[:-1]:
             d = d[key]
         del d[path[-1]]
+
     return mutate
 
 
@@ -186,100 +192,206 @@ NAN, INF = float("nan"), float("inf")
 # id, change, the parts every one of which the single problem line must contain:
 # the key path, the offending value (repr) and what was expected.
 SINGLE_ERRORS = [
-    ("unknown-top-level-key", _set("colour", "red"),
-     ["colour: unknown key (value 'red')", "expected one of: machine, boom, loop", "kinematics"]),
-    ("unknown-nested-key", _set("loop", "rate_hzz", 1000),
-     ["loop.rate_hzz: unknown key (value 1000)", "expected one of: rate_hz, sched_fifo_priority"]),
-    ("unknown-key-in-pipeline-controller", _set("pipeline", "controller", "kd", 0.1),
-     ["pipeline.controller.kd: unknown key (value 0.1)", "kp, max_command"]),
-    ("unknown-key-in-a-source", _set("sources", "marker", "timeout", 100),
-     ["sources.marker.timeout: unknown key (value 100)", "expected one of: driver, timeout_ms,"]),
-    ("unknown-key-in-sim-pose", _set("sim", "T_base_vo", "rotation", [0, 0, 0]),
-     ["sim.T_base_vo.rotation: unknown key (value [0, 0, 0])", "expected one of: position, quaternion"]),
-    ("unknown-key-in-a-joint", _set("kinematics", "joints", 5, "limit", 1.0),
-     ["kinematics.joints[5].limit: unknown key (value 1.0)", "lower, upper"]),
-    ("unknown-key-in-driver-block", _set("sources", "marker", "driver", "noise", 0.1),
-     ["sources.marker.driver.noise: unknown key (value 0.1)", "server_address", "rigid_body"]),
-    ("unknown-key-in-encoder-driver", _set("encoders", "driver", "heartbeat", 100),
-     ["encoders.driver.heartbeat: unknown key (value 100)", "heartbeat_ms"]),
-    ("unknown-driver-type", _set("sources", "marker", "driver", "type", "optitrack"),
-     ["sources.marker.driver.type = 'optitrack'", "unknown driver type 'optitrack'",
-      f"known types: {', '.join(available_types())}", "natnet", "sim_marker"]),
-    ("driver-type-not-a-string", _set("valves", "driver", "type", ["sim_valves"]),
-     ["valves.driver.type = ['sim_valves']", "expected a driver type name", "sim_valves"]),
-    ("driver-block-without-type", _delete("encoders", "driver", "type"),
-     ["encoders.driver", "needs a 'type' key"]),
-    ("driver-value-out-of-range", _set("valves", "driver", "rate_hz", 5000),
-     ["valves.driver.rate_hz = 5000", "less than or equal to 1000"]),
-    ("wrong-type", _set("loop", "rate_hz", "fast"),
-     ["loop.rate_hz = 'fast'", "500 or 1000"]),
-    ("wrong-type-bool", _set("zenoh", "multicast_scouting", "sometimes"),
-     ["zenoh.multicast_scouting = 'sometimes'", "valid boolean"]),
-    ("wrong-type-section", _set("loop", [1000]),
-     ["loop = [1000]", "valid dictionary"]),
-    ("priority-out-of-range", _set("loop", "sched_fifo_priority", 150),
-     ["loop.sched_fifo_priority = 150", "less than or equal to 99"]),
-    ("rate-not-allowed", _set("loop", "rate_hz", 750),
-     ["loop.rate_hz = 750", "500 or 1000"]),
-    ("negative-timeout", _set("sources", "slam", "timeout_ms", -5),
-     ["sources.slam.timeout_ms = -5", "greater than 0"]),
-    ("nan-in-extrinsic-position", _set("sources", "marker", "extrinsics", "T_base_world", "position", [NAN, 0.0, 0.0]),
-     ["sources.marker.extrinsics.T_base_world.position[0] = nan", "finite number"]),
-    ("inf-in-quaternion", _set("kinematics", "T_last_tcp", {"quaternion": [1.0, 0.0, INF, 0.0]}),
-     ["kinematics.T_last_tcp.quaternion[2] = inf", "finite number"]),
-    ("nan-in-sim-pose", _set("sim", "T_base_mocap", "position", [0.0, 0.0, NAN]),
-     ["sim.T_base_mocap.position[2] = nan", "finite number"]),
-    ("nan-in-dh-parameter", _set("kinematics", "joints", 1, "a", NAN),
-     ["kinematics.joints[1].a = nan", "finite number"]),
-    ("short-position", _set("sources", "slam", "extrinsics", "T_tcp_sensor", "position", [0.0, 0.05]),
-     ["sources.slam.extrinsics.T_tcp_sensor.position", "too few items, item 2 is missing"]),
-    ("non-unit-quaternion", _set("sources", "slam", "extrinsics", "T_tcp_sensor", "quaternion", [1, 1, 0, 0]),
-     ["sources.slam.extrinsics.T_tcp_sensor.quaternion = [1, 1, 0, 0]", "must have unit norm", "1.414214"]),
-    ("zero-quaternion", _set("kinematics", "T_base_root", {"quaternion": [0, 0, 0, 0]}),
-     ["kinematics.T_base_root.quaternion = [0, 0, 0, 0]", "unit norm", "0.000000"]),
-    ("joint-lower-equals-upper", _set("kinematics", "joints", 1, "lower", 1.3),
-     ["kinematics.joints[1]", "joint 'lift': lower limit 1.3 must be below upper 1.3"]),
-    ("joint-lower-above-upper", _set("kinematics", "joints", 4, "lower", 2.5),
-     ["kinematics.joints[4]", "joint 'wrist2': lower limit 2.5 must be below upper 2.0"]),
-    ("unknown-joint-type", _set("kinematics", "joints", 0, "type", "spherical"),
-     ["kinematics.joints[0].type = 'spherical'", "'revolute' or 'prismatic'"]),
-    ("zero-joints", _set("kinematics", "joints", []),
-     ["kinematics.joints = []", "at least 1 item"]),
-    ("nine-joints", _set("kinematics", "joints", [{"name": f"j{i}"} for i in range(9)]),
-     ["kinematics.joints = [{'name': 'j0'}", "at most 8 items", "not 9"]),
-    ("duplicate-joint-names", _set("kinematics", "joints", 2, "name", "lift"),
-     ["kinematics.joints", "joint names must be unique", "'lift', 'lift'"]),
-    ("locator-without-protocol", _set("zenoh", "listen", ["127.0.0.1:7447"]),
-     ["zenoh.listen = ['127.0.0.1:7447']", "endpoint '127.0.0.1:7447' is not a Zenoh locator",
-      "'tcp/127.0.0.1:7447'"]),
-    ("locator-unknown-protocol", _set("zenoh", "connect", ["http/10.0.0.1:80"]),
-     ["zenoh.connect = ['http/10.0.0.1:80']", "not a Zenoh locator"]),
-    ("locator-without-address", _set("zenoh", "connect", ["tcp/"]),
-     ["zenoh.connect = ['tcp/']", "endpoint 'tcp/' is not a Zenoh locator"]),
-    ("zenoh-mode", _set("zenoh", "mode", "router"),
-     ["zenoh.mode = 'router'", "'peer' or 'client'"]),
-    ("unknown-key-in-rates", _set("zenoh", "rates_hz", "jionts", 50),
-     ["zenoh.rates_hz = {", "unknown keys ['jionts']", "expected some of ['joints', 'tcp/kinematic'"]),
-    ("rate-out-of-range", _set("zenoh", "rates_hz", "joints", 5000),
-     ["zenoh.rates_hz.joints = 5000", "less than or equal to 1000"]),
-    ("missing-kinematics", _delete("kinematics"),
-     ["kinematics: required key is missing"]),
-    ("missing-joint-name", _delete("kinematics", "joints", 3, "name"),
-     ["kinematics.joints[3].name: required key is missing"]),
-    ("unknown-source", _set("sources", "lidar", {"driver": {"type": "sim_marker"}}),
-     ["sources.lidar = 'lidar'", "'slam' or 'marker'"]),
-    ("no-sources", _set("sources", {}),
-     ["sources = {}", "at least one visual source"]),
-    ("bad-machine-name", _set("machine", "lab/crane"),
-     ["machine = 'lab/crane'", "should match pattern"]),
-    ("bad-preferred-source", _set("pipeline", "preferred_source", "kinematic"),
-     ["pipeline.preferred_source = 'kinematic'", "'marker' or 'slam'"]),
-    ("sim-plant-bad-value", _set("sim", "plant", "actuators", 2, "max_speed", -1.0),
-     ["sim.plant: actuators[2].max_speed", "expected a number > 0.0, got -1.0"]),
-    ("sim-plant-unknown-key", _set("sim", "plant", "bending", "compliance_lfit", 1e-7),
-     ["sim.plant: bending: unknown key 'compliance_lfit'", "compliance_lift"]),
-    ("sim-plant-q-outside-limits", _set("sim", "plant", "q_initial", [0.0, 0.3, -0.8, 0.0, 2.5, 0.0]),
-     ["sim.plant: q_initial[4]: 2.5 outside joint 'wrist2' limits [-2.0, 2.0]"]),
+    (
+        "unknown-top-level-key",
+        _set("colour", "red"),
+        ["colour: unknown key (value 'red')", "expected one of: machine, boom, loop", "kinematics"],
+    ),
+    (
+        "unknown-nested-key",
+        _set("loop", "rate_hzz", 1000),
+        ["loop.rate_hzz: unknown key (value 1000)", "expected one of: rate_hz, sched_fifo_priority"],
+    ),
+    (
+        "unknown-key-in-pipeline-controller",
+        _set("pipeline", "controller", "kd", 0.1),
+        ["pipeline.controller.kd: unknown key (value 0.1)", "kp, max_command"],
+    ),
+    (
+        "unknown-key-in-a-source",
+        _set("sources", "marker", "timeout", 100),
+        ["sources.marker.timeout: unknown key (value 100)", "expected one of: driver, timeout_ms,"],
+    ),
+    (
+        "unknown-key-in-sim-pose",
+        _set("sim", "T_base_vo", "rotation", [0, 0, 0]),
+        ["sim.T_base_vo.rotation: unknown key (value [0, 0, 0])", "expected one of: position, quaternion"],
+    ),
+    (
+        "unknown-key-in-a-joint",
+        _set("kinematics", "joints", 5, "limit", 1.0),
+        ["kinematics.joints[5].limit: unknown key (value 1.0)", "lower, upper"],
+    ),
+    (
+        "unknown-key-in-driver-block",
+        _set("sources", "marker", "driver", "noise", 0.1),
+        ["sources.marker.driver.noise: unknown key (value 0.1)", "server_address", "rigid_body"],
+    ),
+    (
+        "unknown-key-in-encoder-driver",
+        _set("encoders", "driver", "heartbeat", 100),
+        ["encoders.driver.heartbeat: unknown key (value 100)", "heartbeat_ms"],
+    ),
+    (
+        "unknown-driver-type",
+        _set("sources", "marker", "driver", "type", "optitrack"),
+        [
+            "sources.marker.driver.type = 'optitrack'",
+            "unknown driver type 'optitrack'",
+            f"known types: {', '.join(available_types())}",
+            "natnet",
+            "sim_marker",
+        ],
+    ),
+    (
+        "driver-type-not-a-string",
+        _set("valves", "driver", "type", ["sim_valves"]),
+        ["valves.driver.type = ['sim_valves']", "expected a driver type name", "sim_valves"],
+    ),
+    ("driver-block-without-type", _delete("encoders", "driver", "type"), ["encoders.driver", "needs a 'type' key"]),
+    (
+        "driver-value-out-of-range",
+        _set("valves", "driver", "rate_hz", 5000),
+        ["valves.driver.rate_hz = 5000", "less than or equal to 1000"],
+    ),
+    ("wrong-type", _set("loop", "rate_hz", "fast"), ["loop.rate_hz = 'fast'", "500 or 1000"]),
+    (
+        "wrong-type-bool",
+        _set("zenoh", "multicast_scouting", "sometimes"),
+        ["zenoh.multicast_scouting = 'sometimes'", "valid boolean"],
+    ),
+    ("wrong-type-section", _set("loop", [1000]), ["loop = [1000]", "valid dictionary"]),
+    (
+        "priority-out-of-range",
+        _set("loop", "sched_fifo_priority", 150),
+        ["loop.sched_fifo_priority = 150", "less than or equal to 99"],
+    ),
+    ("rate-not-allowed", _set("loop", "rate_hz", 750), ["loop.rate_hz = 750", "500 or 1000"]),
+    ("negative-timeout", _set("sources", "slam", "timeout_ms", -5), ["sources.slam.timeout_ms = -5", "greater than 0"]),
+    (
+        "nan-in-extrinsic-position",
+        _set("sources", "marker", "extrinsics", "T_base_world", "position", [NAN, 0.0, 0.0]),
+        ["sources.marker.extrinsics.T_base_world.position[0] = nan", "finite number"],
+    ),
+    (
+        "inf-in-quaternion",
+        _set("kinematics", "T_last_tcp", {"quaternion": [1.0, 0.0, INF, 0.0]}),
+        ["kinematics.T_last_tcp.quaternion[2] = inf", "finite number"],
+    ),
+    (
+        "nan-in-sim-pose",
+        _set("sim", "T_base_mocap", "position", [0.0, 0.0, NAN]),
+        ["sim.T_base_mocap.position[2] = nan", "finite number"],
+    ),
+    (
+        "nan-in-dh-parameter",
+        _set("kinematics", "joints", 1, "a", NAN),
+        ["kinematics.joints[1].a = nan", "finite number"],
+    ),
+    (
+        "short-position",
+        _set("sources", "slam", "extrinsics", "T_tcp_sensor", "position", [0.0, 0.05]),
+        ["sources.slam.extrinsics.T_tcp_sensor.position", "too few items, item 2 is missing"],
+    ),
+    (
+        "non-unit-quaternion",
+        _set("sources", "slam", "extrinsics", "T_tcp_sensor", "quaternion", [1, 1, 0, 0]),
+        ["sources.slam.extrinsics.T_tcp_sensor.quaternion = [1, 1, 0, 0]", "must have unit norm", "1.414214"],
+    ),
+    (
+        "zero-quaternion",
+        _set("kinematics", "T_base_root", {"quaternion": [0, 0, 0, 0]}),
+        ["kinematics.T_base_root.quaternion = [0, 0, 0, 0]", "unit norm", "0.000000"],
+    ),
+    (
+        "joint-lower-equals-upper",
+        _set("kinematics", "joints", 1, "lower", 1.3),
+        ["kinematics.joints[1]", "joint 'lift': lower limit 1.3 must be below upper 1.3"],
+    ),
+    (
+        "joint-lower-above-upper",
+        _set("kinematics", "joints", 4, "lower", 2.5),
+        ["kinematics.joints[4]", "joint 'wrist2': lower limit 2.5 must be below upper 2.0"],
+    ),
+    (
+        "unknown-joint-type",
+        _set("kinematics", "joints", 0, "type", "spherical"),
+        ["kinematics.joints[0].type = 'spherical'", "'revolute' or 'prismatic'"],
+    ),
+    ("zero-joints", _set("kinematics", "joints", []), ["kinematics.joints = []", "at least 1 item"]),
+    (
+        "nine-joints",
+        _set("kinematics", "joints", [{"name": f"j{i}"} for i in range(9)]),
+        ["kinematics.joints = [{'name': 'j0'}", "at most 8 items", "not 9"],
+    ),
+    (
+        "duplicate-joint-names",
+        _set("kinematics", "joints", 2, "name", "lift"),
+        ["kinematics.joints", "joint names must be unique", "'lift', 'lift'"],
+    ),
+    (
+        "locator-without-protocol",
+        _set("zenoh", "listen", ["127.0.0.1:7447"]),
+        [
+            "zenoh.listen = ['127.0.0.1:7447']",
+            "endpoint '127.0.0.1:7447' is not a Zenoh locator",
+            "'tcp/127.0.0.1:7447'",
+        ],
+    ),
+    (
+        "locator-unknown-protocol",
+        _set("zenoh", "connect", ["http/10.0.0.1:80"]),
+        ["zenoh.connect = ['http/10.0.0.1:80']", "not a Zenoh locator"],
+    ),
+    (
+        "locator-without-address",
+        _set("zenoh", "connect", ["tcp/"]),
+        ["zenoh.connect = ['tcp/']", "endpoint 'tcp/' is not a Zenoh locator"],
+    ),
+    ("zenoh-mode", _set("zenoh", "mode", "router"), ["zenoh.mode = 'router'", "'peer' or 'client'"]),
+    (
+        "unknown-key-in-rates",
+        _set("zenoh", "rates_hz", "jionts", 50),
+        ["zenoh.rates_hz = {", "unknown keys ['jionts']", "expected some of ['joints', 'tcp/kinematic'"],
+    ),
+    (
+        "rate-out-of-range",
+        _set("zenoh", "rates_hz", "joints", 5000),
+        ["zenoh.rates_hz.joints = 5000", "less than or equal to 1000"],
+    ),
+    ("missing-kinematics", _delete("kinematics"), ["kinematics: required key is missing"]),
+    (
+        "missing-joint-name",
+        _delete("kinematics", "joints", 3, "name"),
+        ["kinematics.joints[3].name: required key is missing"],
+    ),
+    (
+        "unknown-source",
+        _set("sources", "lidar", {"driver": {"type": "sim_marker"}}),
+        ["sources.lidar = 'lidar'", "'slam' or 'marker'"],
+    ),
+    ("no-sources", _set("sources", {}), ["sources = {}", "at least one visual source"]),
+    ("bad-machine-name", _set("machine", "lab/crane"), ["machine = 'lab/crane'", "should match pattern"]),
+    (
+        "bad-preferred-source",
+        _set("pipeline", "preferred_source", "kinematic"),
+        ["pipeline.preferred_source = 'kinematic'", "'marker' or 'slam'"],
+    ),
+    (
+        "sim-plant-bad-value",
+        _set("sim", "plant", "actuators", 2, "max_speed", -1.0),
+        ["sim.plant: actuators[2].max_speed", "expected a number > 0.0, got -1.0"],
+    ),
+    (
+        "sim-plant-unknown-key",
+        _set("sim", "plant", "bending", "compliance_lfit", 1e-7),
+        ["sim.plant: bending: unknown key 'compliance_lfit'", "compliance_lift"],
+    ),
+    (
+        "sim-plant-q-outside-limits",
+        _set("sim", "plant", "q_initial", [0.0, 0.3, -0.8, 0.0, 2.5, 0.0]),
+        ["sim.plant: q_initial[4]: 2.5 outside joint 'wrist2' limits [-2.0, 2.0]"],
+    ),
 ]
 
 
@@ -297,7 +409,8 @@ def test_one_error_names_the_key_the_value_and_the_expectation(tmp_path, change,
 
 def test_nan_and_inf_written_as_yaml_literals(tmp_path):
     text = DEFAULT_YAML.read_text().replace(
-        "T_tcp_sensor: {position: [0.1, 0.0, 0.0]", "T_tcp_sensor: {position: [.nan, 0.0, -.inf]")
+        "T_tcp_sensor: {position: [0.1, 0.0, 0.0]", "T_tcp_sensor: {position: [.nan, 0.0, -.inf]"
+    )
     path = tmp_path / "nan.yaml"
     path.write_text(text)
     err = config_error(path)
@@ -358,8 +471,9 @@ def test_empty_file(tmp_path, text):
     assert "expected a mapping" in problem
 
 
-@pytest.mark.parametrize("text, kind", [("- machine: sim\n- boom: boom1\n", "list"), ("just text\n", "str"),
-                                        ("42\n", "int")])
+@pytest.mark.parametrize(
+    "text, kind", [("- machine: sim\n- boom: boom1\n", "list"), ("just text\n", "str"), ("42\n", "int")]
+)
 def test_top_level_must_be_a_mapping(tmp_path, text, kind):
     path = tmp_path / "notamap.yaml"
     path.write_text(text)
@@ -379,8 +493,8 @@ def test_every_problem_is_reported_at_once(tmp_path):
     data["loop"]["rate_hz"] = 750
     data["zenoh"]["listen"] = ["localhost:7447"]
     data["kinematics"]["joints"][1]["lower"] = 2.0
-    data["sources"]["marker"]["driver"]["noise"] = 0.1      # a driver block ...
-    data["encoders"]["driver"]["type"] = "canopen"          # ... and an unknown driver
+    data["sources"]["marker"]["driver"]["noise"] = 0.1  # a driver block ...
+    data["encoders"]["driver"]["type"] = "canopen"  # ... and an unknown driver
     err = config_error(write(tmp_path, data))
     assert len(err.problems) == 6, str(err)
     problem_with(err, "colour: unknown key")
@@ -428,15 +542,20 @@ T_BASE_MOCAP = _transform(_rot_x(90.0), [6.5, -2.75, 0.1])
 
 def _calibration(**over: Any) -> dict[str, Any]:
     doc = {
-        "method": "hand-eye", "date": "2024-05-02", "residuals": {"max_m": 0.004, "rms_m": 0.0015},
-        "T_tcp_sensor": T_TCP_RB.tolist(), "T_base_world": T_BASE_MOCAP.tolist(), "epsilon_calib": 0.004,
+        "method": "hand-eye",
+        "date": "2024-05-02",
+        "residuals": {"max_m": 0.004, "rms_m": 0.0015},
+        "T_tcp_sensor": T_TCP_RB.tolist(),
+        "T_base_world": T_BASE_MOCAP.tolist(),
+        "epsilon_calib": 0.004,
     }
     doc.update(over)
     return doc
 
 
-def _with_calibration_file(tmp_path: Path, doc: Any, source: str = "marker", rel: str = "calib/marker.yaml",
-                           inline: dict | None = None) -> Path:
+def _with_calibration_file(
+    tmp_path: Path, doc: Any, source: str = "marker", rel: str = "calib/marker.yaml", inline: dict | None = None
+) -> Path:
     if doc is not None:
         calib = tmp_path / "cfg" / rel
         calib.parent.mkdir(parents=True, exist_ok=True)
@@ -494,23 +613,47 @@ EXTRINSICS_ERRORS = [
     ("missing-file", None, ["cannot read", "No such file or directory"]),
     ("not-yaml", "T_tcp_sensor: [[1, 0\n", ["is not valid YAML"]),
     ("not-a-mapping", "- 1\n- 2\n", ["expected a mapping with T_tcp_sensor and T_base_world"]),
-    ("missing-matrix", {k: v for k, v in _calibration().items() if k != "T_base_world"},
-     ["missing key 'T_base_world'"]),
-    ("3x4-matrix", _calibration(T_tcp_sensor=T_TCP_RB[:3].tolist()),
-     ["T_tcp_sensor must be a finite 4x4 matrix, got shape (3, 4)"]),
+    (
+        "missing-matrix",
+        {k: v for k, v in _calibration().items() if k != "T_base_world"},
+        ["missing key 'T_base_world'"],
+    ),
+    (
+        "3x4-matrix",
+        _calibration(T_tcp_sensor=T_TCP_RB[:3].tolist()),
+        ["T_tcp_sensor must be a rigid transform", "expected a 4x4 matrix, got shape (3, 4)"],
+    ),
     ("ragged-matrix", _calibration(T_tcp_sensor=[[1, 0, 0, 0], [0, 1, 0]]), ["T_tcp_sensor must be a finite 4x4"]),
-    ("flat-list", _calibration(T_base_world=np.eye(4).ravel().tolist()),
-     ["T_base_world must be a finite 4x4 matrix, got shape (16,)"]),
-    ("nan-entry", _calibration(T_tcp_sensor=(T_TCP_RB * [[1, 1, 1, NAN], [1, 1, 1, 1], [1, 1, 1, 1], [1, 1, 1, 1]]).tolist()),
-     ["T_tcp_sensor must be a finite 4x4 matrix", "NaN or infinite"]),
-    ("inf-entry", _calibration(T_base_world=(T_BASE_MOCAP + [[0, 0, 0, INF], [0] * 4, [0] * 4, [0] * 4]).tolist()),
-     ["T_base_world must be a finite 4x4 matrix", "NaN or infinite"]),
-    ("not-a-rotation", _calibration(T_tcp_sensor=_transform(2.0 * np.eye(3), [0, 0, 0]).tolist()),
-     ["T_tcp_sensor must be a rigid transform"]),
-    ("reflection", _calibration(T_tcp_sensor=_transform(np.diag([1.0, 1.0, -1.0]), [0, 0, 0]).tolist()),
-     ["T_tcp_sensor must be a rigid transform", "det R = -1.000"]),
-    ("bad-last-row", _calibration(T_base_world=[[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 1, 1]]),
-     ["T_base_world must be a rigid transform", "last row [0.0, 0.0, 1.0, 1.0]"]),
+    (
+        "flat-list",
+        _calibration(T_base_world=np.eye(4).ravel().tolist()),
+        ["T_base_world must be a rigid transform", "expected a 4x4 matrix, got shape (16,)"],
+    ),
+    (
+        "nan-entry",
+        _calibration(T_tcp_sensor=(T_TCP_RB * [[1, 1, 1, NAN], [1, 1, 1, 1], [1, 1, 1, 1], [1, 1, 1, 1]]).tolist()),
+        ["T_tcp_sensor must be a rigid transform", "NaN or infinite"],
+    ),
+    (
+        "inf-entry",
+        _calibration(T_base_world=(T_BASE_MOCAP + [[0, 0, 0, INF], [0] * 4, [0] * 4, [0] * 4]).tolist()),
+        ["T_base_world must be a rigid transform", "NaN or infinite"],
+    ),
+    (
+        "not-a-rotation",
+        _calibration(T_tcp_sensor=_transform(2.0 * np.eye(3), [0, 0, 0]).tolist()),
+        ["T_tcp_sensor must be a rigid transform"],
+    ),
+    (
+        "reflection",
+        _calibration(T_tcp_sensor=_transform(np.diag([1.0, 1.0, -1.0]), [0, 0, 0]).tolist()),
+        ["T_tcp_sensor must be a rigid transform", "det R = -1.000"],
+    ),
+    (
+        "bad-last-row",
+        _calibration(T_base_world=[[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 1, 1]]),
+        ["T_base_world must be a rigid transform", "last row [0.0, 0.0, 1.0, 1.0]"],
+    ),
     ("negative-epsilon", _calibration(epsilon_calib=-0.1), ["epsilon_calib = -0.1", "greater than or equal to 0"]),
     ("nan-epsilon", _calibration(epsilon_calib=NAN), ["epsilon_calib = nan", "finite"]),
 ]
@@ -548,35 +691,47 @@ def _both(*changes: Callable[[dict], None]) -> Callable[[dict], None]:
     def mutate(d: dict) -> None:
         for c in changes:
             c(d)
+
     return mutate
 
 
-@pytest.mark.parametrize("change, expected", [
-    pytest.param(lambda d: None, [], id="nothing"),
-    pytest.param(_set("loop", "rate_hz", 500), ["loop"], id="loop.rate_hz"),
-    pytest.param(_set("loop", "sched_fifo_priority", None), ["loop"], id="loop.priority"),
-    pytest.param(_set("machine", "lab"), ["machine"], id="machine"),
-    pytest.param(_set("kinematics", "joints", 1, "a", 2.6), ["kinematics"], id="kinematics"),
-    pytest.param(_set("processes", "max_restarts", 1), ["processes"], id="processes"),
-    pytest.param(_set("sim", "seed", 3), ["sim"], id="sim"),
-    pytest.param(_set("zenoh", "listen", ["tcp/127.0.0.1:7448"]), ["zenoh.listen"], id="zenoh.listen"),
-    pytest.param(_set("zenoh", "multicast_scouting", True), ["zenoh.multicast_scouting"], id="zenoh.scouting"),
-    pytest.param(_set("encoders", "driver", "heartbeat_ms", 50), ["encoders.driver"], id="encoders.driver"),
-    pytest.param(_set("valves", "driver", "rate_hz", 100), ["valves.driver"], id="valves.driver"),
-    pytest.param(_set("sources", "marker", "driver", "frame_timeout_ms", 400), ["sources.marker.driver"],
-                 id="marker.driver"),
-    pytest.param(_delete("sources", "slam"), ["sources (set of sources)"], id="a source removed"),
-    pytest.param(_set("sources", "marker", "timeout_ms", 150), [], id="marker.timeout_ms"),
-    pytest.param(_set("sources", "slam", "max_deviation_m", 0.1), [], id="slam.max_deviation_m"),
-    pytest.param(_set("sources", "marker", "extrinsics", "epsilon_calib", 0.02), [], id="extrinsics"),
-    pytest.param(_set("encoders", "timeout_ms", 80), [], id="encoders.timeout_ms"),
-    pytest.param(_set("valves", "command_timeout_ms", 30), [], id="valves.command_timeout_ms"),
-    pytest.param(_set("zenoh", "rates_hz", "joints", 100), [], id="zenoh.rates_hz"),
-    pytest.param(_set("pipeline", "controller", "kp", 1.5), [], id="pipeline"),
-    pytest.param(_set("log_level", "DEBUG"), [], id="log_level"),
-    pytest.param(_both(_set("loop", "rate_hz", 500), _set("sources", "marker", "driver", "frame_timeout_ms", 400),
-                       _set("sources", "marker", "timeout_ms", 150), _set("zenoh", "connect", ["tcp/10.0.0.2:7447"])),
-                 ["loop", "zenoh.connect", "sources.marker.driver"], id="several"),
-])
+@pytest.mark.parametrize(
+    "change, expected",
+    [
+        pytest.param(lambda d: None, [], id="nothing"),
+        pytest.param(_set("loop", "rate_hz", 500), ["loop"], id="loop.rate_hz"),
+        pytest.param(_set("loop", "sched_fifo_priority", None), ["loop"], id="loop.priority"),
+        pytest.param(_set("machine", "lab"), ["machine"], id="machine"),
+        pytest.param(_set("kinematics", "joints", 1, "a", 2.6), ["kinematics"], id="kinematics"),
+        pytest.param(_set("processes", "max_restarts", 1), ["processes"], id="processes"),
+        pytest.param(_set("sim", "seed", 3), ["sim"], id="sim"),
+        pytest.param(_set("zenoh", "listen", ["tcp/127.0.0.1:7448"]), ["zenoh.listen"], id="zenoh.listen"),
+        pytest.param(_set("zenoh", "multicast_scouting", True), ["zenoh.multicast_scouting"], id="zenoh.scouting"),
+        pytest.param(_set("encoders", "driver", "heartbeat_ms", 50), ["encoders.driver"], id="encoders.driver"),
+        pytest.param(_set("valves", "driver", "rate_hz", 100), ["valves.driver"], id="valves.driver"),
+        pytest.param(
+            _set("sources", "marker", "driver", "frame_timeout_ms", 400), ["sources.marker.driver"], id="marker.driver"
+        ),
+        pytest.param(_delete("sources", "slam"), ["sources (set of sources)"], id="a source removed"),
+        pytest.param(_set("sources", "marker", "timeout_ms", 150), [], id="marker.timeout_ms"),
+        pytest.param(_set("sources", "slam", "max_deviation_m", 0.1), [], id="slam.max_deviation_m"),
+        pytest.param(_set("sources", "marker", "extrinsics", "epsilon_calib", 0.02), [], id="extrinsics"),
+        pytest.param(_set("encoders", "timeout_ms", 80), [], id="encoders.timeout_ms"),
+        pytest.param(_set("valves", "command_timeout_ms", 30), [], id="valves.command_timeout_ms"),
+        pytest.param(_set("zenoh", "rates_hz", "joints", 100), [], id="zenoh.rates_hz"),
+        pytest.param(_set("pipeline", "controller", "kp", 1.5), [], id="pipeline"),
+        pytest.param(_set("log_level", "DEBUG"), [], id="log_level"),
+        pytest.param(
+            _both(
+                _set("loop", "rate_hz", 500),
+                _set("sources", "marker", "driver", "frame_timeout_ms", 400),
+                _set("sources", "marker", "timeout_ms", 150),
+                _set("zenoh", "connect", ["tcp/10.0.0.2:7447"]),
+            ),
+            ["loop", "zenoh.connect", "sources.marker.driver"],
+            id="several",
+        ),
+    ],
+)
 def test_restart_only_changes(tmp_path, change, expected):
     assert _changed(tmp_path, change) == expected

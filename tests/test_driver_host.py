@@ -7,9 +7,9 @@ import time
 import numpy as np
 
 from drivers.base import Driver, HealthState
-from gateway.runtime.driver_host import DriverHost, read_health_table
 from gateway.ipc.mailbox import SegmentLayout, SharedSegment
 from gateway.ipc.records import HEALTH_TABLE, MAX_COUNTERS
+from gateway.runtime.driver_host import DriverHost, read_health_table
 
 
 class _Counting(Driver):
@@ -80,8 +80,9 @@ def test_kinematic_camera_prediction_follows_the_joints_and_a_reloaded_calibrati
         assert predict(now) is None  # no joint sample yet
         SlotWriter(seg.slot("joints")).write(now, np.ones(6, bool), positions=q, velocities=np.zeros(6), count=1)
         ext = cfg.sources["slam"].extrinsics
-        expected = np.linalg.inv(ext.T_base_world.matrix()) @ cfg.kinematics.chain().forward(q) @ \
-            ext.T_tcp_sensor.matrix()
+        expected = (
+            np.linalg.inv(ext.T_base_world.matrix()) @ cfg.kinematics.chain().forward(q) @ ext.T_tcp_sensor.matrix()
+        )
         assert np.allclose(predict(now), expected)
         assert predict(now + 1_000_000_000) is None  # the joints are too old for that frame
         # an applied calibration moves the vo frame: the next prediction uses it

@@ -7,8 +7,13 @@ import numpy as np
 import pytest
 import yaml
 
-from drivers.euroc_sequence import (EurocSequence, EurocSequenceError, EurocWriter, read_euroc_calibration,
-                                    read_sensor_yaml)
+from drivers.euroc_sequence import (
+    EurocSequence,
+    EurocSequenceError,
+    EurocWriter,
+    read_euroc_calibration,
+    read_sensor_yaml,
+)
 from drivers.stereo_types import StereoCalibration, StereoFrame, iterate
 
 # mav0/cam0 and cam1 sensor.yaml of the EuRoC MAV "MH_01_easy" sequence, verbatim.
@@ -61,25 +66,41 @@ distortion_coefficients: [-0.28368365,  0.07451284, -0.00010473, -3.55590700e-05
 def _calibration(width=64, height=48, k3=0.0) -> StereoCalibration:
     rvec = np.array([0.01, -0.02, 0.005])
     import cv2
+
     R, _ = cv2.Rodrigues(rvec)
     K_left = np.array([[50.0, 0, 31.5], [0, 51.0, 23.5], [0, 0, 1]])
     K_right = np.array([[49.0, 0, 32.0], [0, 49.5, 24.0], [0, 0, 1]])
     T_body_left = np.eye(4)
     T_body_left[:3, 3] = [0.1, -0.2, 0.3]
-    return StereoCalibration(width, height, K_left, np.array([-0.1, 0.01, 1e-4, -2e-4, k3]),
-                             K_right, np.array([-0.12, 0.02, -1e-4, 3e-4, 0.0]), R,
-                             np.array([-0.12, 0.001, -0.002]), T_body_left=T_body_left)
+    return StereoCalibration(
+        width,
+        height,
+        K_left,
+        np.array([-0.1, 0.01, 1e-4, -2e-4, k3]),
+        K_right,
+        np.array([-0.12, 0.02, -1e-4, 3e-4, 0.0]),
+        R,
+        np.array([-0.12, 0.001, -0.002]),
+        T_body_left=T_body_left,
+    )
 
 
 def _frames(count, width=64, height=48, t0=1_000_000_000, step=25_000_000):
     rng = np.random.default_rng(7)
-    return [StereoFrame(t_ns=t0 + i * step, left=rng.integers(0, 256, (height, width), dtype=np.uint8),
-                        right=rng.integers(0, 256, (height, width), dtype=np.uint8), index=i)
-            for i in range(count)]
+    return [
+        StereoFrame(
+            t_ns=t0 + i * step,
+            left=rng.integers(0, 256, (height, width), dtype=np.uint8),
+            right=rng.integers(0, 256, (height, width), dtype=np.uint8),
+            index=i,
+        )
+        for i in range(count)
+    ]
 
 
 def _write_real_euroc_layout(root, stamps_left, stamps_right):
     import cv2
+
     mav0 = root / "mav0"
     for cam, text, stamps in (("cam0", EUROC_CAM0_YAML, stamps_left), ("cam1", EUROC_CAM1_YAML, stamps_right)):
         (mav0 / cam / "data").mkdir(parents=True)
@@ -120,7 +141,7 @@ def test_written_sequence_reads_back_identically(tmp_path):
     np.testing.assert_allclose(back.T, calib.T, atol=1e-12)
     np.testing.assert_allclose(back.T_body_left, calib.T_body_left, atol=1e-12)
     np.testing.assert_allclose(back.D_left[:4], calib.D_left[:4], atol=1e-15)
-    assert back.D_right.size == 4       # a zero k3 is dropped, as in EuRoC's files
+    assert back.D_right.size == 4  # a zero k3 is dropped, as in EuRoC's files
     assert (back.width, back.height) == (64, 48)
 
 
@@ -219,6 +240,7 @@ def test_unreadable_image_is_named(tmp_path):
 
 def test_unequal_image_sizes_are_refused(tmp_path):
     import cv2
+
     with EurocWriter(tmp_path, _calibration(), rate_hz=10) as writer:
         frame = _frames(1)[0]
         writer.write(frame)
@@ -231,8 +253,10 @@ def test_images_not_matching_calibration_are_refused(tmp_path):
     with EurocWriter(tmp_path, _calibration(), rate_hz=10) as writer:
         writer.write(_frames(1)[0])
     small = StereoCalibration.ideal(32, 24, fx=30.0, baseline_m=0.1)
-    with EurocSequence(tmp_path, calibration=small) as sequence, pytest.raises(EurocSequenceError,
-                                                                                match="64x48 but the calibration is 32x24"):
+    with (
+        EurocSequence(tmp_path, calibration=small) as sequence,
+        pytest.raises(EurocSequenceError, match="64x48 but the calibration is 32x24"),
+    ):
         sequence.read()
 
 
@@ -250,8 +274,9 @@ def test_no_pairs_is_refused(tmp_path):
 
 def test_malformed_sensor_yaml_names_file_and_key(tmp_path):
     mav0 = _write_real_euroc_layout(tmp_path, [100], [100])
-    (mav0 / "cam1" / "sensor.yaml").write_text(EUROC_CAM1_YAML.replace("intrinsics: [457.587, 456.134,",
-                                                                       "intrinsics: [nan, 456.134,"))
+    (mav0 / "cam1" / "sensor.yaml").write_text(
+        EUROC_CAM1_YAML.replace("intrinsics: [457.587, 456.134,", "intrinsics: [nan, 456.134,")
+    )
     with pytest.raises(EurocSequenceError, match=r"cam1.sensor\.yaml: 'intrinsics' must hold 4 finite"):
         EurocSequence(tmp_path)
     (mav0 / "cam1" / "sensor.yaml").write_text(EUROC_CAM1_YAML.replace("resolution: [752, 480]\n", ""))

@@ -14,9 +14,21 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from core.fusion import (FusionParams, FusionSource, PoseFusion, Prefilter, Trajectory, fuse_trajectories,
-                         fused_variance, gma_filter, inverse_variance_weights, quat_average, quat_average2,
-                         smoothing_step, window_length)
+from core.fusion import (
+    FusionParams,
+    FusionSource,
+    PoseFusion,
+    Prefilter,
+    Trajectory,
+    fuse_trajectories,
+    fused_variance,
+    gma_filter,
+    inverse_variance_weights,
+    quat_average,
+    quat_average2,
+    smoothing_step,
+    window_length,
+)
 from core.fusion.params import chi2_3_quantile
 from core.fusion.rotations import euler_xyz_rows, quat_average_iter, rotvec_between, rows_from_euler_xyz
 from core.se3 import euler_xyz_from_matrix, matrix_from_euler_xyz, so3_log
@@ -28,16 +40,36 @@ RATE = 1000.0
 # --------------------------------------------------------------------------- simulated sources
 def truth(t: np.ndarray, speed: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """A TCP moving a few cm/s (speed 1) with its orientation turning a few degrees."""
-    p = np.stack([1.5 + 0.10 * speed * np.sin(0.3 * t), -0.4 + 0.08 * speed * np.cos(0.2 * t),
-                  0.9 + 0.05 * speed * np.sin(0.25 * t + 1.0)], axis=1)
-    e = np.stack([0.1 + 0.05 * speed * np.sin(0.2 * t), -0.2 + 0.04 * speed * np.cos(0.15 * t),
-                  0.7 + 0.06 * speed * np.sin(0.1 * t)], axis=1)
+    p = np.stack(
+        [
+            1.5 + 0.10 * speed * np.sin(0.3 * t),
+            -0.4 + 0.08 * speed * np.cos(0.2 * t),
+            0.9 + 0.05 * speed * np.sin(0.25 * t + 1.0),
+        ],
+        axis=1,
+    )
+    e = np.stack(
+        [
+            0.1 + 0.05 * speed * np.sin(0.2 * t),
+            -0.2 + 0.04 * speed * np.cos(0.15 * t),
+            0.7 + 0.06 * speed * np.sin(0.1 * t),
+        ],
+        axis=1,
+    )
     x, y, z, w = Rotation.from_euler("XYZ", e).as_quat().T
     return p, np.stack([w, x, y, z], axis=1)
 
 
-def source(rate_hz: float, duration_s: float, sigma_m: float, sigma_deg: float = 0.0, seed: int = 0,
-           bias=(0.0, 0.0, 0.0), phase_s: float = 0.0, speed: float = 1.0) -> Trajectory:
+def source(
+    rate_hz: float,
+    duration_s: float,
+    sigma_m: float,
+    sigma_deg: float = 0.0,
+    seed: int = 0,
+    bias=(0.0, 0.0, 0.0),
+    phase_s: float = 0.0,
+    speed: float = 1.0,
+) -> Trajectory:
     rng = np.random.default_rng(seed)
     t = np.arange(phase_s, duration_s, 1.0 / rate_hz)
     p, q = truth(t, speed)
@@ -198,8 +230,10 @@ def test_equal_inputs_give_that_input(mode):
 
 @pytest.mark.parametrize("mode", ["so3", "paper"])
 def test_weights_of_every_fused_tick_sum_to_one_and_the_fused_variance_is_below_both(mode):
-    r = run({"a": source(120, 8.0, 0.003, 0.3, seed=1), "b": source(40, 8.0, 0.008, 0.1, seed=2, phase_s=0.004)},
-            params(orientation=mode, N_min=100, N_max=1000))
+    r = run(
+        {"a": source(120, 8.0, 0.003, 0.3, seed=1), "b": source(40, 8.0, 0.008, 0.1, seed=2, phase_s=0.004)},
+        params(orientation=mode, N_min=100, N_max=1000),
+    )
     fused = r.state == 3
     assert fused.sum() > 6000
     w = r.weights[fused]
@@ -212,8 +246,9 @@ def test_weights_of_every_fused_tick_sum_to_one_and_the_fused_variance_is_below_
 def test_quaternion_sign_flips_of_an_input_do_not_change_the_output(mode):
     a = source(100, 5.0, 0.003, 0.3, seed=4)
     b = source(50, 5.0, 0.006, 0.1, seed=5, phase_s=0.003)
-    flipped = Trajectory(b.t_ns, b.position,
-                         b.quaternion * np.random.default_rng(0).choice([-1.0, 1.0], size=(len(b.t_ns), 1)))
+    flipped = Trajectory(
+        b.t_ns, b.position, b.quaternion * np.random.default_rng(0).choice([-1.0, 1.0], size=(len(b.t_ns), 1))
+    )
     prm = params(orientation=mode, N_min=100, N_max=500)
     r1, r2 = run({"a": a, "b": b}, prm), run({"a": a, "b": flipped}, prm)
     assert (r1.state == 3).sum() > 4000
@@ -234,16 +269,17 @@ def test_so3_fusion_of_5_mm_and_10_mm_sources_beats_the_better_one():
     better = float(np.sqrt(np.mean((good.position[keep] - truth(good.t_ns[keep] / S)[0]) ** 2)))
     ratio = fused_rms / better
     w_good = r.weights[r.state == 3, 0, :3].mean()
-    print(f"so3: fused RMS {fused_rms * 1e3:.2f} mm, better source {better * 1e3:.2f} mm, ratio {ratio:.3f}, "
-          f"mean weight of the better source {w_good:.3f} (optimum 0.800)")
+    print(
+        f"so3: fused RMS {fused_rms * 1e3:.2f} mm, better source {better * 1e3:.2f} mm, ratio {ratio:.3f}, "
+        f"mean weight of the better source {w_good:.3f} (optimum 0.800)"
+    )
     assert ratio < 0.95, ratio
     assert 0.7 < w_good < 0.9
 
 
 def test_initialisation_phase_weights_are_zero_until_N_max_ticks():
     N_max = 300
-    r = run({"a": source(100, 1.0, 0.003, seed=1), "b": source(100, 1.0, 0.003, seed=2)},
-            params(N_min=50, N_max=N_max))
+    r = run({"a": source(100, 1.0, 0.003, seed=1), "b": source(100, 1.0, 0.003, seed=2)}, params(N_min=50, N_max=N_max))
     first_fused = int(np.argmax(r.state == 3))
     assert first_fused == N_max - 1  # both available from the first tick: the N_max-th tick fuses
     assert np.all(r.weights[:first_fused] == 0.0) and np.all(r.state[:first_fused] == 1)  # warmup
@@ -261,7 +297,7 @@ def test_a_source_that_returns_rejoins_after_N_min_ticks():
     lost = np.nonzero(~r.available[:, 1] & (t > 1.0))[0]
     back = lost[-1] + 1
     assert r.state[lost[0] - 1] == 3 and np.all(r.state[lost] == 2)  # fused -> single
-    assert np.all(r.state[back:back + 99] == 2) and r.state[back + 99] == 3  # N_min = 100 ticks
+    assert np.all(r.state[back : back + 99] == 2) and r.state[back + 99] == 3  # N_min = 100 ticks
 
 
 @pytest.mark.parametrize("mode", ["paper", "so3"])
@@ -285,15 +321,20 @@ def test_output_never_jumps_more_than_epsilon_on_a_source_loss_with_smoothing(mo
     dur = 6.0
     a = source(200, dur, 0.0005, 0.02, seed=1, speed=0.0)
     b = source(200, dur, 0.002, 0.05, seed=2, bias=(0.08, 0.0, 0.0), speed=0.0)
-    b.quaternion = (Rotation.from_quat(np.roll(b.quaternion, -1, axis=1)) * Rotation.from_euler("z", 3, degrees=True)
-                    ).as_quat()[:, [3, 0, 1, 2]]
+    b.quaternion = (
+        Rotation.from_quat(np.roll(b.quaternion, -1, axis=1)) * Rotation.from_euler("z", 3, degrees=True)
+    ).as_quat()[:, [3, 0, 1, 2]]
     cut = a.t_ns < 3.0 * S
     a = Trajectory(a.t_ns[cut], a.position[cut], a.quaternion[cut])
     eps = {"a": 0.01, "b": 0.005}
     steps = {}
     for smoothing in (True, False):
-        r = run({"a": a, "b": b}, params(orientation=mode, N_min=100, N_max=500, smoothing=smoothing),
-                epsilon_calib=eps, timeout_s=0.02)
+        r = run(
+            {"a": a, "b": b},
+            params(orientation=mode, N_min=100, N_max=500, smoothing=smoothing),
+            epsilon_calib=eps,
+            timeout_s=0.02,
+        )
         after = r.t_ns > 1.0 * S
         d = np.diff(r.position[after], axis=0)
         # paper: each variable is smoothed on its own (per axis); so3: the position vector
@@ -336,8 +377,10 @@ def test_a_persistent_step_is_rejected_a_few_times_then_accepted():
     a = source(100, 6.0, 0.003, seed=1)
     stepped = a.position.copy()
     stepped[a.t_ns >= 3 * S] += 0.15
-    r = run({"a": Trajectory(a.t_ns, stepped, a.quaternion), "b": source(100, 6.0, 0.003, seed=2)},
-            params(orientation="so3", N_min=100, N_max=1000, gate_max_consecutive=5))
+    r = run(
+        {"a": Trajectory(a.t_ns, stepped, a.quaternion), "b": source(100, 6.0, 0.003, seed=2)},
+        params(orientation="so3", N_min=100, N_max=1000, gate_max_consecutive=5),
+    )
     assert r.rejections[-1, 0] == 5
     assert r.state[-1] == 3  # both fuse again
 
@@ -348,8 +391,11 @@ def test_prefilter_is_a_geometric_moving_average_of_the_samples():
     p[5:, 0] = 1.0
     q = np.tile([1.0, 0.0, 0.0, 0.0], (len(t), 1))
     traj = Trajectory((t * S).astype(np.int64), p, q)
-    r = run({"a": traj}, params(orientation="paper", N_min=2, N_max=2, smoothing=False),
-            prefilter={"a": Prefilter(alpha=0.5, position=True, orientation=False)})
+    r = run(
+        {"a": traj},
+        params(orientation="paper", N_min=2, N_max=2, smoothing=False),
+        prefilter={"a": Prefilter(alpha=0.5, position=True, orientation=False)},
+    )
     idx = np.searchsorted(traj.t_ns, r.t_ns, side="right") - 1
     expected = gma_filter(p[:, 0], 0.5)[idx]
     keep = r.valid
@@ -376,7 +422,7 @@ def test_paper_mode_equals_a_direct_computation_of_eq_1_to_6():
     N = 300
     r = run({"a": a, "b": b}, params(orientation="paper", N_min=N, N_max=N, smoothing=False))
     k = len(r.t_ns) - 17
-    ticks = r.t_ns[k - N + 1:k + 1]
+    ticks = r.t_ns[k - N + 1 : k + 1]
     held = [tr.position[np.searchsorted(tr.t_ns, ticks, side="right") - 1, 0] for tr in (a, b)]
     var = np.array([h.var(ddof=1) for h in held])
     w = (1 / var) / np.sum(1 / var)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import csv
 from pathlib import Path
 
@@ -11,8 +10,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from gateway.cli import fuse as fuse_cli
-from gateway.scenarios import fusion_cases as fusion_scenarios
 from gateway.cli.fuse import TumError, read_tum
+from gateway.scenarios import fusion_cases as fusion_scenarios
 
 
 def truth(t):
@@ -27,16 +26,27 @@ def write_source(path: Path, rate: float, sigma: float, seed: int, t_end: float 
     with open(path, "w") as f:
         f.write("# timestamp tx ty tz qx qy qz qw\n")
         for ti, pi, qi in zip(t, p, q):
-            f.write(f"{t0 + ti:.6f} {pi[0]:.6f} {pi[1]:.6f} {pi[2]:.6f} {qi[0]:.8f} {qi[1]:.8f} {qi[2]:.8f} {qi[3]:.8f}\n")
+            f.write(
+                f"{t0 + ti:.6f} {pi[0]:.6f} {pi[1]:.6f} {pi[2]:.6f} {qi[0]:.8f} {qi[1]:.8f} {qi[2]:.8f} {qi[3]:.8f}\n"
+            )
     return t0
 
 
 def test_fuse_writes_the_fused_trajectory_and_its_telemetry(tmp_path, capsys):
     t0 = write_source(tmp_path / "slam.tum", 30, 0.004, 1)
     write_source(tmp_path / "marker.tum", 100, 0.004, 2, t_end=6.0)  # the marker stops at 6 s
-    rc = fuse_cli.main(["--source", "slam=" + str(tmp_path / "slam.tum"), "--source",
-                        "marker=" + str(tmp_path / "marker.tum"), "--out", str(tmp_path / "fused.tum"),
-                        "--telemetry", str(tmp_path / "fusion.csv")])
+    rc = fuse_cli.main(
+        [
+            "--source",
+            "slam=" + str(tmp_path / "slam.tum"),
+            "--source",
+            "marker=" + str(tmp_path / "marker.tum"),
+            "--out",
+            str(tmp_path / "fused.tum"),
+            "--telemetry",
+            str(tmp_path / "fusion.csv"),
+        ]
+    )
     assert rc == 0, capsys.readouterr().err
     fused = read_tum(tmp_path / "fused.tum")
     # 1 kHz from the first to the last sample (8 s), every tick with a source has an output
@@ -47,8 +57,17 @@ def test_fuse_writes_the_fused_trajectory_and_its_telemetry(tmp_path, capsys):
     assert np.sqrt(np.mean(err[t > 4.5] ** 2)) < 0.01
     rows = list(csv.DictReader(open(tmp_path / "fusion.csv")))
     assert len(rows) == len(fused.t_ns)
-    assert {"t", "state", "selected", "slam_w_x", "marker_var_orientation", "N_x", "fused_var_z",
-            "marker_rejections", "smoothing_orientation"} <= set(rows[0])
+    assert {
+        "t",
+        "state",
+        "selected",
+        "slam_w_x",
+        "marker_var_orientation",
+        "N_x",
+        "fused_var_z",
+        "marker_rejections",
+        "smoothing_orientation",
+    } <= set(rows[0])
     states = [r["state"] for r in rows]
     assert states[0] == "warmup" and rows[0]["selected"] == "slam"  # the first --source is preferred
     assert "fused" in states
@@ -62,9 +81,24 @@ def test_fuse_paper_mode_and_config(tmp_path, capsys):
     write_source(tmp_path / "a.tum", 50, 0.002, 1, t_end=6.0)
     write_source(tmp_path / "b.tum", 50, 0.002, 2, t_end=6.0)
     cfg = Path(__file__).resolve().parent.parent / "config" / "default.yaml"
-    rc = fuse_cli.main(["--source", f"marker={tmp_path / 'a.tum'}", "--source", f"slam={tmp_path / 'b.tum'}",
-                        "--orientation", "paper", "--rate", "500", "--config", str(cfg),
-                        "--out", str(tmp_path / "f.tum"), "--telemetry", str(tmp_path / "f.csv")])
+    rc = fuse_cli.main(
+        [
+            "--source",
+            f"marker={tmp_path / 'a.tum'}",
+            "--source",
+            f"slam={tmp_path / 'b.tum'}",
+            "--orientation",
+            "paper",
+            "--rate",
+            "500",
+            "--config",
+            str(cfg),
+            "--out",
+            str(tmp_path / "f.tum"),
+            "--telemetry",
+            str(tmp_path / "f.csv"),
+        ]
+    )
     assert rc == 0, capsys.readouterr().err
     header = next(csv.reader(open(tmp_path / "f.csv")))
     assert "marker_w_a" in header and "N_c" in header  # per-variable fusion of x y z a b c
@@ -72,18 +106,22 @@ def test_fuse_paper_mode_and_config(tmp_path, capsys):
     assert "(paper)" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("content,message", [
-    ("0.0 1 2 3 0 0 0 1\n0.1 1 2 3 0 0 0\n", "a.tum:2: expected 8 numbers"),
-    ("0.0 1 2 x 0 0 0 1\n", "a.tum:1: not a number"),
-    ("0.1 1 2 3 0 0 0 1\n0.1 1 2 3 0 0 0 1\n", "timestamps must increase"),
-    ("0.0 1 2 3 0 0 0 0\n", "zero quaternion"),
-    ("# only a comment\n", "no poses"),
-])
+@pytest.mark.parametrize(
+    "content,message",
+    [
+        ("0.0 1 2 3 0 0 0 1\n0.1 1 2 3 0 0 0\n", "a.tum:2: expected 8 numbers"),
+        ("0.0 1 2 x 0 0 0 1\n", "a.tum:1: not a number"),
+        ("0.1 1 2 3 0 0 0 1\n0.1 1 2 3 0 0 0 1\n", "timestamps must increase"),
+        ("0.0 1 2 3 0 0 0 0\n", "zero quaternion"),
+        ("# only a comment\n", "no poses"),
+    ],
+)
 def test_bad_tum_input_is_refused_with_file_and_line(tmp_path, capsys, content, message):
     (tmp_path / "a.tum").write_text(content)
     write_source(tmp_path / "b.tum", 50, 0.002, 2, t_end=1.0)
-    rc = fuse_cli.main(["--source", f"a={tmp_path / 'a.tum'}", "--source", f"b={tmp_path / 'b.tum'}",
-                        "--out", str(tmp_path / "o.tum")])
+    rc = fuse_cli.main(
+        ["--source", f"a={tmp_path / 'a.tum'}", "--source", f"b={tmp_path / 'b.tum'}", "--out", str(tmp_path / "o.tum")]
+    )
     assert rc == 2 and message in capsys.readouterr().err
 
 
@@ -118,9 +156,17 @@ def test_fusion_cases_write_the_figures_and_the_table(tmp_path, capsys):
     rc = fusion_scenarios.main(["--out", str(out), "--duration", "12", "--rate", "200"])
     assert rc == 0, capsys.readouterr().err
     pngs = sorted(p.name for p in out.glob("*.png"))
-    assert pngs == ["fig03_case1_poses.png", "fig04_case1_weights.png", "fig05_case1_variances.png",
-                    "fig06_case1_windows.png", "fig07_case2_Nmin.png", "fig08_case2_Nmax.png",
-                    "fig09_case2_adaptive.png", "fig10_case3_smoothing.png", "fig11_case2_paper_vs_so3.png"]
+    assert pngs == [
+        "fig03_case1_poses.png",
+        "fig04_case1_weights.png",
+        "fig05_case1_variances.png",
+        "fig06_case1_windows.png",
+        "fig07_case2_Nmin.png",
+        "fig08_case2_Nmax.png",
+        "fig09_case2_adaptive.png",
+        "fig10_case3_smoothing.png",
+        "fig11_case2_paper_vs_so3.png",
+    ]
     for p in out.glob("*.png"):
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and p.stat().st_size > 10_000
     rows = list(csv.DictReader(open(out / "fusion_cases.csv")))

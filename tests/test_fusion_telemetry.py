@@ -10,13 +10,12 @@ import numpy as np
 import pytest
 import yaml
 
-from core.fusion import FusionParams
 from core.se3 import pose_from_transform, transform_inverse
-from gateway.config import ConfigError, default_config_path, parse_config
-from gateway.runtime.core_process import CoreLoop
-from gateway.ipc.mailbox import SharedSegment
 from gateway.bus.messages import fused_pose_message, fusion_message
+from gateway.config import ConfigError, default_config_path, parse_config
+from gateway.ipc.mailbox import SharedSegment
 from gateway.ipc.records import layout_for
+from gateway.runtime.core_process import CoreLoop
 from gateway.wiring import pipeline_params
 
 MS = 1_000_000
@@ -42,30 +41,49 @@ def test_fusion_defaults_are_table_1_of_P_IV():
 
 
 def test_fusion_config_reaches_the_core_parameters():
-    cfg = config(orientation="paper", N_min=100, N_max=2000, k_N=1e5, k_epsilon=2.0, t2=1.0, smoothing=False,
-                 epsilon_calib_orientation_deg=3.0, prefilter={"marker": {"alpha": 0.02}},
-                 gate={"enabled": False, "probability": 0.999, "max_consecutive": 3, "floor_m": 0.002})
+    cfg = config(
+        orientation="paper",
+        N_min=100,
+        N_max=2000,
+        k_N=1e5,
+        k_epsilon=2.0,
+        t2=1.0,
+        smoothing=False,
+        epsilon_calib_orientation_deg=3.0,
+        prefilter={"marker": {"alpha": 0.02}},
+        gate={"enabled": False, "probability": 0.999, "max_consecutive": 3, "floor_m": 0.002},
+    )
     data = cfg.model_dump(mode="json")
     data["loop"]["rate_hz"] = 500
     p = pipeline_params(parse_config(data, "<test>"))
     f = p.fusion
-    assert (f.orientation, f.N_min, f.N_max, f.k_N, f.k_epsilon, f.t2, f.smoothing) == ("paper", 100, 2000, 1e5,
-                                                                                       2.0, 1.0, False)
+    assert (f.orientation, f.N_min, f.N_max, f.k_N, f.k_epsilon, f.t2, f.smoothing) == (
+        "paper",
+        100,
+        2000,
+        1e5,
+        2.0,
+        1.0,
+        False,
+    )
     assert f.Ts == 0.002 and f.epsilon_calib_orientation == pytest.approx(math.radians(3.0))
     assert (f.gate, f.gate_probability, f.gate_max_consecutive, f.gate_floor_m) == (False, 0.999, 3, 0.002)
     marker = next(s for s in p.sources if s.name == "marker")
     assert marker.prefilter.alpha == 0.02 and marker.prefilter.orientation and not marker.prefilter.position
 
 
-@pytest.mark.parametrize("fusion,message", [
-    ({"N_min": 500, "N_max": 200}, "N_min (500) must not exceed N_max (200)"),
-    ({"orientation": "euler"}, "pipeline.fusion.orientation"),
-    ({"windw": 3}, "pipeline.fusion.windw: unknown key"),
-    ({"gate": {"probabilty": 0.9}}, "pipeline.fusion.gate.probabilty: unknown key"),
-    ({"prefilter": {"marker": {"alpha": 0.0}}}, "pipeline.fusion.prefilter.marker.alpha"),
-    ({"prefilter": {"camera": {"alpha": 0.1}}}, "pipeline.fusion.prefilter"),
-    ({"t1": 0.5, "t2": 0.2}, "t2 (0.2 s) must be after t1 (0.5 s)"),
-])
+@pytest.mark.parametrize(
+    "fusion,message",
+    [
+        ({"N_min": 500, "N_max": 200}, "N_min (500) must not exceed N_max (200)"),
+        ({"orientation": "euler"}, "pipeline.fusion.orientation"),
+        ({"windw": 3}, "pipeline.fusion.windw: unknown key"),
+        ({"gate": {"probabilty": 0.9}}, "pipeline.fusion.gate.probabilty: unknown key"),
+        ({"prefilter": {"marker": {"alpha": 0.0}}}, "pipeline.fusion.prefilter.marker.alpha"),
+        ({"prefilter": {"camera": {"alpha": 0.1}}}, "pipeline.fusion.prefilter"),
+        ({"t1": 0.5, "t2": 0.2}, "t2 (0.2 s) must be after t1 (0.5 s)"),
+    ],
+)
 def test_bad_fusion_config_is_refused_with_the_key(fusion, message):
     with pytest.raises(ConfigError) as exc:
         config(**fusion)

@@ -12,7 +12,7 @@ from core.fusion.window import HeldMean, SlidingSums, StampedWindow, sample_vari
 
 
 def direct(x: np.ndarray, n: int) -> tuple[float, float]:
-    w = x[len(x) - n:]
+    w = x[len(x) - n :]
     return float(w.mean()), float(w.var(ddof=1))
 
 
@@ -48,7 +48,7 @@ def test_a_million_samples_match_a_direct_recomputation_with_a_changing_window()
 def test_variance_is_never_negative_and_exactly_zero_for_a_constant():
     s = SlidingSums(2, 300)
     rng = np.random.default_rng(1)
-    for i in range(1500):
+    for _ in range(1500):
         s.push((0.123456789, 7.0 + 1e-13 * rng.standard_normal()))
         for n in (2, 7, 150, 300):
             assert s.mean_var(0, n)[2] == 0.0
@@ -116,10 +116,10 @@ def test_stamped_window_covers_the_samples_of_the_last_span_ticks():
 def test_held_mean_weights_each_value_by_the_ticks_it_was_held():
     h = HeldMean(1, 100)
     h.update(10, (1.0,))
-    h.update(13, (4.0,))       # 1.0 held for ticks 10, 11, 12
+    h.update(13, (4.0,))  # 1.0 held for ticks 10, 11, 12
     assert h.mean(14, 5) == pytest.approx([(1 + 1 + 1 + 4 + 4) / 5])
     assert h.mean(14, 100) == pytest.approx([(3 * 1 + 2 * 4) / 5])  # clipped to the start
-    h.update(14, (4.0,))       # a repeat is not a change
+    h.update(14, (4.0,))  # a repeat is not a change
     assert h.mean(20, 3) == pytest.approx([4.0])
     h.reset()
     assert h.empty

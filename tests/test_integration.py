@@ -5,12 +5,10 @@ from __future__ import annotations
 import os
 import signal
 import socket
-import statistics
 import time
 
 import numpy as np
 import pytest
-
 from harness import GatewayProcess, Probe, children_of, make_config, pid_alive, shm_entries
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(180)]
@@ -20,9 +18,21 @@ STARTUP_S = 60.0  # five Python processes importing numpy/scipy/zenoh on a loade
 # FUSED needs both sources through the fusion's initialisation phase (N_max = 4000 ticks, 4 s at
 # 1 kHz) after they first appear; until then the mode is the preferred single source.
 UP = {"MARKER_ONLY", "FUSED"}
-FUSION_FIELDS = {"t_ns": int, "mode": str, "state": str, "orientation": str, "variables": list, "sources": list,
-                 "contributing": list, "weights": dict, "variances": dict, "fused_variance": list,
-                 "window_lengths": list, "smoothing": list, "gate_rejections": dict}
+FUSION_FIELDS = {
+    "t_ns": int,
+    "mode": str,
+    "state": str,
+    "orientation": str,
+    "variables": list,
+    "sources": list,
+    "contributing": list,
+    "weights": dict,
+    "variances": dict,
+    "fused_variance": list,
+    "window_lengths": list,
+    "smoothing": list,
+    "gate_rejections": dict,
+}
 
 
 def _endpoint(data: dict) -> str:
@@ -37,14 +47,16 @@ def _wait_mode(probe: Probe, modes: set[str], timeout: float) -> dict:
     def check():
         h = probe.latest("health")
         return h if h and h["mode"] in modes else None
+
     return probe.wait_for(check, timeout, f"health.mode in {modes} (last: {probe.latest('health')})")
 
 
 @pytest.fixture(scope="module")
 def running(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("gw")
-    path, data = make_config(tmp, lambda d: d["zenoh"]["rates_hz"].update({"joints": 50, "tcp/marker": 100,
-                                                                            "health": 5}))
+    path, data = make_config(
+        tmp, lambda d: d["zenoh"]["rates_hz"].update({"joints": 50, "tcp/marker": 100, "health": 5})
+    )
     before = shm_entries()
     gw = GatewayProcess(path)
     probe = None
@@ -61,10 +73,17 @@ def running(tmp_path_factory):
 def test_publishes_every_state_key_with_the_documented_fields(running):
     gw, probe, data, _, _ = running
     keys = ("joints", "tcp/kinematic", "tcp/slam", "tcp/marker", "tcp/fused", "fusion")
-    probe.wait_for(lambda: all(probe.count(k) > 5 and (probe.latest(k).get("valid") is not False) for k in keys),
-                   20, "all state keys, valid")
-    for key, source in (("tcp/kinematic", "kinematic"), ("tcp/slam", "slam"), ("tcp/marker", "marker"),
-                        ("tcp/fused", "fused")):
+    probe.wait_for(
+        lambda: all(probe.count(k) > 5 and (probe.latest(k).get("valid") is not False) for k in keys),
+        20,
+        "all state keys, valid",
+    )
+    for key, source in (
+        ("tcp/kinematic", "kinematic"),
+        ("tcp/slam", "slam"),
+        ("tcp/marker", "marker"),
+        ("tcp/fused", "fused"),
+    ):
         msg = probe.latest(key)
         for field, kind in POSE_FIELDS.items():
             assert isinstance(msg[field], kind), (key, field, msg)
@@ -74,8 +93,11 @@ def test_publishes_every_state_key_with_the_documented_fields(running):
     joints = probe.latest("joints")
     assert joints["names"] == ["rotation", "lift", "tilt", "wrist1", "wrist2", "wrist3"]
     assert len(joints["positions"]) == 6 and joints["valid"] == [True] * 6
-    health = probe.wait_for(lambda: (h := probe.latest("health")) and all(
-        d["state"] == "OK" for d in h["drivers"].values()) and h, 20, "every driver OK")
+    health = probe.wait_for(
+        lambda: (h := probe.latest("health")) and all(d["state"] == "OK" for d in h["drivers"].values()) and h,
+        20,
+        "every driver OK",
+    )
     assert health["mode"] == "FUSED" and health["halt_reasons"] == [] and health["selected_source"] == "fused"
     assert set(health["drivers"]) == {"encoders", "slam", "marker", "valves"}
     for d in health["drivers"].values():
@@ -87,11 +109,13 @@ def test_publishes_every_state_key_with_the_documented_fields(running):
     assert isinstance(loop["overruns"], int) and loop["ticks"] > 100
     # On a loaded machine the camera's samples can come late and the slam source drop out for a
     # moment (mode SLAM_ONLY / MARKER_ONLY, then FUSED again): look at messages of a fused tick.
-    fused = probe.wait_for(lambda: (m := probe.latest("tcp/fused")) and m["state"] == "fused" and m, 10,
-                           "tcp/fused of a fused tick")
+    fused = probe.wait_for(
+        lambda: (m := probe.latest("tcp/fused")) and m["state"] == "fused" and m, 10, "tcp/fused of a fused tick"
+    )
     assert sorted(fused["contributing"]) == ["marker", "slam"]
-    fusion = probe.wait_for(lambda: (m := probe.latest("fusion")) and m["state"] == "fused" and m, 10,
-                            "fusion of a fused tick")
+    fusion = probe.wait_for(
+        lambda: (m := probe.latest("fusion")) and m["state"] == "fused" and m, 10, "fusion of a fused tick"
+    )
     for field, kind in FUSION_FIELDS.items():
         assert isinstance(fusion[field], kind), (field, fusion)
     assert fusion["mode"] == "FUSED" and fusion["state"] == "fused" and fusion["orientation"] == "so3"
@@ -102,14 +126,25 @@ def test_publishes_every_state_key_with_the_documented_fields(running):
     # the marker is far less noisy (0.5 mm, 0.05°) than the camera (3 mm, 0.3°): it dominates
     assert all(w > 0.8 for w in fusion["weights"]["marker"]), fusion["weights"]
     assert all(200 <= n <= 4000 for n in fusion["window_lengths"])
-    assert all(f <= min(fusion["variances"]["marker"][v], fusion["variances"]["slam"][v]) + 1e-18
-               for v, f in enumerate(fusion["fused_variance"]))
+    assert all(
+        f <= min(fusion["variances"]["marker"][v], fusion["variances"]["slam"][v]) + 1e-18
+        for v, f in enumerate(fusion["fused_variance"])
+    )
 
 
 def test_visual_estimates_agree_with_the_simulated_truth(running):
     _, probe, _, _, _ = running
-    probe.wait_for(lambda: probe.latest("sim/truth/tcp") and probe.latest("tcp/marker") and (
-        m := probe.latest("tcp/fused")) and m["valid"] and m["state"] == "fused", 10, "truth, marker and fused")
+    probe.wait_for(
+        lambda: (
+            probe.latest("sim/truth/tcp")
+            and probe.latest("tcp/marker")
+            and (m := probe.latest("tcp/fused"))
+            and m["valid"]
+            and m["state"] == "fused"
+        ),
+        10,
+        "truth, marker and fused",
+    )
     truth, marker = probe.latest("sim/truth/tcp"), probe.latest("tcp/marker")
     kin, fused = probe.latest("tcp/kinematic"), probe.latest("tcp/fused")
     # The crane moves at < 1 m/s; messages are within ~50 ms of each other.
@@ -123,8 +158,14 @@ def test_keys_arrive_at_their_configured_rates(running):
     _, probe, data, _, _ = running
     t0 = time.monotonic()
     time.sleep(3.0)
-    for key, rate in (("joints", 50), ("tcp/marker", 100), ("tcp/kinematic", 50), ("tcp/slam", 50),
-                      ("tcp/fused", 50), ("fusion", 10)):
+    for key, rate in (
+        ("joints", 50),
+        ("tcp/marker", 100),
+        ("tcp/kinematic", 50),
+        ("tcp/slam", 50),
+        ("tcp/fused", 50),
+        ("fusion", 10),
+    ):
         # Rates hold in the loop's own time (loop_t_ns of the tick): the io process may batch
         # its sends, so arrival times jitter while the stream's own clock does not.
         stamps = np.array([m["loop_t_ns"] for m in probe.since(key, t0)])
@@ -194,9 +235,13 @@ def test_halt_path_zeroes_the_valves(running):
     def driving():
         j = probe.latest("joints")
         return j if j["valves_enabled"] and any(abs(v) > 0.05 for v in j["valves"]) else None
+
     probe.wait_for(driving, 5, "valves driving towards the goto target")
-    probe.wait_for(lambda: (probe.latest("sim/truth/joints") or {}).get("valves_enabled"), 5,
-                   "the simulated valve controller enabled")
+    probe.wait_for(
+        lambda: (probe.latest("sim/truth/joints") or {}).get("valves_enabled"),
+        5,
+        "the simulated valve controller enabled",
+    )
 
     ok, reply = probe.query("sim/fault", {"stop_encoders": True, "stop_marker": True, "stop_camera": True})
     assert ok, reply
@@ -228,7 +273,8 @@ def test_losing_the_preferred_source_falls_back_then_halts(running):
         probe.query("sim/fault", {"invalid_marker": True})
         _wait_mode(probe, {"SLAM_ONLY"}, 3)
         assert probe.latest("tcp/marker")["valid"] is False or probe.wait_for(
-            lambda: probe.latest("tcp/marker")["valid"] is False, 2, "marker invalid")
+            lambda: probe.latest("tcp/marker")["valid"] is False, 2, "marker invalid"
+        )
         probe.query("sim/fault", {"stop_camera": True})
         h = _wait_mode(probe, {"HALT"}, 3)
         assert h["halt_reasons"] == ["no visual TCP source available"]
@@ -249,7 +295,10 @@ def test_a_crashed_child_is_detected_halted_and_restarted(running):
 
     def restarted():
         h = probe.latest("health")
-        return h if h["processes"]["camera"]["restarts"] == 1 and h["processes"]["camera"]["pid"] != camera_pid else None
+        return (
+            h if h["processes"]["camera"]["restarts"] == 1 and h["processes"]["camera"]["pid"] != camera_pid else None
+        )
+
     probe.wait_for(restarted, STARTUP_S, "camera restarted")
     _wait_mode(probe, {"FUSED"}, STARTUP_S)
     assert not pid_alive(camera_pid)
@@ -296,15 +345,19 @@ def test_core_death_zeroes_valves_and_exits_nonzero(tmp_path):
         sim_pid = probe.query("cmd/status")[1]["processes"]["sim"]["pid"]
         os.kill(core_pid, signal.SIGKILL)
         # The simulated valve controller sees the valves zeroed and disabled before the end.
-        last = probe.wait_for(lambda: (m := probe.latest("sim/truth/joints")) and not m["valves_enabled"] and m,
-                              3, "the device's last state: valves disabled")
+        last = probe.wait_for(
+            lambda: (m := probe.latest("sim/truth/joints")) and not m["valves_enabled"] and m,
+            3,
+            "the device's last state: valves disabled",
+        )
         assert last["valves"] == [0.0] * 6
         code = gw.proc.wait(timeout=30)
         assert code == 3, gw.log()[-3000:]
         assert "core process exited" in gw.log()
         assert not pid_alive(sim_pid)
-        assert not {e for e in shm_entries() - before
-                    if e.startswith(f"hdlr-{gw.pid}-") or e == data["sim"]["shm_name"]}
+        assert not {
+            e for e in shm_entries() - before if e.startswith(f"hdlr-{gw.pid}-") or e == data["sim"]["shm_name"]
+        }
     finally:
         if probe is not None:
             probe.close()
@@ -321,11 +374,12 @@ def test_systemd_ready_and_heartbeat_watchdog(tmp_path):
     received: list[str] = []
     try:
         deadline = time.monotonic() + STARTUP_S
-        while time.monotonic() < deadline and not (any("READY=1" in m for m in received)
-                                                    and sum("WATCHDOG=1" in m for m in received) >= 3):
+        while time.monotonic() < deadline and not (
+            any("READY=1" in m for m in received) and sum("WATCHDOG=1" in m for m in received) >= 3
+        ):
             try:
                 received.append(server.recv(4096).decode())
-            except socket.timeout:
+            except TimeoutError:
                 pass
         ready = [m for m in received if "READY=1" in m]
         assert ready, received
@@ -335,7 +389,7 @@ def test_systemd_ready_and_heartbeat_watchdog(tmp_path):
         try:
             while True:
                 received.append(server.recv(4096).decode())
-        except socket.timeout:
+        except TimeoutError:
             pass
         assert any("STOPPING=1" in m for m in received)
     finally:

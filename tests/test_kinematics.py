@@ -103,8 +103,7 @@ def fd_jacobian(chain, q, h=1e-6):
 def test_single_revolute_joint_swings_link_of_length_a_about_z_at_height_d():
     chain = DHChain([DHJoint("j", a=1.5, d=0.4)])
     T = chain.forward([0.3])
-    np.testing.assert_allclose(T[:3, 3], [1.5 * math.cos(0.3), 1.5 * math.sin(0.3), 0.4],
-                               atol=1e-15)
+    np.testing.assert_allclose(T[:3, 3], [1.5 * math.cos(0.3), 1.5 * math.sin(0.3), 0.4], atol=1e-15)
     np.testing.assert_allclose(T[:3, :3], Rz(0.3)[:3, :3], atol=1e-15)
     np.testing.assert_array_equal(T[3], [0, 0, 0, 1])
 
@@ -121,15 +120,13 @@ def test_planar_two_link_arm_matches_closed_form():
     chain = DHChain([DHJoint("shoulder", a=a1), DHJoint("elbow", a=a2)])
     for q1, q2 in [(0.0, 0.0), (0.4, -1.1), (2.5, 0.9), (-PI / 2, PI / 2)]:
         T = chain.forward([q1, q2])
-        expected = [a1 * math.cos(q1) + a2 * math.cos(q1 + q2),
-                    a1 * math.sin(q1) + a2 * math.sin(q1 + q2), 0.0]
+        expected = [a1 * math.cos(q1) + a2 * math.cos(q1 + q2), a1 * math.sin(q1) + a2 * math.sin(q1 + q2), 0.0]
         np.testing.assert_allclose(T[:3, 3], expected, atol=1e-14)
         np.testing.assert_allclose(T[:3, :3], Rz(q1 + q2)[:3, :3], atol=1e-14)
 
 
 def test_prismatic_joint_variable_extends_d_and_keeps_theta_constant():
-    chain = DHChain([DHJoint("boom", type=JointType.PRISMATIC, theta=PI / 2, a=0.5,
-                             d=0.2, offset=0.1)])
+    chain = DHChain([DHJoint("boom", type=JointType.PRISMATIC, theta=PI / 2, a=0.5, d=0.2, offset=0.1)])
     for q in (0.0, 0.75, 2.0):
         T = chain.forward([q])
         np.testing.assert_allclose(T[:3, 3], [0.0, 0.5, 0.3 + q], atol=1e-15)
@@ -138,36 +135,31 @@ def test_prismatic_joint_variable_extends_d_and_keeps_theta_constant():
 
 def test_revolute_then_prismatic_extension_boom_reaches_along_rotated_axis():
     # a slewing turret (alpha = pi/2 lays z1 horizontal), then a telescopic boom along z1
-    chain = DHChain([DHJoint("slew", alpha=PI / 2, d=1.0),
-                     DHJoint("extension", type="prismatic", theta=0.0, d=0.5)])
+    chain = DHChain([DHJoint("slew", alpha=PI / 2, d=1.0), DHJoint("extension", type="prismatic", theta=0.0, d=0.5)])
     # z1 (boom axis) = Rz(q1)·Rx(pi/2)·ez = (sin q1, -cos q1, 0)
     q1, ext = 0.6, 1.25
     T = chain.forward([q1, ext])
-    np.testing.assert_allclose(
-        T[:3, 3], [(0.5 + ext) * math.sin(q1), -(0.5 + ext) * math.cos(q1), 1.0], atol=1e-15)
+    np.testing.assert_allclose(T[:3, 3], [(0.5 + ext) * math.sin(q1), -(0.5 + ext) * math.cos(q1), 1.0], atol=1e-15)
 
 
 def test_offset_adds_to_revolute_joint_variable():
     with_offset = DHChain([DHJoint("tilt", a=1.0, offset=PI / 2)])
     without = DHChain([DHJoint("tilt", a=1.0)])
-    np.testing.assert_allclose(with_offset.forward([0.2]), without.forward([0.2 + PI / 2]),
-                               atol=1e-15)
+    np.testing.assert_allclose(with_offset.forward([0.2]), without.forward([0.2 + PI / 2]), atol=1e-15)
 
 
 def test_base_and_tcp_transforms_wrap_the_dh_product():
     base, tcp = rigid([0.1, 0.2, 0.3], [1, 2, 3]), rigid([-0.3, 0.0, 0.5], [0, 0, 0.4])
     plain = DHChain([DHJoint("j", a=1.0, alpha=0.4)])
     wrapped = DHChain([DHJoint("j", a=1.0, alpha=0.4)], T_base_root=base, T_last_tcp=tcp)
-    np.testing.assert_allclose(wrapped.forward([0.5]), base @ plain.forward([0.5]) @ tcp,
-                               atol=1e-14)
+    np.testing.assert_allclose(wrapped.forward([0.5]), base @ plain.forward([0.5]) @ tcp, atol=1e-14)
 
 
 # ----------------------------------------------------------- HIAB-like 6-joint chain
 def test_hiab_chain_matches_independent_dh_product(hiab):
     rng = np.random.default_rng(1)
     for q in rng.uniform(-PI, PI, size=(40, 6)):
-        np.testing.assert_allclose(hiab.forward(q), reference_forward(hiab_joints(), q),
-                                   atol=1e-13)
+        np.testing.assert_allclose(hiab.forward(q), reference_forward(hiab_joints(), q), atol=1e-13)
 
 
 def test_hiab_chain_with_base_and_tcp_matches_independent_dh_product():
@@ -175,8 +167,8 @@ def test_hiab_chain_with_base_and_tcp_matches_independent_dh_product():
     rng = np.random.default_rng(2)
     for q in rng.uniform(-PI, PI, size=(40, 6)):
         np.testing.assert_allclose(
-            chain.forward(q), reference_forward(hiab_joints(), q, HIAB_BASE, HIAB_TCP),
-            atol=1e-13)
+            chain.forward(q), reference_forward(hiab_joints(), q, HIAB_BASE, HIAB_TCP), atol=1e-13
+        )
 
 
 def test_hiab_chain_at_zero_has_hand_computed_tcp(hiab):
@@ -243,9 +235,14 @@ def test_hiab_jacobian_equals_central_finite_differences(with_frames):
 
 
 def test_jacobian_of_prismatic_joint_is_its_axis_with_no_angular_part():
-    chain = DHChain([DHJoint("slew", alpha=PI / 2, d=1.0),
-                     DHJoint("extension", type="prismatic", a=0.3, d=0.5),
-                     DHJoint("tip", a=0.4)], T_last_tcp=rigid([0, 0.2, 0], [0.1, 0, 0.2]))
+    chain = DHChain(
+        [
+            DHJoint("slew", alpha=PI / 2, d=1.0),
+            DHJoint("extension", type="prismatic", a=0.3, d=0.5),
+            DHJoint("tip", a=0.4),
+        ],
+        T_last_tcp=rigid([0, 0.2, 0], [0.1, 0, 0.2]),
+    )
     q = np.array([0.6, 1.2, -0.4])
     J = chain.jacobian(q)
     np.testing.assert_allclose(J[3:, 1], 0.0, atol=0)
@@ -258,27 +255,34 @@ def test_jacobian_of_planar_arm_matches_closed_form():
     chain = DHChain([DHJoint("shoulder", a=a1), DHJoint("elbow", a=a2)])
     q1, q2 = 0.4, -1.1
     s1, c1, s12, c12 = math.sin(q1), math.cos(q1), math.sin(q1 + q2), math.cos(q1 + q2)
-    expected = np.array([[-a1 * s1 - a2 * s12, -a2 * s12],
-                         [a1 * c1 + a2 * c12, a2 * c12],
-                         [0, 0], [0, 0], [0, 0], [1, 1]])
+    expected = np.array(
+        [[-a1 * s1 - a2 * s12, -a2 * s12], [a1 * c1 + a2 * c12, a2 * c12], [0, 0], [0, 0], [0, 0], [1, 1]]
+    )
     np.testing.assert_allclose(chain.jacobian([q1, q2]), expected, atol=1e-14)
 
 
 # ------------------------------------------------------------- random DH property tests
 joint_strategy = st.builds(
     lambda k, typ, alpha, a, theta, d, offset: DHJoint(
-        f"j{k}", type=typ, alpha=alpha, a=a, theta=theta, d=d, offset=offset),
-    st.integers(0, 10**6), st.sampled_from(list(JointType)),
-    st.floats(-PI, PI), st.floats(-3, 3), st.floats(-PI, PI), st.floats(-3, 3),
-    st.floats(-1, 1))
+        f"j{k}", type=typ, alpha=alpha, a=a, theta=theta, d=d, offset=offset
+    ),
+    st.integers(0, 10**6),
+    st.sampled_from(list(JointType)),
+    st.floats(-PI, PI),
+    st.floats(-3, 3),
+    st.floats(-PI, PI),
+    st.floats(-3, 3),
+    st.floats(-1, 1),
+)
 
 
 @st.composite
 def chain_and_q(draw):
     n = draw(st.integers(1, 8))
-    joints = [DHJoint(f"j{i}", **{f: getattr(j, f) for f in
-                                   ("type", "alpha", "a", "theta", "d", "offset")})
-              for i, j in enumerate(draw(st.lists(joint_strategy, min_size=n, max_size=n)))]
+    joints = [
+        DHJoint(f"j{i}", **{f: getattr(j, f) for f in ("type", "alpha", "a", "theta", "d", "offset")})
+        for i, j in enumerate(draw(st.lists(joint_strategy, min_size=n, max_size=n)))
+    ]
     q = np.array(draw(st.lists(st.floats(-PI, PI), min_size=n, max_size=n)))
     return joints, q
 
@@ -324,8 +328,7 @@ def test_chains_of_zero_or_nine_joints_raise_naming_the_count(n):
 
 
 # ------------------------------------------------------------------ input validation
-@pytest.mark.parametrize("q", [np.zeros(5), np.zeros(7), np.zeros((3, 5)), 0.0,
-                               np.zeros((6, 1))])
+@pytest.mark.parametrize("q", [np.zeros(5), np.zeros(7), np.zeros((3, 5)), 0.0, np.zeros((6, 1))])
 def test_wrong_joint_vector_shape_raises_naming_expected_shape(hiab, q):
     for method in (hiab.forward, hiab.frames, hiab.jacobian, hiab.within_limits):
         with pytest.raises(ValueError, match=r"expected shape \(6,\) or \(\.\.\., 6\)"):
@@ -375,16 +378,15 @@ def test_duplicate_joint_names_raise():
 def test_non_rigid_base_transform_raises():
     bad = np.eye(4)
     bad[0, 0] = 2.0
-    with pytest.raises(ValueError, match="T_base_root: rotation part"):
+    with pytest.raises(ValueError, match="T_base_root must be a rigid transform .*det R = 2.000"):
         DHChain([DHJoint("a")], T_base_root=bad)
-    with pytest.raises(ValueError, match="T_last_tcp: expected shape \\(4, 4\\)"):
+    with pytest.raises(ValueError, match="T_last_tcp must be a rigid transform .*expected a 4x4 matrix"):
         DHChain([DHJoint("a")], T_last_tcp=np.eye(3))
 
 
 # ---------------------------------------------------------------- limits and copies
 def test_within_limits_is_inclusive_and_vectorised():
-    chain = DHChain([DHJoint("a", lower=-1.0, upper=1.0),
-                     DHJoint("b", type="prismatic", lower=0.0, upper=2.0)])
+    chain = DHChain([DHJoint("a", lower=-1.0, upper=1.0), DHJoint("b", type="prismatic", lower=0.0, upper=2.0)])
     assert chain.within_limits([1.0, 0.0]) is True
     assert chain.within_limits([1.0 + 1e-9, 0.0]) is False
     assert chain.within_limits([0.0, -1e-9]) is False
@@ -401,12 +403,9 @@ def test_with_joints_keeps_base_and_tcp_and_leaves_original_unchanged():
     chain = DHChain(hiab_joints(), T_base_root=HIAB_BASE, T_last_tcp=HIAB_TCP)
     q = np.array([0.1, 0.2, 0.3, 0.4, 0.5, 0.6])
     before = chain.forward(q)
-    true_joints = [DHJoint(j.name, j.type, j.alpha, j.a * 1.01, j.theta, j.d, j.offset)
-                   for j in hiab_joints()]
+    true_joints = [DHJoint(j.name, j.type, j.alpha, j.a * 1.01, j.theta, j.d, j.offset) for j in hiab_joints()]
     sim = chain.with_joints(true_joints)
-    np.testing.assert_allclose(sim.forward(q),
-                               reference_forward(true_joints, q, HIAB_BASE, HIAB_TCP),
-                               atol=1e-13)
+    np.testing.assert_allclose(sim.forward(q), reference_forward(true_joints, q, HIAB_BASE, HIAB_TCP), atol=1e-13)
     assert not np.allclose(sim.forward(q), before)
     np.testing.assert_array_equal(chain.forward(q), before)
     np.testing.assert_array_equal(sim.T_base_root, HIAB_BASE)

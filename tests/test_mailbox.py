@@ -37,20 +37,38 @@ JOIN_S = 30.0  # generous bound on a child's life; a healthy one ends in about a
 # --------------------------------------------------------------------------- record types
 N_POS = 24
 NESTED = np.dtype([("a", "i8"), ("b", "f8", (4,))])
-COUNTER = np.dtype([
-    ("t_ns", "i8"),
-    ("positions", "f8", (N_POS,)),
-    ("nested", NESTED),
-    ("flags", "u4", (3,)),
-    ("count", "u8"),
-])
-EVERY_TYPE = np.dtype([
-    ("i1", "i1"), ("u1", "u1"), ("i2", "i2"), ("u2", "u2"), ("i4", "i4"), ("u4", "u4"),
-    ("i8", "i8"), ("u8", "u8"), ("f4", "f4"), ("f8", "f8"), ("c16", "c16"), ("b", "?"),
-    ("s", "S16"),
-    ("vec", "f8", (3,)), ("mat", "f8", (4, 4)), ("ints", "i4", (2, 3)), ("bools", "?", (5,)),
-    ("nested", NESTED), ("nested_arr", NESTED, (2,)),
-])
+COUNTER = np.dtype(
+    [
+        ("t_ns", "i8"),
+        ("positions", "f8", (N_POS,)),
+        ("nested", NESTED),
+        ("flags", "u4", (3,)),
+        ("count", "u8"),
+    ]
+)
+EVERY_TYPE = np.dtype(
+    [
+        ("i1", "i1"),
+        ("u1", "u1"),
+        ("i2", "i2"),
+        ("u2", "u2"),
+        ("i4", "i4"),
+        ("u4", "u4"),
+        ("i8", "i8"),
+        ("u8", "u8"),
+        ("f4", "f4"),
+        ("f8", "f8"),
+        ("c16", "c16"),
+        ("b", "?"),
+        ("s", "S16"),
+        ("vec", "f8", (3,)),
+        ("mat", "f8", (4, 4)),
+        ("ints", "i4", (2, 3)),
+        ("bools", "?", (5,)),
+        ("nested", NESTED),
+        ("nested_arr", NESTED, (2,)),
+    ]
+)
 
 
 def every_type_value(seed: int) -> np.ndarray:
@@ -162,6 +180,7 @@ def _ring_layout(capacity: int, dtype=COUNTER) -> SegmentLayout:
 
 # --------------------------------------------------------------------------- children
 # Module-level so that spawn children can import them.
+
 
 def _slot_writer(name: str, started, stop) -> None:
     """Writes COUNTER records 1, 2, 3, ... as fast as it can, cycling through every write
@@ -792,8 +811,9 @@ def test_independent_process_attaching_and_exiting_keeps_the_segment(shm_name):
     )
     with SharedSegment(_slot_layout(), name=name, create=True) as seg:
         seg.slot("s").write_record(counter_record(20))
-        res = subprocess.run([sys.executable, "-c", code, name, str(REPO)],
-                             capture_output=True, text=True, timeout=JOIN_S)
+        res = subprocess.run(
+            [sys.executable, "-c", code, name, str(REPO)], capture_output=True, text=True, timeout=JOIN_S
+        )
         assert res.returncode == 0, res.stderr
         assert "leaked" not in res.stderr, res.stderr
         assert os.path.exists(_shm_path(name))

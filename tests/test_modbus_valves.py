@@ -15,11 +15,11 @@ import time
 import numpy as np
 import pytest
 from pydantic import ValidationError
+from valve_rig import DeviceProcess, FakeCore, free_port, run_async, wait_until, zero_and_disabled
 
 from drivers.base import HealthState
 from drivers.modbus_valves import ModbusValves, ModbusValvesConfig, register_runs
 from drivers.valve_link import fractions_resolution
-from valve_rig import DeviceProcess, FakeCore, free_port, run_async, wait_until, zero_and_disabled
 
 JOINTS = ("rotation", "lift", "tilt", "wrist1", "wrist2", "wrist3")
 COMMAND_TIMEOUT_S = 0.050
@@ -30,9 +30,18 @@ MARGIN_S = 0.150  # scheduling slack on a loaded two-core CI machine
 def driver_block(port: int = 1502, **over) -> dict:
     channels = [{"address": 2 + i, "joint": JOINTS[i]} for i in range(6)]
     channels[2].update(full_scale=1000, invert=True)  # a coarser, reversed channel
-    block = {"type": "modbus_valves", "host": "127.0.0.1", "port": port, "unit_id": 1, "rate_hz": 200,
-             "connect_timeout_ms": 500, "request_timeout_ms": 50, "reconnect_min_ms": 50,
-             "reconnect_max_ms": 400, "channels": channels}
+    block = {
+        "type": "modbus_valves",
+        "host": "127.0.0.1",
+        "port": port,
+        "unit_id": 1,
+        "rate_hz": 200,
+        "connect_timeout_ms": 500,
+        "request_timeout_ms": 50,
+        "reconnect_min_ms": 50,
+        "reconnect_max_ms": 400,
+        "channels": channels,
+    }
     block.update(over)
     return block
 
@@ -79,7 +88,9 @@ def scenario(body, port_of=lambda dev: dev.port, **driver_over):
                 await drv.stop()
                 await core.stop()
                 core.close()
+
         return main
+
     return make
 
 
@@ -112,6 +123,7 @@ def test_start_refuses_a_channel_count_that_differs_from_the_command():
                 await drv.start()
         finally:
             core.close()
+
     run_async(main)
 
 
@@ -136,11 +148,13 @@ def test_commands_reach_the_controller_within_the_scaling_resolution(device):
         rate = (drv.counters["writes"] - w0) / (time.monotonic() - t0)
         assert 0.4 * 200 <= rate <= 1.1 * 200, rate
         assert drv.counters["link_errors"] == 0 and drv.counters["rejected"] == 0
+
     run_async(scenario(body)(device))
 
 
 def test_valve_commands_move_the_plant():
     with DeviceProcess("modbus", driver_block(), DEVICE_CFG, port=0, with_plant=True) as dev:
+
         async def body(core, device, drv):
             q0 = await asyncio.to_thread(device.plant_q)
             await driving(core, device, drv, valves=[0.0, 0.5, 0.0, 0.0, 0.0, 0.0])
@@ -154,6 +168,7 @@ def test_valve_commands_move_the_plant():
             assert np.all(np.abs(np.delete(moved, 1)) < 0.01), moved
             core.command(np.zeros(6), enabled=False)
             await wait_until(lambda: zero_and_disabled(device.outputs()), 1.0, "outputs off")
+
         run_async(scenario(body)(dev))
 
 
@@ -166,6 +181,7 @@ def test_halt_disabled_command_zeroes_and_clears_enable_within_command_timeout(d
         assert took <= COMMAND_TIMEOUT_S + MARGIN_S, f"zero after {took * 1e3:.0f} ms"
         await wait_until(lambda: drv.health().detail == "outputs zero: disabled", 1.0, "health says why")
         assert drv.outputs_safe and drv.output_path_ok and drv.health().state == HealthState.OK
+
     run_async(scenario(body)(device))
 
 
@@ -180,6 +196,7 @@ def test_stale_command_zeroes_outputs_once_older_than_command_timeout(device):
         await wait_until(lambda: drv.health().detail == "outputs zero: core command stale", 1.0, "health says why")
         core.frozen = False
         await wait_until(lambda: drv.health().detail == "driving", 2.0, "driving again when fresh")
+
     run_async(scenario(body)(device))
 
 
@@ -193,6 +210,7 @@ def test_core_lost_force_safe_and_safe_state_zero_outputs_at_once(device):
         await asyncio.sleep(0.1)
         assert zero_and_disabled(await device.aoutputs())
         assert drv.health().detail == "outputs zero: core process lost"
+
     run_async(scenario(body)(device))
 
 
@@ -202,6 +220,7 @@ def test_non_finite_command_is_never_written(device):
         core.command([0.2, np.nan, 0, 0, 0, 0], enabled=True)
         await wait_until(lambda: zero_and_disabled(device.outputs()), 2.0, "outputs zero on NaN")
         await wait_until(lambda: drv.health().detail == "outputs zero: command not finite", 1.0, "health says why")
+
     run_async(scenario(body)(device))
 
 
@@ -220,6 +239,7 @@ def test_stop_leaves_outputs_zero_and_disabled(device):
             await drv.stop()
             await core.stop()
             core.close()
+
     run_async(main)
 
 
@@ -273,6 +293,7 @@ def test_driver_stall_trips_the_controller_watchdog_then_recovers(device):
         assert drv.counters["watchdog_trips_seen"] >= 1
         await wait_until(lambda: drv.health().detail == "driving", 1.0, "health back to driving")
         assert drv.output_path_ok and drv.health().state == HealthState.OK
+
     run_async(scenario(body)(device))
 
 
@@ -290,8 +311,11 @@ def test_fault_gives_documented_health_output_path_down_and_recovers(device, fau
     async def body(core, device, drv):
         await driving(core, device, drv)
         await device.aset_fault(fault, True)
-        await wait_until(lambda: FAULT_HEALTH[fault] in drv.health().detail, 3.0,
-                         f"health for {fault} (last: {drv.health().detail!r})")
+        await wait_until(
+            lambda: FAULT_HEALTH[fault] in drv.health().detail,
+            3.0,
+            f"health for {fault} (last: {drv.health().detail!r})",
+        )
         assert drv.health().state == HealthState.FAULT and not drv.output_path_ok
         # The valves are zero within the controller's watchdog time whatever the fault.
         took = await wait_until(lambda: zero_and_disabled(device.outputs()), 2.0, "outputs zero")
@@ -301,11 +325,13 @@ def test_fault_gives_documented_health_output_path_down_and_recovers(device, fau
         if fault in ("reject_writes", "controller_fault"):
             await wait_until(lambda: drv.outputs_safe, 1.0, "outputs known safe from the status read back")
         await device.aset_fault(fault, False)
-        await wait_until(lambda: drv.health().detail == "driving", 3.0,
-                         f"recovery after {fault} (last: {drv.health().detail!r})")
+        await wait_until(
+            lambda: drv.health().detail == "driving", 3.0, f"recovery after {fault} (last: {drv.health().detail!r})"
+        )
         assert drv.output_path_ok and drv.health().state == HealthState.OK
         out = await device.aoutputs()
         assert out.enabled and np.allclose(out.valves, COMMAND, atol=1e-3)
+
     run_async(scenario(body)(device))
 
 
@@ -330,6 +356,7 @@ def test_unreachable_controller_is_a_fault_with_backoff_then_connects():
             await drv.stop()
             await core.stop()
             core.close()
+
     run_async(main)
 
 
@@ -343,4 +370,5 @@ def test_register_map_the_controller_lacks_fails_start_with_a_clear_error(device
             assert drv._client is None
         finally:
             core.close()
+
     run_async(main)

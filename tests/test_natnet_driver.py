@@ -12,10 +12,10 @@ from typing import Any
 
 import numpy as np
 import pytest
+from harness import free_udp_ports
 
 from drivers.base import DriverContext, HealthState
 from drivers.natnet import NatNetConfig, NatNetMarker
-from harness import free_udp_ports
 from sim_drivers.natnet_server import WAND_POSITION, MovingPose, serve_standalone
 
 pytestmark = pytest.mark.timeout(60)
@@ -39,8 +39,13 @@ class ServerProcess:
     """The simulated Motive in a spawned process, steered through a pipe."""
 
     def __init__(self, ports: tuple[int, int], **cfg: Any) -> None:
-        self.cfg = {"command_port": ports[0], "data_port": ports[1], "position_noise_m": 0.0,
-                    "orientation_noise_deg": 0.0, **cfg}
+        self.cfg = {
+            "command_port": ports[0],
+            "data_port": ports[1],
+            "position_noise_m": 0.0,
+            "orientation_noise_deg": 0.0,
+            **cfg,
+        }
         self.conn, child = SPAWN.Pipe()
         self.proc = SPAWN.Process(target=serve_standalone, args=(self.cfg, child, 50.0), daemon=True)
         self.proc.start()
@@ -78,9 +83,17 @@ def motive(ports: tuple[int, int], **cfg: Any):
 
 
 def make_driver(ports: tuple[int, int], mailbox: Mailbox, **cfg: Any) -> NatNetMarker:
-    config = NatNetConfig.model_validate({"type": "natnet", "server_address": "127.0.0.1",
-                                          "local_address": "127.0.0.1", "command_port": ports[0],
-                                          "data_port": ports[1], "rigid_body": "boom_tip", **cfg})
+    config = NatNetConfig.model_validate(
+        {
+            "type": "natnet",
+            "server_address": "127.0.0.1",
+            "local_address": "127.0.0.1",
+            "command_port": ports[0],
+            "data_port": ports[1],
+            "rigid_body": "boom_tip",
+            **cfg,
+        }
+    )
     return NatNetMarker(config, DriverContext("marker", output=mailbox, logger=logging.getLogger("test.natnet")))
 
 
@@ -125,8 +138,9 @@ def test_simulator_to_driver_round_trip(ports, version):
                 p_true, q_true = trajectory.at(t_ns)
                 assert valid
                 errors.append(np.linalg.norm(np.asarray(f["position"]) - p_true))
-                errors_at_receipt.append(np.linalg.norm(np.asarray(f["position"])
-                                                        - trajectory.at(t_ns + f["latency_ns"])[0]))
+                errors_at_receipt.append(
+                    np.linalg.norm(np.asarray(f["position"]) - trajectory.at(t_ns + f["latency_ns"])[0])
+                )
                 angles.append(2 * np.arccos(min(1.0, abs(float(np.dot(f["quaternion"], q_true))))))
                 assert 5e6 <= f["latency_ns"] <= 500e6  # latency_ms 5 (+ a frame period, + scheduling)
                 assert 0.0 < f["quality"] < 0.001  # Motive's mean error, sim mean 0.5 mm
@@ -153,8 +167,11 @@ def test_rigid_body_chosen_by_name_or_id_through_modeldef(ports):
     wand, by_id, missing = Mailbox(), Mailbox(), Mailbox()
 
     async def run() -> None:
-        drivers = [make_driver(ports, wand, rigid_body="wand"), make_driver(ports, by_id, rigid_body=1),
-                   make_driver(ports, missing, rigid_body="boom_tip_2")]
+        drivers = [
+            make_driver(ports, wand, rigid_body="wand"),
+            make_driver(ports, by_id, rigid_body=1),
+            make_driver(ports, missing, rigid_body="boom_tip_2"),
+        ]
         for d in drivers:
             await d.start()
         try:
@@ -274,8 +291,9 @@ def test_keepalives_keep_the_unicast_stream_and_a_silent_client_is_dropped(ports
         await a.start()
         await b.start()
         try:
-            await wait_for(lambda: a.health().state == HealthState.OK and b.health().state == HealthState.OK, 10,
-                           "drivers OK")
+            await wait_for(
+                lambda: a.health().state == HealthState.OK and b.health().state == HealthState.OK, 10, "drivers OK"
+            )
             t0 = time.monotonic_ns()
             await wait_for(lambda: b.health().counters["reconnects"] >= 1, 6, "the silent driver dropped")
             await asyncio.sleep(max(0.0, 3.5 - (time.monotonic_ns() - t0) / 1e9))
@@ -313,8 +331,9 @@ def test_occlusions_and_lost_frames_are_counted(ports):
         assert c["dropped"] > 5 and abs(c["dropped"] - stats["frames_dropped"]) <= 3
         assert len(mailbox.samples) == c["frames"] - c["missing_body"]
 
-    with motive(ports, natnet_version="4.1", occlusion_probability=0.05, occlusion_frames=2,
-                drop_probability=0.05, seed=3) as server:
+    with motive(
+        ports, natnet_version="4.1", occlusion_probability=0.05, occlusion_frames=2, drop_probability=0.05, seed=3
+    ) as server:
         asyncio.run(run(server))
 
 
@@ -349,8 +368,13 @@ def _feed(drv: NatNetMarker, msg: Any, version: str | None = "3.0", addr: str = 
 def _frame(number: int, position=(1.0, 2.0, 3.0), params: int = 1, mid: int = 1000, transmit: int = 21000):
     from drivers.natnet_protocol import FrameOfData, RigidBody
 
-    return FrameOfData(number, rigid_bodies=(RigidBody(2, position, (0.0, 0.0, 0.0, 1.0), 0.0004, params),),
-                       camera_mid_exposure=mid, camera_data_received=mid, transmit=transmit)
+    return FrameOfData(
+        number,
+        rigid_bodies=(RigidBody(2, position, (0.0, 0.0, 0.0, 1.0), 0.0004, params),),
+        camera_mid_exposure=mid,
+        camera_data_received=mid,
+        transmit=transmit,
+    )
 
 
 def _server_info(version=(3, 0)):
@@ -422,15 +446,16 @@ def test_embedded_simulation_serves_the_plants_rigid_body_and_follows_its_fault_
     import threading
 
     import yaml
+    from harness import DEFAULT_YAML
 
     from gateway.config import parse_config
     from gateway.runtime.sim_process import Simulation
-    from harness import DEFAULT_YAML
 
     data = yaml.safe_load(DEFAULT_YAML.read_text())
     data["sim"]["shm_name"] = f"hdlr-test-natnet-{os.getpid()}-{ports[0]}"
-    data["sim"]["natnet"].update({"command_port": ports[0], "data_port": ports[1], "position_noise_m": 0.0,
-                                  "orientation_noise_deg": 0.0})
+    data["sim"]["natnet"].update(
+        {"command_port": ports[0], "data_port": ports[1], "position_noise_m": 0.0, "orientation_noise_deg": 0.0}
+    )
     sim = Simulation(parse_config(data, "<test>"))
     assert sim.uses_natnet()
     thread = threading.Thread(target=sim.run, kwargs={"duration_s": 30.0}, daemon=True)

@@ -9,12 +9,12 @@ import struct
 from pathlib import Path
 
 import pytest
+from harness import free_udp_ports
 
 from drivers.natnet_protocol import FrameOfData, RigidBody, Version, encode_packet
 from gateway.cli import natnet as natnet_cli
 from gateway.tools.pcapng import CaptureError, PcapngWriter, read_udp
-from harness import free_udp_ports
-from sim_drivers.natnet_server import NatNetServer, NatNetServerConfig, MovingPose
+from sim_drivers.natnet_server import MovingPose, NatNetServer, NatNetServerConfig
 
 TESTDATA = Path(__file__).resolve().parent / "data" / "natnet"  # real Motive captures, see its README.md
 
@@ -33,9 +33,13 @@ def run_dump(capsys, *args: str) -> tuple[int, list[dict], str]:
 
 
 REAL_FRAME = {"frame_number": 162734, "timestamp": pytest.approx(1356.117, abs=1e-3)}
-REAL_BODY = {"id": 2, "position": pytest.approx([0.1744466, 1.4471314, -0.7343040], abs=1e-7),
-             "quaternion": pytest.approx([-0.05459423, 0.5099482, 0.04370357, -0.8573577], abs=1e-7),
-             "mean_error": pytest.approx(0.0005152203, rel=1e-6), "tracking_valid": True}
+REAL_BODY = {
+    "id": 2,
+    "position": pytest.approx([0.1744466, 1.4471314, -0.7343040], abs=1e-7),
+    "quaternion": pytest.approx([-0.05459423, 0.5099482, 0.04370357, -0.8573577], abs=1e-7),
+    "mean_error": pytest.approx(0.0005152203, rel=1e-6),
+    "tracking_valid": True,
+}
 
 
 def test_dump_of_a_raw_frame_guesses_the_version(capsys):
@@ -109,8 +113,13 @@ def handmade_pcapng(packets: list[tuple[float, str, int, str, int, bytes]], big_
 
 def test_dump_of_a_pcapng_written_by_the_test(tmp_path, capsys):
     motive, client = ("192.168.1.10", 1511), ("192.168.1.2", 50123)
-    moved = FrameOfData(162735, rigid_bodies=(RigidBody(2, (0.5, 1.0, -0.25), (0.0, 0.0, 0.0, 1.0), 0.001, 0),),
-                        camera_mid_exposure=0, camera_data_received=0, transmit=3312787)
+    moved = FrameOfData(
+        162735,
+        rigid_bodies=(RigidBody(2, (0.5, 1.0, -0.25), (0.0, 0.0, 0.0, 1.0), 0.001, 0),),
+        camera_mid_exposure=0,
+        camera_data_received=0,
+        transmit=3312787,
+    )
     packets = [
         (1.0, motive[0], 1510, client[0], client[1], capture("serverinfo_packet_v3.bin").read_bytes()),
         (1.1, motive[0], 1510, client[0], client[1], capture("modeldef_packet_v3.bin").read_bytes()),
@@ -126,9 +135,14 @@ def test_dump_of_a_pcapng_written_by_the_test(tmp_path, capsys):
         assert [f["frame_number"] for f in frames] == [162734, 162735]
         assert frames[0]["rigid_bodies"] == [{**REAL_BODY, "name": "RaceQuad"}]
         assert frames[0]["t_capture"] == pytest.approx(1.2) and frames[0]["src"] == "192.168.1.10:1511"
-        assert frames[1]["rigid_bodies"][0] == {"id": 2, "name": "RaceQuad", "position": [0.5, 1.0, -0.25],
-                                                "quaternion": [0.0, 0.0, 0.0, 1.0],
-                                                "mean_error": pytest.approx(0.001), "tracking_valid": False}
+        assert frames[1]["rigid_bodies"][0] == {
+            "id": 2,
+            "name": "RaceQuad",
+            "position": [0.5, 1.0, -0.25],
+            "quaternion": [0.0, 0.0, 0.0, 1.0],
+            "mean_error": pytest.approx(0.001),
+            "tracking_valid": False,
+        }
         assert frames[1]["latency_ms"] == pytest.approx(1000.0)
         assert "4 packets: 2 frames, 0 malformed, 2 other" in err  # the mDNS packet is not on 1510/1511
     code, frames, _ = run_dump(capsys, "--count", "1", str(path))
@@ -142,8 +156,10 @@ def test_pcapng_writer_and_reader_agree_and_fragments_are_reassembled(tmp_path):
     w.write_udp(5.5, ("127.0.0.1", 1511), ("127.0.0.1", 40000), payload)
     # The same datagram in two IPv4 fragments, the second first.
     udp = struct.pack(">HHHH", 1511, 40000, 8 + 3000, 0) + payload[:3000]
-    head = lambda flags_off, n: struct.pack(">BBHHHBBH4s4s", 0x45, 0, 20 + n, 77, flags_off, 64, 17, 0,
-                                            b"\x7f\0\0\x01", b"\x7f\0\0\x01")
+
+    def head(flags_off: int, n: int) -> bytes:
+        return struct.pack(">BBHHHBBH4s4s", 0x45, 0, 20 + n, 77, flags_off, 64, 17, 0, b"\x7f\0\0\x01", b"\x7f\0\0\x01")
+
     eth = b"\0" * 12 + b"\x08\x00"
     first, second = udp[:1480], udp[1480:]
     w.write_frame(6.0, eth + head(1480 // 8, len(second)) + second)
@@ -151,7 +167,9 @@ def test_pcapng_writer_and_reader_agree_and_fragments_are_reassembled(tmp_path):
     buf.seek(0)
     got = list(read_udp(buf))
     assert [(d.t_s, d.src, d.dst, len(d.payload)) for d in got] == [
-        (5.5, ("127.0.0.1", 1511), ("127.0.0.1", 40000), 5120), (6.1, ("127.0.0.1", 1511), ("127.0.0.1", 40000), 3000)]
+        (5.5, ("127.0.0.1", 1511), ("127.0.0.1", 40000), 5120),
+        (6.1, ("127.0.0.1", 1511), ("127.0.0.1", 40000), 3000),
+    ]
     assert got[0].payload == payload and got[1].payload == payload[:3000]
 
 
@@ -170,8 +188,9 @@ def test_dump_live_from_the_simulated_motive(capsys):
     command_port, data_port = free_udp_ports(2)
     cfg = NatNetServerConfig(command_port=command_port, data_port=data_port, natnet_version="4.1")
     with NatNetServer(cfg, MovingPose()):
-        code, frames, err = run_dump(capsys, "--live", f"127.0.0.1:{command_port}", "--local", "127.0.0.1",
-                                     "--count", "5", "--duration", "10")
+        code, frames, err = run_dump(
+            capsys, "--live", f"127.0.0.1:{command_port}", "--local", "127.0.0.1", "--count", "5", "--duration", "10"
+        )
     assert code == 0, err
     assert len(frames) == 5
     numbers = [f["frame_number"] for f in frames]

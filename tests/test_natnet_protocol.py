@@ -14,11 +14,42 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from drivers.natnet_protocol import (
-    Asset, AssetDescription, AssetMarker, AssetRigidBody, AnalogDevice, CameraDescription, Connect, Control,
-    DeviceDescription, EchoRequest, EchoResponse, ForcePlateDescription, FrameOfData, LabeledMarker,
-    MarkerDescription, MarkerSet, MarkerSetDescription, MessageId, MessageString, ModelDef, NatNetDecodeError,
-    Request, Response, RigidBody, RigidBodyDescription, RigidBodyMarker, RigidBodyMarkerDescription, ServerInfo,
-    Skeleton, SkeletonDescription, UnknownDescription, UnknownMessage, Version, decode_packet, encode_packet)
+    AnalogDevice,
+    Asset,
+    AssetDescription,
+    AssetMarker,
+    AssetRigidBody,
+    CameraDescription,
+    Connect,
+    Control,
+    DeviceDescription,
+    EchoRequest,
+    EchoResponse,
+    ForcePlateDescription,
+    FrameOfData,
+    LabeledMarker,
+    MarkerDescription,
+    MarkerSet,
+    MarkerSetDescription,
+    MessageId,
+    MessageString,
+    ModelDef,
+    NatNetDecodeError,
+    Request,
+    Response,
+    RigidBody,
+    RigidBodyDescription,
+    RigidBodyMarker,
+    RigidBodyMarkerDescription,
+    ServerInfo,
+    Skeleton,
+    SkeletonDescription,
+    UnknownDescription,
+    UnknownMessage,
+    Version,
+    decode_packet,
+    encode_packet,
+)
 
 TESTDATA = Path(__file__).resolve().parent / "data" / "natnet"  # real Motive captures, see its README.md
 V30, V41 = Version(3, 0), Version(4, 1)
@@ -89,8 +120,16 @@ def test_real_command_channel_packets():
     assert decode_packet(capture("echoresponse_packet_v3.bin")) == EchoResponse(278554190, 1416498545924)
 
 
-@pytest.mark.parametrize("name", ["mocapframe_packet_v3.bin", "modeldef_packet_v3.bin", "connect_packet_v3.bin",
-                                  "echorequest_packet_v3.bin", "echoresponse_packet_v3.bin"])
+@pytest.mark.parametrize(
+    "name",
+    [
+        "mocapframe_packet_v3.bin",
+        "modeldef_packet_v3.bin",
+        "connect_packet_v3.bin",
+        "echorequest_packet_v3.bin",
+        "echoresponse_packet_v3.bin",
+    ],
+)
 def test_the_encoder_rebuilds_motives_packets_byte_for_byte(name):
     raw = capture(name)
     assert encode_packet(decode_packet(raw, V30), V30) == raw
@@ -119,23 +158,40 @@ def rich_frame(version: Version) -> FrameOfData:
     untracked = RigidBody(4, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0), 0.0, 0)
     assets = ()
     if version >= (4, 1):
-        assets = (Asset(9, (AssetRigidBody(10, v3(1, 2, 3), v3(0, 0, 0, 1), f32(0.001), 1),),
-                        (AssetMarker(11, v3(4, 5, 6), f32(0.01), 2, f32(0.0003)),)),)
-    labeled = (LabeledMarker((3 << 16) | 1, v3(1.56, -0.2, 2.01), f32(0.014), 0x0A,
-                             f32(0.0002) if version.major >= 3 else 0.0),
-               LabeledMarker(50007, v3(0.1, 0.1, 0.1), f32(0.02), 0x12, f32(0.0005) if version.major >= 3 else 0.0))
+        assets = (
+            Asset(
+                9,
+                (AssetRigidBody(10, v3(1, 2, 3), v3(0, 0, 0, 1), f32(0.001), 1),),
+                (AssetMarker(11, v3(4, 5, 6), f32(0.01), 2, f32(0.0003)),),
+            ),
+        )
+    labeled = (
+        LabeledMarker(
+            (3 << 16) | 1, v3(1.56, -0.2, 2.01), f32(0.014), 0x0A, f32(0.0002) if version.major >= 3 else 0.0
+        ),
+        LabeledMarker(50007, v3(0.1, 0.1, 0.1), f32(0.02), 0x12, f32(0.0005) if version.major >= 3 else 0.0),
+    )
     hires = version.major >= 3
     return FrameOfData(
-        frame_number=424242, marker_sets=(MarkerSet("boom_tip", (v3(1, 2, 3), v3(4, 5, 6))), MarkerSet("all", ())),
-        unlabeled_markers=(v3(7, 8, 9),), rigid_bodies=(rb, untracked),
-        skeletons=(Skeleton(5, (rb,)),), assets=assets, labeled_markers=labeled,
+        frame_number=424242,
+        marker_sets=(MarkerSet("boom_tip", (v3(1, 2, 3), v3(4, 5, 6))), MarkerSet("all", ())),
+        unlabeled_markers=(v3(7, 8, 9),),
+        rigid_bodies=(rb, untracked),
+        skeletons=(Skeleton(5, (rb,)),),
+        assets=assets,
+        labeled_markers=labeled,
         force_plates=(AnalogDevice(1, ((f32(1.5), f32(-2.5)), (f32(3.25),))),),
         devices=(AnalogDevice(2, ((f32(0.125),),)),),
-        timecode=0x12345678, timecode_subframe=3, timestamp=1356.1166666666666,
-        camera_mid_exposure=1416497730518 if hires else None, camera_data_received=1416497745808 if hires else None,
+        timecode=0x12345678,
+        timecode_subframe=3,
+        timestamp=1356.1166666666666,
+        camera_mid_exposure=1416497730518 if hires else None,
+        camera_data_received=1416497745808 if hires else None,
         transmit=1416497748722 if hires else None,
         precision_timestamp_s=1700000000 if version.major >= 4 else None,
-        precision_timestamp_frac=123456789 if version.major >= 4 else None, params=0x02)
+        precision_timestamp_frac=123456789 if version.major >= 4 else None,
+        params=0x02,
+    )
 
 
 @pytest.mark.parametrize("version", [V30, V41], ids=["3.0", "4.1"])
@@ -162,31 +218,57 @@ def test_the_two_encodings_differ_where_natnet_41_adds_assets_byte_counts_and_pr
 
 @pytest.mark.parametrize("version", ALL_VERSIONS, ids=str)
 def test_older_layouts_round_trip_what_they_carry(version):
-    rb = RigidBody(1, v3(1, 2, 3), v3(0, 0, 0, 1), f32(0.001), 1,
-                   (RigidBodyMarker(5, v3(1, 1, 1), f32(0.01)),) if version.major < 3 else ())
-    lm = LabeledMarker(65537, v3(1, 2, 3), f32(0.01), 0x0A if version >= (2, 6) else 0,
-                       f32(0.0001) if version.major >= 3 else 0.0)
-    frame = FrameOfData(17, rigid_bodies=(rb,), skeletons=(Skeleton(2, (rb,)),) if version >= (2, 1) else (),
-                        labeled_markers=(lm,) if version >= (2, 3) else (),
-                        timestamp=f32(12.5), camera_mid_exposure=1 if version.major >= 3 else None,
-                        camera_data_received=2 if version.major >= 3 else None,
-                        transmit=3 if version.major >= 3 else None,
-                        precision_timestamp_s=4 if version.major >= 4 else None,
-                        precision_timestamp_frac=5 if version.major >= 4 else None)
+    rb = RigidBody(
+        1,
+        v3(1, 2, 3),
+        v3(0, 0, 0, 1),
+        f32(0.001),
+        1,
+        (RigidBodyMarker(5, v3(1, 1, 1), f32(0.01)),) if version.major < 3 else (),
+    )
+    lm = LabeledMarker(
+        65537, v3(1, 2, 3), f32(0.01), 0x0A if version >= (2, 6) else 0, f32(0.0001) if version.major >= 3 else 0.0
+    )
+    frame = FrameOfData(
+        17,
+        rigid_bodies=(rb,),
+        skeletons=(Skeleton(2, (rb,)),) if version >= (2, 1) else (),
+        labeled_markers=(lm,) if version >= (2, 3) else (),
+        timestamp=f32(12.5),
+        camera_mid_exposure=1 if version.major >= 3 else None,
+        camera_data_received=2 if version.major >= 3 else None,
+        transmit=3 if version.major >= 3 else None,
+        precision_timestamp_s=4 if version.major >= 4 else None,
+        precision_timestamp_frac=5 if version.major >= 4 else None,
+    )
     assert decode_packet(encode_packet(frame, version), version) == frame
 
 
 def rich_modeldef(version: Version) -> ModelDef:
     names = version.major >= 4
-    rb = RigidBodyDescription("boom_tip", 1, -1, v3(0.0, 0.1, 0.0),
-                              tuple(RigidBodyMarkerDescription(v3(0.06 * k, 0, 0), k, f"Marker{k}" if names else "")
-                                    for k in (1, 2, 3)))
+    rb = RigidBodyDescription(
+        "boom_tip",
+        1,
+        -1,
+        v3(0.0, 0.1, 0.0),
+        tuple(RigidBodyMarkerDescription(v3(0.06 * k, 0, 0), k, f"Marker{k}" if names else "") for k in (1, 2, 3)),
+    )
     descriptions = [
-        MarkerSetDescription("boom_tip", ("Marker1", "Marker2", "Marker3")), rb,
+        MarkerSetDescription("boom_tip", ("Marker1", "Marker2", "Marker3")),
+        rb,
         SkeletonDescription("skel", 7, (rb,)),
-        ForcePlateDescription(3, "FP-001", f32(0.6), f32(0.4), v3(0, 0, 0),
-                              tuple(tuple(f32(i * 12 + j) for j in range(12)) for i in range(12)),
-                              (v3(0, 0, 0), v3(1, 0, 0), v3(1, 1, 0), v3(0, 1, 0)), 1, 2, ("Fx", "Fy", "Fz")),
+        ForcePlateDescription(
+            3,
+            "FP-001",
+            f32(0.6),
+            f32(0.4),
+            v3(0, 0, 0),
+            tuple(tuple(f32(i * 12 + j) for j in range(12)) for i in range(12)),
+            (v3(0, 0, 0), v3(1, 0, 0), v3(1, 1, 0), v3(0, 1, 0)),
+            1,
+            2,
+            ("Fx", "Fy", "Fz"),
+        ),
         DeviceDescription(4, "daq", "SN42", 1, 2, ("ch1",)),
         CameraDescription("cam1", v3(1, 2, 3), v3(0, 0, 0, 1)),
         AssetDescription("asset", 1, 8, (rb,), (MarkerDescription("m", 1, v3(0, 0, 1), f32(0.01), 3),)),
@@ -204,21 +286,34 @@ def test_modeldef_round_trip_with_every_dataset_type(version):
 
 
 def test_an_unknown_dataset_type_is_skipped_in_41_and_an_error_before():
-    packet41 = encode_packet(ModelDef((UnknownDescription(42, b"abc"),
-                                       RigidBodyDescription("b", 2, -1, (0.0, 0.0, 0.0)))), V41)
+    packet41 = encode_packet(
+        ModelDef((UnknownDescription(42, b"abc"), RigidBodyDescription("b", 2, -1, (0.0, 0.0, 0.0)))), V41
+    )
     assert decode_packet(packet41, V41).rigid_body_names() == {2: "b"}
     packet30 = struct.pack("<HHiii", MessageId.MODELDEF, 12, 1, 42, 0)
     with pytest.raises(NatNetDecodeError, match="dataset type 42 is unknown"):
         decode_packet(packet30, V30)
 
 
-@pytest.mark.parametrize("msg", [
-    Connect("hdlr-gateway", Version(0, 1), Version(4, 1)), Request("Bitstream"), Response(code=0),
-    Response(text="Bitstream,4.1"), MessageString("hello"), Control(MessageId.KEEPALIVE),
-    Control(MessageId.REQUEST_MODELDEF), Control(MessageId.DISCONNECT), EchoRequest(5), EchoResponse(5, 7),
-    ServerInfo("Motive", Version(3, 1, 0, 0), Version(4, 1, 0, 0), 10_000_000, 1511, False, "239.255.42.99"),
-    ServerInfo("Motive", Version(1, 7, 0, 0), Version(2, 7, 0, 0)), UnknownMessage(77, b"\x01\x02"),
-], ids=lambda m: type(m).__name__)
+@pytest.mark.parametrize(
+    "msg",
+    [
+        Connect("hdlr-gateway", Version(0, 1), Version(4, 1)),
+        Request("Bitstream"),
+        Response(code=0),
+        Response(text="Bitstream,4.1"),
+        MessageString("hello"),
+        Control(MessageId.KEEPALIVE),
+        Control(MessageId.REQUEST_MODELDEF),
+        Control(MessageId.DISCONNECT),
+        EchoRequest(5),
+        EchoResponse(5, 7),
+        ServerInfo("Motive", Version(3, 1, 0, 0), Version(4, 1, 0, 0), 10_000_000, 1511, False, "239.255.42.99"),
+        ServerInfo("Motive", Version(1, 7, 0, 0), Version(2, 7, 0, 0)),
+        UnknownMessage(77, b"\x01\x02"),
+    ],
+    ids=lambda m: type(m).__name__,
+)
 def test_command_channel_round_trips(msg):
     assert decode_packet(encode_packet(msg)) == msg
 
@@ -295,8 +390,13 @@ def test_a_name_without_terminator_is_an_error():
 
 
 # -------------------------------------------------------------------------------- fuzzing
-REAL = ["mocapframe_packet_v3.bin", "modeldef_packet_v3.bin", "serverinfo_packet_v3.bin", "connect_packet_v3.bin",
-        "echoresponse_packet_v3.bin"]
+REAL = [
+    "mocapframe_packet_v3.bin",
+    "modeldef_packet_v3.bin",
+    "serverinfo_packet_v3.bin",
+    "connect_packet_v3.bin",
+    "echoresponse_packet_v3.bin",
+]
 FUZZ = settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
@@ -316,26 +416,47 @@ def test_random_bytes_raise_nothing_but_the_decoders_error(data, version):
 
 
 @FUZZ
-@given(st.sampled_from([MessageId.FRAMEOFDATA, MessageId.MODELDEF, MessageId.SERVERINFO, MessageId.CONNECT,
-                        MessageId.RESPONSE, MessageId.ECHORESPONSE]),
-       st.binary(max_size=1024), st.sampled_from(ALL_VERSIONS))
+@given(
+    st.sampled_from(
+        [
+            MessageId.FRAMEOFDATA,
+            MessageId.MODELDEF,
+            MessageId.SERVERINFO,
+            MessageId.CONNECT,
+            MessageId.RESPONSE,
+            MessageId.ECHORESPONSE,
+        ]
+    ),
+    st.binary(max_size=1024),
+    st.sampled_from(ALL_VERSIONS),
+)
 def test_random_payloads_behind_a_valid_header_raise_nothing_but_the_decoders_error(message_id, payload, version):
     decode_or_own_error(struct.pack("<HH", message_id, len(payload)) + payload, version)
 
 
 def _mutations():
-    originals = [capture(n) for n in REAL] + [encode_packet(rich_frame(V41), V41), encode_packet(rich_frame(V30), V30),
-                                               encode_packet(rich_modeldef(V41), V41)]
+    originals = [capture(n) for n in REAL] + [
+        encode_packet(rich_frame(V41), V41),
+        encode_packet(rich_frame(V30), V30),
+        encode_packet(rich_modeldef(V41), V41),
+    ]
     edit = st.one_of(
         st.tuples(st.just("flip"), st.integers(0, 1 << 16), st.integers(1, 255)),
-        st.tuples(st.just("int32"), st.integers(0, 1 << 16),
-                  st.sampled_from([0x7FFFFFFF, -1, -0x80000000, 1 << 20, 65535, 0, 1])),
+        st.tuples(
+            st.just("int32"),
+            st.integers(0, 1 << 16),
+            st.sampled_from([0x7FFFFFFF, -1, -0x80000000, 1 << 20, 65535, 0, 1]),
+        ),
         st.tuples(st.just("cut"), st.integers(0, 1 << 16), st.just(0)),
         st.tuples(st.just("insert"), st.integers(0, 1 << 16), st.integers(0, 255)),
         st.tuples(st.just("delete"), st.integers(0, 1 << 16), st.integers(1, 16)),
     )
-    return st.tuples(st.sampled_from(originals), st.lists(edit, min_size=1, max_size=6),
-                     st.sampled_from([V30, V41, Version(2, 11), Version(4, 0)]), st.booleans())
+    return st.tuples(
+        st.sampled_from(originals),
+        st.lists(edit, min_size=1, max_size=6),
+        st.sampled_from([V30, V41, Version(2, 11), Version(4, 0)]),
+        st.booleans(),
+    )
 
 
 def _apply(packet: bytes, edits, fix_header: bool) -> bytes:
@@ -351,7 +472,7 @@ def _apply(packet: bytes, edits, fix_header: bool) -> bytes:
         elif kind == "insert":
             data[at:at] = bytes([value])
         elif kind == "delete":
-            del data[at:at + value]
+            del data[at : at + value]
     if fix_header and len(data) >= 4:
         struct.pack_into("<H", data, 2, min(len(data) - 4, 0xFFFF))  # get past the size check
     return bytes(data)

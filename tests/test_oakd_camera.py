@@ -14,9 +14,18 @@ import pytest
 
 dai = pytest.importorskip("depthai")
 
-from drivers.oakd_camera import (ImuBuffer, OakdCamera, OakdCameraError, StereoPairer, build_pipeline,  # noqa: E402
-                                 calibration_from_handler, calibration_from_json, find_device, imu_rows,
-                                 timedelta_to_ns)
+from drivers.oakd_camera import (  # noqa: E402
+    ImuBuffer,
+    OakdCamera,
+    OakdCameraError,
+    StereoPairer,
+    build_pipeline,
+    calibration_from_handler,
+    calibration_from_json,
+    find_device,
+    imu_rows,
+    timedelta_to_ns,
+)
 from drivers.stereo_types import StereoCalibrationError  # noqa: E402
 
 LEFT, RIGHT = dai.CameraBoardSocket.CAM_B, dai.CameraBoardSocket.CAM_C
@@ -50,8 +59,8 @@ def test_eeprom_calibration_scaled_and_in_metres():
     assert (calib.width, calib.height) == (640, 400)
     np.testing.assert_allclose(calib.K_left, [[397.75, 0, 320.625], [0, 398.0, 199.25], [0, 0, 1]], rtol=1e-6)
     np.testing.assert_allclose(calib.K_right[0, 0], 398.5, rtol=1e-6)
-    np.testing.assert_allclose(calib.D_left, D_LEFT[:8], rtol=1e-6)      # rational terms kept
-    np.testing.assert_allclose(calib.D_right, D_RIGHT[:5], rtol=1e-6)    # plain k1..k3
+    np.testing.assert_allclose(calib.D_left, D_LEFT[:8], rtol=1e-6)  # rational terms kept
+    np.testing.assert_allclose(calib.D_right, D_RIGHT[:5], rtol=1e-6)  # plain k1..k3
     np.testing.assert_allclose(-calib.R.T @ calib.T, CENTRE_RIGHT_CM / 100, atol=1e-7)
     assert calib.T[0] == pytest.approx(-0.075, abs=0.001)
     np.testing.assert_allclose(calib.R, cv2.Rodrigues(RVEC)[0].T, atol=1e-6)
@@ -74,8 +83,10 @@ def test_json_calibration_matches_handler(tmp_path):
 
 def test_rectified_synthetic_pair_has_aligned_rows():
     from test_zed_camera import render_plane_pair, row_offsets
-    calib = calibration_from_handler(oak_handler(distortion_left=[-0.05, 0.02, 0.0005, -0.0003, 0.0] + [0] * 9),
-                                     640, 400)
+
+    calib = calibration_from_handler(
+        oak_handler(distortion_left=[-0.05, 0.02, 0.0005, -0.0003, 0.0] + [0] * 9), 640, 400
+    )
     left, right = render_plane_pair(calib, cv2.Rodrigues(RVEC)[0], CENTRE_RIGHT_CM / 100, depth_m=1.0)
     raw_dy, _ = row_offsets(left, right)
     assert np.median(np.abs(raw_dy)) > 1.0
@@ -90,7 +101,9 @@ def test_unsupported_lens_data_is_refused():
         calibration_from_handler(oak_handler(distortion_left=[0.1] * 14), 640, 400)
     handler = oak_handler()
     handler.setCameraType(LEFT, dai.CameraModel.Fisheye)
-    with pytest.raises(StereoCalibrationError, match=r"left camera \(CameraBoardSocket.CAM_B\) uses the CameraModel.Fisheye"):
+    with pytest.raises(
+        StereoCalibrationError, match=r"left camera \(CameraBoardSocket.CAM_B\) uses the CameraModel.Fisheye"
+    ):
         calibration_from_handler(handler, 640, 400)
     empty = dai.CalibrationHandler()
     with pytest.raises(StereoCalibrationError, match="OAK calibration"):
@@ -113,10 +126,10 @@ def test_pairer_matches_sequence_numbers_and_drops_orphans():
     pairer.add("right", _img_frame(2, 1.1))
     left, right = pairer.pop()
     assert left.getSequenceNum() == right.getSequenceNum() == 2
-    assert pairer.dropped == 1                     # left 1 never got its right frame
+    assert pairer.dropped == 1  # left 1 never got its right frame
     for sequence in range(3, 8):
         pairer.add("right", _img_frame(sequence, 2.0))
-    assert pairer.dropped == 3                     # only the newest `depth` wait
+    assert pairer.dropped == 3  # only the newest `depth` wait
     pairer.add("left", _img_frame(7, 2.0))
     assert pairer.pop()[0].getSequenceNum() == 7
 
@@ -139,10 +152,12 @@ def _imu_message(samples):
 
 
 def test_imu_rows_and_buffer():
-    rows = imu_rows([_imu_message([(10.005, (0.1, 0.2, 0.3), (0.0, 0.0, 9.81)),
-                                   (10.010, (0.4, 0.5, 0.6), (1.0, 0.0, 9.8))])])
-    np.testing.assert_allclose(rows, [[10.005, 0.1, 0.2, 0.3, 0.0, 0.0, 9.81],
-                                      [10.010, 0.4, 0.5, 0.6, 1.0, 0.0, 9.8]], rtol=1e-6)
+    rows = imu_rows(
+        [_imu_message([(10.005, (0.1, 0.2, 0.3), (0.0, 0.0, 9.81)), (10.010, (0.4, 0.5, 0.6), (1.0, 0.0, 9.8))])]
+    )
+    np.testing.assert_allclose(
+        rows, [[10.005, 0.1, 0.2, 0.3, 0.0, 0.0, 9.81], [10.010, 0.4, 0.5, 0.6, 1.0, 0.0, 9.8]], rtol=1e-6
+    )
     assert imu_rows([]).shape == (0, 7)
     buffer = ImuBuffer()
     buffer.extend(rows)
@@ -187,24 +202,30 @@ def _camera_with_queues(left, right, imu=(), running=True):
 
 
 def test_read_pairs_stamps_and_attaches_imu():
-    imu = [_imu_message([(99.990, (0, 0, 1), (0, 0, 9.8)), (100.000, (0, 0, 2), (0, 0, 9.8)),
-                         (100.020, (0, 0, 3), (0, 0, 9.8))])]
-    camera = _camera_with_queues([_img_frame(4, 100.0, 10), _img_frame(5, 100.033, 11)],
-                                 [_img_frame(5, 100.033, 21)], imu)
+    imu = [
+        _imu_message(
+            [(99.990, (0, 0, 1), (0, 0, 9.8)), (100.000, (0, 0, 2), (0, 0, 9.8)), (100.020, (0, 0, 3), (0, 0, 9.8))]
+        )
+    ]
+    camera = _camera_with_queues(
+        [_img_frame(4, 100.0, 10), _img_frame(5, 100.033, 11)], [_img_frame(5, 100.033, 21)], imu
+    )
     frame = camera.read()
     assert frame.t_ns == 100_033_000_000
     assert frame.left[0, 0] == 11 and frame.right[0, 0] == 21 and frame.left.shape == (400, 640)
     assert frame.index == 0 and not frame.rectified
-    assert frame.imu[:, 3].tolist() == [1, 2, 3]          # all three precede the frame
-    assert camera.read() is None                          # nothing more within the timeout
+    assert frame.imu[:, 3].tolist() == [1, 2, 3]  # all three precede the frame
+    assert camera.read() is None  # nothing more within the timeout
     camera.close()
     assert camera._pipeline is None
 
 
 class LostQueue:
     def tryGetAll(self):
-        raise RuntimeError("Communication exception - possible device error/misconfiguration. Original message"
-                           " 'Couldn't read data from stream: '__x_0_raw' (X_LINK_ERROR)'")
+        raise RuntimeError(
+            "Communication exception - possible device error/misconfiguration. Original message"
+            " 'Couldn't read data from stream: '__x_0_raw' (X_LINK_ERROR)'"
+        )
 
 
 def test_device_loss_while_reading_is_an_oakd_error():
@@ -218,7 +239,9 @@ def test_read_reports_stopped_pipeline_and_wrong_size():
     with pytest.raises(OakdCameraError, match="pipeline stopped"):
         _camera_with_queues([], [], running=False).read()
     camera = _camera_with_queues([_img_frame(1, 1.0, shape=(800, 1280))], [_img_frame(1, 1.0, shape=(800, 1280))])
-    with pytest.raises(OakdCameraError, match=r"left camera delivered uint8 \(800, 1280\), expected uint8 \(400, 640\)"):
+    with pytest.raises(
+        OakdCameraError, match=r"left camera delivered uint8 \(800, 1280\), expected uint8 \(400, 640\)"
+    ):
         camera.read()
     with pytest.raises(RuntimeError, match="open"):
         OakdCamera().read()
@@ -254,12 +277,21 @@ def test_pipeline_requests_grey_pair_and_raw_imu():
 
 def test_depthai_api_used_exists():
     """The real depthai 3 offers what the driver calls (a renamed API fails here, not on the boom)."""
-    for owner, name in ((dai.node.Camera, "build"), (dai.node.Camera, "requestOutput"),
-                        (dai.Node.Output, "createOutputQueue"), (dai.node.IMU, "enableIMUSensor"),
-                        (dai.node.IMU, "setBatchReportThreshold"), (dai.node.IMU, "setMaxBatchReports"),
-                        (dai.Pipeline, "start"), (dai.Pipeline, "stop"), (dai.Pipeline, "isRunning"),
-                        (dai.MessageQueue, "tryGetAll"), (dai.Device, "readCalibration"),
-                        (dai.Device, "getAllAvailableDevices"), (dai.DeviceInfo, "getDeviceId")):
+    for owner, name in (
+        (dai.node.Camera, "build"),
+        (dai.node.Camera, "requestOutput"),
+        (dai.Node.Output, "createOutputQueue"),
+        (dai.node.IMU, "enableIMUSensor"),
+        (dai.node.IMU, "setBatchReportThreshold"),
+        (dai.node.IMU, "setMaxBatchReports"),
+        (dai.Pipeline, "start"),
+        (dai.Pipeline, "stop"),
+        (dai.Pipeline, "isRunning"),
+        (dai.MessageQueue, "tryGetAll"),
+        (dai.Device, "readCalibration"),
+        (dai.Device, "getAllAvailableDevices"),
+        (dai.DeviceInfo, "getDeviceId"),
+    ):
         assert hasattr(owner, name), f"{owner.__name__}.{name}"
     assert dai.CameraExposureOffset.MIDDLE is not None
     # Without a device, depthai refuses device nodes: this is as far as the pipeline goes here.

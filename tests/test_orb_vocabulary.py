@@ -10,10 +10,16 @@ import math
 import cv2
 import numpy as np
 import pytest
-
-from drivers.orb_vocabulary import (OrbVocabulary, VocabularyError, extract_orb_descriptors, load_vocabulary,
-                                    save_vocabulary, train_vocabulary)
 from test_vo_opencv import synthetic_sequence
+
+from drivers.orb_vocabulary import (
+    OrbVocabulary,
+    VocabularyError,
+    extract_orb_descriptors,
+    load_vocabulary,
+    save_vocabulary,
+    train_vocabulary,
+)
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +40,7 @@ def test_tree_shape_and_idf_weights(trained):
     children = np.bincount(voc.parent[1:], minlength=len(voc.parent))
     assert children.max() <= 6
     assert np.all(children[voc.is_leaf] == 0) and np.all(children[~voc.is_leaf][1:] > 0)
-    assert 36 < voc.n_words <= 6 ** 3
+    assert 36 < voc.n_words <= 6**3
     words = voc.transform(desc)
     n_images = len(np.unique(index))
     for w in np.unique(words)[:20]:  # IDF: log(N / images containing the word)
@@ -50,9 +56,9 @@ def test_text_file_round_trips_in_dbow2_layout(trained, tmp_path):
     save_vocabulary(voc, path)
     text = path.read_text()
     lines = text.split("\n")
-    assert lines[0] == "6 3 0 0"              # k L scoring(L1) weighting(TF-IDF)
-    assert not text.endswith("\n")           # DBoW2 would read a trailing newline as one more node
-    assert len(lines) == len(voc.parent)     # the root is implicit
+    assert lines[0] == "6 3 0 0"  # k L scoring(L1) weighting(TF-IDF)
+    assert not text.endswith("\n")  # DBoW2 would read a trailing newline as one more node
+    assert len(lines) == len(voc.parent)  # the root is implicit
     fields = lines[1].split()
     assert len(fields) == 35 and fields[0] == "0" and fields[1] in ("0", "1")
     again = load_vocabulary(path)
@@ -72,18 +78,21 @@ def _write(tmp_path, text: str):
 NODE = "0 1 " + " ".join(["7"] * 32) + " 0.5"
 
 
-@pytest.mark.parametrize("text, message", [
-    ("", "empty file"),
-    ("10 6 0\n" + NODE, "header must be 4 integers"),
-    ("30 6 0 0\n" + NODE, "out of range"),
-    ("10 6 0 0\n0 1 1 2 3 0.5", r"bad.txt:2: expected 35 fields"),
-    ("10 6 0 0\n" + NODE + "\n5 1 " + " ".join(["7"] * 32) + " 0.5", r":3: parent id 5 must name an earlier node"),
-    ("10 6 0 0\n" + NODE + "\n1 1 " + " ".join(["7"] * 32) + " 0.5", r":3: parent 1 is a leaf"),
-    ("10 6 0 0\n0 1 " + " ".join(["300"] * 32) + " 0.5", "descriptor bytes must be 0..255"),
-    ("10 6 0 0\n0 1 " + " ".join(["7"] * 32) + " nan", "weight must be finite"),
-    ("10 6 0 0\n0 0 " + " ".join(["7"] * 32) + " 0", "no leaf nodes"),
-    ("10 6 0 0\n0 x " + " ".join(["7"] * 32) + " 0", "not an integer"),
-])
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("", "empty file"),
+        ("10 6 0\n" + NODE, "header must be 4 integers"),
+        ("30 6 0 0\n" + NODE, "out of range"),
+        ("10 6 0 0\n0 1 1 2 3 0.5", r"bad.txt:2: expected 35 fields"),
+        ("10 6 0 0\n" + NODE + "\n5 1 " + " ".join(["7"] * 32) + " 0.5", r":3: parent id 5 must name an earlier node"),
+        ("10 6 0 0\n" + NODE + "\n1 1 " + " ".join(["7"] * 32) + " 0.5", r":3: parent 1 is a leaf"),
+        ("10 6 0 0\n0 1 " + " ".join(["300"] * 32) + " 0.5", "descriptor bytes must be 0..255"),
+        ("10 6 0 0\n0 1 " + " ".join(["7"] * 32) + " nan", "weight must be finite"),
+        ("10 6 0 0\n0 0 " + " ".join(["7"] * 32) + " 0", "no leaf nodes"),
+        ("10 6 0 0\n0 x " + " ".join(["7"] * 32) + " 0", "not an integer"),
+    ],
+)
 def test_malformed_files_raise_naming_the_problem(tmp_path, text, message):
     with pytest.raises(VocabularyError, match=message):
         load_vocabulary(_write(tmp_path, text))
@@ -125,8 +134,26 @@ def test_cli_train_vocabulary(tmp_path, images, capsys):
     for i, image in enumerate(images):
         cv2.imwrite(str(folder / f"{i:03d}.png"), image)
     out = tmp_path / "voc.txt"
-    assert main(["train-vocabulary", "--images", str(tmp_path / "imgs"), "--out", str(out), "--k", "5",
-                 "--levels", "3", "--max-images", "6", "--features", "200"]) == 0
+    assert (
+        main(
+            [
+                "train-vocabulary",
+                "--images",
+                str(tmp_path / "imgs"),
+                "--out",
+                str(out),
+                "--k",
+                "5",
+                "--levels",
+                "3",
+                "--max-images",
+                "6",
+                "--features",
+                "200",
+            ]
+        )
+        == 0
+    )
     assert "6 images" in capsys.readouterr().err
     voc = load_vocabulary(out)
     assert (voc.k, voc.levels) == (5, 3) and voc.n_words > 25

@@ -8,6 +8,7 @@ and quaternions with scipy.
 from __future__ import annotations
 
 import math
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, assume, given, settings
@@ -97,13 +98,18 @@ def rotation_error(Ra, Rb) -> float:
 
 # --------------------------------------------------------------------------- parameters
 MARKER = SourceParams(
-    name="marker", timeout_ns=20 * MS, max_deviation_m=0.15, max_quality=0.004,
-    T_base_world=tf(rot([0.3, -0.5, 0.8], 2.1), [4.0, -1.5, 0.7]),    # mocap world in base
+    name="marker",
+    timeout_ns=20 * MS,
+    max_deviation_m=0.15,
+    max_quality=0.004,
+    T_base_world=tf(rot([0.3, -0.5, 0.8], 2.1), [4.0, -1.5, 0.7]),  # mocap world in base
     T_tcp_sensor=tf(rot([1.0, 0.2, 0.0], 0.4), [0.05, 0.02, -0.12]),  # rigid body on the tip
 )
 SLAM = SourceParams(
-    name="slam", timeout_ns=50 * MS, max_deviation_m=0.30,
-    T_base_world=tf(rot([0.0, 0.6, -0.8], -1.2), [1.1, 2.2, 3.3]),    # vo frame in base
+    name="slam",
+    timeout_ns=50 * MS,
+    max_deviation_m=0.30,
+    T_base_world=tf(rot([0.0, 0.6, -0.8], -1.2), [1.1, 2.2, 3.3]),  # vo frame in base
     T_tcp_sensor=tf(rot([0.2, 1.0, 0.3], 1.7), [0.10, -0.25, 0.30]),  # camera on the tip
 )
 SOURCES = {"marker": MARKER, "slam": SLAM}
@@ -112,8 +118,13 @@ CTRL = ControllerParams(kp=2.0, max_command=0.6, deadband_compensation=0.05, got
 
 
 def make_params(**overrides) -> PipelineParams:
-    kw = dict(chain=CHAIN, encoder_timeout_ns=ENC_TIMEOUT, sources=(MARKER, SLAM),
-              preferred=("marker", "slam"), controller=CTRL)
+    kw = dict(
+        chain=CHAIN,
+        encoder_timeout_ns=ENC_TIMEOUT,
+        sources=(MARKER, SLAM),
+        preferred=("marker", "slam"),
+        controller=CTRL,
+    )
     kw.update(overrides)
     return PipelineParams(**kw)
 
@@ -129,8 +140,9 @@ def sample_from_tcp(src: SourceParams, T_base_tcp, t_ns: int, quality: float = 0
     """What the sensor would report when the TCP is at ``T_base_tcp``:
     T_world_sensor = inv(T_base_world) · T_base_tcp · T_tcp_sensor."""
     T_ws = np.linalg.inv(src.T_base_world) @ T_base_tcp @ src.T_tcp_sensor
-    return SourceSample(t_ns=t_ns, position=T_ws[:3, 3].copy(), quaternion=quat_wxyz(T_ws[:3, :3]),
-                        valid=True, quality=quality)
+    return SourceSample(
+        t_ns=t_ns, position=T_ws[:3, 3].copy(), quaternion=quat_wxyz(T_ws[:3, :3]), valid=True, quality=quality
+    )
 
 
 def tcp_from_sample(src: SourceParams, sample: SourceSample) -> np.ndarray:
@@ -152,10 +164,17 @@ def good_inputs(q=Q0, now: int = NOW, age_ns: int = 1 * MS) -> PipelineInputs:
 
 def snapshot(out):
     """The outputs object is reused between ticks: copy what a test compares later."""
-    return dict(mode=out.mode, mask=out.halt_mask, selected=out.selected, controller=out.controller,
-                valves=out.valves.copy(), enabled=out.valves_enabled, dt=out.dt_ns,
-                available={k: v.available for k, v in out.sources.items()},
-                why={k: v.why for k, v in out.sources.items()})
+    return dict(
+        mode=out.mode,
+        mask=out.halt_mask,
+        selected=out.selected,
+        controller=out.controller,
+        valves=out.valves.copy(),
+        enabled=out.valves_enabled,
+        dt=out.dt_ns,
+        available={k: v.available for k, v in out.sources.items()},
+        why={k: v.why for k, v in out.sources.items()},
+    )
 
 
 @pytest.fixture
@@ -271,8 +290,7 @@ def test_each_availability_reason_affects_only_its_source(pipe, name, other, how
 
 def test_quality_limit(pipe):
     limit = MARKER.max_quality
-    for quality, ok in [(limit, True), (0.0, True), (limit * 1.0001, False), (math.nan, False),
-                        (math.inf, False)]:
+    for quality, ok in [(limit, True), (0.0, True), (limit * 1.0001, False), (math.nan, False), (math.inf, False)]:
         inputs = good_inputs()
         inputs.sources["marker"].quality = quality
         out = pipe.step(inputs, NOW)
@@ -287,12 +305,17 @@ def test_quality_limit(pipe):
 @pytest.mark.parametrize("name", ["marker", "slam"])
 def test_source_timeout_boundary(pipe, name):
     timeout = SOURCES[name].timeout_ns
-    for t_sample, ok in [(NOW - timeout, True), (NOW - timeout - 1, False), (NOW, True),
-                         (NOW + 1, False), (NOW + 10 * MS, False)]:
+    for t_sample, ok in [
+        (NOW - timeout, True),
+        (NOW - timeout - 1, False),
+        (NOW, True),
+        (NOW + 1, False),
+        (NOW + 10 * MS, False),
+    ]:
         inputs = good_inputs()
         inputs.sources[name].t_ns = t_sample
         out = pipe.step(inputs, NOW)
-        assert out.sources[name].available is ok, (t_sample - NOW)
+        assert out.sources[name].available is ok, t_sample - NOW
         assert out.sources[name].t_ns == t_sample
         if not ok:
             assert out.sources[name].why == "stale"
@@ -333,17 +356,20 @@ def _inputs_with(marker: bool, slam: bool) -> PipelineInputs:
     return inputs
 
 
-@pytest.mark.parametrize("preferred,marker,slam,mode,selected", [
-    (("marker", "slam"), True, True, MARKER_ONLY, "marker"),
-    (("slam", "marker"), True, True, SLAM_ONLY, "slam"),
-    (("marker", "slam"), False, True, SLAM_ONLY, "slam"),
-    (("slam", "marker"), False, True, SLAM_ONLY, "slam"),
-    (("marker", "slam"), True, False, MARKER_ONLY, "marker"),
-    (("slam", "marker"), True, False, MARKER_ONLY, "marker"),
-    (("marker", "slam"), False, False, HALT, None),
-    (("slam",), True, True, SLAM_ONLY, "slam"),
-    (("slam",), True, False, HALT, None),  # a source not in ``preferred`` is never used
-])
+@pytest.mark.parametrize(
+    "preferred,marker,slam,mode,selected",
+    [
+        (("marker", "slam"), True, True, MARKER_ONLY, "marker"),
+        (("slam", "marker"), True, True, SLAM_ONLY, "slam"),
+        (("marker", "slam"), False, True, SLAM_ONLY, "slam"),
+        (("slam", "marker"), False, True, SLAM_ONLY, "slam"),
+        (("marker", "slam"), True, False, MARKER_ONLY, "marker"),
+        (("slam", "marker"), True, False, MARKER_ONLY, "marker"),
+        (("marker", "slam"), False, False, HALT, None),
+        (("slam",), True, True, SLAM_ONLY, "slam"),
+        (("slam",), True, False, HALT, None),  # a source not in ``preferred`` is never used
+    ],
+)
 def test_mode_table(preferred, marker, slam, mode, selected):
     out = Pipeline(make_params(preferred=preferred)).step(_inputs_with(marker, slam), NOW)
     assert out.mode == mode
@@ -419,8 +445,7 @@ def test_halt_bits_are_distinct_and_match_the_records_vocabulary():
     bits = [HALT_NO_VISUAL, HALT_ENCODERS, HALT_OUTPUT_PATH, HALT_SUPERVISOR]
     assert all(b and b & (b - 1) == 0 for b in bits) and len(set(bits)) == 4
     records = pytest.importorskip("gateway.ipc.records")
-    assert [records.HALT_NO_VISUAL, records.HALT_ENCODERS, records.HALT_OUTPUT_PATH,
-            records.HALT_SUPERVISOR] == bits
+    assert [records.HALT_NO_VISUAL, records.HALT_ENCODERS, records.HALT_OUTPUT_PATH, records.HALT_SUPERVISOR] == bits
 
 
 def test_empty_inputs_halt_safely():
@@ -474,8 +499,7 @@ def test_joint_goto_saturates_at_max_command_for_any_error(pipe):
 
 def test_joint_goto_tolerance_boundary(pipe):
     # joint 3 is at exactly 0.0 in Q0, so these errors are exact
-    for err, zero in [(CTRL.goto_tolerance, True), (-CTRL.goto_tolerance, True), (0.0021, False),
-                      (-0.0021, False)]:
+    for err, zero in [(CTRL.goto_tolerance, True), (-CTRL.goto_tolerance, True), (0.0021, False), (-0.0021, False)]:
         target = Q0.copy()
         target[3] = err
         pipe.request_controller(JOINT_GOTO, target)
@@ -517,8 +541,9 @@ def test_hold_latches_the_joints_on_the_first_tick_after_the_request(pipe):
     sag = np.array([0.1, -0.1, 0.0, 0.0, 0.001, -0.01])
     out = pipe.step(good_inputs(q1 + sag, now=NOW + 2 * MS), NOW + 2 * MS)
     np.testing.assert_array_equal(pipe.controller_target, q1)
-    expected = np.where(np.abs(sag) > CTRL.goto_tolerance,
-                        -(CTRL.kp * sag + np.sign(sag) * CTRL.deadband_compensation), 0.0)
+    expected = np.where(
+        np.abs(sag) > CTRL.goto_tolerance, -(CTRL.kp * sag + np.sign(sag) * CTRL.deadband_compensation), 0.0
+    )
     np.testing.assert_allclose(out.valves, expected, rtol=0, atol=1e-12)
     # a new hold request re-latches at the new position
     pipe.request_controller(HOLD)
@@ -591,18 +616,21 @@ def test_halt_on_the_first_tick_after_a_request(pipe):
     assert out.controller == IDLE and not np.any(out.valves)
 
 
-@pytest.mark.parametrize("controller,target", [
-    ("fly", None),
-    ("JOINT_GOTO", Q0),
-    (JOINT_GOTO, None),
-    (JOINT_GOTO, Q0[:5]),
-    (JOINT_GOTO, np.append(Q0, 0.0)),
-    (JOINT_GOTO, Q0.reshape(2, 3)),
-    (JOINT_GOTO, np.where(np.arange(N) == 2, math.nan, Q0)),
-    (JOINT_GOTO, np.where(np.arange(N) == 0, math.inf, Q0)),
-    (JOINT_GOTO, np.where(np.arange(N) == 1, UPPER[1] + 1e-9, Q0)),
-    (JOINT_GOTO, np.where(np.arange(N) == 4, LOWER[4] - 0.01, Q0)),
-])
+@pytest.mark.parametrize(
+    "controller,target",
+    [
+        ("fly", None),
+        ("JOINT_GOTO", Q0),
+        (JOINT_GOTO, None),
+        (JOINT_GOTO, Q0[:5]),
+        (JOINT_GOTO, np.append(Q0, 0.0)),
+        (JOINT_GOTO, Q0.reshape(2, 3)),
+        (JOINT_GOTO, np.where(np.arange(N) == 2, math.nan, Q0)),
+        (JOINT_GOTO, np.where(np.arange(N) == 0, math.inf, Q0)),
+        (JOINT_GOTO, np.where(np.arange(N) == 1, UPPER[1] + 1e-9, Q0)),
+        (JOINT_GOTO, np.where(np.arange(N) == 4, LOWER[4] - 0.01, Q0)),
+    ],
+)
 def test_request_controller_rejects_bad_requests_and_keeps_the_active_one(pipe, controller, target):
     good = Q0 + GOTO_DELTA
     pipe.request_controller(JOINT_GOTO, good)
@@ -681,8 +709,13 @@ def test_availability_iff_deviation_within_limit(q, name, direction, scale, rot_
     R_noise = rot(rot_axis, rot_angle) if np.linalg.norm(rot_axis) > 1e-3 else np.eye(3)
     T_ws_noisy = T_ws @ tf(R_noise, [0, 0, 0])
     T_ws_noisy[:3, 3] += d / np.linalg.norm(d) * scale
-    noisy = SourceSample(t_ns=NOW - MS, position=T_ws_noisy[:3, 3].copy(),
-                         quaternion=quat_wxyz(T_ws_noisy[:3, :3]), valid=True, quality=0.001)
+    noisy = SourceSample(
+        t_ns=NOW - MS,
+        position=T_ws_noisy[:3, 3].copy(),
+        quaternion=quat_wxyz(T_ws_noisy[:3, :3]),
+        valid=True,
+        quality=0.001,
+    )
     deviation = float(np.linalg.norm(tcp_from_sample(src, noisy)[:3, 3] - T_true[:3, 3]))
     assume(abs(deviation - src.max_deviation_m) > 1e-9)  # rounding decides the knife edge
 
@@ -700,7 +733,7 @@ def test_availability_iff_deviation_within_limit(q, name, direction, scale, rot_
 
 # --------------------------------------------------------------------------- fusion (P-IV)
 FAST_FUSION = FusionParams(N_min=20, N_max=50)  # short windows: the phases in a few ticks
-MARKER_OFFSET = np.array([0.002, 0.0, 0.0])     # where each source sees the TCP, in base
+MARKER_OFFSET = np.array([0.002, 0.0, 0.0])  # where each source sees the TCP, in base
 SLAM_OFFSET = np.array([-0.004, 0.002, 0.0])
 
 
@@ -718,12 +751,12 @@ def offset_inputs(now: int, marker: bool = True, slam: bool = True) -> PipelineI
             Ts[:3, 3] += off
             samples[name] = sample_from_tcp(src, Ts, 0)
         _SAMPLES[key] = samples
-    inputs = PipelineInputs(joints_t_ns=now - MS, joint_positions=Q0.copy(), joint_valid=np.ones(N, bool),
-                            sources={})
+    inputs = PipelineInputs(joints_t_ns=now - MS, joint_positions=Q0.copy(), joint_valid=np.ones(N, bool), sources={})
     for name, ok in (("marker", marker), ("slam", slam)):
         s = _SAMPLES[key][name]
-        inputs.sources[name] = SourceSample(t_ns=now - MS, position=s.position, quaternion=s.quaternion,
-                                            valid=ok, quality=s.quality)
+        inputs.sources[name] = SourceSample(
+            t_ns=now - MS, position=s.position, quaternion=s.quaternion, valid=ok, quality=s.quality
+        )
     return inputs
 
 

@@ -242,7 +242,7 @@ def test_scripted_motion_is_followed_within_limits_and_speed_bounds_when_not_ena
     vmax = np.array([a.max_speed for a in params.actuators])
     half_play = np.array([a.backlash for a in params.actuators]) / 2
     worst = np.zeros(N)
-    for k in range(int(20.0 / dt)):
+    for _ in range(int(20.0 / dt)):
         plant.step(dt, np.ones(N), False)  # a command is ignored when not enabled
         assert np.all(np.abs(plant.qd) <= vmax + 1e-12)
         assert np.all((plant.lower <= plant.q_link) & (plant.q_link <= plant.upper))
@@ -336,14 +336,18 @@ def _flatten(v):
     "patch, message",
     [
         ({"bending": {"compliance_lfit": 1e-7}}, r"bending: unknown key 'compliance_lfit'"),
-        ({"actuators": [{"max_speed": 0.3}] * 2 + [{"max_speed": -1.0}] + [{"max_speed": 0.3}] * 3},
-         r"actuators\[2\]\.max_speed: expected a number > 0"),
+        (
+            {"actuators": [{"max_speed": 0.3}] * 2 + [{"max_speed": -1.0}] + [{"max_speed": 0.3}] * 3},
+            r"actuators\[2\]\.max_speed: expected a number > 0",
+        ),
         ({"actuators": {"max_speed": 0.3, "deadband": 1.5}}, r"actuators\.deadband"),
         ({"dh_errors": {"tilt": {"theta": "0.1"}}}, r"dh_errors\[2\]\.theta: expected a finite number"),
         ({"q_initial": [0.0, 5.0, 0.0, 0.0, 0.0, 0.0]}, r"q_initial\[1\]: 5.0 outside joint 'lift'"),
         ({"T_tcp_cam": {"position": [0, 0], "quaternion": [1, 0, 0, 0]}}, r"T_tcp_cam\.position: expected 3"),
-        ({"script": {"centre": [0] * 6, "amplitude": [0.1] * 6, "period_s": [1, 1, 1, 0, 1, 1]}},
-         r"script\.period_s\[3\]: expected a number > 0"),
+        (
+            {"script": {"centre": [0] * 6, "amplitude": [0.1] * 6, "period_s": [1, 1, 1, 0, 1, 1]}},
+            r"script\.period_s\[3\]: expected a number > 0",
+        ),
         ({"sript": {}}, r"^unknown key 'sript'"),
     ],
 )

@@ -61,14 +61,12 @@ def run_child(body: str, timeout: float = 8.0) -> dict:
     assert proc.returncode == 0, proc.stdout + proc.stderr
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
     assert lines, proc.stdout + proc.stderr
-    return json.loads(lines[-1][len("RESULT "):])
+    return json.loads(lines[-1][len("RESULT ") :])
 
 
 def _fifo_permitted(priority: int) -> bool:
     soft, _ = resource.getrlimit(resource.RLIMIT_RTPRIO)
-    return realtime._has_capability(realtime.CAP_SYS_NICE) or (
-        soft == resource.RLIM_INFINITY or soft >= priority
-    )
+    return realtime._has_capability(realtime.CAP_SYS_NICE) or (soft == resource.RLIM_INFINITY or soft >= priority)
 
 
 @pytest.fixture(autouse=True)
@@ -110,8 +108,11 @@ def test_priority_none_does_not_ask():
         """
     )
     assert out["report"] == {
-        "sched_fifo": False, "priority": None, "memory_locked": False,
-        "cpu_affinity": None, "messages": [],
+        "sched_fifo": False,
+        "priority": None,
+        "memory_locked": False,
+        "cpu_affinity": None,
+        "messages": [],
     }
     assert out["after"]["policy"] == os.SCHED_OTHER
 
@@ -181,7 +182,10 @@ def test_refusal_via_patched_sched_setscheduler(monkeypatch):
     assert calls == [(0, os.SCHED_FIFO, 80)]
     assert isinstance(r, RealtimeReport)
     assert (r.sched_fifo, r.priority, r.memory_locked, r.cpu_affinity) == (
-        False, None, False, None,
+        False,
+        None,
+        False,
+        None,
     )
     assert len(r.messages) == 1
     assert r.messages[0].startswith(
@@ -218,9 +222,7 @@ def test_mlockall_failure_reported(monkeypatch):
 
 def test_finite_memlock_without_capability_skips_mlockall(monkeypatch):
     monkeypatch.setattr(realtime, "_has_capability", lambda bit: False)
-    monkeypatch.setattr(
-        realtime.resource, "getrlimit", lambda which: (8 << 20, 8 << 20)
-    )
+    monkeypatch.setattr(realtime.resource, "getrlimit", lambda which: (8 << 20, 8 << 20))
 
     def must_not_lock(flags):
         raise AssertionError("mlockall must not be called under a finite limit")

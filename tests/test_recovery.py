@@ -7,7 +7,6 @@ import signal
 import time
 
 import pytest
-
 from harness import GatewayProcess, Probe, make_config, pid_alive
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
@@ -21,6 +20,7 @@ def _mode(probe: Probe, mode: str, timeout: float, **processes_restarts: int) ->
         if any(h["processes"][name]["restarts"] != n for name, n in processes_restarts.items()):
             return None
         return h
+
     return probe.wait_for(check, timeout, f"mode {mode} with restarts {processes_restarts}")
 
 
@@ -55,6 +55,7 @@ def test_io_and_sim_crashes_are_survived(tmp_path):
 def test_a_hung_camera_process_is_restarted_after_its_own_timeout(tmp_path):
     def mutate(data):
         data["processes"]["camera_heartbeat_timeout_ms"] = 2500
+
     path, data = make_config(tmp_path, mutate)
     gw = GatewayProcess(path)
     probe = None
@@ -64,8 +65,11 @@ def test_a_hung_camera_process_is_restarted_after_its_own_timeout(tmp_path):
         camera = probe.query("cmd/status")[1]["processes"]["camera"]["pid"]
         os.kill(camera, signal.SIGSTOP)  # hung: alive, but no heartbeat
         t_stop = time.monotonic()
-        h = probe.wait_for(lambda: (h := probe.latest("health")) and h["processes"]["camera"]["restarts"] == 1 and h,
-                           30, "the hung camera process restarted")
+        h = probe.wait_for(
+            lambda: (h := probe.latest("health")) and h["processes"]["camera"]["restarts"] == 1 and h,
+            30,
+            "the hung camera process restarted",
+        )
         waited = time.monotonic() - t_stop
         # not at the io/core timeout (0.5 s): the camera's own, longer one
         assert waited > 2.0, waited
@@ -107,19 +111,24 @@ def test_a_driver_retrying_slowly_does_not_make_io_look_hung(tmp_path):
     (plugin / "slowdrv-0.dist-info").mkdir(parents=True)
     (plugin / "slowdrv-0.dist-info" / "METADATA").write_text("Metadata-Version: 2.1\nName: slowdrv\nVersion: 0\n")
     (plugin / "slowdrv-0.dist-info" / "entry_points.txt").write_text(
-        "[hdlr_gateway.drivers]\nslow_to_fail = slowdrv_module:SlowToFail\n")
+        "[hdlr_gateway.drivers]\nslow_to_fail = slowdrv_module:SlowToFail\n"
+    )
     (plugin / "slowdrv_module.py").write_text(SLOW_DRIVER)
 
     def mutate(data):
         data["sources"]["marker"]["driver"] = {"type": "slow_to_fail"}
+
     path, data = make_config(tmp_path, mutate)
     env = {"PYTHONPATH": os.pathsep.join(filter(None, [str(plugin), os.environ.get("PYTHONPATH")]))}
     gw = GatewayProcess(path, env=env)
     probe = None
     try:
         probe = Probe(data["zenoh"]["listen"][0], f"hdlr/{data['machine']}/{data['boom']}")
-        h = probe.wait_for(lambda: (h := probe.latest("health")) and "attempt 3" in h["drivers"]["marker"]["detail"]
-                           and h, 60, "the plugin driver retried twice")
+        h = probe.wait_for(
+            lambda: (h := probe.latest("health")) and "attempt 3" in h["drivers"]["marker"]["detail"] and h,
+            60,
+            "the plugin driver retried twice",
+        )
         assert h["drivers"]["marker"]["state"] == "FAULT"
         assert h["processes"]["io"]["restarts"] == 0, h["processes"]
         # the pipeline acts on the missing source: the camera alone carries the TCP

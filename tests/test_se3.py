@@ -30,15 +30,13 @@ def wrap(a):
 
 # hypothesis strategies ---------------------------------------------------------------
 finite = st.floats(-1.0, 1.0, allow_nan=False)
-quat_strategy = st.tuples(finite, finite, finite, finite).map(np.array).filter(
-    lambda q: np.linalg.norm(q) > 1e-3)
+quat_strategy = st.tuples(finite, finite, finite, finite).map(np.array).filter(lambda q: np.linalg.norm(q) > 1e-3)
 vec3 = st.tuples(*[st.floats(-10.0, 10.0, allow_nan=False)] * 3).map(np.array)
 
 
 @st.composite
 def rotvec_strategy(draw, max_angle=math.pi - 1e-3):
-    axis = draw(st.tuples(finite, finite, finite).map(np.array).filter(
-        lambda v: np.linalg.norm(v) > 1e-3))
+    axis = draw(st.tuples(finite, finite, finite).map(np.array).filter(lambda v: np.linalg.norm(v) > 1e-3))
     angle = draw(st.floats(0.0, max_angle))
     return axis / np.linalg.norm(axis) * angle
 
@@ -101,8 +99,7 @@ def test_matrix_to_quat_round_trip_returns_canonical_normalised_quaternion(q):
         np.testing.assert_allclose(back, qc, atol=1e-12)
 
 
-@pytest.mark.parametrize("bad", [[0, 0, 0, 0], [1e-14, 0, 0, 0], [np.nan, 0, 0, 1],
-                                 [np.inf, 0, 0, 0]])
+@pytest.mark.parametrize("bad", [[0, 0, 0, 0], [1e-14, 0, 0, 0], [np.nan, 0, 0, 1], [np.inf, 0, 0, 0]])
 def test_matrix_from_quat_rejects_zero_or_non_finite_quaternion(bad):
     with pytest.raises(ValueError, match="quaternion"):
         se3.matrix_from_quat(np.array(bad, dtype=float))
@@ -138,14 +135,14 @@ def test_quat_multiply_composes_rotations_like_scipy():
     q = se3.quat_multiply(scipy_wxyz(r1), scipy_wxyz(r2))
     np.testing.assert_allclose(se3.matrix_from_quat(q), (r1 * r2).as_matrix(), atol=1e-14)
     q0 = se3.quat_multiply(scipy_wxyz(r1)[0], scipy_wxyz(r2)[0])
-    np.testing.assert_allclose(se3.matrix_from_quat(q0), (r1[0] * r2[0]).as_matrix(),
-                               atol=1e-14)
+    np.testing.assert_allclose(se3.matrix_from_quat(q0), (r1[0] * r2[0]).as_matrix(), atol=1e-14)
 
 
 def test_quat_multiply_by_conjugate_gives_identity():
     q = scipy_wxyz(random_rotations(50))
-    np.testing.assert_allclose(se3.quat_multiply(q, se3.quat_conjugate(q)),
-                               np.tile([1.0, 0, 0, 0], (50, 1)), atol=1e-15)
+    np.testing.assert_allclose(
+        se3.quat_multiply(q, se3.quat_conjugate(q)), np.tile([1.0, 0, 0, 0], (50, 1)), atol=1e-15
+    )
 
 
 def test_quat_angle_equals_scipy_relative_magnitude_and_ignores_sign():
@@ -177,8 +174,7 @@ def test_slerp_takes_the_short_path_whatever_the_sign_of_q1():
     q0 = scipy_wxyz(Rotation.from_rotvec([0, 0, 0.1]))
     q1 = scipy_wxyz(Rotation.from_rotvec([0, 0, 0.5]))
     mid = se3.quat_slerp(q0, -q1, 0.5)
-    np.testing.assert_allclose(se3.matrix_from_quat(mid),
-                               Rotation.from_rotvec([0, 0, 0.3]).as_matrix(), atol=1e-14)
+    np.testing.assert_allclose(se3.matrix_from_quat(mid), Rotation.from_rotvec([0, 0, 0.3]).as_matrix(), atol=1e-14)
 
 
 def test_slerp_broadcasts_batches_of_quaternions_against_s():
@@ -215,8 +211,7 @@ def test_slerp_rejects_nan_parameter():
 # ------------------------------------------------------------------------- Euler XYZ
 def test_matrix_from_euler_xyz_equals_scipy_intrinsic_XYZ():
     ang = np.random.default_rng(2).uniform(-np.pi, np.pi, size=(300, 3))
-    np.testing.assert_allclose(se3.matrix_from_euler_xyz(ang),
-                               Rotation.from_euler("XYZ", ang).as_matrix(), atol=1e-14)
+    np.testing.assert_allclose(se3.matrix_from_euler_xyz(ang), Rotation.from_euler("XYZ", ang).as_matrix(), atol=1e-14)
 
 
 def test_matrix_from_euler_xyz_is_rx_times_ry_times_rz():
@@ -272,8 +267,7 @@ def test_quat_euler_wrappers_equal_scipy():
 # ------------------------------------------------------------------------ SO(3) maps
 def test_so3_exp_equals_scipy_from_rotvec():
     rv = np.random.default_rng(4).normal(size=(300, 3)) * 2
-    np.testing.assert_allclose(se3.so3_exp(rv), Rotation.from_rotvec(rv).as_matrix(),
-                               atol=1e-14)
+    np.testing.assert_allclose(se3.so3_exp(rv), Rotation.from_rotvec(rv).as_matrix(), atol=1e-14)
     np.testing.assert_allclose(se3.so3_exp(np.zeros(3)), np.eye(3), atol=0)
 
 
@@ -343,8 +337,7 @@ def test_se3_exp_equals_matrix_exponential_of_twist_translation_first(w_scale):
         w = rng.normal(size=3)
         w = w / np.linalg.norm(w) * w_scale
         xi = np.concatenate([rng.normal(size=3) * 3, w])
-        np.testing.assert_allclose(se3.se3_exp(xi), scipy.linalg.expm(twist_matrix(xi)),
-                                   atol=1e-12)
+        np.testing.assert_allclose(se3.se3_exp(xi), scipy.linalg.expm(twist_matrix(xi)), atol=1e-12)
 
 
 @pytest.mark.parametrize("angle", [2e-3, 9.9e-3, 1.01e-2])
@@ -425,8 +418,7 @@ def test_make_transform_broadcasts_one_rotation_over_many_translations():
 
 
 def test_transform_inverse_equals_general_matrix_inverse():
-    T = se3.transform_from_pose(np.random.default_rng(9).normal(size=(20, 3)),
-                                scipy_wxyz(random_rotations(20, 14)))
+    T = se3.transform_from_pose(np.random.default_rng(9).normal(size=(20, 3)), scipy_wxyz(random_rotations(20, 14)))
     np.testing.assert_allclose(se3.transform_inverse(T), np.linalg.inv(T), atol=1e-13)
     np.testing.assert_allclose(se3.transform_inverse(T[4]), np.linalg.inv(T[4]), atol=1e-13)
 
@@ -454,10 +446,8 @@ def test_transform_compose_of_nothing_raises():
 @given(vec3, quat_strategy)
 def test_composing_a_transform_with_its_inverse_gives_identity(p, q):
     T = se3.transform_from_pose(p, q)
-    np.testing.assert_allclose(se3.transform_compose(T, se3.transform_inverse(T)), np.eye(4),
-                               atol=1e-13)
-    np.testing.assert_allclose(se3.transform_compose(se3.transform_inverse(T), T), np.eye(4),
-                               atol=1e-13)
+    np.testing.assert_allclose(se3.transform_compose(T, se3.transform_inverse(T)), np.eye(4), atol=1e-13)
+    np.testing.assert_allclose(se3.transform_compose(se3.transform_inverse(T), T), np.eye(4), atol=1e-13)
 
 
 def test_transform_point_equals_homogeneous_product_for_many_points():

@@ -7,7 +7,6 @@ import subprocess
 import sys
 
 import pytest
-
 from harness import REPO, GatewayProcess, Probe, make_config, shm_entries
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(180)]
@@ -21,8 +20,13 @@ def test_separate_simulator_feeds_a_separately_started_gateway(tmp_path, sim_fir
     sim = gw = probe = None
 
     def start_sim():
-        return subprocess.Popen([sys.executable, "-m", "gateway.cli", "sim", "--config", str(path)],
-                                stdout=sim_log, stderr=subprocess.STDOUT, cwd=REPO)
+        return subprocess.Popen(
+            [sys.executable, "-m", "gateway.cli", "sim", "--config", str(path)],
+            stdout=sim_log,
+            stderr=subprocess.STDOUT,
+            cwd=REPO,
+        )
+
     try:
         if sim_first:
             sim = start_sim()
@@ -30,8 +34,9 @@ def test_separate_simulator_feeds_a_separately_started_gateway(tmp_path, sim_fir
         if not sim_first:
             sim = start_sim()
         probe = Probe(data["zenoh"]["listen"][0], root)
-        health = probe.wait_for(lambda: (h := probe.latest("health")) and h["mode"] != "HALT" and h, 60,
-                                "a mode other than HALT")
+        health = probe.wait_for(
+            lambda: (h := probe.latest("health")) and h["mode"] != "HALT" and h, 60, "a mode other than HALT"
+        )
         assert health["processes"]["sim"]["alive"] is False  # not the gateway's child
         assert probe.wait_for(lambda: probe.latest("sim/truth/tcp"), 10, "truth from the separate simulator")
         # The gateway has no sim child; the simulator's segment is its own.

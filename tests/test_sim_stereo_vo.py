@@ -35,9 +35,12 @@ class FakeSim:
         t_s = (now - self.t0) * 1e-9 * self.speedup
         self.plant.reset(self.plant.params.script.position(t_s), t_s)
         self.rec["t_ns"] = now
-        for name, T in (("camera", self.plant.T_base_cam()), ("tcp", self.plant.T_base_tcp()),
-                        ("tool", self.plant.T_base_tool()),
-                        ("camera_in_vo", transform_inverse(self.T_base_vo) @ self.plant.T_base_cam())):
+        for name, T in (
+            ("camera", self.plant.T_base_cam()),
+            ("tcp", self.plant.T_base_tcp()),
+            ("tool", self.plant.T_base_tool()),
+            ("camera_in_vo", transform_inverse(self.T_base_vo) @ self.plant.T_base_cam()),
+        ):
             p, q = pose_from_transform(T)
             self.rec[name]["position"], self.rec[name]["quaternion"] = p, q
         return self.rec
@@ -55,8 +58,12 @@ class Samples:
 
 
 def _driver(sim, **cfg):
-    config = SimStereoVoConfig(type="sim_stereo_vo", fps=10, markers={"tool_id": 0, "ooi_ids": [1, 2, 3],
-                                                                      "size_m": 0.25, "sizes_m": {0: 0.04}}, **cfg)
+    config = SimStereoVoConfig(
+        type="sim_stereo_vo",
+        fps=10,
+        markers={"tool_id": 0, "ooi_ids": [1, 2, 3], "size_m": 0.25, "sizes_m": {0: 0.04}},
+        **cfg,
+    )
     targets = []
     out = Samples()
     ctx = DriverContext(name="slam", output=out, extras={"sim": sim, "target": lambda msg, n: targets.append(msg)})
@@ -74,6 +81,7 @@ def test_rendered_camera_is_tracked_in_the_vo_frame_and_sees_the_markers():
         while drv.tracked < 30 and time.monotonic() < deadline:
             await asyncio.sleep(0.05)
         await drv.stop()
+
     asyncio.run(run())
     valid = [s for s in out.samples if s["valid"]]
     assert len(valid) >= 30, (len(out.samples), drv.health())
@@ -102,6 +110,7 @@ def test_tool_and_ooi_markers_reach_the_target_writer():
         while len(targets) < 8 and time.monotonic() < deadline:
             await asyncio.sleep(0.05)
         await drv.stop()
+
     asyncio.run(run())
     assert len(targets) >= 8, drv.health()
     last = targets[-1]
@@ -137,6 +146,7 @@ def test_covered_lens_makes_the_source_unavailable_and_it_comes_back():
         states.append(drv.health().state)
         await drv.stop()
         return covered
+
     covered = asyncio.run(run())
     assert covered and not any(s["valid"] for s in covered[2:])
     assert states == [HealthState.DEGRADED, HealthState.OK]
@@ -158,6 +168,7 @@ def test_stopped_frames_are_a_fault_after_the_timeout():
         state, detail = h.state, h.detail
         await drv.stop()
         return state, detail
+
     state, detail = asyncio.run(run())
     assert state == HealthState.FAULT and "no frame" in detail
 

@@ -7,21 +7,32 @@ import numpy as np
 import pytest
 import yaml
 
-from drivers.stereo_calibration_file import (load_calibration_file, load_stereo_calibration, parse_resolution,
-                                             save_stereo_calibration)
+from drivers.stereo_calibration_file import (
+    load_calibration_file,
+    load_stereo_calibration,
+    parse_resolution,
+    save_stereo_calibration,
+)
 from drivers.stereo_types import StereoCalibration, StereoCalibrationError
 
 
 def _calibration() -> StereoCalibration:
     import cv2
+
     R = cv2.Rodrigues(np.array([0.003, -0.004, 0.001]))[0]
     T_body_left = np.eye(4)
     T_body_left[:3, 3] = [0.05, 0.0, 0.12]
-    return StereoCalibration(672, 376, np.array([[350.123456789, 0, 336.5], [0, 350.5, 188.25], [0, 0, 1]]),
-                             np.array([-0.1734, 0.0276, 0.00122, 8.16e-05, 1e-7]),
-                             np.array([[349.9, 0, 335.1], [0, 349.8, 189.0], [0, 0, 1]]),
-                             np.array([-0.17, 0.026, -0.0003, 0.0005]), R, np.array([-0.1199, 0.0001, -0.0003]),
-                             T_body_left=T_body_left)
+    return StereoCalibration(
+        672,
+        376,
+        np.array([[350.123456789, 0, 336.5], [0, 350.5, 188.25], [0, 0, 1]]),
+        np.array([-0.1734, 0.0276, 0.00122, 8.16e-05, 1e-7]),
+        np.array([[349.9, 0, 335.1], [0, 349.8, 189.0], [0, 0, 1]]),
+        np.array([-0.17, 0.026, -0.0003, 0.0005]),
+        R,
+        np.array([-0.1199, 0.0001, -0.0003]),
+        T_body_left=T_body_left,
+    )
 
 
 def _write(path, **overrides):
@@ -54,20 +65,23 @@ def test_T_body_left_is_optional(tmp_path):
     np.testing.assert_array_equal(back.T_body_left, np.eye(4))
 
 
-@pytest.mark.parametrize("overrides,message", [
-    ({"R": None}, r"s\.yaml: missing key R"),
-    ({"K_left": [[1, 2], [3, 4]]}, r"s\.yaml: 'K_left' must be 9 finite numbers"),
-    ({"D_left": [0.1, 0.2, 0.3]}, r"'D_left' must hold 4, 5 or 8 coefficients"),
-    ({"T": [0.1, "x", 0.0]}, r"'T' must be numbers of shape \(3,\)"),
-    ({"T": [float("nan"), 0.0, 0.0]}, r"'T' must be 3 finite numbers"),
-    ({"width": 0}, r"'width' must be a positive integer"),
-    ({"height": 376.5}, r"'height' must be a positive integer"),
-    ({"baseline": 0.12}, r"unknown key baseline"),
-    ({"K_right": [[-350, 0, 336], [0, 350, 188], [0, 0, 1]]}, r"'K_right' must be \[\[fx, 0, cx\]"),
-    ({"K_left": [[350, 0, 336], [0, 350, 188], [0, 0, 2]]}, r"'K_left' must be \[\[fx, 0, cx\]"),
-    ({"R": [[1, 0, 0], [0, 1, 0], [0, 0, -1]]}, r"s\.yaml: R must be a rotation matrix"),
-    ({"T": [0.0, 0.0, 0.0]}, r"s\.yaml: T \(stereo baseline\)"),
-])
+@pytest.mark.parametrize(
+    "overrides,message",
+    [
+        ({"R": None}, r"s\.yaml: missing key R"),
+        ({"K_left": [[1, 2], [3, 4]]}, r"s\.yaml: 'K_left' must be 9 finite numbers"),
+        ({"D_left": [0.1, 0.2, 0.3]}, r"'D_left' must hold 4, 5 or 8 coefficients"),
+        ({"T": [0.1, "x", 0.0]}, r"'T' must be numbers of shape \(3,\)"),
+        ({"T": [float("nan"), 0.0, 0.0]}, r"'T' must be 3 finite numbers"),
+        ({"width": 0}, r"'width' must be a positive integer"),
+        ({"height": 376.5}, r"'height' must be a positive integer"),
+        ({"baseline": 0.12}, r"unknown key baseline"),
+        ({"K_right": [[-350, 0, 336], [0, 350, 188], [0, 0, 1]]}, r"'K_right' must be \[\[fx, 0, cx\]"),
+        ({"K_left": [[350, 0, 336], [0, 350, 188], [0, 0, 2]]}, r"'K_left' must be \[\[fx, 0, cx\]"),
+        ({"R": [[1, 0, 0], [0, 1, 0], [0, 0, -1]]}, r"s\.yaml: R must be a rotation matrix"),
+        ({"T": [0.0, 0.0, 0.0]}, r"s\.yaml: T \(stereo baseline\)"),
+    ],
+)
 def test_bad_files_name_file_and_key(tmp_path, overrides, message):
     path = _write(tmp_path / "s.yaml", **overrides)
     with pytest.raises(StereoCalibrationError, match=message):
@@ -97,11 +111,12 @@ def test_dispatch_yaml_and_resolution_check(tmp_path):
 
 def test_dispatch_zed_conf_by_suffix_and_content(tmp_path):
     from test_zed_camera import factory_conf_text
+
     conf = tmp_path / "SN1.conf"
     conf.write_text(factory_conf_text())
-    assert load_calibration_file(conf).width == 672             # VGA when no resolution is given
+    assert load_calibration_file(conf).width == 672  # VGA when no resolution is given
     assert load_calibration_file(conf, "HD").width == 1280
-    renamed = tmp_path / "zed_factory.txt"                      # an INI with another suffix
+    renamed = tmp_path / "zed_factory.txt"  # an INI with another suffix
     renamed.write_text(factory_conf_text())
     assert load_calibration_file(renamed, "FHD").height == 1080
 

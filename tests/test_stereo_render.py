@@ -14,8 +14,7 @@ from core.se3 import make_transform, pose_from_transform, so3_exp, transform_fro
 from drivers.euroc_sequence import EurocSequence, read_euroc_calibration, read_sensor_yaml
 from drivers.stereo_types import StereoCalibration
 from sim_drivers.sim_stereo_camera import SimStereoCamera, truth_pose_source
-from sim_drivers.stereo_render import (MARKER_BLACK, MARKER_WHITE, RenderEffects, StereoRenderer,
-                                       render_marker_view)
+from sim_drivers.stereo_render import MARKER_BLACK, MARKER_WHITE, RenderEffects, StereoRenderer, render_marker_view
 from sim_drivers.stereo_scene import MarkerSpec, Scene, marker_corners_local
 from sim_drivers.stereo_sequence import crane_motion, preset, register_stereo_sequence, write_sequence
 
@@ -30,8 +29,14 @@ def motion():
 @pytest.fixture(scope="module")
 def small_scene(motion):
     params = motion.params
-    return Scene.facing_camera(motion(0.0), wall_size_m=(8.0, 6.0), texel_m=0.008, seed=3,
-                               T_tcp_cam=params.T_tcp_cam, T_tcp_tool=params.T_tcp_tool)
+    return Scene.facing_camera(
+        motion(0.0),
+        wall_size_m=(8.0, 6.0),
+        texel_m=0.008,
+        seed=3,
+        T_tcp_cam=params.T_tcp_cam,
+        T_tcp_tool=params.T_tcp_tool,
+    )
 
 
 def _detector() -> cv2.aruco.ArucoDetector:
@@ -64,8 +69,10 @@ def test_same_seed_same_bytes_other_seed_differs(motion):
     assert not np.array_equal(imgs[0][0], imgs[0][1])
     K = SMALL.K_left
     T_marker = make_transform(np.diag([1.0, -1.0, -1.0]), np.array([0.0, 0.0, 1.0]))
-    views = [render_marker_view(K, T_marker, 2, 0.1, 320, 180, background=bg, noise_sigma=3.0, seed=seed)
-             for bg, seed in (("texture", 1), ("texture", 1), ("texture", 2), ("plain", 1))]
+    views = [
+        render_marker_view(K, T_marker, 2, 0.1, 320, 180, background=bg, noise_sigma=3.0, seed=seed)
+        for bg, seed in (("texture", 1), ("texture", 1), ("texture", 2), ("plain", 1))
+    ]
     assert np.array_equal(views[0], views[1])
     assert np.mean(views[0] != views[2]) > 0.5
     assert abs(float(np.median(views[3][:20, :20])) - 128.0) <= 3
@@ -85,9 +92,9 @@ def test_disparity_matches_depth(small_scene, motion):
             if not np.isfinite(depth[v, u]):
                 continue
             expected = fx * b / depth[v, u]
-            patch = left[v - half:v + half + 1, u - half:u + half + 1]
+            patch = left[v - half : v + half + 1, u - half : u + half + 1]
             lo = int(u - expected) - 4
-            strip = right[v - half:v + half + 1, lo - half:lo + half + 9]
+            strip = right[v - half : v + half + 1, lo - half : lo + half + 9]
             if patch.std() < 8 or strip.shape[1] < patch.shape[1] + 2:
                 continue
             score = cv2.matchTemplate(strip, patch, cv2.TM_CCOEFF_NORMED)[0]
@@ -103,15 +110,16 @@ def test_disparity_matches_depth(small_scene, motion):
 
 
 def test_relief_is_geometry_not_paint(small_scene, motion):
-    flat = Scene(small_scene.T_base_wall, wall_size_m=small_scene.wall_size_m, texel_m=small_scene.texel_m,
-                 relief_m=0.0)
+    flat = Scene(
+        small_scene.T_base_wall, wall_size_m=small_scene.wall_size_m, texel_m=small_scene.texel_m, relief_m=0.0
+    )
     T = motion(1.3)
     bumpy_depth = StereoRenderer(small_scene, SMALL).render_depth(T)
     flat_depth = StereoRenderer(flat, SMALL).render_depth(T)
     seen = np.isfinite(bumpy_depth) & np.isfinite(flat_depth)
     assert seen.mean() > 0.9
     dz = bumpy_depth[seen] - flat_depth[seen]
-    assert 0.02 < float(np.ptp(dz)) < 0.08 + 0.02     # ~8 cm of relief, seen at an angle
+    assert 0.02 < float(np.ptp(dz)) < 0.08 + 0.02  # ~8 cm of relief, seen at an angle
     assert float(np.abs(dz).max()) > 0.01
 
 
@@ -147,8 +155,10 @@ def test_marker_view_corners_subpixel():
 
 def _clip_left_of(poly: list[np.ndarray], a: np.ndarray, b: np.ndarray) -> list[np.ndarray]:
     """Sutherland-Hodgman: the part of ``poly`` left of the directed line a -> b."""
+
     def side(p):
         return (b[0] - a[0]) * (p[1] - a[1]) - (b[1] - a[1]) * (p[0] - a[0])
+
     out = []
     for i in range(len(poly)):
         p, q = poly[i], poly[(i + 1) % len(poly)]
@@ -182,16 +192,21 @@ def test_marker_view_pixels_hold_the_exact_covered_area():
         quad = [uv[i] for i in range(4)]
         e1, e2 = quad[1] - quad[0], quad[2] - quad[1]
         if e1[0] * e2[1] - e1[1] * e2[0] < 0:
-            quad = quad[::-1]           # counter-clockwise, for the clipping's "left"
+            quad = quad[::-1]  # counter-clockwise, for the clipping's "left"
         errors = []
-        vs, us = np.mgrid[int(uv[:, 1].min()) - 1:int(uv[:, 1].max()) + 2, int(uv[:, 0].min()) - 1:int(uv[:, 0].max()) + 2]
+        vs, us = np.mgrid[
+            int(uv[:, 1].min()) - 1 : int(uv[:, 1].max()) + 2, int(uv[:, 0].min()) - 1 : int(uv[:, 0].max()) + 2
+        ]
         centres = np.column_stack([us.ravel(), vs.ravel()]).astype(float)
-        near = np.zeros(len(centres), bool)      # within a half-diagonal of an edge's line
+        near = np.zeros(len(centres), bool)  # within a half-diagonal of an edge's line
         for i in range(4):
             a, d = quad[i], quad[(i + 1) % 4] - quad[i]
             near |= np.abs(d[0] * (centres[:, 1] - a[1]) - d[1] * (centres[:, 0] - a[0])) / np.hypot(*d) < 0.71
         for u, v in centres[near].astype(int):
-            poly = [np.array(p, float) for p in ((u - .5, v - .5), (u + .5, v - .5), (u + .5, v + .5), (u - .5, v + .5))]
+            poly = [
+                np.array(p, float)
+                for p in ((u - 0.5, v - 0.5), (u + 0.5, v - 0.5), (u + 0.5, v + 0.5), (u - 0.5, v + 0.5))
+            ]
             for i in range(4):
                 poly = _clip_left_of(poly, quad[i], quad[(i + 1) % 4])
             covered = _area(poly)
@@ -213,7 +228,7 @@ def test_marker_edge_coverage_is_exact():
     T = make_transform(np.diag([1.0, -1.0, -1.0]), np.array([x_left + size / 2, 0.0, z]))
     s = 8
     img = render_marker_view(K, T, 3, size, 200, 200, supersample=s, background=float(MARKER_WHITE))
-    v = int(round(K[1, 2] + (0.5 - 0.5 / 6) * size * K[1, 1] / z))   # through the bottom border cell
+    v = int(round(K[1, 2] + (0.5 - 0.5 / 6) * size * K[1, 1] / z))  # through the bottom border cell
     val = float(img[v, 100])
     black_fraction = (MARKER_WHITE - val) / (MARKER_WHITE - MARKER_BLACK)
     estimated_edge = 100 + 0.5 - black_fraction
@@ -223,23 +238,28 @@ def test_marker_edge_coverage_is_exact():
 
 def test_scene_markers_where_projection_says(motion):
     params = motion.params
-    scene = Scene.facing_camera(motion(0.0), wall_size_m=(6.0, 4.0), texel_m=0.003,
-                                T_tcp_cam=params.T_tcp_cam, T_tcp_tool=params.T_tcp_tool)
+    scene = Scene.facing_camera(
+        motion(0.0), wall_size_m=(6.0, 4.0), texel_m=0.003, T_tcp_cam=params.T_tcp_cam, T_tcp_tool=params.T_tcp_tool
+    )
     calib = StereoCalibration.ideal(1280, 720, 900.0, 0.12)
     renderer = StereoRenderer(scene, calib)
     T = motion(0.5)
     left, right = renderer.render(T, 0.5)
     T_cam_base = np.linalg.inv(T)
-    expected = {m.marker_id: scene.marker_corners_base(m.marker_id) @ T_cam_base[:3, :3].T + T_cam_base[:3, 3]
-                for m in scene.markers}
+    expected = {
+        m.marker_id: scene.marker_corners_base(m.marker_id) @ T_cam_base[:3, :3].T + T_cam_base[:3, 3]
+        for m in scene.markers
+    }
     expected[scene.tool_marker.marker_id] = scene.tool_marker.corners()
     K = calib.K_left
 
     def hidden_by_tool(X_cam: np.ndarray, shift_m: float = 0.0) -> bool:
         plate = scene.tool_marker.plate_corners() - [shift_m, 0.0, 0.0]
         quad = _project(K, plate).astype(np.float32)
-        return any(cv2.pointPolygonTest(quad, tuple(map(float, uv)), False) >= 0
-                   for uv in _project(K, X_cam - [shift_m, 0.0, 0.0]))
+        return any(
+            cv2.pointPolygonTest(quad, tuple(map(float, uv)), False) >= 0
+            for uv in _project(K, X_cam - [shift_m, 0.0, 0.0])
+        )
 
     # the tool marker's plate occludes what lies behind it (marker 1 here)
     visible = {i for i, X in expected.items() if i == 0 or not hidden_by_tool(X)}
@@ -268,8 +288,7 @@ def test_scene_markers_where_projection_says(motion):
 # --------------------------------------------------------------------------- texture
 def test_texture_has_corners_across_the_motion(motion):
     params = motion.params
-    scene = Scene.facing_camera(motion(0.0), texel_m=0.0036, T_tcp_cam=params.T_tcp_cam,
-                                T_tcp_tool=params.T_tcp_tool)
+    scene = Scene.facing_camera(motion(0.0), texel_m=0.0036, T_tcp_cam=params.T_tcp_cam, T_tcp_tool=params.T_tcp_tool)
     renderer = StereoRenderer(scene, StereoCalibration.ideal(672, 376, 350.0, 0.12))
     fast = cv2.FastFeatureDetector_create(threshold=20)
     orb = cv2.ORB_create(nfeatures=3000)
@@ -293,7 +312,7 @@ def test_gain_mismatch_exposure_vignetting_and_noise(small_scene, motion):
     assert _mean(mism_r) / _mean(clean_r) == pytest.approx(0.8, abs=0.01)
 
     ramp = StereoRenderer(small_scene, SMALL, effects=RenderEffects(gain_ramp_amplitude=0.2, gain_ramp_period_s=4.0))
-    at_peak, _ = ramp.render(T, 1.0)         # sin(2π·1/4) = 1
+    at_peak, _ = ramp.render(T, 1.0)  # sin(2π·1/4) = 1
     assert _mean(at_peak) / _mean(clean_l) == pytest.approx(1.2, abs=0.015)
 
     steps = RenderEffects(gain_step=0.3, gain_step_interval_s=1.0)
@@ -329,13 +348,21 @@ def test_motion_blur_reduces_high_frequencies(small_scene, motion):
     assert abs(_mean(b_l) - _mean(s_l)) < 2.0
     blurred.reset_motion()
     again, _ = blurred.render(T1, 3.0 + dt)
-    assert np.array_equal(again, s_l)          # no previous pose: no blur
+    assert np.array_equal(again, s_l)  # no previous pose: no blur
 
 
 # --------------------------------------------------------------------------- bad input
 def test_bad_input_is_named(small_scene):
-    distorted = StereoCalibration(320, 180, SMALL.K_left, np.array([0.1, 0, 0, 0, 0]), SMALL.K_right,
-                                  np.zeros(5), np.eye(3), np.array([-0.12, 0.0, 0.0]))
+    distorted = StereoCalibration(
+        320,
+        180,
+        SMALL.K_left,
+        np.array([0.1, 0, 0, 0, 0]),
+        SMALL.K_right,
+        np.zeros(5),
+        np.eye(3),
+        np.array([-0.12, 0.0, 0.0]),
+    )
     with pytest.raises(ValueError, match="ideal"):
         StereoRenderer(small_scene, distorted)
     renderer = StereoRenderer(small_scene, SMALL)
@@ -352,8 +379,12 @@ def test_bad_input_is_named(small_scene):
     with pytest.raises(ValueError, match="background"):
         render_marker_view(SMALL.K_left, np.eye(4), 1, 0.1, 320, 180, background="sky")
     with pytest.raises(ValueError, match="unique"):
-        Scene(np.eye(4), wall_size_m=(1.0, 1.0), texel_m=0.02,
-              markers=[MarkerSpec(1, 0.1, np.eye(4)), MarkerSpec(1, 0.1, np.eye(4))])
+        Scene(
+            np.eye(4),
+            wall_size_m=(1.0, 1.0),
+            texel_m=0.02,
+            markers=[MarkerSpec(1, 0.1, np.eye(4)), MarkerSpec(1, 0.1, np.eye(4))],
+        )
     with pytest.raises(ValueError, match="noise_sigma"):
         RenderEffects(noise_sigma=-1.0)
     with pytest.raises(ValueError, match="preset"):
@@ -385,7 +416,7 @@ def test_sim_camera_paces_renders_and_stamps(small_scene, motion):
     with pytest.raises(RuntimeError, match="open"):
         cam.read()
     cam.open()
-    assert cam.read() is None                 # no pose yet
+    assert cam.read() is None  # no pose yet
     frames = [cam.read() for _ in range(3)]
     assert [f.index for f in frames] == [0, 1, 2]
     assert all(f.rectified and f.left.shape == (180, 320) and f.left.dtype == np.uint8 for f in frames)
@@ -411,7 +442,7 @@ def test_truth_pose_source_reads_the_sim_record(motion):
     source = truth_pose_source(link)
     assert source() is None
     link.value = rec
-    assert source() is None                   # t_ns == 0: not written yet
+    assert source() is None  # t_ns == 0: not written yet
     T = motion(1.0)
     p, q = pose_from_transform(T)
     rec["t_ns"] = 123
@@ -453,8 +484,9 @@ def test_sequence_layout_and_ground_truth(tmp_path, motion):
     assert [m["id"] for m in doc["markers"]] == [1, 2, 3, 4]
     m1 = doc["markers"][0]
     T_vo_m = transform_from_pose(m1["position"], m1["quaternion_wxyz"])
-    assert np.allclose(np.array(m1["corners"]), marker_corners_local(m1["size_m"]) @ T_vo_m[:3, :3].T + T_vo_m[:3, 3],
-                       atol=1e-6)
+    assert np.allclose(
+        np.array(m1["corners"]), marker_corners_local(m1["size_m"]) @ T_vo_m[:3, :3].T + T_vo_m[:3, 3], atol=1e-6
+    )
     assert len(doc["frames"]) == 5 and doc["tool_marker"]["id"] == 0
     seq.open()
     frame = seq.read()
@@ -465,8 +497,23 @@ def test_sequence_layout_and_ground_truth(tmp_path, motion):
 def test_cli_writes_a_sequence(tmp_path, capsys):
     parser = argparse.ArgumentParser()
     register_stereo_sequence(parser.add_subparsers(dest="sim_command"))
-    args = parser.parse_args(["stereo-sequence", "--out", str(tmp_path / "s"), "--frames", "3", "--preset", "hard",
-                              "--width", "128", "--height", "72", "--seed", "4"])
+    args = parser.parse_args(
+        [
+            "stereo-sequence",
+            "--out",
+            str(tmp_path / "s"),
+            "--frames",
+            "3",
+            "--preset",
+            "hard",
+            "--width",
+            "128",
+            "--height",
+            "72",
+            "--seed",
+            "4",
+        ]
+    )
     assert args.func(args) == 0
     assert len(list((tmp_path / "s" / "mav0" / "cam1" / "data").glob("*.png"))) == 3
     assert "wrote 3 stereo pairs 128x72" in capsys.readouterr().out

@@ -4,7 +4,6 @@ what reaches the SLAM mailbox, when it is valid, which frame it is in, and healt
 from __future__ import annotations
 
 import asyncio
-import threading
 import time
 
 import numpy as np
@@ -43,8 +42,9 @@ class _ScriptedSource:
         if self.i >= self.n:
             return None
         img = np.full((self.calibration.height, self.calibration.width), self.i % 256, np.uint8)
-        frame = StereoFrame(t_ns=1_000_000_000 + self.i * 33_000_000, left=img, right=img, index=self.i,
-                            rectified=self.rectified)
+        frame = StereoFrame(
+            t_ns=1_000_000_000 + self.i * 33_000_000, left=img, right=img, index=self.i, rectified=self.rectified
+        )
         self.i += 1
         return frame
 
@@ -108,6 +108,7 @@ def _run_to_end(drv, timeout=5.0):
         while drv._thread.is_alive() and time.monotonic() < deadline:
             await asyncio.sleep(0.01)
         await drv.stop()
+
     asyncio.run(go())
 
 
@@ -139,8 +140,14 @@ def test_without_a_known_start_the_vo_frame_is_the_first_camera_pose():
 
 
 def test_lost_tracking_writes_invalid_samples_and_a_new_session_is_re_anchored():
-    script = [np.eye(4), _pose(0.3), TrackingState.LOST, TrackingState.NOT_INITIALIZED,
-              np.eye(4), _pose(0.05)]  # the backend restarted: its new origin is where it was
+    script = [
+        np.eye(4),
+        _pose(0.3),
+        TrackingState.LOST,
+        TrackingState.NOT_INITIALIZED,
+        np.eye(4),
+        _pose(0.05),
+    ]  # the backend restarted: its new origin is where it was
     drv, w = _driver(_ScriptedSource(6, CALIB), _ScriptedVO(script))
     _run_to_end(drv)
     assert [s["valid"] for s in w.samples] == [True, True, False, False, True, True]
@@ -175,13 +182,14 @@ def test_a_new_session_is_anchored_where_the_encoders_put_the_camera():
         while drv.frames < 5:
             await asyncio.sleep(0.005)
         await drv.stop()
+
     drv.live_clock = lambda: True
     asyncio.run(go())
     got = _poses(w)
     assert predicted["calls"] == 2 and drv.anchors == 2
-    assert np.allclose(got[0], _pose(3.0, 0.2))                       # session 1 at the prediction
+    assert np.allclose(got[0], _pose(3.0, 0.2))  # session 1 at the prediction
     assert np.allclose(got[1], _pose(3.0, 0.2) @ _pose(0.1))
-    assert np.allclose(got[3], _pose(4.0, 0.2))                       # session 2 at the new prediction,
+    assert np.allclose(got[3], _pose(4.0, 0.2))  # session 2 at the new prediction,
     assert np.allclose(got[4], _pose(4.0, 0.2) @ np.linalg.inv(_pose(5.0)) @ _pose(5.1))  # not at 5.0
 
 
@@ -214,11 +222,12 @@ def test_a_session_the_backend_re_anchored_itself_is_anchored_from_the_encoders(
         while drv.frames < 4:
             await asyncio.sleep(0.005)
         await drv.stop()
+
     asyncio.run(go())
     got = _poses(w)
     assert drv.anchors == 2
     assert np.allclose(got[1], _pose(1.0) @ _pose(0.1))
-    assert np.allclose(got[2], _pose(7.0))                      # the new session, where the encoders say
+    assert np.allclose(got[2], _pose(7.0))  # the new session, where the encoders say
     assert np.allclose(got[3], _pose(7.0) @ np.linalg.inv(_pose(0.1)) @ _pose(0.15))
 
 
@@ -243,6 +252,7 @@ def test_a_camera_error_is_a_fault_and_capture_goes_on():
                 break
             await asyncio.sleep(0.005)
         await drv.stop()
+
     asyncio.run(go())
     assert HealthState.FAULT in seen and drv.frames == 3 and drv._health.errors == 1
     assert source.closed
@@ -278,13 +288,13 @@ def test_recorded_stamps_are_replaced_by_receipt_time_and_live_stamps_kept():
         while drv.frames < 1:
             await asyncio.sleep(0.005)
         await drv.stop()
+
     asyncio.run(go())
     assert w.samples[0]["t_ns"] == 1_000_000_000
 
 
 def _camera_config(driver: dict) -> dict:
     import yaml
-
     from harness import DEFAULT_YAML
 
     data = yaml.safe_load(DEFAULT_YAML.read_text())
@@ -292,14 +302,19 @@ def _camera_config(driver: dict) -> dict:
     return data
 
 
-@pytest.mark.parametrize("driver, expected", [
-    ({"type": "stereo_vo", "camera": "zed"}, "calibration_file"),
-    ({"type": "stereo_vo", "camera": "euroc"}, "sequence"),
-    ({"type": "stereo_vo", "camera": "zed", "calibration_file": "SN1.conf", "backend": "orbslam3"}, "vocabulary"),
-    ({"type": "stereo_vo", "camera": "webcam", "calibration_file": "x"}, "camera"),
-    ({"type": "stereo_vo", "camera": "euroc", "sequence": "d", "markers": {"tool_id": 1, "ooi_ids": [1, 2]}},
-     "tool_id 1 is also listed"),
-])
+@pytest.mark.parametrize(
+    "driver, expected",
+    [
+        ({"type": "stereo_vo", "camera": "zed"}, "calibration_file"),
+        ({"type": "stereo_vo", "camera": "euroc"}, "sequence"),
+        ({"type": "stereo_vo", "camera": "zed", "calibration_file": "SN1.conf", "backend": "orbslam3"}, "vocabulary"),
+        ({"type": "stereo_vo", "camera": "webcam", "calibration_file": "x"}, "camera"),
+        (
+            {"type": "stereo_vo", "camera": "euroc", "sequence": "d", "markers": {"tool_id": 1, "ooi_ids": [1, 2]}},
+            "tool_id 1 is also listed",
+        ),
+    ],
+)
 def test_config_errors_name_the_missing_or_wrong_key(driver, expected):
     with pytest.raises(ConfigError) as info:
         parse_config(_camera_config(driver), "gw.yaml")

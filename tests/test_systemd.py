@@ -50,7 +50,7 @@ def _no_more(srv: socket.socket) -> bool:
     srv.settimeout(0.05)
     try:
         srv.recv(4096)
-    except (TimeoutError, socket.timeout):
+    except TimeoutError:
         return True
     return False
 
@@ -304,7 +304,11 @@ def test_shipped_unit_contents():
     assert ("Service", "ProtectClock") not in e  # implies a device allow-list
     assert ("Service", "CPUSchedulingPolicy") not in e  # only the core loop is FIFO
     assert set(s("RestrictAddressFamilies").split()) == {
-        "AF_UNIX", "AF_INET", "AF_INET6", "AF_CAN", "AF_NETLINK",
+        "AF_UNIX",
+        "AF_INET",
+        "AF_INET6",
+        "AF_CAN",
+        "AF_NETLINK",
     }
     assert s("StateDirectory") == "hdlr-gateway"
     assert s("User") == "hdlr"
@@ -332,8 +336,7 @@ def _verify_copy(tmp_path: Path, text: str) -> subprocess.CompletedProcess[str]:
     )
 
 
-_BAD_WORDS = ("Unknown key", "Failed", "Unknown section", "ignoring", "not executable",
-              "Invalid", "Unknown lvalue")
+_BAD_WORDS = ("Unknown key", "Failed", "Unknown section", "ignoring", "not executable", "Invalid", "Unknown lvalue")
 
 
 @pytest.mark.timeout(40)
@@ -365,7 +368,9 @@ def test_syscall_filter_keeps_realtime_calls():
         pytest.skip("systemd-analyze not installed on this machine")
     proc = subprocess.run(
         ["systemd-analyze", "syscall-filter", "--no-pager"],
-        capture_output=True, text=True, timeout=15,
+        capture_output=True,
+        text=True,
+        timeout=15,
     )
     assert proc.returncode == 0, proc.stderr
     groups: dict[str, list[str]] = {}
@@ -384,9 +389,18 @@ def test_syscall_filter_keeps_realtime_calls():
         return out
 
     allowed = expand("@system-service") - expand("@privileged")
-    for call in ("sched_setscheduler", "sched_getscheduler", "sched_setaffinity",
-                 "mlockall", "munlockall", "clock_nanosleep", "memfd_create",
-                 "clone3", "socket", "sendto"):
+    for call in (
+        "sched_setscheduler",
+        "sched_getscheduler",
+        "sched_setaffinity",
+        "mlockall",
+        "munlockall",
+        "clock_nanosleep",
+        "memfd_create",
+        "clone3",
+        "socket",
+        "sendto",
+    ):
         assert call in allowed, call
 
 
@@ -449,7 +463,10 @@ def test_dependency_stack_runs_with_memory_deny_write_execute():
     """
     proc = subprocess.run(
         [sys.executable, "-c", _MDWE_CHILD],
-        capture_output=True, text=True, timeout=50, cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=50,
+        cwd=REPO,
     )
     out = proc.stdout + proc.stderr
     if proc.stdout.startswith("NO-MDWE"):

@@ -51,8 +51,13 @@ def trajectory(n: int) -> list[np.ndarray]:
     return poses
 
 
-def synthetic_sequence(n: int = 60, seed: int = 0, T_left_right: np.ndarray | None = None,
-                       K_left: np.ndarray = K_IDEAL, K_right: np.ndarray = K_IDEAL):
+def synthetic_sequence(
+    n: int = 60,
+    seed: int = 0,
+    T_left_right: np.ndarray | None = None,
+    K_left: np.ndarray = K_IDEAL,
+    K_right: np.ndarray = K_IDEAL,
+):
     """[(left, right, T_world_left)]; the right camera at T_left_right (default: rectified rig)."""
     texture = wall_texture(seed)
     if T_left_right is None:
@@ -98,7 +103,7 @@ def test_exposure_changes_and_gain_mismatch_do_not_break_tracking(sequence):
     vo = OpenCvStereoVO(K_IDEAL, BASELINE, WIDTH, HEIGHT)
     est = []
     for i, (left, right, _T) in enumerate(sequence):
-        gain = 1.6 if (i // 10) % 2 else 0.7   # exposure steps every 10 frames
+        gain = 1.6 if (i // 10) % 2 else 0.7  # exposure steps every 10 frames
         left = np.clip(left.astype(np.float32) * gain, 0, 255).astype(np.uint8)
         right = np.clip(right.astype(np.float32) * gain * 0.6 + 20, 0, 255).astype(np.uint8)  # right camera darker
         r = vo.track(left, right, i / 30.0)
@@ -136,8 +141,11 @@ def test_long_loss_in_unseen_place_reanchors_on_the_last_good_pose(sequence):
     black = np.zeros((HEIGHT, WIDTH), np.uint8)
     results = [vo.track(black, black, (10 + k) / 30.0) for k in range(3)]
     results.append(vo.track(*other_wall[0][:2], 14 / 30.0))
-    assert [r.state for r in results[:3]] == [TrackingState.RECENTLY_LOST, TrackingState.RECENTLY_LOST,
-                                             TrackingState.LOST]
+    assert [r.state for r in results[:3]] == [
+        TrackingState.RECENTLY_LOST,
+        TrackingState.RECENTLY_LOST,
+        TrackingState.LOST,
+    ]
     assert results[3].state == TrackingState.OK and "re-anchored" in results[3].detail
     np.testing.assert_allclose(results[3].T_vo_cam, last.T_vo_cam, atol=1e-12)
     assert vo.n_reanchors == 1
@@ -150,16 +158,19 @@ def test_blank_images_do_not_initialise():
     assert r.state == TrackingState.NOT_INITIALIZED and r.T_vo_cam is None and "stereo points" in r.detail
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    (dict(K=np.eye(2)), "K must be a finite 3x3"),
-    (dict(K=np.full((3, 3), np.nan)), "K must be a finite 3x3"),
-    (dict(K=np.diag([-1.0, 1.0, 1.0])), "pinhole"),
-    (dict(baseline_m=0.0), "baseline_m"),
-    (dict(baseline_m=float("nan")), "baseline_m"),
-    (dict(width=10), "image size"),
-    (dict(n_features=20), "min_inliers"),
-    (dict(keyframe_inlier_ratio=1.5), "keyframe_inlier_ratio"),
-])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(K=np.eye(2)), "K must be a finite 3x3"),
+        (dict(K=np.full((3, 3), np.nan)), "K must be a finite 3x3"),
+        (dict(K=np.diag([-1.0, 1.0, 1.0])), "pinhole"),
+        (dict(baseline_m=0.0), "baseline_m"),
+        (dict(baseline_m=float("nan")), "baseline_m"),
+        (dict(width=10), "image size"),
+        (dict(n_features=20), "min_inliers"),
+        (dict(keyframe_inlier_ratio=1.5), "keyframe_inlier_ratio"),
+    ],
+)
 def test_bad_construction_arguments_raise(kwargs, message):
     args = dict(K=K_IDEAL, baseline_m=BASELINE, width=WIDTH, height=HEIGHT)
     args.update(kwargs)
@@ -180,6 +191,7 @@ def test_bad_frames_raise(sequence):
 
 
 # -- hdlr-gateway vo ------------------------------------------------------------------------
+
 
 def write_euroc(path, frames, calibration: StereoCalibration, rate_hz: float = 30.0) -> None:
     from drivers.euroc_sequence import EurocWriter
@@ -260,10 +272,10 @@ def _with_tool(frames, box=(120, 80, 200, 160)):
     for left, right, T in frames:
         left, right = left.copy(), right.copy()
         left[y0:y1, x0:x1] = checker
-        right[y0:y1, x0 - 40:x1 - 40] = checker  # 40 px disparity: the tool is close
+        right[y0:y1, x0 - 40 : x1 - 40] = checker  # 40 px disparity: the tool is close
         out.append((left, right, T))
     mask_left = np.zeros((HEIGHT, WIDTH), bool)
-    mask_left[y0 - 4:y1 + 4, x0 - 4:x1 + 4] = True
+    mask_left[y0 - 4 : y1 + 4, x0 - 4 : x1 + 4] = True
     mask_right = np.roll(mask_left, -40, axis=1)
     return out, (mask_left, mask_right)
 

@@ -13,10 +13,11 @@ import pytest
 
 pytest.importorskip("pyorbslam3")
 
+from test_vo_opencv import BASELINE, FX, HEIGHT, K_IDEAL, WIDTH, ate_m, synthetic_sequence, write_euroc
+
 from drivers.orb_vocabulary import VocabularyError, extract_orb_descriptors, save_vocabulary, train_vocabulary
 from drivers.stereo_types import StereoCalibration, TrackingState
 from drivers.vo_orbslam3 import Orbslam3Error, Orbslam3VO, orbslam3_settings
-from test_vo_opencv import BASELINE, FX, HEIGHT, K_IDEAL, WIDTH, ate_m, synthetic_sequence, write_euroc
 
 SETTINGS = {"ORBextractor.nFeatures": 800}  # small images: fewer features than the 2000 at 672x376
 
@@ -53,8 +54,9 @@ def test_tracks_with_a_trained_vocabulary_and_cleans_up(vocabulary, sequence):
         results = [vo.track(left, right, i / 30.0) for i, (left, right, _T) in enumerate(sequence)]
     finally:
         vo.close()
-    assert all(r.state == TrackingState.OK for r in results), [(i, r.detail) for i, r in enumerate(results)
-                                                               if r.state != TrackingState.OK]
+    assert all(r.state == TrackingState.OK for r in results), [
+        (i, r.detail) for i, r in enumerate(results) if r.state != TrackingState.OK
+    ]
     np.testing.assert_allclose(results[0].T_vo_cam, np.eye(4), atol=1e-6)
     est = np.array([r.T_vo_cam[:3, 3] for r in results])
     assert ate_m(est, _truth_in_vo(sequence)) < 0.05
@@ -157,8 +159,9 @@ def test_bad_arguments_and_files_fail_clearly(vocabulary, tmp_path):
         Orbslam3VO(K_IDEAL, BASELINE, WIDTH, HEIGHT, vocabulary, settings={"ThDepth": [1, 2]})
     # A settings file ORB-SLAM3 rejects: the worker dies while loading, the constructor says so.
     with pytest.raises(Orbslam3Error, match="did not start"):
-        Orbslam3VO(K_IDEAL, BASELINE, WIDTH, HEIGHT, vocabulary, settings={"Camera.type": "NoSuchModel"},
-                   start_timeout_s=60.0)
+        Orbslam3VO(
+            K_IDEAL, BASELINE, WIDTH, HEIGHT, vocabulary, settings={"Camera.type": "NoSuchModel"}, start_timeout_s=60.0
+        )
     assert _temp_dirs() <= before  # no settings directory left behind by any failed construction
 
 
@@ -187,8 +190,21 @@ def test_cli_orbslam3_backend(vocabulary, sequence, tmp_path):
 
     write_euroc(tmp_path / "seq", sequence[:20], StereoCalibration.ideal(WIDTH, HEIGHT, FX, BASELINE))
     out = tmp_path / "traj.tum"
-    assert main(["--sequence", str(tmp_path / "seq"), "--backend", "orbslam3", "--vocabulary", str(vocabulary),
-                 "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "--sequence",
+                str(tmp_path / "seq"),
+                "--backend",
+                "orbslam3",
+                "--vocabulary",
+                str(vocabulary),
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     tum = read_tum(out)
     assert len(tum.t_ns) == 20
     assert ate_m(tum.position, _truth_in_vo(sequence[:20])) < 0.05

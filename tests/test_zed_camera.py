@@ -17,11 +17,15 @@ from drivers.zed_camera import ZedCamera, ZedCameraError, ZedWrongImageError, lo
 # The right camera's true pose in the left one (what the .conf encodes): 120 mm to the right,
 # a little up and back, rotated by a deliberately large Rodrigues vector so that any
 # convention error shows as several pixels of row misalignment.
-TRUE_RVEC = np.array([0.012, -0.015, 0.008])     # (RX, CV, RZ)
-TRUE_CENTRE_MM = np.array([120.0, 1.5, -2.0])     # (Baseline, TY, TZ)
+TRUE_RVEC = np.array([0.012, -0.015, 0.008])  # (RX, CV, RZ)
+TRUE_CENTRE_MM = np.array([120.0, 1.5, -2.0])  # (Baseline, TY, TZ)
 
-MODES = {"VGA": (336.0, 188.0, 350.0), "HD": (640.0, 360.0, 700.0), "FHD": (960.0, 540.0, 1050.0),
-         "2K": (1104.0, 621.0, 1400.0)}
+MODES = {
+    "VGA": (336.0, 188.0, 350.0),
+    "HD": (640.0, 360.0, 700.0),
+    "FHD": (960.0, 540.0, 1050.0),
+    "2K": (1104.0, 621.0, 1400.0),
+}
 
 
 def factory_conf_text(rvec=TRUE_RVEC, centre_mm=TRUE_CENTRE_MM, per_mode_translation=False) -> str:
@@ -29,9 +33,19 @@ def factory_conf_text(rvec=TRUE_RVEC, centre_mm=TRUE_CENTRE_MM, per_mode_transla
     lines = []
     for side, dx in (("LEFT", 0.0), ("RIGHT", 3.0)):
         for mode, (cx, cy, f) in MODES.items():
-            lines += [f"[{side}_CAM_{mode}]", f"cx={cx + dx}", f"cy={cy - dx}", f"fx={f + dx}", f"fy={f + 2 * dx}",
-                      f"k1={-0.17 - dx / 100}", f"k2={0.027 + dx / 1000}", f"p1={0.0011 + dx / 1e4}",
-                      f"p2={-0.0002}", f"k3={0.0009 * (1 + dx)}", ""]
+            lines += [
+                f"[{side}_CAM_{mode}]",
+                f"cx={cx + dx}",
+                f"cy={cy - dx}",
+                f"fx={f + dx}",
+                f"fy={f + 2 * dx}",
+                f"k1={-0.17 - dx / 100}",
+                f"k2={0.027 + dx / 1000}",
+                f"p1={0.0011 + dx / 1e4}",
+                f"p2={-0.0002}",
+                f"k3={0.0009 * (1 + dx)}",
+                "",
+            ]
     lines += ["[STEREO]", f"Baseline={centre_mm[0]}"]
     if per_mode_translation:
         lines += [f"TY_{mode}={centre_mm[1]}" for mode in MODES] + [f"TZ_{mode}={centre_mm[2]}" for mode in MODES]
@@ -91,7 +105,7 @@ def test_conf_intrinsics_in_opencv_order(conf_path):
     assert (calib.width, calib.height) == (1280, 720)
     np.testing.assert_allclose(calib.K_left, [[700.0, 0, 640.0], [0, 700.0, 360.0], [0, 0, 1]])
     np.testing.assert_allclose(calib.K_right, [[703.0, 0, 643.0], [0, 706.0, 357.0], [0, 0, 1]])
-    np.testing.assert_allclose(calib.D_left, [-0.17, 0.027, 0.0011, -0.0002, 0.0009])   # k1 k2 p1 p2 k3
+    np.testing.assert_allclose(calib.D_left, [-0.17, 0.027, 0.0011, -0.0002, 0.0009])  # k1 k2 p1 p2 k3
     np.testing.assert_allclose(calib.D_right, [-0.2, 0.030, 0.0014, -0.0002, 0.0036])
 
 
@@ -107,8 +121,10 @@ def test_conf_extrinsics_put_the_right_camera_on_the_right(conf_path):
     assert rectifier.baseline_m == pytest.approx(calib.baseline_m, rel=1e-6)
 
 
-@pytest.mark.parametrize("resolution,size", [("672x376", (672, 376)), ("HD720", (1280, 720)),
-                                             ("1920x1080", (1920, 1080)), ("2K", (2208, 1242))])
+@pytest.mark.parametrize(
+    "resolution,size",
+    [("672x376", (672, 376)), ("HD720", (1280, 720)), ("1920x1080", (1920, 1080)), ("2K", (2208, 1242))],
+)
 def test_each_mode_reads_its_own_sections(conf_path, resolution, size):
     calib = load_zed_conf(conf_path, resolution)
     mode = {672: "VGA", 1280: "HD", 1920: "FHD", 2208: "2K"}[size[0]]
@@ -123,7 +139,7 @@ def test_rectified_synthetic_pair_has_aligned_rows(conf_path):
     left, right = render_plane_pair(calib, R_left_right, TRUE_CENTRE_MM / 1000)
 
     raw_dy, _ = row_offsets(left, right)
-    assert np.median(np.abs(raw_dy)) > 1.0          # the unrectified pair is visibly misaligned
+    assert np.median(np.abs(raw_dy)) > 1.0  # the unrectified pair is visibly misaligned
 
     rectifier = calib.rectifier()
     left_rect, right_rect = rectifier.rectify(left, right)
@@ -139,8 +155,16 @@ def test_transposed_rotation_would_misalign_rows(conf_path):
     calib = load_zed_conf(conf_path, "672x376")
     R_left_right = cv2.Rodrigues(TRUE_RVEC)[0]
     left, right = render_plane_pair(calib, R_left_right, TRUE_CENTRE_MM / 1000)
-    wrong = StereoCalibration(calib.width, calib.height, calib.K_left, calib.D_left, calib.K_right,
-                              calib.D_right, calib.R.T, -calib.R.T @ (TRUE_CENTRE_MM / 1000))
+    wrong = StereoCalibration(
+        calib.width,
+        calib.height,
+        calib.K_left,
+        calib.D_left,
+        calib.K_right,
+        calib.D_right,
+        calib.R.T,
+        -calib.R.T @ (TRUE_CENTRE_MM / 1000),
+    )
     dy, _ = row_offsets(*wrong.rectifier().rectify(left, right))
     assert np.median(np.abs(dy)) > 1.0
 
@@ -180,6 +204,7 @@ def test_conf_errors_name_file_section_and_key(tmp_path, conf_path):
 
 
 # -- the UVC driver, with a fake capture ------------------------------------------------------
+
 
 class FakeCapture:
     """Stands in for cv2.VideoCapture: reports a frame size and plays a script of grabs."""
@@ -233,8 +258,15 @@ class Factory:
 
 
 def make_camera(conf_path, factory, **kwargs):
-    return ZedCamera("/dev/video7", "672x376", 30, calibration_file=conf_path, capture_factory=factory,
-                     reopen_interval_s=0.0, **kwargs)
+    return ZedCamera(
+        "/dev/video7",
+        "672x376",
+        30,
+        calibration_file=conf_path,
+        capture_factory=factory,
+        reopen_interval_s=0.0,
+        **kwargs,
+    )
 
 
 def test_frames_are_split_grey_and_stamped(conf_path):
@@ -249,8 +281,12 @@ def test_frames_are_split_grey_and_stamped(conf_path):
     camera.close()
 
     assert factory.calls == [("/dev/video7", cv2.CAP_V4L2)]
-    assert capture.settings == {cv2.CAP_PROP_FRAME_WIDTH: 1344, cv2.CAP_PROP_FRAME_HEIGHT: 376, cv2.CAP_PROP_FPS: 30,
-                                 cv2.CAP_PROP_BUFFERSIZE: 1}
+    assert capture.settings == {
+        cv2.CAP_PROP_FRAME_WIDTH: 1344,
+        cv2.CAP_PROP_FRAME_HEIGHT: 376,
+        cv2.CAP_PROP_FPS: 30,
+        cv2.CAP_PROP_BUFFERSIZE: 1,
+    }
     assert capture.released
     for i, (frame, source) in enumerate(zip(got, frames)):
         grey = cv2.cvtColor(source, cv2.COLOR_BGR2GRAY)
@@ -278,8 +314,11 @@ def test_yuyv_and_grey_images_are_accepted(conf_path):
 def test_non_zed_device_is_refused_at_open(conf_path):
     capture = FakeCapture(size=(640, 480))
     camera = make_camera(conf_path, Factory(capture))
-    with pytest.raises(ZedWrongImageError, match=r"/dev/video7 delivers 640x480 images, but a ZED in VGA gives"
-                                                   r" 1344x376.*is this device a ZED"):
+    with pytest.raises(
+        ZedWrongImageError,
+        match=r"/dev/video7 delivers 640x480 images, but a ZED in VGA gives"
+        r" 1344x376.*is this device a ZED",
+    ):
         camera.open()
     assert capture.released
 
@@ -307,9 +346,9 @@ def test_lost_device_is_reopened(conf_path):
     camera = make_camera(conf_path, factory)
     camera.open()
     assert camera.read().index == 0
-    assert camera.read() is None          # grab fails: released, re-open fails (device not back yet)
+    assert camera.read() is None  # grab fails: released, re-open fails (device not back yet)
     assert first.released
-    assert camera.read() is None          # re-open succeeds, no frame in this call
+    assert camera.read() is None  # re-open succeeds, no frame in this call
     frame = camera.read()
     assert frame is not None and frame.index == 1
     assert camera.reopens == 1 and len(factory.calls) == 3

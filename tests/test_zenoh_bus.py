@@ -7,10 +7,10 @@ import time
 
 import pytest
 import zenoh
-
-from gateway.config import ZenohConfig
-from gateway.bus.session import CommandError, RateGate, ZenohBus, zenoh_config
 from harness import free_port
+
+from gateway.bus.session import CommandError, RateGate, ZenohBus, zenoh_config
+from gateway.config import ZenohConfig
 
 
 def test_rate_gate_passes_one_record_per_period_of_record_time():
@@ -70,7 +70,11 @@ def _ask(client, key: str, payload: str | None = None):
     replies = list(client.get(key, **kwargs))
     assert len(replies) == 1
     r = replies[0]
-    return (True, json.loads(r.ok.payload.to_string())) if r.ok is not None else (False, json.loads(r.err.payload.to_string()))
+    return (
+        (True, json.loads(r.ok.payload.to_string()))
+        if r.ok is not None
+        else (False, json.loads(r.err.payload.to_string()))
+    )
 
 
 def test_commands_answer_results_and_refusals_with_their_message(bus_and_client):
@@ -89,7 +93,10 @@ def test_commands_answer_results_and_refusals_with_their_message(bus_and_client)
     time.sleep(0.3)
     assert _ask(client, "hdlr/t/b/cmd/thing", json.dumps({"x": 4})) == (True, {"ok": True, "doubled": 8})
     assert _ask(client, "hdlr/t/b/cmd/thing") == (True, {"ok": True, "doubled": 0})
-    assert _ask(client, "hdlr/t/b/cmd/thing", json.dumps({"x": -1})) == (False, {"ok": False, "error": "x must be >= 0"})
+    assert _ask(client, "hdlr/t/b/cmd/thing", json.dumps({"x": -1})) == (
+        False,
+        {"ok": False, "error": "x must be >= 0"},
+    )
     ok, reply = _ask(client, "hdlr/t/b/cmd/thing", "{not json")
     assert not ok and reply["error"].startswith("payload is not JSON")
     ok, reply = _ask(client, "hdlr/t/b/cmd/thing", "[1, 2]")
@@ -102,7 +109,9 @@ def test_commands_answer_results_and_refusals_with_their_message(bus_and_client)
 def test_published_messages_are_json_under_the_key_root_with_liveliness(bus_and_client):
     bus, client = bus_and_client
     got = []
-    sub = client.declare_subscriber("hdlr/t/b/**", lambda s: got.append((str(s.key_expr), s.encoding, s.payload.to_string())))
+    sub = client.declare_subscriber(
+        "hdlr/t/b/**", lambda s: got.append((str(s.key_expr), s.encoding, s.payload.to_string()))
+    )
     time.sleep(0.3)
     bus.put("health", {"mode": "HALT"})
     deadline = time.monotonic() + 5

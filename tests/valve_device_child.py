@@ -15,8 +15,7 @@ import numpy as np
 CHILD_IDLE_S = 30.0  # the child exits by itself when the pipe stays quiet this long
 
 
-def device_main(kind: str, driver_block: dict, device_cfg: dict, port: int | None, with_plant: bool,
-                 conn: Any) -> None:
+def device_main(kind: str, driver_block: dict, device_cfg: dict, port: int | None, with_plant: bool, conn: Any) -> None:
     import logging
 
     logging.basicConfig(level=logging.WARNING)

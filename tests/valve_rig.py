@@ -20,15 +20,16 @@ import multiprocessing as mp
 import socket
 import threading
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
+from valve_device_child import device_main
 
 from drivers.base import DriverContext
 from gateway.ipc.links import SlotReader
 from gateway.ipc.mailbox import SegmentLayout, SharedSegment
 from gateway.ipc.records import command_dtype
-from valve_device_child import device_main
 
 CTX = mp.get_context("spawn")
 N = 6
@@ -45,14 +46,23 @@ def free_port() -> int:
 class DeviceProcess:
     """A simulated valve controller in its own process."""
 
-    def __init__(self, kind: str, driver_block: dict, device_cfg: dict | None = None, port: int | None = 0,
-                 with_plant: bool = False) -> None:
+    def __init__(
+        self,
+        kind: str,
+        driver_block: dict,
+        device_cfg: dict | None = None,
+        port: int | None = 0,
+        with_plant: bool = False,
+    ) -> None:
         self.kind = kind
         self._conn, child_conn = CTX.Pipe()
         self._lock = threading.Lock()
-        self.proc = CTX.Process(target=device_main, name=f"sim-{kind}-valves",
-                                args=(kind, driver_block, device_cfg or {}, port, with_plant, child_conn),
-                                daemon=True)
+        self.proc = CTX.Process(
+            target=device_main,
+            name=f"sim-{kind}-valves",
+            args=(kind, driver_block, device_cfg or {}, port, with_plant, child_conn),
+            daemon=True,
+        )
         self.proc.start()
         child_conn.close()
         if not self._conn.poll(CHILD_START_S):
@@ -62,8 +72,9 @@ class DeviceProcess:
             status, value = self._conn.recv()
         except EOFError:
             self.close()
-            raise AssertionError(f"simulated {kind} valve controller exited at start "
-                                 f"(exit code {self.proc.exitcode})") from None
+            raise AssertionError(
+                f"simulated {kind} valve controller exited at start (exit code {self.proc.exitcode})"
+            ) from None
         if status != "ready":
             self.close()
             raise AssertionError(f"simulated {kind} valve controller failed to start: {value}")
@@ -103,7 +114,7 @@ class DeviceProcess:
             self.proc.join(5.0)
         self._conn.close()
 
-    def __enter__(self) -> "DeviceProcess":
+    def __enter__(self) -> DeviceProcess:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -126,8 +137,8 @@ class FakeCore:
         self.period = 1.0 / rate_hz
         self.valves = np.zeros(n)
         self.enabled = False
-        self.frozen = False        # True: t_ns is no longer refreshed (the core stalled)
-        self.force_safe = False    # what the io process's ``force_safe`` reports (core dead)
+        self.frozen = False  # True: t_ns is no longer refreshed (the core stalled)
+        self.force_safe = False  # what the io process's ``force_safe`` reports (core dead)
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -143,8 +154,12 @@ class FakeCore:
         self.write()
 
     def ctx(self, name: str = "valves", joint_names: tuple[str, ...] = ()) -> DriverContext:
-        return DriverContext(name=name, commands=SlotReader(self.slot), joint_names=joint_names,
-                             extras={"command_timeout_ms": 50.0, "force_safe": lambda: self.force_safe})
+        return DriverContext(
+            name=name,
+            commands=SlotReader(self.slot),
+            joint_names=joint_names,
+            extras={"command_timeout_ms": 50.0, "force_safe": lambda: self.force_safe},
+        )
 
     def _run(self) -> None:
         deadline = time.monotonic() + 300.0

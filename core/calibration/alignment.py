@@ -21,13 +21,12 @@ Lengths are in whatever unit the trajectories use (metres, or millimetres after
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from core.calibration.trajectory import (CalibrationInputError, CalibrationResult, DegenerateMotionError,
-                                         PoseTrajectory)
+from core.calibration.trajectory import CalibrationInputError, CalibrationResult, DegenerateMotionError, PoseTrajectory
 
 ProgressCallback = Callable[[float, str], None]
 
@@ -96,7 +95,8 @@ def rotation_from_cross_covariance(H: np.ndarray) -> np.ndarray:
     if S[0] <= 0 or S[1] <= _COLLINEAR_RATIO * S[0]:
         raise DegenerateMotionError(
             "the positions lie on a line (or a point): the rotation about that line is undetermined; "
-            "move the manipulator along a curve that spans at least a plane")
+            "move the manipulator along a curve that spans at least a plane"
+        )
     D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0])
     return Vt.T @ D @ U.T
 
@@ -119,12 +119,14 @@ def pair_by_time(robot: PoseTrajectory, sensor: PoseTrajectory, max_gap_s: float
         raise CalibrationInputError(
             f"no {sensor.name} pose lies within {max_gap_s} s of a {robot.name} pose "
             f"({sensor.name} spans {sensor.t[0]:.3f}–{sensor.t[-1]:.3f} s, "
-            f"{robot.name} {robot.t[0]:.3f}–{robot.t[-1]:.3f} s): are both on the same clock?")
+            f"{robot.name} {robot.t[0]:.3f}–{robot.t[-1]:.3f} s): are both on the same clock?"
+        )
     return nearest[keep], np.flatnonzero(keep)
 
 
-def coarse_frame_alignment(robot: PoseTrajectory, sensor: PoseTrajectory,
-                           T_tcp_sensor_guess: np.ndarray | None = None) -> np.ndarray:
+def coarse_frame_alignment(
+    robot: PoseTrajectory, sensor: PoseTrajectory, T_tcp_sensor_guess: np.ndarray | None = None
+) -> np.ndarray:
     """``T_cfa`` (P-III §II-A, eq. 17): ties the first sensor pose to the robot pose nearest in time.
 
     ``T_cfa = T_base_tcp(t0) · T_tcp_sensor_guess · T_world_sensor(t0)⁻¹`` maps the sensor's
@@ -145,8 +147,14 @@ def transform_positions(T: np.ndarray, P: np.ndarray) -> np.ndarray:
     return P @ T[:3, :3].T + T[:3, 3]
 
 
-def mount_rotation(robot: PoseTrajectory, sensor: PoseTrajectory, T_base_world: np.ndarray,
-                   robot_index: np.ndarray, sensor_index: np.ndarray, weights=None) -> np.ndarray:
+def mount_rotation(
+    robot: PoseTrajectory,
+    sensor: PoseTrajectory,
+    T_base_world: np.ndarray,
+    robot_index: np.ndarray,
+    sensor_index: np.ndarray,
+    weights=None,
+) -> np.ndarray:
     """R_tcp_sensor = mean_i R_base_tcp,iᵀ · R_base_world · R_world_sensor,i (the chordal L2 mean).
 
     This is P-III eq. 18 on SO(3): eq. 18 shifts every calibrated Euler angle by the
@@ -155,14 +163,18 @@ def mount_rotation(robot: PoseTrajectory, sensor: PoseTrajectory, T_base_world: 
     rotation.  We average it over all time-paired poses instead of taking the final pose
     alone, so that one noisy pose does not set it.
     """
-    R = np.einsum("nji,jk,nkl->nil", robot.rotations[robot_index], T_base_world[:3, :3],
-                  sensor.rotations[sensor_index])
+    R = np.einsum("nji,jk,nkl->nil", robot.rotations[robot_index], T_base_world[:3, :3], sensor.rotations[sensor_index])
     return Rotation.from_matrix(R).mean(weights=weights).as_matrix()
 
 
-def pose_residuals(robot: PoseTrajectory, sensor: PoseTrajectory, T_base_world: np.ndarray,
-                   T_tcp_sensor: np.ndarray, robot_index: np.ndarray, sensor_index: np.ndarray
-                   ) -> tuple[np.ndarray, np.ndarray]:
+def pose_residuals(
+    robot: PoseTrajectory,
+    sensor: PoseTrajectory,
+    T_base_world: np.ndarray,
+    T_tcp_sensor: np.ndarray,
+    robot_index: np.ndarray,
+    sensor_index: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
     """Per paired pose: ‖p_tcp − p̂_tcp‖ and the angle of R_tcpᵀ R̂_tcp, where
     ``T̂_base_tcp = T_base_world · T_world_sensor · T_tcp_sensor⁻¹``."""
     T_hat = T_base_world @ sensor.T[sensor_index] @ invert_transform(T_tcp_sensor)
@@ -173,9 +185,19 @@ def pose_residuals(robot: PoseTrajectory, sensor: PoseTrajectory, T_base_world: 
     return position, orientation
 
 
-def finish_result(method: str, robot: PoseTrajectory, sensor: PoseTrajectory, T_base_world: np.ndarray, *,
-                  max_gap_s: float, iterations: int, converged: bool, sensor_weights=None,
-                  warnings: list[str] | None = None, extra: dict | None = None) -> CalibrationResult:
+def finish_result(
+    method: str,
+    robot: PoseTrajectory,
+    sensor: PoseTrajectory,
+    T_base_world: np.ndarray,
+    *,
+    max_gap_s: float,
+    iterations: int,
+    converged: bool,
+    sensor_weights=None,
+    warnings: list[str] | None = None,
+    extra: dict | None = None,
+) -> CalibrationResult:
     """The :class:`CalibrationResult` of a registration: mount rotation, residuals, eq. 18 value.
 
     ``sensor_weights`` (N,): how much each sensor pose is trusted (e.g. an inlier
@@ -193,15 +215,24 @@ def finish_result(method: str, robot: PoseTrajectory, sensor: PoseTrajectory, T_
     # equal the final encoder orientation (kept for comparison with the paper).
     last = len(robot_index) - 1
     extra["R_tcp_sensor_eq18_final_pose"] = mount_rotation(
-        robot, sensor, T_base_world, robot_index[last:], sensor_index[last:]).tolist()
+        robot, sensor, T_base_world, robot_index[last:], sensor_index[last:]
+    ).tolist()
     extra["paired_poses"] = int(len(robot_index))
     if not converged:
         warnings = list(warnings or []) + [f"{method}: stopped after {iterations} iterations without converging"]
-    return CalibrationResult(method=method, T_tcp_sensor=T_tcp_sensor, T_base_world=T_base_world,
-                             time_offset_s=0.0, residual_position_m=position, residual_orientation_rad=orientation,
-                             iterations=int(iterations), converged=bool(converged),
-                             warnings=list(warnings or []), extra=extra,
-                             inliers=None if w is None else w > 0.5)
+    return CalibrationResult(
+        method=method,
+        T_tcp_sensor=T_tcp_sensor,
+        T_base_world=T_base_world,
+        time_offset_s=0.0,
+        residual_position_m=position,
+        residual_orientation_rad=orientation,
+        iterations=int(iterations),
+        converged=bool(converged),
+        warnings=list(warnings or []),
+        extra=extra,
+        inliers=None if w is None else w > 0.5,
+    )
 
 
 def report(progress: ProgressCallback | None, fraction: float, message: str) -> None:

@@ -19,16 +19,33 @@ from core.calibration.hmm import calibrate_mixture
 from core.calibration.trajectory import CalibrationResult, PoseTrajectory
 
 
-def calibrate_cpd(robot: PoseTrajectory, sensor: PoseTrajectory, *, correspondence: bool = False,
-                  outlier_weight: float = 0.1, max_iterations: int = 100, tol: float = 1e-6, max_points: int = 1000,
-                  progress: ProgressCallback | None = None,
-                  T_tcp_sensor_guess: np.ndarray | None = None) -> CalibrationResult:
+def calibrate_cpd(
+    robot: PoseTrajectory,
+    sensor: PoseTrajectory,
+    *,
+    correspondence: bool = False,
+    outlier_weight: float = 0.1,
+    max_iterations: int = 100,
+    tol: float = 1e-6,
+    max_points: int = 1000,
+    progress: ProgressCallback | None = None,
+    T_tcp_sensor_guess: np.ndarray | None = None,
+) -> CalibrationResult:
     """T_base_world by rigid CPD on positions; T_tcp_sensor the mount rotation (zero lever arm).
 
     Arguments as :func:`core.calibration.hmm.calibrate_hmm` (``correspondence`` restricts the
     posterior to poses close in time; rigid CPD proper is ``correspondence=False``).
     """
-    return calibrate_mixture(robot, sensor, oriented=False, correspondence=correspondence,
-                             outlier_weight=outlier_weight, max_iterations=max_iterations, tol=tol,
-                             max_points=max_points, progress=progress, method="cpd",
-                             T_tcp_sensor_guess=T_tcp_sensor_guess)
+    return calibrate_mixture(
+        robot,
+        sensor,
+        oriented=False,
+        correspondence=correspondence,
+        outlier_weight=outlier_weight,
+        max_iterations=max_iterations,
+        tol=tol,
+        max_points=max_points,
+        progress=progress,
+        method="cpd",
+        T_tcp_sensor_guess=T_tcp_sensor_guess,
+    )

@@ -68,8 +68,10 @@ class GravityDeflection:
         named = [("lift_joint", lift_joint)] + ([("tilt_joint", tilt_joint)] if tilt_joint is not None else [])
         for label, idx in named:
             if not isinstance(idx, (int, np.integer)) or isinstance(idx, bool) or not 0 <= idx < chain.n_joints:
-                raise ValueError(f"GravityDeflection: {label} = {idx!r} is not a joint index of the "
-                                 f"{chain.n_joints}-joint chain {list(chain.names)}")
+                raise ValueError(
+                    f"GravityDeflection: {label} = {idx!r} is not a joint index of the "
+                    f"{chain.n_joints}-joint chain {list(chain.names)}"
+                )
             if chain.joints[idx].type is not JointType.REVOLUTE:
                 raise ValueError(f"GravityDeflection: {label} {idx} ({chain.names[idx]!r}) is not revolute")
         if tilt_joint is not None and tilt_joint == lift_joint:
@@ -99,8 +101,10 @@ class GravityDeflection:
     def _check_params(self, params) -> np.ndarray:
         params = np.asarray(params, dtype=float)
         if params.shape != (self.n_params,) or not np.isfinite(params).all():
-            raise ValueError(f"GravityDeflection: params must be {self.n_params} finite numbers "
-                             f"{self.param_names} [rad/m], got {params!r}")
+            raise ValueError(
+                f"GravityDeflection: params must be {self.n_params} finite numbers "
+                f"{self.param_names} [rad/m], got {params!r}"
+            )
         return params
 
     def rigid_poses(self, q) -> np.ndarray:
@@ -123,7 +127,7 @@ class GravityDeflection:
     def _geometry(self, q: np.ndarray):
         F = self.chain.frames(q)
         T = F[:, -1] @ self._T_last_tcp
-        Fk = F[:, list(self._joints)]            # (N, k, 4, 4): the bending joints, chain order
+        Fk = F[:, list(self._joints)]  # (N, k, 4, 4): the bending joints, chain order
         z = Fk[..., :3, 2]
         o = Fk[..., :3, 3]
         r = T[:, None, :3, 3] - o

@@ -75,28 +75,34 @@ def check_motion(robot: PoseTrajectory, sensor: PoseTrajectory) -> list[str]:
         if s[0] < MIN_ROTATION_DEG:
             raise DegenerateMotionError(
                 f"too little rotation: {traj.name} turns {s[0]:.3f}° RMS about its mean orientation; at least "
-                f"{MIN_ROTATION_DEG}° about two non-parallel axes are needed to determine the extrinsics")
+                f"{MIN_ROTATION_DEG}° about two non-parallel axes are needed to determine the extrinsics"
+            )
         if s[1] < MIN_SECOND_AXIS_DEG:
             raise DegenerateMotionError(
                 f"rotation about one axis only: {traj.name} turns {s[0]:.2f}° RMS about its main axis but "
                 f"{s[1]:.3f}° about any other (at least {MIN_SECOND_AXIS_DEG}° needed); the rotation of the "
-                "extrinsics about that axis is undetermined. Move two non-parallel joints (e.g. slew and wrist).")
+                "extrinsics about that axis is undetermined. Move two non-parallel joints (e.g. slew and wrist)."
+            )
         if s[1] < WEAK_SECOND_AXIS_DEG or s[1] < WEAK_AXIS_RATIO * s[0]:
             warnings.append(
                 f"weak second rotation axis: {traj.name} turns {s[0]:.2f}° RMS about its main axis and only "
-                f"{s[1]:.2f}° about a second one; the extrinsic rotation about the main axis is poorly determined")
+                f"{s[1]:.2f}° about a second one; the extrinsic rotation about the main axis is poorly determined"
+            )
     rs, ss = main_axis_deg
     if not 0.8 <= ss / rs <= 1.25:
         warnings.append(
             f"the sensor turns {ss:.2f}° RMS and the robot {rs:.2f}°; one motion seen by both should give the "
-            "same figure (different time spans, wrong files, or an orientation convention mixed up?)")
+            "same figure (different time spans, wrong files, or an orientation convention mixed up?)"
+        )
     spread, reach = _translation_ratio(robot)
     if spread <= MIN_TRANSLATION_RATIO * max(reach, spread) or spread == 0.0:
         raise DegenerateMotionError(
             f"no translation: the {robot.name} TCP stays within {spread:.3g} (RMS, trajectory units) of one point; "
-            "the calibration needs the TCP to move (the orientation residuals are weighted by its spread)")
+            "the calibration needs the TCP to move (the orientation residuals are weighted by its spread)"
+        )
     if spread < WEAK_TRANSLATION_RATIO * reach:
         warnings.append(
             f"little translation: the {robot.name} TCP moves {spread:.3g} RMS at a reach of {reach:.3g} "
-            f"(trajectory units, {100 * spread / reach:.2f} %); time offset and translations are weakly determined")
+            f"(trajectory units, {100 * spread / reach:.2f} %); time offset and translations are weakly determined"
+        )
     return warnings

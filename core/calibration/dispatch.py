@@ -9,7 +9,7 @@ command-line flag, a Zenoh payload field).
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -29,48 +29,60 @@ class CalibrationOptionError(ValueError):
         super().__init__(f"{option} {needs} ({why})")
 
 
-def check_options(method: str, *, estimate_delay: bool = False, deflection: bool = False,
-                  correspondence: bool = False) -> None:
+def check_options(
+    method: str, *, estimate_delay: bool = False, deflection: bool = False, correspondence: bool = False
+) -> None:
     """Raise :class:`CalibrationOptionError` for the first option ``method`` cannot honour."""
     if method not in METHODS:
-        raise CalibrationOptionError("method", f"must be one of {', '.join(METHODS)}", method,
-                                     f"got {method!r}")
+        raise CalibrationOptionError("method", f"must be one of {', '.join(METHODS)}", method, f"got {method!r}")
     if estimate_delay and method != "robust":
-        raise CalibrationOptionError("estimate_delay", "needs method robust", method,
-                                     f"method {method!r} has no delay term")
+        raise CalibrationOptionError(
+            "estimate_delay", "needs method robust", method, f"method {method!r} has no delay term"
+        )
     if deflection and method != "robust":
-        raise CalibrationOptionError("deflection", "needs method robust", method,
-                                     f"method {method!r} has no deflection model")
+        raise CalibrationOptionError(
+            "deflection", "needs method robust", method, f"method {method!r} has no deflection model"
+        )
     if correspondence and method not in ("hmm", "cpd"):
-        raise CalibrationOptionError("correspondence", "applies to method hmm or cpd", method,
-                                     f"not to {method!r}")
+        raise CalibrationOptionError("correspondence", "applies to method hmm or cpd", method, f"not to {method!r}")
 
 
-def run_calibration(method: str, robot: PoseTrajectory, sensor: PoseTrajectory, *, estimate_delay: bool = False,
-                    deflection: GravityDeflection | None = None,
-                    joints: tuple[np.ndarray, np.ndarray] | None = None, correspondence: bool = False,
-                    progress: Callable[..., None] | None = None,
-                    mount_guess: np.ndarray | None = None) -> CalibrationResult:
+def run_calibration(
+    method: str,
+    robot: PoseTrajectory,
+    sensor: PoseTrajectory,
+    *,
+    estimate_delay: bool = False,
+    deflection: GravityDeflection | None = None,
+    joints: tuple[np.ndarray, np.ndarray] | None = None,
+    correspondence: bool = False,
+    progress: Callable[..., None] | None = None,
+    mount_guess: np.ndarray | None = None,
+) -> CalibrationResult:
     """Solve ``T_base_tcp(t) · T_tcp_sensor = T_base_world · T_world_sensor(t + δ)`` with
     ``method`` (one of :data:`METHODS`).  ``mount_guess``: the nominal ``T_tcp_sensor`` the
     registration methods (hmm, cpd, icp) start their coarse alignment from."""
-    check_options(method, estimate_delay=estimate_delay, deflection=deflection is not None,
-                  correspondence=correspondence)
+    check_options(
+        method, estimate_delay=estimate_delay, deflection=deflection is not None, correspondence=correspondence
+    )
     if method == "robust":
         from core.calibration.robust import calibrate_robust
 
-        return calibrate_robust(robot, sensor, estimate_delay=estimate_delay, deflection=deflection,
-                                joints=joints, progress=progress)
+        return calibrate_robust(
+            robot, sensor, estimate_delay=estimate_delay, deflection=deflection, joints=joints, progress=progress
+        )
     if method == "hmm":
         from core.calibration.hmm import calibrate_hmm
 
-        return calibrate_hmm(robot, sensor, correspondence=correspondence, progress=progress,
-                             T_tcp_sensor_guess=mount_guess)
+        return calibrate_hmm(
+            robot, sensor, correspondence=correspondence, progress=progress, T_tcp_sensor_guess=mount_guess
+        )
     if method == "cpd":
         from core.calibration.cpd import calibrate_cpd
 
-        return calibrate_cpd(robot, sensor, correspondence=correspondence, progress=progress,
-                             T_tcp_sensor_guess=mount_guess)
+        return calibrate_cpd(
+            robot, sensor, correspondence=correspondence, progress=progress, T_tcp_sensor_guess=mount_guess
+        )
     if method == "lsq":
         from core.calibration.lsq import calibrate_lsq
 

@@ -91,14 +91,16 @@ def solve_ax_zb(A, B) -> tuple[np.ndarray, np.ndarray]:
         raise DegenerateMotionError(
             "solve_ax_zb: the rotations do not determine X and Z (a second null vector of the rotation "
             f"system, singular values {s[-2]:.2e} and {s[-1]:.2e} against {s[0]:.2e}); the motion must "
-            "rotate about at least two non-parallel axes")
+            "rotate about at least two non-parallel axes"
+        )
     v = eigvec[:, 0]
     RX_raw = v[:9].reshape(3, 3, order="F")
     RZ_raw = v[9:].reshape(3, 3, order="F")
     det = np.linalg.det(RX_raw)
     if abs(det) < 1e-12:
-        raise DegenerateMotionError("solve_ax_zb: the rotation null vector is singular; the motion does not "
-                                    "determine the rotation of X")
+        raise DegenerateMotionError(
+            "solve_ax_zb: the rotation null vector is singular; the motion does not determine the rotation of X"
+        )
     scale = np.sign(det) * abs(det) ** (-1.0 / 3.0)
     RX = project_to_so3(scale * RX_raw)
     RZ = project_to_so3(scale * RZ_raw)

@@ -17,9 +17,9 @@ Our reading of the paper where it is ambiguous or inconsistent, and why:
   pose at the sensor's first stamp (the instant the coarse alignment ties), in the fixed
   frame: ``x̂_n = axis(R_x,n R_x,0ᵀ)``, likewise ŷ_m.  Unlike the axes of the pose itself,
   it obeys the model's ``x̂ = R ŷ`` whatever the sensor's mount rotation
-  (``axis(R A Rᵀ) = R axis(A)``, and the mount cancels in ``R_n R_0ᵀ``).  A pose whose relative angle is under 5° or over 175° has no
-  well-defined axis and contributes to positions only (its orientation factor is the
-  uniform 1/4π in both the inlier and outlier terms, so it is neutral).
+  (``axis(R A Rᵀ) = R axis(A)``, and the mount cancels in ``R_n R_0ᵀ``).  A pose whose
+  relative angle is under 5° or over 175° has no well-defined axis and contributes to
+  positions only (its orientation factor is the uniform 1/4π in both the inlier and outlier terms, so it is neutral).
 - **M-step.**  The printed ``H = Y′PX′ᵀ + ŶPX̂ᵀ`` (eq. 12; the transpose on X′ is lost in
   the text) adds a length² term to a unitless one, so its answer depends on the length
   unit.  Minimising eq. 7 over R gives ``H = Y′PX′ᵀ/σ² + κ ŶPX̂ᵀ``, which we use
@@ -52,14 +52,22 @@ from scipy.spatial import cKDTree
 from scipy.spatial.distance import cdist
 from scipy.spatial.transform import Rotation
 
-from core.calibration.alignment import (ProgressCallback, coarse_frame_alignment, finish_result, invert_transform,
-                                        make_transform, report, rotation_from_cross_covariance, transform_positions)
+from core.calibration.alignment import (
+    ProgressCallback,
+    coarse_frame_alignment,
+    finish_result,
+    invert_transform,
+    make_transform,
+    report,
+    rotation_from_cross_covariance,
+    transform_positions,
+)
 from core.calibration.trajectory import CalibrationInputError, CalibrationResult, PoseTrajectory
 
 MIN_POSES = 10
-KAPPA_MAX = 100.0          # P-III §II-B
-KAPPA_MIN = 1e-3           # keeps log κ finite when r ≤ 0 early on
-V_WEIGHT = 0.5             # v in r = v r1 + (1 − v) r2 (P-III)
+KAPPA_MAX = 100.0  # P-III §II-B
+KAPPA_MIN = 1e-3  # keeps log κ finite when r ≤ 0 early on
+V_WEIGHT = 0.5  # v in r = v r1 + (1 − v) r2 (P-III)
 # Under 5° of relative rotation a 0.5° orientation noise already turns the axis by ~6°;
 # the pose then counts through its position only.
 MIN_AXIS_ANGLE_RAD = np.radians(5.0)
@@ -71,7 +79,7 @@ TIME_NEIGHBOURS = 2
 DENSE_PAIR_LIMIT = 4_000_000
 K_NEAREST = 32
 RESIDUAL_MAX_GAP_S = 0.05  # pairing for residuals and the mount rotation (≥ one 20 Hz period)
-_SIGMA2_FLOOR = 1e-16      # relative to σ0²
+_SIGMA2_FLOOR = 1e-16  # relative to σ0²
 _LOG_4PI = np.log(4.0 * np.pi)
 
 
@@ -89,8 +97,9 @@ class MixtureRegistration:
     position_outlier_log_density: float  # log of the uniform density over X's bounding box
 
 
-def orientation_unit_vectors(rotations: np.ndarray, reference: np.ndarray | None = None
-                             ) -> tuple[np.ndarray, np.ndarray]:
+def orientation_unit_vectors(
+    rotations: np.ndarray, reference: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """``(axes (n, 3), valid (n,))``: the fixed-frame axis of each rotation relative to
     ``reference`` (default the first), i.e. of ``R_n · reference ᵀ``."""
     rotations = np.asarray(rotations, float)
@@ -156,12 +165,22 @@ def _uniform_log_density(X: np.ndarray) -> float:
     return -float(np.sum(np.log(extent)))
 
 
-def register_mixture(X: np.ndarray, Y: np.ndarray, X_hat: np.ndarray | None = None, Y_hat: np.ndarray | None = None,
-                     x_valid: np.ndarray | None = None, y_valid: np.ndarray | None = None, *,
-                     candidates: Candidates | None = None, outlier_weight: float = 0.1,
-                     max_iterations: int = 100, tol: float = 1e-6,
-                     h_weighting: Literal["likelihood", "printed"] = "likelihood",
-                     progress: ProgressCallback | None = None, label: str = "hmm") -> MixtureRegistration:
+def register_mixture(
+    X: np.ndarray,
+    Y: np.ndarray,
+    X_hat: np.ndarray | None = None,
+    Y_hat: np.ndarray | None = None,
+    x_valid: np.ndarray | None = None,
+    y_valid: np.ndarray | None = None,
+    *,
+    candidates: Candidates | None = None,
+    outlier_weight: float = 0.1,
+    max_iterations: int = 100,
+    tol: float = 1e-6,
+    h_weighting: Literal["likelihood", "printed"] = "likelihood",
+    progress: ProgressCallback | None = None,
+    label: str = "hmm",
+) -> MixtureRegistration:
     """EM registration of X (N, 3) onto Y (M, 3), P-III eq. 5–16; with ``X_hat``/``Y_hat``
     (unit vectors, with validity masks) the HMM, without them rigid CPD."""
     if not 0.0 <= outlier_weight < 1.0:
@@ -179,11 +198,18 @@ def register_mixture(X: np.ndarray, Y: np.ndarray, X_hat: np.ndarray | None = No
             raise CalibrationInputError(f"{label}: {name} must be a finite (n ≥ 3, 3) array, got shape {A.shape}")
     N, M = len(X), len(Y)
     oriented = X_hat is not None
-    if oriented and (Y_hat is None or x_valid is None or y_valid is None
-                     or np.shape(X_hat) != X.shape or np.shape(Y_hat) != Y.shape
-                     or np.shape(x_valid) != (N,) or np.shape(y_valid) != (M,)):
-        raise CalibrationInputError(f"{label}: orientation vectors need X_hat (N, 3), Y_hat (M, 3) and their "
-                                    "validity masks (N,), (M,)")
+    if oriented and (
+        Y_hat is None
+        or x_valid is None
+        or y_valid is None
+        or np.shape(X_hat) != X.shape
+        or np.shape(Y_hat) != Y.shape
+        or np.shape(x_valid) != (N,)
+        or np.shape(y_valid) != (M,)
+    ):
+        raise CalibrationInputError(
+            f"{label}: orientation vectors need X_hat (N, 3), Y_hat (M, 3) and their validity masks (N,), (M,)"
+        )
     candidates = candidates or Candidates("dense" if M * N <= DENSE_PAIR_LIMIT else "knn", M)
     log_w_out = np.log(outlier_weight) if outlier_weight > 0 else -np.inf
     log_w_in = np.log1p(-outlier_weight)
@@ -196,7 +222,7 @@ def register_mixture(X: np.ndarray, Y: np.ndarray, X_hat: np.ndarray | None = No
     R = np.eye(3)
     t = np.zeros(3)
     kappa = 1.0
-    sx2, sy2 = np.sum(X ** 2), np.sum(Y ** 2)
+    sx2, sy2 = np.sum(X**2), np.sum(Y**2)
     sigma2 = (M * sx2 + N * sy2 - 2.0 * X.sum(0) @ Y.sum(0)) / (3.0 * M * N)
     if not sigma2 > 0:
         raise CalibrationInputError(f"{label}: all positions coincide; nothing to register")
@@ -245,8 +271,10 @@ def register_mixture(X: np.ndarray, Y: np.ndarray, X_hat: np.ndarray | None = No
         p_m = candidates.column_sums(P)
         N_P = float(p_n.sum())
         if N_P <= 1e-12 * N:
-            raise CalibrationInputError(f"{label}: every sensor point is explained as an outlier; "
-                                        "is the coarse frame alignment right, or outlier_weight too high?")
+            raise CalibrationInputError(
+                f"{label}: every sensor point is explained as an outlier; "
+                "is the coarse frame alignment right, or outlier_weight too high?"
+            )
         S_x = p_n @ X
         S_y = p_m @ Y
         mu_x, mu_y = S_x / N_P, S_y / N_P
@@ -259,8 +287,14 @@ def register_mixture(X: np.ndarray, Y: np.ndarray, X_hat: np.ndarray | None = No
             H = H1
         R = rotation_from_cross_covariance(H)
         t = mu_x - R @ mu_y
-        residual = (p_n @ np.sum(X ** 2, axis=1) + p_m @ np.sum(Y ** 2, axis=1) + N_P * t @ t
-                    - 2.0 * np.trace(R @ S_yx) - 2.0 * t @ S_x + 2.0 * t @ R @ S_y)
+        residual = (
+            p_n @ np.sum(X**2, axis=1)
+            + p_m @ np.sum(Y**2, axis=1)
+            + N_P * t @ t
+            - 2.0 * np.trace(R @ S_yx)
+            - 2.0 * t @ S_x
+            + 2.0 * t @ R @ S_y
+        )
         sigma2 = max(residual / (3.0 * N_P), sigma2_floor)
         if oriented:
             W_valid = float(np.sum(candidates.weighted_sum(P, y_valid.astype(float)) * x_valid))
@@ -279,9 +313,16 @@ def register_mixture(X: np.ndarray, Y: np.ndarray, X_hat: np.ndarray | None = No
             converged = True
             break
         previous = E
-    return MixtureRegistration(R=R, t=t, sigma2=float(sigma2), kappa=float(kappa), iterations=iteration,
-                               converged=converged, neg_log_likelihood=E,
-                               position_outlier_log_density=position_outlier_log_density)
+    return MixtureRegistration(
+        R=R,
+        t=t,
+        sigma2=float(sigma2),
+        kappa=float(kappa),
+        iterations=iteration,
+        converged=converged,
+        neg_log_likelihood=E,
+        position_outlier_log_density=position_outlier_log_density,
+    )
 
 
 def _subsample(n: int, max_points: int) -> np.ndarray:
@@ -305,8 +346,13 @@ def time_candidates(robot_t: np.ndarray, sensor_t: np.ndarray) -> tuple[Candidat
     return Candidates("fixed", M, index=np.clip(index, 0, M - 1), mask=mask), np.flatnonzero(keep)
 
 
-def inlier_probability(robot: PoseTrajectory, sensor: PoseTrajectory, T_base_world: np.ndarray,
-                       registration: MixtureRegistration, outlier_weight: float) -> np.ndarray:
+def inlier_probability(
+    robot: PoseTrajectory,
+    sensor: PoseTrajectory,
+    T_base_world: np.ndarray,
+    registration: MixtureRegistration,
+    outlier_weight: float,
+) -> np.ndarray:
     """Per sensor pose, the posterior of the Gaussian against the outlier term given its
     time-paired robot pose (position only), used to weight the mount rotation's mean."""
     right = np.clip(np.searchsorted(robot.t, sensor.t), 1, len(robot) - 1)
@@ -318,11 +364,21 @@ def inlier_probability(robot: PoseTrajectory, sensor: PoseTrajectory, T_base_wor
     return np.exp(log_in - np.logaddexp(log_in, log_out))
 
 
-def calibrate_mixture(robot: PoseTrajectory, sensor: PoseTrajectory, *, oriented: bool, correspondence: bool,
-                      outlier_weight: float, max_iterations: int, tol: float, max_points: int,
-                      progress: ProgressCallback | None, method: str,
-                      h_weighting: Literal["likelihood", "printed"] = "likelihood",
-                      T_tcp_sensor_guess: np.ndarray | None = None) -> CalibrationResult:
+def calibrate_mixture(
+    robot: PoseTrajectory,
+    sensor: PoseTrajectory,
+    *,
+    oriented: bool,
+    correspondence: bool,
+    outlier_weight: float,
+    max_iterations: int,
+    tol: float,
+    max_points: int,
+    progress: ProgressCallback | None,
+    method: str,
+    h_weighting: Literal["likelihood", "printed"] = "likelihood",
+    T_tcp_sensor_guess: np.ndarray | None = None,
+) -> CalibrationResult:
     """Coarse alignment → EM registration → eq. 17 → mount rotation and residuals (HMM and CPD)."""
     robot.require(MIN_POSES)
     sensor.require(MIN_POSES)
@@ -343,7 +399,8 @@ def calibrate_mixture(robot: PoseTrajectory, sensor: PoseTrajectory, *, oriented
         if len(sensor_index) < MIN_POSES:
             raise CalibrationInputError(
                 f"{method}: only {len(sensor_index)} {sensor.name} poses lie near a {robot.name} stamp in time, "
-                f"at least {MIN_POSES} are needed for the time-correspondence mode")
+                f"at least {MIN_POSES} are needed for the time-correspondence mode"
+            )
         robot_index = np.arange(len(robot))
     else:
         sensor_index = _subsample(len(sensor), max_points)
@@ -355,27 +412,55 @@ def calibrate_mixture(robot: PoseTrajectory, sensor: PoseTrajectory, *, oriented
     args = (X[sensor_index] - cx, Y[robot_index] - cy)
     if oriented:
         args += (X_hat[sensor_index], Y_hat[robot_index], x_valid[sensor_index], y_valid[robot_index])
-    registration = register_mixture(*args, candidates=candidates, outlier_weight=outlier_weight,
-                                    max_iterations=max_iterations, tol=tol, h_weighting=h_weighting,
-                                    progress=progress, label=method)
-    T_fm = make_transform(registration.R, registration.t + cx - registration.R @ cy)   # eq. 16
-    T_base_world = invert_transform(T_fm) @ T_cfa                                        # eq. 17
+    registration = register_mixture(
+        *args,
+        candidates=candidates,
+        outlier_weight=outlier_weight,
+        max_iterations=max_iterations,
+        tol=tol,
+        h_weighting=h_weighting,
+        progress=progress,
+        label=method,
+    )
+    T_fm = make_transform(registration.R, registration.t + cx - registration.R @ cy)  # eq. 16
+    T_base_world = invert_transform(T_fm) @ T_cfa  # eq. 17
     weights = inlier_probability(robot, sensor, T_base_world, registration, outlier_weight)
-    extra = {"sigma": float(np.sqrt(registration.sigma2)), "kappa": registration.kappa,
-             "neg_log_likelihood": registration.neg_log_likelihood, "T_cfa": T_cfa.tolist(),
-             "correspondence": correspondence, "points_registered": [int(len(sensor_index)), int(len(robot_index))],
-             "inlier_fraction": float(np.mean(weights > 0.5))}
-    result = finish_result(method, robot, sensor, T_base_world, max_gap_s=RESIDUAL_MAX_GAP_S,
-                           iterations=registration.iterations, converged=registration.converged,
-                           sensor_weights=weights, extra=extra)
+    extra = {
+        "sigma": float(np.sqrt(registration.sigma2)),
+        "kappa": registration.kappa,
+        "neg_log_likelihood": registration.neg_log_likelihood,
+        "T_cfa": T_cfa.tolist(),
+        "correspondence": correspondence,
+        "points_registered": [int(len(sensor_index)), int(len(robot_index))],
+        "inlier_fraction": float(np.mean(weights > 0.5)),
+    }
+    result = finish_result(
+        method,
+        robot,
+        sensor,
+        T_base_world,
+        max_gap_s=RESIDUAL_MAX_GAP_S,
+        iterations=registration.iterations,
+        converged=registration.converged,
+        sensor_weights=weights,
+        extra=extra,
+    )
     report(progress, 1.0, f"{method}: done after {registration.iterations} iterations")
     return result
 
 
-def calibrate_hmm(robot: PoseTrajectory, sensor: PoseTrajectory, *, correspondence: bool = False,
-                  outlier_weight: float = 0.1, max_iterations: int = 100, tol: float = 1e-6, max_points: int = 1000,
-                  progress: ProgressCallback | None = None,
-                  T_tcp_sensor_guess: np.ndarray | None = None) -> CalibrationResult:
+def calibrate_hmm(
+    robot: PoseTrajectory,
+    sensor: PoseTrajectory,
+    *,
+    correspondence: bool = False,
+    outlier_weight: float = 0.1,
+    max_iterations: int = 100,
+    tol: float = 1e-6,
+    max_points: int = 1000,
+    progress: ProgressCallback | None = None,
+    T_tcp_sensor_guess: np.ndarray | None = None,
+) -> CalibrationResult:
     """P-III's camera-to-kinematic calibration: T_base_world by HMM registration, T_tcp_sensor
     the mount rotation (zero lever arm).
 
@@ -390,7 +475,16 @@ def calibrate_hmm(robot: PoseTrajectory, sensor: PoseTrajectory, *, corresponden
     only refines it locally, so a mount turned by tens of degrees (a camera rolled 90° on
     the wrist) needs it, or the registration ends in a wrong local optimum.
     """
-    return calibrate_mixture(robot, sensor, oriented=True, correspondence=correspondence,
-                             outlier_weight=outlier_weight, max_iterations=max_iterations, tol=tol,
-                             max_points=max_points, progress=progress, method="hmm",
-                             T_tcp_sensor_guess=T_tcp_sensor_guess)
+    return calibrate_mixture(
+        robot,
+        sensor,
+        oriented=True,
+        correspondence=correspondence,
+        outlier_weight=outlier_weight,
+        max_iterations=max_iterations,
+        tol=tol,
+        max_points=max_points,
+        progress=progress,
+        method="hmm",
+        T_tcp_sensor_guess=T_tcp_sensor_guess,
+    )

@@ -16,17 +16,30 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from core.calibration.alignment import (ProgressCallback, coarse_frame_alignment, finish_result, fit_rigid,
-                                        make_transform, report, transform_positions)
+from core.calibration.alignment import (
+    ProgressCallback,
+    coarse_frame_alignment,
+    finish_result,
+    fit_rigid,
+    make_transform,
+    report,
+    transform_positions,
+)
 from core.calibration.trajectory import CalibrationInputError, CalibrationResult, PoseTrajectory
 
 MIN_POSES = 10
 RESIDUAL_MAX_GAP_S = 0.05
 
 
-def calibrate_icp(robot: PoseTrajectory, sensor: PoseTrajectory, *, max_iterations: int = 50, tol: float = 1e-9,
-                  progress: ProgressCallback | None = None,
-                  T_tcp_sensor_guess: np.ndarray | None = None) -> CalibrationResult:
+def calibrate_icp(
+    robot: PoseTrajectory,
+    sensor: PoseTrajectory,
+    *,
+    max_iterations: int = 50,
+    tol: float = 1e-9,
+    progress: ProgressCallback | None = None,
+    T_tcp_sensor_guess: np.ndarray | None = None,
+) -> CalibrationResult:
     """T_base_world by ICP of the sensor positions onto the robot's; T_tcp_sensor the mount rotation.
 
     ``T_tcp_sensor_guess``: the nominal mount for the coarse alignment (as for HMM)."""
@@ -49,7 +62,7 @@ def calibrate_icp(robot: PoseTrajectory, sensor: PoseTrajectory, *, max_iteratio
     for iteration in range(1, max_iterations + 1):
         moved = transform_positions(T_icp, X)
         distance, nearest = tree.query(moved)
-        mse = float(np.mean(distance ** 2))
+        mse = float(np.mean(distance**2))
         R, t = fit_rigid(X, Y[nearest])
         T_icp = make_transform(R, t)
         report(progress, iteration / max_iterations, f"icp: iteration {iteration}, rms {np.sqrt(mse):.3g}")
@@ -57,8 +70,15 @@ def calibrate_icp(robot: PoseTrajectory, sensor: PoseTrajectory, *, max_iteratio
             converged = True
             break
         previous = mse
-    return_value = finish_result("icp", robot, sensor, T_icp @ T_cfa, max_gap_s=RESIDUAL_MAX_GAP_S,
-                                 iterations=iteration, converged=converged,
-                                 extra={"T_cfa": T_cfa.tolist(), "rms_pairing_distance": float(np.sqrt(mse))})
+    return_value = finish_result(
+        "icp",
+        robot,
+        sensor,
+        T_icp @ T_cfa,
+        max_gap_s=RESIDUAL_MAX_GAP_S,
+        iterations=iteration,
+        converged=converged,
+        extra={"T_cfa": T_cfa.tolist(), "rms_pairing_distance": float(np.sqrt(mse))},
+    )
     report(progress, 1.0, f"icp: done after {iteration} iterations")
     return return_value

@@ -33,7 +33,8 @@ def _check_times(t, span: tuple[float, float], name: str) -> np.ndarray:
     if t.size and (t.min() < span[0] or t.max() > span[1]):
         raise CalibrationInputError(
             f"{name}: query times [{t.min():.6f}, {t.max():.6f}] s leave the trajectory span "
-            f"[{span[0]:.6f}, {span[1]:.6f}] s; extrapolation is refused (clip the pairs to the overlap)")
+            f"[{span[0]:.6f}, {span[1]:.6f}] s; extrapolation is refused (clip the pairs to the overlap)"
+        )
     return t
 
 
@@ -81,7 +82,8 @@ class SeriesInterpolant:
             raise CalibrationInputError(f"{name}: time stamps must be a 1-D array, got shape {t.shape}")
         if values.ndim != 2 or len(values) != len(t):
             raise CalibrationInputError(
-                f"{name}: values must be an (N, n) array with N = {len(t)} time stamps, got shape {values.shape}")
+                f"{name}: values must be an (N, n) array with N = {len(t)} time stamps, got shape {values.shape}"
+            )
         if len(t) < MIN_SPLINE_POSES:
             raise CalibrationInputError(f"{name}: {len(t)} samples, at least {MIN_SPLINE_POSES} are needed")
         if not (np.isfinite(t).all() and np.isfinite(values).all()):

@@ -10,15 +10,15 @@ as in P-III.  Every pair counts alike, which is why outliers hurt it (P-III Tabl
 
 from __future__ import annotations
 
-from core.calibration.alignment import (ProgressCallback, finish_result, fit_rigid, make_transform, pair_by_time,
-                                        report)
+from core.calibration.alignment import ProgressCallback, finish_result, fit_rigid, make_transform, pair_by_time, report
 from core.calibration.trajectory import CalibrationInputError, CalibrationResult, PoseTrajectory, require_paired
 
 MIN_POSES = 3
 
 
-def calibrate_lsq(robot: PoseTrajectory, sensor: PoseTrajectory, *, max_gap_s: float = 0.05,
-                  progress: ProgressCallback | None = None) -> CalibrationResult:
+def calibrate_lsq(
+    robot: PoseTrajectory, sensor: PoseTrajectory, *, max_gap_s: float = 0.05, progress: ProgressCallback | None = None
+) -> CalibrationResult:
     """``robot``: T_base_tcp; ``sensor``: T_world_sensor, one pose per robot pose (equal lengths).
 
     Poses are paired by nearest stamp within ``max_gap_s``; at least 3 pairs are needed.
@@ -27,10 +27,12 @@ def calibrate_lsq(robot: PoseTrajectory, sensor: PoseTrajectory, *, max_gap_s: f
     report(progress, 0.0, "least squares: pairing poses by time")
     robot_index, sensor_index = pair_by_time(robot, sensor, max_gap_s)
     if len(robot_index) < MIN_POSES:
-        raise CalibrationInputError(f"least squares: only {len(robot_index)} poses pair within {max_gap_s} s, "
-                                    f"at least {MIN_POSES} are needed")
+        raise CalibrationInputError(
+            f"least squares: only {len(robot_index)} poses pair within {max_gap_s} s, at least {MIN_POSES} are needed"
+        )
     R, t = fit_rigid(sensor.positions[sensor_index], robot.positions[robot_index])
-    result = finish_result("lsq", robot, sensor, make_transform(R, t), max_gap_s=max_gap_s, iterations=1,
-                           converged=True)
+    result = finish_result(
+        "lsq", robot, sensor, make_transform(R, t), max_gap_s=max_gap_s, iterations=1, converged=True
+    )
     report(progress, 1.0, "least squares: done")
     return result

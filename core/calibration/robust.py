@@ -86,7 +86,7 @@ def _left_jacobian(w: np.ndarray) -> np.ndarray:
     K = _skew(w)
     if th < 1e-6:  # series: the closed form divides by θ²
         return np.eye(3) + 0.5 * K + K @ K / 6.0
-    return np.eye(3) + (1 - math.cos(th)) / th ** 2 * K + (th - math.sin(th)) / th ** 3 * K @ K
+    return np.eye(3) + (1 - math.cos(th)) / th**2 * K + (th - math.sin(th)) / th**3 * K @ K
 
 
 def _right_jacobian_inverse(e: np.ndarray) -> np.ndarray:
@@ -97,7 +97,7 @@ def _right_jacobian_inverse(e: np.ndarray) -> np.ndarray:
     ths = np.where(small, 1.0, th)
     # (1 + cos θ) / (2 θ sin θ) written as cot(θ/2) / (2θ): finite up to θ = π (a 180° outlier)
     half = 0.5 * ths
-    coef = np.where(small, 1.0 / 12.0, 1.0 / ths ** 2 - np.cos(half) / (2 * ths * np.sin(half)))
+    coef = np.where(small, 1.0 / 12.0, 1.0 / ths**2 - np.cos(half) / (2 * ths * np.sin(half)))
     return np.eye(3) + 0.5 * K + coef[:, None, None] * (K @ K)
 
 
@@ -109,7 +109,7 @@ def _loss_derivatives(z: np.ndarray, loss: str) -> tuple[np.ndarray, np.ndarray]
     if loss == "huber":
         big = z > 1.0
         zs = np.where(big, z, 1.0)
-        return np.where(big, zs ** -0.5, 1.0), np.where(big, -0.5 * zs ** -1.5, 0.0)
+        return np.where(big, zs**-0.5, 1.0), np.where(big, -0.5 * zs**-1.5, 0.0)
     return 1.0 / (1.0 + z), -1.0 / (1.0 + z) ** 2  # cauchy
 
 
@@ -123,6 +123,7 @@ def _pose_loss(loss: str):
     together) then loses all its components at once, where an element-wise loss would
     keep the pull of its components that happen to be small.  ρ″ is left out (0): scipy
     then takes plain IRLS steps, whose fixed point is the same since the gradient is exact."""
+
     def rho(z):
         s = _pose_mean_z(z)
         if loss == "huber":
@@ -132,8 +133,9 @@ def _pose_loss(loss: str):
         d1, _ = _loss_derivatives(s, loss)
         out = np.zeros((3, z.size))
         out[0] = np.repeat(value / 6.0, 6)  # sums to ρ(s) per pose
-        out[1] = np.repeat(d1 / 6.0, 6)     # ∂ρ(s)/∂z_k
+        out[1] = np.repeat(d1 / 6.0, 6)  # ∂ρ(s)/∂z_k
         return out
+
     return rho
 
 
@@ -145,8 +147,16 @@ def _robust_scale(r: np.ndarray) -> float:
 class _Problem:
     """Residuals and Jacobian of ``A(t_s − δ) X = Z B(t_s)`` on dimensionless lengths."""
 
-    def __init__(self, t_s, B, interp: PoseInterpolant, L: float, estimate_delay: bool,
-                 deflection: GravityDeflection | None, q_interp: SeriesInterpolant | None):
+    def __init__(
+        self,
+        t_s,
+        B,
+        interp: PoseInterpolant,
+        L: float,
+        estimate_delay: bool,
+        deflection: GravityDeflection | None,
+        q_interp: SeriesInterpolant | None,
+    ):
         self.t_s, self.L = t_s, L
         self.RB, self.tB = B[:, :3, :3], B[:, :3, 3] / L
         self.interp, self.estimate_delay = interp, estimate_delay
@@ -156,8 +166,7 @@ class _Problem:
         self._fixed_A = None if estimate_delay else interp.poses(t_s)
         self._cache = None
         # with δ fixed, the robot instants are fixed: so is everything the bending depends on
-        self._fixed_geometry = (None if (estimate_delay or deflection is None)
-                                else deflection.geometry(q_interp(t_s)))
+        self._fixed_geometry = None if (estimate_delay or deflection is None) else deflection.geometry(q_interp(t_s))
 
     # parameter vector: ω_X, ρ_X, ω_Z, ρ_Z, [δ], [u = p·L]
     def unpack(self, x, X0, Z0):
@@ -166,7 +175,7 @@ class _Problem:
         RZ = _exp(x[6:9]) @ Z0[:3, :3]
         tZ = Z0[:3, 3] / self.L + x[9:12]
         delay = float(x[12]) if self.estimate_delay else 0.0
-        u = x[12 + int(self.estimate_delay):]
+        u = x[12 + int(self.estimate_delay) :]
         return RX, tX, RZ, tZ, delay, u
 
     def robot_poses(self, delay: float, u: np.ndarray):
@@ -222,12 +231,12 @@ class _Problem:
         N = len(r)
         J = np.zeros((N, 6, self.n))
         Jri = _right_jacobian_inverse(e)
-        J[:, 3:, 0:3] = Jri @ _left_jacobian(x[0:3]).T           # ω_X, through J_r(ω_X)
-        J[:, :3, 3:6] = RA                                       # ρ_X
+        J[:, 3:, 0:3] = Jri @ _left_jacobian(x[0:3]).T  # ω_X, through J_r(ω_X)
+        J[:, :3, 3:6] = RA  # ρ_X
         Jl_Z = _left_jacobian(x[6:9])
-        J[:, :3, 6:9] = _skew(ZtB) @ Jl_Z                        # ω_Z
+        J[:, :3, 6:9] = _skew(ZtB) @ Jl_Z  # ω_Z
         J[:, 3:, 6:9] = -Jri @ np.swapaxes(RP, 1, 2) @ Jl_Z
-        J[:, :3, 9:12] = -np.eye(3)                              # ρ_Z
+        J[:, :3, 9:12] = -np.eye(3)  # ρ_Z
         col = 12
         if self.estimate_delay:
             # d/dt of P = D·A·X at t = t_s − δ (dt/dδ = −1): A's spline rates (ω_body, v), and
@@ -258,25 +267,35 @@ class _Problem:
 def _check_options(robot, sensor, loss, f_scale, max_delay_s, deflection, joints):
     for label, traj in (("robot", robot), ("sensor", sensor)):
         if not isinstance(traj, PoseTrajectory):
-            raise CalibrationInputError(f"calibrate_robust: {label} must be a PoseTrajectory, got {type(traj).__name__}")
+            raise CalibrationInputError(
+                f"calibrate_robust: {label} must be a PoseTrajectory, got {type(traj).__name__}"
+            )
     if loss not in LOSSES:
         raise CalibrationInputError(f"calibrate_robust: loss must be one of {LOSSES}, got {loss!r}")
     if f_scale is not None and not (isinstance(f_scale, (int, float)) and math.isfinite(f_scale) and f_scale > 0):
         raise CalibrationInputError(f"calibrate_robust: f_scale must be a positive number or None, got {f_scale!r}")
     if not (isinstance(max_delay_s, (int, float)) and math.isfinite(max_delay_s) and max_delay_s > 0):
-        raise CalibrationInputError(f"calibrate_robust: max_delay_s must be a positive number of seconds, got {max_delay_s!r}")
+        raise CalibrationInputError(
+            f"calibrate_robust: max_delay_s must be a positive number of seconds, got {max_delay_s!r}"
+        )
     if (deflection is None) != (joints is None):
-        raise CalibrationInputError("calibrate_robust: the deflection model needs joints=(t, q) and joints are only "
-                                    "used by it; give both or neither")
+        raise CalibrationInputError(
+            "calibrate_robust: the deflection model needs joints=(t, q) and joints are only "
+            "used by it; give both or neither"
+        )
     if deflection is not None and not isinstance(deflection, GravityDeflection):
-        raise CalibrationInputError(f"calibrate_robust: deflection must be a GravityDeflection, got {type(deflection).__name__}")
+        raise CalibrationInputError(
+            f"calibrate_robust: deflection must be a GravityDeflection, got {type(deflection).__name__}"
+        )
     if joints is not None:
         if not (isinstance(joints, tuple) and len(joints) == 2):
             raise CalibrationInputError("calibrate_robust: joints must be a tuple (t (M,), q (M, n))")
         q = np.asarray(joints[1], dtype=float)
         if q.ndim != 2 or q.shape[1] != deflection.chain.n_joints:
-            raise CalibrationInputError(f"calibrate_robust: joint positions must have shape (M, {deflection.chain.n_joints}) "
-                                        f"for the chain {list(deflection.chain.names)}, got {q.shape}")
+            raise CalibrationInputError(
+                f"calibrate_robust: joint positions must have shape (M, {deflection.chain.n_joints}) "
+                f"for the chain {list(deflection.chain.names)}, got {q.shape}"
+            )
 
 
 def _pair(robot, sensor, spans, margin):
@@ -289,11 +308,14 @@ def _pair(robot, sensor, spans, margin):
         raise CalibrationInputError(
             f"no time overlap: {robot.name} spans [{robot.t[0]:.3f}, {robot.t[-1]:.3f}] s and {sensor.name} "
             f"[{sensor.t[0]:.3f}, {sensor.t[-1]:.3f}] s"
-            + (f" (with a ±{margin:.3f} s margin for the time offset)" if margin else ""))
+            + (f" (with a ±{margin:.3f} s margin for the time offset)" if margin else "")
+        )
     if n < MIN_PAIRS:
         raise CalibrationInputError(
             f"too few time pairs: {n} {sensor.name} poses fall inside the {robot.name} span"
-            + (f" less the ±{margin:.3f} s delay margin" if margin else "") + f"; at least {MIN_PAIRS} are needed")
+            + (f" less the ±{margin:.3f} s delay margin" if margin else "")
+            + f"; at least {MIN_PAIRS} are needed"
+        )
     return mask
 
 
@@ -317,11 +339,11 @@ def _initial_guess(problem: _Problem, B, max_delay_s: float):
         E = np.linalg.inv(Z @ B[idx]) @ A @ X
         pos = np.linalg.norm(E[:, :3, 3], axis=1) / L
         rot = np.linalg.norm(Rotation.from_matrix(E[:, :3, :3]).as_rotvec(), axis=1)
-        scores[i] = np.median(pos ** 2 + rot ** 2)
+        scores[i] = np.median(pos**2 + rot**2)
     best = int(np.argmin(scores))
     delay = float(grid[best])
-    if 0 < best < len(grid) - 1 and np.isfinite(scores[best - 1:best + 2]).all():
-        s_m, s_0, s_p = scores[best - 1:best + 2]  # parabola through the three around the minimum
+    if 0 < best < len(grid) - 1 and np.isfinite(scores[best - 1 : best + 2]).all():
+        s_m, s_0, s_p = scores[best - 1 : best + 2]  # parabola through the three around the minimum
         curvature = s_m - 2 * s_0 + s_p
         if curvature > 0:
             delay += 0.5 * (s_m - s_p) / curvature * (grid[1] - grid[0])
@@ -329,12 +351,20 @@ def _initial_guess(problem: _Problem, B, max_delay_s: float):
     return X, Z, delay
 
 
-def calibrate_robust(robot: PoseTrajectory, sensor: PoseTrajectory, *, estimate_delay: bool = False,
-                     max_delay_s: float = 0.5, deflection: GravityDeflection | None = None,
-                     joints: tuple[np.ndarray, np.ndarray] | None = None, loss: str = "cauchy",
-                     f_scale: float | None = None, characteristic_length: float | None = None,
-                     max_iterations: int = 200,
-                     progress: Callable[[float, str], None] | None = None) -> CalibrationResult:
+def calibrate_robust(
+    robot: PoseTrajectory,
+    sensor: PoseTrajectory,
+    *,
+    estimate_delay: bool = False,
+    max_delay_s: float = 0.5,
+    deflection: GravityDeflection | None = None,
+    joints: tuple[np.ndarray, np.ndarray] | None = None,
+    loss: str = "cauchy",
+    f_scale: float | None = None,
+    characteristic_length: float | None = None,
+    max_iterations: int = 200,
+    progress: Callable[[float, str], None] | None = None,
+) -> CalibrationResult:
     """Robust ``T_tcp_sensor`` (X), ``T_base_world`` (Z), time offset δ and bending parameters.
 
     ``robot``: ``T_base_tcp`` at the robot stamps (kinematic TCP); ``sensor``:
@@ -364,9 +394,13 @@ def calibrate_robust(robot: PoseTrajectory, sensor: PoseTrajectory, *, estimate_
     report = progress if progress is not None else (lambda fraction, message: None)
     _check_options(robot, sensor, loss, f_scale, max_delay_s, deflection, joints)
     if characteristic_length is not None and not (math.isfinite(characteristic_length) and characteristic_length > 0):
-        raise CalibrationInputError(f"calibrate_robust: characteristic_length must be positive, got {characteristic_length!r}")
+        raise CalibrationInputError(
+            f"calibrate_robust: characteristic_length must be positive, got {characteristic_length!r}"
+        )
     if not (isinstance(max_iterations, (int, np.integer)) and max_iterations > 0):
-        raise CalibrationInputError(f"calibrate_robust: max_iterations must be a positive integer, got {max_iterations!r}")
+        raise CalibrationInputError(
+            f"calibrate_robust: max_iterations must be a positive integer, got {max_iterations!r}"
+        )
 
     report(0.0, "checking the motion")
     warnings = check_motion(robot, sensor)
@@ -382,9 +416,11 @@ def calibrate_robust(robot: PoseTrajectory, sensor: PoseTrajectory, *, estimate_
     mask = _pair(robot, sensor, spans, margin)
     n_dropped = int(len(sensor) - mask.sum())
     if n_dropped:
-        warnings.append(f"{n_dropped} of {len(sensor)} {sensor.name} poses lie outside the {robot.name} time span"
-                        + (f" (less the ±{max_delay_s:.3f} s delay margin)" if estimate_delay else "")
-                        + " and were dropped")
+        warnings.append(
+            f"{n_dropped} of {len(sensor)} {sensor.name} poses lie outside the {robot.name} time span"
+            + (f" (less the ±{max_delay_s:.3f} s delay margin)" if estimate_delay else "")
+            + " and were dropped"
+        )
     t_s = sensor.t[mask]
     B = sensor.T[mask]
     p_robot = interp.poses(t_s)[:, :3, 3]
@@ -405,10 +441,22 @@ def calibrate_robust(robot: PoseTrajectory, sensor: PoseTrajectory, *, estimate_
     scale = f_scale / L if f_scale is not None else max(_TUNING[loss] * _robust_scale(r0), _MIN_F_SCALE)
 
     def solve(x_start, f_scale_now):
-        return least_squares(problem.residuals, x_start, jac=problem.jacobian, bounds=(lower, upper), args=args,
-                             method="trf", loss=loss if loss == "linear" else _pose_loss(loss),
-                             f_scale=f_scale_now, x_scale="jac", tr_solver="exact",
-                             ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=max_iterations)
+        return least_squares(
+            problem.residuals,
+            x_start,
+            jac=problem.jacobian,
+            bounds=(lower, upper),
+            args=args,
+            method="trf",
+            loss=loss if loss == "linear" else _pose_loss(loss),
+            f_scale=f_scale_now,
+            x_scale="jac",
+            tr_solver="exact",
+            ftol=1e-12,
+            xtol=1e-12,
+            gtol=1e-12,
+            max_nfev=max_iterations,
+        )
 
     report(0.4, f"robust least squares ({loss} loss)")
     sol = solve(x0, scale)
@@ -428,8 +476,12 @@ def calibrate_robust(robot: PoseTrajectory, sensor: PoseTrajectory, *, estimate_
     Z[:3, :3], Z[:3, 3] = RZ, tZ * L
     r = sol.fun.reshape(-1, 6)
     sigma = _uncertainty(problem.jacobian(x, *args), r, loss, scale)
-    groups = {"X_rotation_deg": (slice(0, 3), math.degrees(1.0)), "X_position_m": (slice(3, 6), L),
-              "Z_rotation_deg": (slice(6, 9), math.degrees(1.0)), "Z_position_m": (slice(9, 12), L)}
+    groups = {
+        "X_rotation_deg": (slice(0, 3), math.degrees(1.0)),
+        "X_position_m": (slice(3, 6), L),
+        "Z_rotation_deg": (slice(6, 9), math.degrees(1.0)),
+        "Z_position_m": (slice(9, 12), L),
+    }
     if estimate_delay:
         groups["time_offset_s"] = (slice(12, 13), 1.0)
     if deflection is not None:
@@ -445,15 +497,29 @@ def calibrate_robust(robot: PoseTrajectory, sensor: PoseTrajectory, *, estimate_
     report(1.0, "done")
     return CalibrationResult(
         method=f"robust-{loss}",
-        T_tcp_sensor=X, T_base_world=Z, time_offset_s=delay,
+        T_tcp_sensor=X,
+        T_base_world=Z,
+        time_offset_s=delay,
         residual_position_m=np.linalg.norm(r[:, :3], axis=1) * L,
         residual_orientation_rad=np.linalg.norm(r[:, 3:], axis=1),
-        iterations=iterations, converged=bool(sol.success),
+        iterations=iterations,
+        converged=bool(sol.success),
         deflection=(dict(zip(deflection.param_names, (u / L).tolist())) if deflection is not None else {}),
-        uncertainty=uncertainty, warnings=warnings, inliers=inliers,
-        extra={"n_pairs": len(t_s), "n_dropped": n_dropped, "characteristic_length": L, "f_scale": scale * L,
-               "outlier_poses": n_outliers, "initial_time_offset_s": delay0, "cost": float(sol.cost),
-               "status": int(sol.status), "message": str(sol.message)})
+        uncertainty=uncertainty,
+        warnings=warnings,
+        inliers=inliers,
+        extra={
+            "n_pairs": len(t_s),
+            "n_dropped": n_dropped,
+            "characteristic_length": L,
+            "f_scale": scale * L,
+            "outlier_poses": n_outliers,
+            "initial_time_offset_s": delay0,
+            "cost": float(sol.cost),
+            "status": int(sol.status),
+            "message": str(sol.message),
+        },
+    )
 
 
 def _uncertainty(J: np.ndarray, r: np.ndarray, loss: str, scale: float) -> np.ndarray:
@@ -469,7 +535,7 @@ def _uncertainty(J: np.ndarray, r: np.ndarray, loss: str, scale: float) -> np.nd
         rk, zk = r[:, kind], z[:, kind]
         psi = d1[:, None] * rk
         dpsi = d1[:, None] + d2[:, None] * zk / 3.0
-        mean_psi2 = float(np.mean(psi ** 2)) * m / max(m - n, 1)
+        mean_psi2 = float(np.mean(psi**2)) * m / max(m - n, 1)
         if mean_psi2 <= 0:  # noise-free data: no scatter to scale by
             continue
         Jk = J[:, kind, :].reshape(-1, n)

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-_RIGID_TOL = 1e-6
+from core.se3 import RIGID_TOL
 
 
 class CalibrationInputError(ValueError):
@@ -53,18 +53,20 @@ class PoseTrajectory:
                 bad = int(np.flatnonzero(dt <= 0)[0])
                 raise CalibrationInputError(
                     f"{self.name}: time stamps must increase strictly; stamp {bad + 1} ({t[bad + 1]:.6f} s) "
-                    f"follows {t[bad]:.6f} s")
+                    f"follows {t[bad]:.6f} s"
+                )
         if len(T):
             R = T[:, :3, :3]
             ortho = np.abs(np.einsum("nji,njk->nik", R, R) - np.eye(3)).max(axis=(1, 2))
             det = np.linalg.det(R)
             last = np.abs(T[:, 3] - (0.0, 0.0, 0.0, 1.0)).max(axis=1)
-            bad = np.flatnonzero((ortho > _RIGID_TOL) | (det < 0) | (last > 1e-9))
+            bad = np.flatnonzero((ortho > RIGID_TOL) | (det < 0) | (last > RIGID_TOL))
             if len(bad):
                 i = int(bad[0])
                 raise CalibrationInputError(
                     f"{self.name}: pose {i} is not a rigid transform (|RᵀR − I| = {ortho[i]:.2e}, "
-                    f"det R = {det[i]:.3f}, last row {T[i, 3].tolist()})")
+                    f"det R = {det[i]:.3f}, last row {T[i, 3].tolist()})"
+                )
 
     def __len__(self) -> int:
         return len(self.t)
@@ -81,13 +83,13 @@ class PoseTrajectory:
         if len(self) < n_min:
             raise CalibrationInputError(f"{self.name}: {len(self)} poses, at least {n_min} are needed")
 
-    def scaled(self, factor: float) -> "PoseTrajectory":
+    def scaled(self, factor: float) -> PoseTrajectory:
         """The same trajectory with positions in other units (factor 1000: metres -> millimetres)."""
         T = self.T.copy()
         T[:, :3, 3] *= factor
         return PoseTrajectory(self.t.copy(), T, self.name)
 
-    def sliced(self, index) -> "PoseTrajectory":
+    def sliced(self, index) -> PoseTrajectory:
         return PoseTrajectory(self.t[index], self.T[index], self.name)
 
 
@@ -96,7 +98,8 @@ def require_paired(a: PoseTrajectory, b: PoseTrajectory, n_min: int) -> None:
     if len(a) != len(b):
         raise CalibrationInputError(
             f"paired method: {a.name} has {len(a)} poses and {b.name} has {len(b)}; they must be equal "
-            "(pair them by time first)")
+            "(pair them by time first)"
+        )
     a.require(n_min)
     b.require(n_min)
 
@@ -106,10 +109,10 @@ class CalibrationResult:
     """The model ``T_base_tcp(t) · T_tcp_sensor = T_base_world · T_world_sensor(t + δ)``."""
 
     method: str
-    T_tcp_sensor: np.ndarray            # 4x4
-    T_base_world: np.ndarray            # 4x4
-    time_offset_s: float = 0.0          # δ: sensor stamp minus robot stamp of the same instant
-    residual_position_m: np.ndarray = field(default_factory=lambda: np.zeros(0))   # per pose
+    T_tcp_sensor: np.ndarray  # 4x4
+    T_base_world: np.ndarray  # 4x4
+    time_offset_s: float = 0.0  # δ: sensor stamp minus robot stamp of the same instant
+    residual_position_m: np.ndarray = field(default_factory=lambda: np.zeros(0))  # per pose
     residual_orientation_rad: np.ndarray = field(default_factory=lambda: np.zeros(0))
     iterations: int = 0
     converged: bool = True
@@ -125,11 +128,18 @@ class CalibrationResult:
         p = np.asarray(self.residual_position_m, float)
         o = np.degrees(np.asarray(self.residual_orientation_rad, float))
         if p.size == 0:
-            return {"position_rmse_m": float("nan"), "position_max_m": float("nan"),
-                    "orientation_rmse_deg": float("nan"), "orientation_max_deg": float("nan")}
-        return {"position_rmse_m": float(np.sqrt(np.mean(p ** 2))), "position_max_m": float(np.max(np.abs(p))),
-                "orientation_rmse_deg": float(np.sqrt(np.mean(o ** 2))) if o.size else float("nan"),
-                "orientation_max_deg": float(np.max(np.abs(o))) if o.size else float("nan")}
+            return {
+                "position_rmse_m": float("nan"),
+                "position_max_m": float("nan"),
+                "orientation_rmse_deg": float("nan"),
+                "orientation_max_deg": float("nan"),
+            }
+        return {
+            "position_rmse_m": float(np.sqrt(np.mean(p**2))),
+            "position_max_m": float(np.max(np.abs(p))),
+            "orientation_rmse_deg": float(np.sqrt(np.mean(o**2))) if o.size else float("nan"),
+            "orientation_max_deg": float(np.max(np.abs(o))) if o.size else float("nan"),
+        }
 
     @property
     def epsilon_calib(self) -> float:

@@ -64,6 +64,6 @@ def smoothing_step(x_hat: float, x_F: float, epsilon: float, Ts: float, t1: floa
     ``t1 + Ts``, i.e. ``x̂ + (x_F − x̂)·Ts/(t2 − t1)``."""
     if abs(x_hat - x_F) < epsilon:
         return x_F
-    p1 = (x_F - x_hat) / (t2 - t1)          # eq. 10: slope …
-    p2 = x_hat - p1 * t1                    # … and offset of the line
-    return p1 * (t1 + Ts) + p2              # eq. 11
+    p1 = (x_F - x_hat) / (t2 - t1)  # eq. 10: slope …
+    p2 = x_hat - p1 * t1  # … and offset of the line
+    return p1 * (t1 + Ts) + p2  # eq. 11

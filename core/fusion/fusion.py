@@ -45,13 +45,19 @@ through, weights are zero), ``single`` (one source takes part) and ``fused`` (tw
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
 from core.fusion.params import PAPER, FusionParams, FusionSource
-from core.fusion.rotations import (euler_xyz_rows, nlerp, quat_average2, quat_average_iter,
-                                   rows_from_euler_xyz, unwrap_to)
+from core.fusion.rotations import (
+    euler_xyz_rows,
+    nlerp,
+    quat_average2,
+    quat_average_iter,
+    rows_from_euler_xyz,
+    unwrap_to,
+)
 from core.fusion.track import Track, pair_diff
 from core.se3 import _quat_from_rows, _rows_from_quat
 
@@ -126,13 +132,13 @@ class PoseFusion:
             tr.deactivate()
             tr.joined_before = False
             tr.rejections = tr.reseeds = 0
-        self.N = [p.N_max] * self.V          # P-IV Fig. 6: start at N_max
+        self.N = [p.N_max] * self.V  # P-IV Fig. 6: start at N_max
         self.tick = 0
         self._last_t: int | None = None
         self._has_output = False
-        self._xhat = [0.0] * 6               # paper: last output x y z a b c
-        self._phat = [0.0, 0.0, 0.0]         # so3: last output position …
-        self._qhat = (1.0, 0.0, 0.0, 0.0)    # … and orientation
+        self._xhat = [0.0] * 6  # paper: last output x y z a b c
+        self._phat = [0.0, 0.0, 0.0]  # so3: last output position …
+        self._qhat = (1.0, 0.0, 0.0, 0.0)  # … and orientation
         self._target = None
         self._mask = 0
         self._smoothing_active = False
@@ -142,8 +148,7 @@ class PoseFusion:
         self.out.window[:] = self.N
 
     # -- one tick -------------------------------------------------------------------------
-    def step(self, t_ns: int, available: Sequence[bool], sample_t_ns: Sequence[int],
-             poses: Sequence) -> FusionOutput:
+    def step(self, t_ns: int, available: Sequence[bool], sample_t_ns: Sequence[int], poses: Sequence) -> FusionOutput:
         """Fuse one tick.  ``poses[i]``: source i's pose in the common frame, a 4x4 transform
         or ``(px, py, pz, qw, qx, qy, qz)``; read only when ``sample_t_ns[i]`` is new."""
         prm = self.params
@@ -310,7 +315,7 @@ class PoseFusion:
             xa, xb = vals
             for v in range(V):
                 x, y = va[v], vb[v]
-                wa = y / (x + y)          # (1/x) / (1/x + 1/y)
+                wa = y / (x + y)  # (1/x) / (1/x + 1/y)
                 wb = 1.0 - wa
                 wa_out[v] = wa
                 wb_out[v] = wb
@@ -338,8 +343,9 @@ class PoseFusion:
             q = quat_average2(a.q, b.q, out.weights[a.index][3], out.weights[b.index][3])
         else:
             start = self._qhat if self._has_output else contributing[0].q
-            q = quat_average_iter([tr.q for tr in contributing],
-                                  [out.weights[tr.index][3] for tr in contributing], start)
+            q = quat_average_iter(
+                [tr.q for tr in contributing], [out.weights[tr.index][3] for tr in contributing], start
+            )
         return (fused[:3], q)
 
     def _weighted_so3_pair(self, a: Track, b: Track, out: FusionOutput):
@@ -352,7 +358,7 @@ class PoseFusion:
         fv = out.fused_variance
         wo_a, wo_b = out.weights[a.index], out.weights[b.index]
         x, y = va[0], vb[0]
-        w0 = y / (x + y)              # (1/x) / (1/x + 1/y), eq. 4
+        w0 = y / (x + y)  # (1/x) / (1/x + 1/y), eq. 4
         x, y = va[1], vb[1]
         w1 = y / (x + y)
         x, y = va[2], vb[2]
@@ -362,8 +368,12 @@ class PoseFusion:
         u0, u1, u2, u3 = 1.0 - w0, 1.0 - w1, 1.0 - w2, 1.0 - w3
         wo_a[:] = (w0, w1, w2, w3)
         wo_b[:] = (u0, u1, u2, u3)
-        fv[:] = (w0 * w0 * va[0] + u0 * u0 * vb[0], w1 * w1 * va[1] + u1 * u1 * vb[1],
-                 w2 * w2 * va[2] + u2 * u2 * vb[2], w3 * w3 * va[3] + u3 * u3 * vb[3])
+        fv[:] = (
+            w0 * w0 * va[0] + u0 * u0 * vb[0],
+            w1 * w1 * va[1] + u1 * u1 * vb[1],
+            w2 * w2 * va[2] + u2 * u2 * vb[2],
+            w3 * w3 * va[3] + u3 * u3 * vb[3],
+        )
         p = [w0 * pa[0] + u0 * pb[0], w1 * pa[1] + u1 * pb[1], w2 * pa[2] + u2 * pb[2]]
         return (p, quat_average2(a.q, b.q, w3, u3))
 
@@ -384,8 +394,7 @@ class PoseFusion:
                 d = max(abs(mus[0] - mu) for mu in mus[1:])
             else:
                 # μ_1 − μ_j from the differences to the reference source (its own is zero)
-                means = [tr.pair.mean(tick, N[v]) if tr.pair_ref is not None else self._zeros6
-                         for tr in contributing]
+                means = [tr.pair.mean(tick, N[v]) if tr.pair_ref is not None else self._zeros6 for tr in contributing]
                 m1 = means[0]
                 d = 0.0
                 for mu in means[1:]:
@@ -474,7 +483,7 @@ class PoseFusion:
             r = _rows_from_quat(*q)
         self._has_output = True
         self._smoothing_active = active
-        out.position = p          # a new list each time (never changed in place)
+        out.position = p  # a new list each time (never changed in place)
         out.quaternion = q
         self._T12[:] = (r[0], r[1], r[2], p[0], r[3], r[4], r[5], p[1], r[6], r[7], r[8], p[2])
 

@@ -5,8 +5,16 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-__all__ = ["PAPER", "SO3", "ORIENTATION_MODES", "VARIABLES", "Prefilter", "FusionSource", "FusionParams",
-           "chi2_3_quantile"]
+__all__ = [
+    "PAPER",
+    "SO3",
+    "ORIENTATION_MODES",
+    "VARIABLES",
+    "Prefilter",
+    "FusionSource",
+    "FusionParams",
+    "chi2_3_quantile",
+]
 
 PAPER, SO3 = "paper", "so3"
 #: so3: residuals a source needs before it can take part (its noise variance exists).
@@ -44,26 +52,26 @@ class FusionSource:
 class FusionParams:
     """Names follow P-IV (Table 1 defaults); see docs/methods.md §3–5."""
 
-    orientation: str = SO3           # "so3" (our default) or "paper" (the thesis, per variable)
-    N_min: int = 200                 # eq. 7 clamp
-    N_max: int = 4000                # eq. 7 clamp; also the start-up window
-    k_N: float = 30e4                # eq. 7 gain
-    k_epsilon: float = 1.0           # ε = k_ε · ε_calib
-    t1: float = 0.0                  # eq. 10 [s]
-    t2: float = 0.5                  # eq. 10 [s]
-    Ts: float = 1e-3                 # sampling period [s]: the loop period
-    smoothing: bool = True           # transition smoothing (eq. 8–11)
+    orientation: str = SO3  # "so3" (our default) or "paper" (the thesis, per variable)
+    N_min: int = 200  # eq. 7 clamp
+    N_max: int = 4000  # eq. 7 clamp; also the start-up window
+    k_N: float = 30e4  # eq. 7 gain
+    k_epsilon: float = 1.0  # ε = k_ε · ε_calib
+    t1: float = 0.0  # eq. 10 [s]
+    t2: float = 0.5  # eq. 10 [s]
+    Ts: float = 1e-3  # sampling period [s]: the loop period
+    smoothing: bool = True  # transition smoothing (eq. 8–11)
     epsilon_calib_orientation: float = math.radians(2.0)  # [rad], the orientation ε_calib
     # so3 only: χ² gate on each source's innovation
     gate: bool = True
     gate_probability: float = 0.99999  # χ²(3) 25.9; the noise variance is itself estimated
-    gate_max_consecutive: int = 5    # rejected samples in a row after which the source is re-seeded
-    gate_floor_m: float = 1e-3       # noise floor added to a source's σ in the gate [m]
+    gate_max_consecutive: int = 5  # rejected samples in a row after which the source is re-seeded
+    gate_floor_m: float = 1e-3  # noise floor added to a source's σ in the gate [m]
     gate_floor_rad: float = math.radians(0.1)
-    noise_min_samples: int = 30      # so3: a noise window holds at least this many residuals,
+    noise_min_samples: int = 30  # so3: a noise window holds at least this many residuals,
     #                                  and the gate acts once a source has that many
     # variance floors (weights stay finite for a noise-free signal)
-    variance_floor_position: float = 1e-12   # [m²]
+    variance_floor_position: float = 1e-12  # [m²]
     variance_floor_orientation: float = 1e-12  # [rad²]
     gate_threshold: float = field(init=False, default=0.0)
 
@@ -83,8 +91,10 @@ class FusionParams:
             problems.append(f"gate_probability must be in (0.5, 1), got {self.gate_probability}")
         if self.gate_max_consecutive < 1 or self.noise_min_samples < NOISE_READY_SAMPLES:
             problems.append(f"gate_max_consecutive must be >= 1 and noise_min_samples >= {NOISE_READY_SAMPLES}")
-        if min(self.gate_floor_m, self.gate_floor_rad, self.epsilon_calib_orientation) < 0 or min(
-                self.variance_floor_position, self.variance_floor_orientation) <= 0:
+        if (
+            min(self.gate_floor_m, self.gate_floor_rad, self.epsilon_calib_orientation) < 0
+            or min(self.variance_floor_position, self.variance_floor_orientation) <= 0
+        ):
             problems.append("floors must be non-negative (variance floors positive)")
         if problems:
             raise ValueError("fusion parameters: " + "; ".join(problems))
@@ -98,6 +108,7 @@ class FusionParams:
 def chi2_3_quantile(p: float) -> float:
     """Quantile of the χ² distribution with 3 degrees of freedom, by bisection on its CDF
     ``erf(√(x/2)) − √(2x/π)·e^(−x/2)`` (no scipy.stats import in the core process)."""
+
     def cdf(x: float) -> float:
         return math.erf(math.sqrt(x / 2.0)) - math.sqrt(2.0 * x / math.pi) * math.exp(-x / 2.0)
 

@@ -8,8 +8,8 @@ transition smoothing applies -- and each tick goes through ``PoseFusion.step``.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Mapping
 
 import numpy as np
 
@@ -34,12 +34,16 @@ class Trajectory:
         self.quaternion = np.asarray(self.quaternion, dtype=float)
         M = len(self.t_ns)
         if self.position.shape != (M, 3) or self.quaternion.shape != (M, 4):
-            raise ValueError(f"trajectory: {M} timestamps but positions {self.position.shape} and "
-                             f"quaternions {self.quaternion.shape}; expected (M, 3) and (M, 4)")
+            raise ValueError(
+                f"trajectory: {M} timestamps but positions {self.position.shape} and "
+                f"quaternions {self.quaternion.shape}; expected (M, 3) and (M, 4)"
+            )
         if M and np.any(np.diff(self.t_ns) <= 0):
             k = int(np.nonzero(np.diff(self.t_ns) <= 0)[0][0])
-            raise ValueError(f"trajectory: timestamps must increase, but sample {k + 1} "
-                             f"({self.t_ns[k + 1]} ns) is not after sample {k} ({self.t_ns[k]} ns)")
+            raise ValueError(
+                f"trajectory: timestamps must increase, but sample {k + 1} "
+                f"({self.t_ns[k + 1]} ns) is not after sample {k} ({self.t_ns[k]} ns)"
+            )
         if not (np.isfinite(self.position).all() and np.isfinite(self.quaternion).all()):
             raise ValueError("trajectory: positions and quaternions must be finite")
         norms = np.linalg.norm(self.quaternion, axis=1)
@@ -53,26 +57,32 @@ class FusedRun:
 
     names: tuple[str, ...]
     variables: tuple[str, ...]
-    t_ns: np.ndarray            # (K,)
-    valid: np.ndarray           # (K,)
-    position: np.ndarray        # (K, 3)
-    quaternion: np.ndarray      # (K, 4)
-    state: np.ndarray           # (K,) index into core.fusion.STATES
+    t_ns: np.ndarray  # (K,)
+    valid: np.ndarray  # (K,)
+    position: np.ndarray  # (K, 3)
+    quaternion: np.ndarray  # (K, 4)
+    state: np.ndarray  # (K,) index into core.fusion.STATES
     selected: list[str | None]  # (K,) "fused", a source name, or None
-    available: np.ndarray       # (K, n)
-    weights: np.ndarray         # (K, n, V)
-    variances: np.ndarray       # (K, n, V)
+    available: np.ndarray  # (K, n)
+    weights: np.ndarray  # (K, n, V)
+    variances: np.ndarray  # (K, n, V)
     fused_variance: np.ndarray  # (K, V)
-    window: np.ndarray          # (K, V)
-    smoothing: np.ndarray       # (K, V)
-    rejections: np.ndarray      # (K, n)
-    euler: np.ndarray           # (K, 3) the output's XYZ Euler angles (paper: as fused)
+    window: np.ndarray  # (K, V)
+    smoothing: np.ndarray  # (K, V)
+    rejections: np.ndarray  # (K, n)
+    euler: np.ndarray  # (K, 3) the output's XYZ Euler angles (paper: as fused)
 
 
-def fuse_trajectories(sources: Mapping[str, Trajectory], params: FusionParams, rate_hz: float,
-                      timeout_s: float = 0.1, epsilon_calib: Mapping[str, float] | None = None,
-                      prefilter: Mapping[str, Prefilter] | None = None,
-                      t_start_ns: int | None = None, t_end_ns: int | None = None) -> FusedRun:
+def fuse_trajectories(
+    sources: Mapping[str, Trajectory],
+    params: FusionParams,
+    rate_hz: float,
+    timeout_s: float = 0.1,
+    epsilon_calib: Mapping[str, float] | None = None,
+    prefilter: Mapping[str, Prefilter] | None = None,
+    t_start_ns: int | None = None,
+    t_end_ns: int | None = None,
+) -> FusedRun:
     """Fuse ``sources`` (in preference order) on a loop clock of ``rate_hz``, from the first to
     the last sample of any source unless ``t_start_ns`` / ``t_end_ns`` are given."""
     if not sources:
@@ -139,12 +149,21 @@ def fuse_trajectories(sources: Mapping[str, Trajectory], params: FusionParams, r
     quaternion = np.array(out_q, dtype=float).reshape(K, 4)
     position[~valid] = np.nan
     quaternion[~valid] = np.nan
-    return FusedRun(names=names, variables=fusion.variables, t_ns=ticks, valid=valid, position=position,
-                    quaternion=quaternion, state=np.array(out_state, dtype=np.int8), selected=out_sel,
-                    available=avail, weights=np.array(out_w, dtype=float).reshape(K, n, V),
-                    variances=np.array(out_v, dtype=float).reshape(K, n, V),
-                    fused_variance=np.array(out_fv, dtype=float).reshape(K, V),
-                    window=np.array(out_N, dtype=np.int64).reshape(K, V),
-                    smoothing=np.array(out_s, dtype=bool).reshape(K, V),
-                    rejections=np.array(out_r, dtype=np.int64).reshape(K, n),
-                    euler=np.array(out_e, dtype=float).reshape(K, 3))
+    return FusedRun(
+        names=names,
+        variables=fusion.variables,
+        t_ns=ticks,
+        valid=valid,
+        position=position,
+        quaternion=quaternion,
+        state=np.array(out_state, dtype=np.int8),
+        selected=out_sel,
+        available=avail,
+        weights=np.array(out_w, dtype=float).reshape(K, n, V),
+        variances=np.array(out_v, dtype=float).reshape(K, n, V),
+        fused_variance=np.array(out_fv, dtype=float).reshape(K, V),
+        window=np.array(out_N, dtype=np.int64).reshape(K, V),
+        smoothing=np.array(out_s, dtype=bool).reshape(K, V),
+        rejections=np.array(out_r, dtype=np.int64).reshape(K, n),
+        euler=np.array(out_e, dtype=float).reshape(K, 3),
+    )

@@ -16,14 +16,21 @@ conversions below are the scalar forms of ``se3.euler_xyz_from_matrix`` /
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
 from core.se3 import GIMBAL_LOCK_TOL
 
-__all__ = ["quat_average", "quat_average2", "quat_average_iter", "euler_xyz_rows", "rows_from_euler_xyz",
-           "rotvec_between", "nlerp"]
+__all__ = [
+    "quat_average",
+    "quat_average2",
+    "quat_average_iter",
+    "euler_xyz_rows",
+    "rows_from_euler_xyz",
+    "rotvec_between",
+    "nlerp",
+]
 
 TWO_PI = 2.0 * math.pi
 
@@ -69,16 +76,23 @@ def quat_average2(qa: Sequence[float], qb: Sequence[float], wa: float, wb: float
     return (x0 * n, x1 * n, x2 * n, x3 * n)
 
 
-def quat_average_iter(qs: Sequence[Sequence[float]], ws: Sequence[float],
-                      start: Sequence[float]) -> tuple[float, float, float, float]:
+def quat_average_iter(
+    qs: Sequence[Sequence[float]], ws: Sequence[float], start: Sequence[float]
+) -> tuple[float, float, float, float]:
     """Markley's average of n quaternions by power iteration on ``M = Σ w q qᵀ`` started at
     ``start`` (the previous output, so one or two iterations suffice); falls back to
     :func:`quat_average` when it does not converge.  Returned in the hemisphere of ``start``."""
     m00 = m01 = m02 = m03 = m11 = m12 = m13 = m22 = m23 = m33 = 0.0
     for (a, b, c, d), w in zip(qs, ws):
-        m00 += w * a * a; m01 += w * a * b; m02 += w * a * c; m03 += w * a * d
-        m11 += w * b * b; m12 += w * b * c; m13 += w * b * d
-        m22 += w * c * c; m23 += w * c * d
+        m00 += w * a * a
+        m01 += w * a * b
+        m02 += w * a * c
+        m03 += w * a * d
+        m11 += w * b * b
+        m12 += w * b * c
+        m13 += w * b * d
+        m22 += w * c * c
+        m23 += w * c * d
         m33 += w * d * d
     x0, x1, x2, x3 = start
     for _ in range(30):
@@ -160,9 +174,17 @@ def rows_from_euler_xyz(a: float, b: float, c: float) -> tuple[float, ...]:
     ``se3.matrix_from_euler_xyz``."""
     ca, cb, cc = math.cos(a), math.cos(b), math.cos(c)
     sa, sb, sc = math.sin(a), math.sin(b), math.sin(c)
-    return (cb * cc, -cb * sc, sb,
-            ca * sc + sa * sb * cc, ca * cc - sa * sb * sc, -sa * cb,
-            sa * sc - ca * sb * cc, sa * cc + ca * sb * sc, ca * cb)
+    return (
+        cb * cc,
+        -cb * sc,
+        sb,
+        ca * sc + sa * sb * cc,
+        ca * cc - sa * sb * sc,
+        -sa * cb,
+        sa * sc - ca * sb * cc,
+        sa * cc + ca * sb * sc,
+        ca * cb,
+    )
 
 
 def unwrap_to(angle: float, reference: float) -> float:

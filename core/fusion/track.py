@@ -66,25 +66,25 @@ class Track:
         self.joined = False
         self.count = 0
         self.last_sample_t: int | None = None
-        self.value_t = 0                 # acquisition time of the sample behind the value
+        self.value_t = 0  # acquisition time of the sample behind the value
         self.changed = False
         self.p = [0.0, 0.0, 0.0]
         self.q = (1.0, 0.0, 0.0, 0.0)
-        self.value = [0.0] * 6           # paper: x y z a b c (filtered)
+        self.value = [0.0] * 6  # paper: x y z a b c (filtered)
         V = len(self.params.variables)
-        self.var = [NAN] * V             # per fused variable, for the weights
+        self.var = [NAN] * V  # per fused variable, for the weights
         self.mean = [NAN] * V
         self.have_value = False
         self.pair_ref: Track | None = None
-        self.pair_due: tuple | None = None     # so3: a change of the difference to book (eq. 7)
+        self.pair_due: tuple | None = None  # so3: a change of the difference to book (eq. 7)
         self.var_seq = getattr(self, "var_seq", 0) + 1  # counts changes of ``var``
         self.var_seq_out = -1
         self.consecutive = 0
-        self._h1 = None                  # so3: last accepted sample (t, p, q)
-        self._h2 = None                  # … and the one before
-        self._omega = (0.0, 0.0, 0.0)    # body-frame rotation increment h2 → h1
-        self.raw_var = [NAN] * 6         # so3: per-channel noise variance of the raw samples
-        self.gate_var = [NAN] * 6        # so3: the same over N_max ticks, for the gate
+        self._h1 = None  # so3: last accepted sample (t, p, q)
+        self._h2 = None  # … and the one before
+        self._omega = (0.0, 0.0, 0.0)  # body-frame rotation increment h2 → h1
+        self.raw_var = [NAN] * 6  # so3: per-channel noise variance of the raw samples
+        self.gate_var = [NAN] * 6  # so3: the same over N_max ticks, for the gate
         self.pending: tuple[int, tuple[float, ...]] | None = None  # so3: residual not yet in the window
         if self.paper:
             self.stats.reset()
@@ -129,12 +129,14 @@ class Track:
                 s = 1.0 / math.sqrt(1.0 + (1.0 + rho) ** 2 + rho * rho)  # residual std / noise std
                 p1, p2 = h1[1], h2[1]
                 w0 = self._omega
-                residual = ((p[0] - p1[0] - rho * (p1[0] - p2[0])) * s,
-                            (p[1] - p1[1] - rho * (p1[1] - p2[1])) * s,
-                            (p[2] - p1[2] - rho * (p1[2] - p2[2])) * s,
-                            (omega[0] - rho * w0[0]) * s,
-                            (omega[1] - rho * w0[1]) * s,
-                            (omega[2] - rho * w0[2]) * s)
+                residual = (
+                    (p[0] - p1[0] - rho * (p1[0] - p2[0])) * s,
+                    (p[1] - p1[1] - rho * (p1[1] - p2[1])) * s,
+                    (p[2] - p1[2] - rho * (p1[2] - p2[2])) * s,
+                    (omega[0] - rho * w0[0]) * s,
+                    (omega[1] - rho * w0[1]) * s,
+                    (omega[2] - rho * w0[2]) * s,
+                )
                 if prm.gate and self.noise.m >= prm.noise_min_samples and self._rejected(residual):
                     # As if the sample had not come: the source's last accepted value is held.
                     self.rejections += 1
@@ -178,7 +180,7 @@ class Track:
     def _rejected(self, r) -> bool:
         prm = self.params
         v = self.gate_var
-        fm, fr = prm.gate_floor_m ** 2, prm.gate_floor_rad ** 2
+        fm, fr = prm.gate_floor_m**2, prm.gate_floor_rad**2
         chi_p = r[0] * r[0] / (v[0] + fm) + r[1] * r[1] / (v[1] + fm) + r[2] * r[2] / (v[2] + fm)
         chi_q = r[3] * r[3] / (v[3] + fr) + r[4] * r[4] / (v[4] + fr) + r[5] * r[5] / (v[5] + fr)
         return not (chi_p <= prm.gate_threshold and chi_q <= prm.gate_threshold)
@@ -209,7 +211,7 @@ class Track:
     def noise_ready(self) -> bool:
         return self.noise.m >= NOISE_READY_SAMPLES
 
-    def pair_diff(self, ref: "Track") -> tuple[float, ...]:
+    def pair_diff(self, ref: Track) -> tuple[float, ...]:
         return pair_diff(ref.p, ref.q, self.p, self.q)
 
 

@@ -20,7 +20,7 @@ loop costs less than numpy's per-call overhead.
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 __all__ = ["SlidingSums", "sample_variance"]
 
@@ -43,13 +43,26 @@ class SlidingSums:
     samples is clipped to that.
     """
 
-    __slots__ = ("n_channels", "capacity", "squares", "m", "_size", "_p1", "_p2", "_base1", "_base2",
-                 "_centre", "_epoch")
+    __slots__ = (
+        "n_channels",
+        "capacity",
+        "squares",
+        "m",
+        "_size",
+        "_p1",
+        "_p2",
+        "_base1",
+        "_base2",
+        "_centre",
+        "_epoch",
+    )
 
     def __init__(self, n_channels: int, capacity: int, squares: bool = True) -> None:
         if n_channels < 1 or capacity < 2:
-            raise ValueError(f"SlidingSums needs at least one channel and a capacity of 2 or more, "
-                             f"got {n_channels} channels, capacity {capacity}")
+            raise ValueError(
+                f"SlidingSums needs at least one channel and a capacity of 2 or more, "
+                f"got {n_channels} channels, capacity {capacity}"
+            )
         self.n_channels = n_channels
         self.capacity = capacity
         self.squares = squares
@@ -106,8 +119,9 @@ class SlidingSums:
                     self._p2[k][i1] = 0.0
             self._epoch = m1
 
-    def mean_var_all(self, N: Sequence[int], means: list[float], variances: list[float],
-                     floors: Sequence[float]) -> None:
+    def mean_var_all(
+        self, N: Sequence[int], means: list[float], variances: list[float], floors: Sequence[float]
+    ) -> None:
         """Mean and sample variance of every channel k over its last ``N[k]`` samples (clipped
         to what it holds), the variance at least ``floors[k]``; written into the lists."""
         m = self.m
@@ -115,8 +129,9 @@ class SlidingSums:
         i = m % size
         epoch = self._epoch
         cap = self.capacity
-        for k, (p1, p2, ck, b1, b2, n, fl) in enumerate(zip(self._p1, self._p2, self._centre, self._base1,
-                                                              self._base2, N, floors)):
+        for k, (p1, p2, ck, b1, b2, n, fl) in enumerate(
+            zip(self._p1, self._p2, self._centre, self._base1, self._base2, N, floors)
+        ):
             if n > m:
                 n = m
             if n > cap:
@@ -255,8 +270,15 @@ class StampedWindow:
             a = m - min_samples if m - min_samples > lo else lo
         return a
 
-    def variances_into(self, now: int, spans: Sequence[int], groups: Sequence[Sequence[int]], min_samples: int,
-                       out: list[float], first_window: int = 0) -> None:
+    def variances_into(
+        self,
+        now: int,
+        spans: Sequence[int],
+        groups: Sequence[Sequence[int]],
+        min_samples: int,
+        out: list[float],
+        first_window: int = 0,
+    ) -> None:
         """Sample variance of every channel over its window (window ``first_window + w`` covers
         the channels ``groups[w]`` and spans ``spans[w]`` ticks), written into ``out``; one
         pass, inlined (this runs on every new sample of a source)."""
@@ -322,13 +344,13 @@ class HeldMean:
     def __init__(self, n_channels: int, capacity: int) -> None:
         self.n_channels = n_channels
         self.capacity = capacity
-        self._start = [0] * capacity                                  # tick segment k began
+        self._start = [0] * capacity  # tick segment k began
         self._integral = [[0.0] * capacity for _ in range(n_channels)]  # ∫ before segment k
         self._value = [[0.0] * capacity for _ in range(n_channels)]
         self.reset()
 
     def reset(self) -> None:
-        self._count = 0       # segments since the reset
+        self._count = 0  # segments since the reset
         self._last: tuple[float, ...] | None = None
 
     @property
@@ -350,7 +372,7 @@ class HeldMean:
         else:
             prev = (k - 1) % cap
             dt = tick - self._start[prev]
-            if dt <= 0:   # a second change in the same tick replaces the first
+            if dt <= 0:  # a second change in the same tick replaces the first
                 for val, x in zip(self._value, values):
                     val[prev] = x
                 return
@@ -389,5 +411,7 @@ class HeldMean:
                 b = mid - 1
         s = a % cap
         cs, ss = starts[cur], starts[s]
-        return [((integ[cur] + val[cur] * (t_hi - cs)) - (integ[s] + val[s] * (t_from - ss))) / span
-                for integ, val in zip(self._integral, self._value)]
+        return [
+            ((integ[cur] + val[cur] * (t_hi - cs)) - (integ[s] + val[s] * (t_from - ss))) / span
+            for integ, val in zip(self._integral, self._value)
+        ]

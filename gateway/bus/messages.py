@@ -7,8 +7,14 @@ from typing import Any
 import numpy as np
 
 from core.se3 import quat_from_matrix
-from gateway.ipc.records import (FUSION_SOURCES, FUSION_STATES, FUSION_VARIABLES, MODES, ORIENTATION_MODES,
-                             halt_reason_names)
+from gateway.ipc.records import (
+    FUSION_SOURCES,
+    FUSION_STATES,
+    FUSION_VARIABLES,
+    MODES,
+    ORIENTATION_MODES,
+    halt_reason_names,
+)
 
 SOURCE_OF_CODE = {0: None, 1: "slam", 2: "marker", 3: "fused"}
 
@@ -94,15 +100,25 @@ def joints_message(rec: Any, names: tuple[str, ...]) -> dict[str, Any]:
     }
 
 
-def loop_stats(lateness_ns: np.ndarray, compute_ns: np.ndarray, rate_hz: float, overruns: int,
-               ticks: int, sched_fifo: bool, memory_locked: bool) -> dict[str, Any]:
+def loop_stats(
+    lateness_ns: np.ndarray,
+    compute_ns: np.ndarray,
+    rate_hz: float,
+    overruns: int,
+    ticks: int,
+    sched_fifo: bool,
+    memory_locked: bool,
+) -> dict[str, Any]:
     def pct(a: np.ndarray, q: float) -> float | None:
         return float(np.percentile(a, q)) / 1e3 if len(a) else None
 
     return {
         "rate_hz": rate_hz,
-        "lateness_us": {"p50": pct(lateness_ns, 50), "p99": pct(lateness_ns, 99),
-                        "max": float(lateness_ns.max()) / 1e3 if len(lateness_ns) else None},
+        "lateness_us": {
+            "p50": pct(lateness_ns, 50),
+            "p99": pct(lateness_ns, 99),
+            "max": float(lateness_ns.max()) / 1e3 if len(lateness_ns) else None,
+        },
         "overruns": int(overruns),
         "compute_us": {"p50": pct(compute_ns, 50), "p99": pct(compute_ns, 99)},
         "ticks": int(ticks),
@@ -116,8 +132,15 @@ def mode_name(code: int) -> str:
     return MODES[int(code)]
 
 
-def health_message(t_ns: int, mode_code: int, halt_mask: int, drivers: dict[str, dict[str, Any]],
-                   loop: dict[str, Any], processes: dict[str, Any], controller: str) -> dict[str, Any]:
+def health_message(
+    t_ns: int,
+    mode_code: int,
+    halt_mask: int,
+    drivers: dict[str, dict[str, Any]],
+    loop: dict[str, Any],
+    processes: dict[str, Any],
+    controller: str,
+) -> dict[str, Any]:
     return {
         "t_ns": int(t_ns),
         "mode": mode_name(mode_code),
@@ -131,9 +154,13 @@ def health_message(t_ns: int, mode_code: int, halt_mask: int, drivers: dict[str,
 
 def _marker(m: Any) -> dict[str, Any]:
     seen = bool(m["seen"])
-    return {"id": int(m["id"]), "position": _floats(m["position"]) if seen else None,
-            "quaternion": _floats(m["quaternion"]) if seen else None, "valid": bool(m["valid"]),
-            "age_ms": float(m["age_ms"]) if seen and np.isfinite(m["age_ms"]) else None}
+    return {
+        "id": int(m["id"]),
+        "position": _floats(m["position"]) if seen else None,
+        "quaternion": _floats(m["quaternion"]) if seen else None,
+        "valid": bool(m["valid"]),
+        "age_ms": float(m["age_ms"]) if seen and np.isfinite(m["age_ms"]) else None,
+    }
 
 
 def target_message(rec: Any) -> dict[str, Any]:
@@ -148,7 +175,9 @@ def target_message(rec: Any) -> dict[str, Any]:
         "valid": bool(rec["valid"]),
         "tool": _marker(rec["tool"]),
         "ooi": [_marker(rec["ooi"][i]) for i in range(n)],
-        "offset": {"position": _floats(rec["offset"]) if known else None,
-                   "distance_m": float(rec["distance_m"]) if known else None},
+        "offset": {
+            "position": _floats(rec["offset"]) if known else None,
+            "distance_m": float(rec["distance_m"]) if known else None,
+        },
         "count": int(rec["count"]),
     }

@@ -9,7 +9,8 @@ from __future__ import annotations
 import json
 import logging
 import threading
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import zenoh
 
@@ -135,5 +136,7 @@ class RateGate:
     def due(self, t_ns: int) -> bool:
         if t_ns < self.next_due:
             return False
-        self.next_due = self.next_due + self.period_ns if t_ns - self.next_due < self.period_ns else t_ns + self.period_ns
+        self.next_due = (
+            self.next_due + self.period_ns if t_ns - self.next_due < self.period_ns else t_ns + self.period_ns
+        )
         return True

@@ -23,8 +23,9 @@ import hashlib
 import math
 import os
 import tempfile
+from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any
 
 import numpy as np
 import yaml
@@ -93,8 +94,10 @@ def read_tum(path: str | Path, name: str | None = None) -> PoseTrajectory:
             continue
         fields = line.replace(",", " ").split()
         if len(fields) != 8:
-            raise CalibrationFileError(f"{path}:{number}: expected 8 numbers 'timestamp tx ty tz qx qy qz qw', "
-                                       f"got {len(fields)}: {raw.strip()[:80]!r}")
+            raise CalibrationFileError(
+                f"{path}:{number}: expected 8 numbers 'timestamp tx ty tz qx qy qz qw', "
+                f"got {len(fields)}: {raw.strip()[:80]!r}"
+            )
         try:
             values = [float(v) for v in fields]
         except ValueError:
@@ -103,11 +106,13 @@ def read_tum(path: str | Path, name: str | None = None) -> PoseTrajectory:
             raise CalibrationFileError(f"{path}:{number}: NaN or infinite value in {raw.strip()[:80]!r}")
         qnorm = math.sqrt(sum(v * v for v in values[4:]))
         if abs(qnorm - 1.0) > 1e-3:
-            raise CalibrationFileError(f"{path}:{number}: quaternion (qx qy qz qw) has norm {qnorm:.6f}, "
-                                       "expected a unit quaternion")
+            raise CalibrationFileError(
+                f"{path}:{number}: quaternion (qx qy qz qw) has norm {qnorm:.6f}, expected a unit quaternion"
+            )
         if stamps and values[0] <= stamps[-1]:
-            raise CalibrationFileError(f"{path}:{number}: time stamp {values[0]!r} does not increase "
-                                       f"(previous {stamps[-1]!r})")
+            raise CalibrationFileError(
+                f"{path}:{number}: time stamp {values[0]!r} does not increase (previous {stamps[-1]!r})"
+            )
         stamps.append(values[0])
         rows.append(values[1:])
     if not rows:
@@ -163,8 +168,9 @@ def read_joints_csv(path: str | Path, n_joints: int | None = None) -> tuple[np.n
     header_line, header = lines[0]
     names = [c.strip() for c in header.split(",")]
     if names[0] != "t" or len(names) < 2:
-        raise CalibrationFileError(f"{path}:{header_line}: expected a header 't,<joint>,<joint>,...', "
-                                   f"got {header[:80]!r}")
+        raise CalibrationFileError(
+            f"{path}:{header_line}: expected a header 't,<joint>,<joint>,...', got {header[:80]!r}"
+        )
     names = names[1:]
     if n_joints is not None and len(names) != n_joints:
         raise CalibrationFileError(f"{path}:{header_line}: {len(names)} joint columns, the chain has {n_joints} joints")
@@ -213,46 +219,55 @@ def _plain(value: Any) -> Any:
     return value
 
 
-def extrinsics_document(result: CalibrationResult, kind: str, inputs: dict[str, str | Path] | None = None,
-                        date: datetime.datetime | None = None) -> dict[str, Any]:
+def extrinsics_document(
+    result: CalibrationResult,
+    kind: str,
+    inputs: dict[str, str | Path] | None = None,
+    date: datetime.datetime | None = None,
+) -> dict[str, Any]:
     """The YAML mapping of a calibration result (see the module docstring)."""
     if kind not in KINDS:
         raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
     digests = {}
     for label, path in (inputs or {}).items():
         digests[label] = {"file": str(path), "sha256": sha256_of(path)}
-    when = (date or datetime.datetime.now(datetime.timezone.utc)).isoformat(timespec="seconds")
+    when = (date or datetime.datetime.now(datetime.UTC)).isoformat(timespec="seconds")
     stats = result.residual_stats()
     eps = result.epsilon_calib
-    return _plain({
-        "method": result.method,
-        "kind": kind,
-        "date": when,
-        "T_tcp_sensor": np.asarray(result.T_tcp_sensor, float).tolist(),
-        "T_base_world": np.asarray(result.T_base_world, float).tolist(),
-        "tcp_sensor": _pose_form(result.T_tcp_sensor),
-        "base_world": _pose_form(result.T_base_world),
-        "time_offset_s": float(result.time_offset_s),
-        "residuals": {k: (None if not math.isfinite(v) else v) for k, v in stats.items()},
-        "epsilon_calib": None if not math.isfinite(eps) else eps,
-        "outlier_poses": result.n_outliers,   # rejected by the method; epsilon_calib is over the rest
-        "iterations": int(result.iterations),
-        "converged": bool(result.converged),
-        "inputs": digests,
-        "uncertainty": dict(result.uncertainty),
-        "deflection": dict(result.deflection),
-        "warnings": list(result.warnings),
-    })
+    return _plain(
+        {
+            "method": result.method,
+            "kind": kind,
+            "date": when,
+            "T_tcp_sensor": np.asarray(result.T_tcp_sensor, float).tolist(),
+            "T_base_world": np.asarray(result.T_base_world, float).tolist(),
+            "tcp_sensor": _pose_form(result.T_tcp_sensor),
+            "base_world": _pose_form(result.T_base_world),
+            "time_offset_s": float(result.time_offset_s),
+            "residuals": {k: (None if not math.isfinite(v) else v) for k, v in stats.items()},
+            "epsilon_calib": None if not math.isfinite(eps) else eps,
+            "outlier_poses": result.n_outliers,  # rejected by the method; epsilon_calib is over the rest
+            "iterations": int(result.iterations),
+            "converged": bool(result.converged),
+            "inputs": digests,
+            "uncertainty": dict(result.uncertainty),
+            "deflection": dict(result.deflection),
+            "warnings": list(result.warnings),
+        }
+    )
 
 
-def write_extrinsics(path: str | Path, result: CalibrationResult, kind: str,
-                     inputs: dict[str, str | Path] | None = None) -> Path:
+def write_extrinsics(
+    path: str | Path, result: CalibrationResult, kind: str, inputs: dict[str, str | Path] | None = None
+) -> Path:
     doc = extrinsics_document(result, kind, inputs)
     if doc["epsilon_calib"] is None:
         # The gateway's config requires a finite epsilon_calib; without residuals there is none.
         del doc["epsilon_calib"]
-    header = ("# hdlr-gateway calibration result (docs/methods.md §6).  Load it with\n"
-              "# sources.<name>.extrinsics.file: <this file>\n")
+    header = (
+        "# hdlr-gateway calibration result (docs/methods.md §6).  Load it with\n"
+        "# sources.<name>.extrinsics.file: <this file>\n"
+    )
     return write_text_atomic(path, header + yaml.safe_dump(doc, sort_keys=False, default_flow_style=None))
 
 

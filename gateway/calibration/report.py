@@ -37,7 +37,9 @@ def interpolate_poses(traj: PoseTrajectory, t: np.ndarray) -> tuple[np.ndarray, 
     return T, inside
 
 
-def aligned_residuals(robot: PoseTrajectory, sensor: PoseTrajectory, result: CalibrationResult) -> dict[str, np.ndarray]:
+def aligned_residuals(
+    robot: PoseTrajectory, sensor: PoseTrajectory, result: CalibrationResult
+) -> dict[str, np.ndarray]:
     """Per paired instant: time, robot TCP, sensor-derived TCP, position residual (per axis,
     robot minus sensor) and orientation residual angle [rad]."""
     T_robot, inside = interpolate_poses(robot, sensor.t - result.time_offset_s)
@@ -45,12 +47,12 @@ def aligned_residuals(robot: PoseTrajectory, sensor: PoseTrajectory, result: Cal
     dp = T_robot[:, :3, 3] - T_mapped[:, :3, 3]
     dR = np.einsum("nji,njk->nik", T_robot[:, :3, :3], T_mapped[:, :3, :3])
     cos = np.clip((np.trace(dR, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
-    return {"t": sensor.t[inside], "robot": T_robot, "mapped": T_mapped, "position": dp,
-            "orientation": np.arccos(cos)}
+    return {"t": sensor.t[inside], "robot": T_robot, "mapped": T_mapped, "position": dp, "orientation": np.arccos(cos)}
 
 
-def write_report(out_dir: str | Path, robot: PoseTrajectory, sensor: PoseTrajectory,
-                 result: CalibrationResult) -> list[Path]:
+def write_report(
+    out_dir: str | Path, robot: PoseTrajectory, sensor: PoseTrajectory, result: CalibrationResult
+) -> list[Path]:
     """Write trajectories.png, position_residuals.png, orientation_residuals.png and
     histograms.png into ``out_dir`` (created); return their paths."""
     import matplotlib

@@ -24,8 +24,9 @@ import os
 import shutil
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -35,12 +36,19 @@ KIND_OF_SOURCE = {"slam": "eye-in-hand", "marker": "eye-to-hand"}
 STATES = ("idle", "recording", "recorded", "solving", "done", "failed", "applied")
 
 
-def solve_recording(method: str, robot_t: np.ndarray, robot_T: np.ndarray, sensor_t: np.ndarray,
-                    sensor_T: np.ndarray, estimate_delay: bool, mount_guess: np.ndarray | None = None):
+def solve_recording(
+    method: str,
+    robot_t: np.ndarray,
+    robot_T: np.ndarray,
+    sensor_t: np.ndarray,
+    sensor_T: np.ndarray,
+    estimate_delay: bool,
+    mount_guess: np.ndarray | None = None,
+):
     """The calibration of a recording (runs in the worker process).  ``mount_guess``: the
     running config's sensor mount, where the registration methods start their coarse alignment."""
-    from core.calibration.trajectory import PoseTrajectory
     from core.calibration.dispatch import motion_warnings, run_calibration
+    from core.calibration.trajectory import PoseTrajectory
 
     robot = PoseTrajectory(robot_t, robot_T, "kinematic TCP")
     sensor = PoseTrajectory(sensor_t, sensor_T, "sensor")
@@ -54,8 +62,15 @@ def solve_recording(method: str, robot_t: np.ndarray, robot_T: np.ndarray, senso
 def _worker(conn, recording: str) -> None:
     try:
         with np.load(recording) as f:
-            args = (str(f["method"]), f["robot_t"], f["robot_T"], f["sensor_t"], f["sensor_T"],
-                    bool(f["estimate_delay"]), f["mount_guess"])
+            args = (
+                str(f["method"]),
+                f["robot_t"],
+                f["robot_T"],
+                f["sensor_t"],
+                f["sensor_T"],
+                bool(f["estimate_delay"]),
+                f["mount_guess"],
+            )
         conn.send(("ok", solve_recording(*args)))
     except Exception as exc:  # the message goes back to the client through status
         conn.send(("error", f"{type(exc).__name__}: {exc}"))
@@ -64,7 +79,7 @@ def _worker(conn, recording: str) -> None:
 
 
 class SolveJob(Protocol):
-    def poll(self) -> tuple[str, Any] | None: ...   # ("ok", result) / ("error", message) once done
+    def poll(self) -> tuple[str, Any] | None: ...  # ("ok", result) / ("error", message) once done
     def cancel(self) -> None: ...
 
 
@@ -80,9 +95,16 @@ class ProcessSolveJob:
         self._dir = tempfile.mkdtemp(prefix="hdlr-calibration-")
         recording = os.path.join(self._dir, "recording.npz")
         method, robot_t, robot_T, sensor_t, sensor_T, estimate_delay, mount_guess = args
-        np.savez(recording, method=np.array(method), robot_t=robot_t, robot_T=robot_T, sensor_t=sensor_t,
-                 sensor_T=sensor_T, estimate_delay=np.array(bool(estimate_delay)),
-                 mount_guess=np.asarray(mount_guess, float))
+        np.savez(
+            recording,
+            method=np.array(method),
+            robot_t=robot_t,
+            robot_T=robot_T,
+            sensor_t=sensor_t,
+            sensor_T=sensor_T,
+            estimate_delay=np.array(bool(estimate_delay)),
+            mount_guess=np.asarray(mount_guess, float),
+        )
         ctx = multiprocessing.get_context("spawn")
         # the spawned solver inherits the environment: one BLAS thread, or OpenBLAS's threads
         # fight the gateway's processes for the cores and the solve takes many times longer
@@ -145,8 +167,13 @@ class CalibrationService:
     solve (a :class:`ProcessSolveJob` unless a test gives another).
     """
 
-    def __init__(self, cfg, slots: dict[str, Any], apply_config: Callable[[Any], dict[str, Any]],
-                 job_factory: Callable[[tuple], SolveJob] = ProcessSolveJob) -> None:
+    def __init__(
+        self,
+        cfg,
+        slots: dict[str, Any],
+        apply_config: Callable[[Any], dict[str, Any]],
+        job_factory: Callable[[tuple], SolveJob] = ProcessSolveJob,
+    ) -> None:
         self.cfg = cfg
         self.slots = slots
         self.apply_config = apply_config
@@ -204,13 +231,20 @@ class CalibrationService:
             if count != self._last_count:
                 self._last_count = count
                 t = int(rec["t_ns"])
-                if (rec["valid"] and count > 0 and self._start_ns is not None and t >= self._start_ns
-                        and (not self.sensor_t or t > self.sensor_t[-1])
-                        and np.all(np.isfinite(rec["position"])) and np.all(np.isfinite(rec["quaternion"]))
-                        and np.linalg.norm(rec["quaternion"]) > 0.5):
+                if (
+                    rec["valid"]
+                    and count > 0
+                    and self._start_ns is not None
+                    and t >= self._start_ns
+                    and (not self.sensor_t or t > self.sensor_t[-1])
+                    and np.all(np.isfinite(rec["position"]))
+                    and np.all(np.isfinite(rec["quaternion"]))
+                    and np.linalg.norm(rec["quaternion"]) > 0.5
+                ):
                     self.sensor_t.append(t)
-                    self.sensor_T.append(transform_from_pose(np.array(rec["position"], float),
-                                                             np.array(rec["quaternion"], float)))
+                    self.sensor_T.append(
+                        transform_from_pose(np.array(rec["position"], float), np.array(rec["quaternion"], float))
+                    )
             self._check_deadline(now_ns)
         elif self.state == "solving":
             self._collect()
@@ -235,8 +269,7 @@ class CalibrationService:
     # -- commands -----------------------------------------------------------------------
     def cmd_start(self, args: dict[str, Any]) -> dict[str, Any]:
         if self.state in ("recording", "solving"):
-            raise CommandError(f"refused: a calibration is already {self.state} (source {self.source}); "
-                               "stop it first")
+            raise CommandError(f"refused: a calibration is already {self.state} (source {self.source}); stop it first")
         source = args.get("source")
         if source not in KIND_OF_SOURCE:
             raise CommandError(f'start needs {{"source": "slam" | "marker"}}, got {source!r}')
@@ -275,12 +308,20 @@ class CalibrationService:
         n_min = self.cfg.calibration.min_poses
         if len(self.robot_t) < n_min or len(self.sensor_t) < n_min:
             have = f"{len(self.robot_t)} kinematic and {len(self.sensor_t)} {self.source} poses"
-            raise CommandError(f"refused: too few poses recorded ({have}; at least {n_min} of each are needed); "
-                               "the recording goes on: keep moving the manipulator and stop again")
+            raise CommandError(
+                f"refused: too few poses recorded ({have}; at least {n_min} of each are needed); "
+                "the recording goes on: keep moving the manipulator and stop again"
+            )
         t0 = min(self.robot_t[0], self.sensor_t[0])
-        args_tuple = (method, (np.asarray(self.robot_t) - t0) * 1e-9, np.stack(self.robot_T),
-                      (np.asarray(self.sensor_t) - t0) * 1e-9, np.stack(self.sensor_T), estimate_delay,
-                      self.cfg.sources[self.source].extrinsics.T_tcp_sensor.matrix())
+        args_tuple = (
+            method,
+            (np.asarray(self.robot_t) - t0) * 1e-9,
+            np.stack(self.robot_T),
+            (np.asarray(self.sensor_t) - t0) * 1e-9,
+            np.stack(self.sensor_T),
+            estimate_delay,
+            self.cfg.sources[self.source].extrinsics.T_tcp_sensor.matrix(),
+        )
         self.method = method
         self.job = self.job_factory(args_tuple)
         self.state = "solving"
@@ -293,8 +334,11 @@ class CalibrationService:
     def cmd_apply(self, args: dict[str, Any]) -> dict[str, Any]:
         self._collect()
         if self.result is None:
-            raise CommandError(f"refused: no calibration result to apply (state {self.state}"
-                               + (f": {self.error}" if self.error else "") + ")")
+            raise CommandError(
+                f"refused: no calibration result to apply (state {self.state}"
+                + (f": {self.error}" if self.error else "")
+                + ")"
+            )
         from gateway.calibration.files import write_extrinsics
         from gateway.config import parse_config
 
@@ -304,15 +348,18 @@ class CalibrationService:
         out_dir = Path(self.cfg.calibration.output_dir)
         try:
             out_dir.mkdir(parents=True, exist_ok=True)
-            stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+            stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%dT%H%M%SZ")
             path = out_dir / f"{self.source}-{stamp}.yaml"
             write_extrinsics(path, self.result, KIND_OF_SOURCE[self.source])
         except OSError as exc:
             raise CommandError(f"cannot write the extrinsics into {out_dir}: {exc.strerror or exc}") from None
         data = self.cfg.model_dump(mode="json")
         data["sources"][self.source]["extrinsics"] = {
-            "file": str(path), "T_base_world": _pose(self.result.T_base_world),
-            "T_tcp_sensor": _pose(self.result.T_tcp_sensor), "epsilon_calib": float(eps)}
+            "file": str(path),
+            "T_base_world": _pose(self.result.T_base_world),
+            "T_tcp_sensor": _pose(self.result.T_tcp_sensor),
+            "epsilon_calib": float(eps),
+        }
         try:
             new = parse_config(data, "<calibration>")
         except ValueError as exc:
@@ -323,10 +370,13 @@ class CalibrationService:
         return self.status()
 
     def status(self) -> dict[str, Any]:
-        msg: dict[str, Any] = {"state": self.state, "source": self.source,
-                               "kind": KIND_OF_SOURCE.get(self.source) if self.source else None,
-                               "poses": {"kinematic": len(self.robot_t), "sensor": len(self.sensor_t)},
-                               "method": self.method}
+        msg: dict[str, Any] = {
+            "state": self.state,
+            "source": self.source,
+            "kind": KIND_OF_SOURCE.get(self.source) if self.source else None,
+            "poses": {"kinematic": len(self.robot_t), "sensor": len(self.sensor_t)},
+            "method": self.method,
+        }
         if self.robot_t:
             msg["duration_s"] = (self.robot_t[-1] - self.robot_t[0]) * 1e-9
         if self.error:
@@ -334,10 +384,15 @@ class CalibrationService:
         if self.result is not None:
             r = self.result
             msg["result"] = {
-                "method": r.method, "residuals": {k: _finite_or_none(v) for k, v in r.residual_stats().items()},
-                "epsilon_calib": _finite_or_none(r.epsilon_calib), "time_offset_s": float(r.time_offset_s),
-                "T_tcp_sensor": _pose(r.T_tcp_sensor), "T_base_world": _pose(r.T_base_world),
-                "converged": bool(r.converged), "warnings": list(r.warnings)}
+                "method": r.method,
+                "residuals": {k: _finite_or_none(v) for k, v in r.residual_stats().items()},
+                "epsilon_calib": _finite_or_none(r.epsilon_calib),
+                "time_offset_s": float(r.time_offset_s),
+                "T_tcp_sensor": _pose(r.T_tcp_sensor),
+                "T_base_world": _pose(r.T_base_world),
+                "converged": bool(r.converged),
+                "warnings": list(r.warnings),
+            }
         if self.applied is not None:
             msg.update(self.applied)
         return msg

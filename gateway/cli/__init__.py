@@ -27,8 +27,10 @@ COMMAND_MODULES = (
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="hdlr-gateway", description="Real-time gateway for heavy-duty long-reach "
-                                "hydraulic manipulators (see README.md).")
+    p = argparse.ArgumentParser(
+        prog="hdlr-gateway",
+        description="Real-time gateway for heavy-duty long-reach hydraulic manipulators (see README.md).",
+    )
     sub = p.add_subparsers(dest="command", required=True)
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(sub)

@@ -20,8 +20,8 @@ from typing import Any
 import numpy as np
 
 from gateway.config import GatewayConfig
-from gateway.tools.cyclictest import cyclictest_available, percentiles_from_histogram, run_cyclictest_with_reason
 from gateway.ipc.records import LATENCY_HIST_BINS
+from gateway.tools.cyclictest import cyclictest_available, percentiles_from_histogram, run_cyclictest_with_reason
 
 
 def _free_port() -> int:
@@ -43,11 +43,11 @@ def _stats(hist: np.ndarray) -> dict[str, float | None]:
     total = int(counts.sum()) + overflow
     if total == 0:
         return {"p50": None, "p99": None, "p99.9": None, "max": None, "samples": 0}
-    p50, p99, p999 = percentiles_from_histogram(counts, overflow, [50, 99, 99.9],
-                                                 overflow_value=float(LATENCY_HIST_BINS - 1))
+    p50, p99, p999 = percentiles_from_histogram(
+        counts, overflow, [50, 99, 99.9], overflow_value=float(LATENCY_HIST_BINS - 1)
+    )
     nonzero = np.nonzero(hist)[0]
-    return {"p50": p50, "p99": p99, "p99.9": p999, "max": float(nonzero[-1]), "samples": total,
-            "overflow": overflow}
+    return {"p50": p50, "p99": p99, "p99.9": p999, "max": float(nonzero[-1]), "samples": total, "overflow": overflow}
 
 
 def bench_loop(cfg: GatewayConfig, config_path: str | None, seconds: float, warmup_s: float = 3.0) -> dict[str, Any]:
@@ -86,9 +86,11 @@ def bench_loop(cfg: GatewayConfig, config_path: str | None, seconds: float, warm
         thread = None
         interval_us = int(round(1e6 / cfg.loop.rate_hz))
         if cyclictest_available():
+
             def run() -> None:
                 result, reason = run_cyclictest_with_reason(seconds, interval_us, cfg.loop.sched_fifo_priority)
                 cyclic["result"], cyclic["reason"] = result, reason
+
             thread = threading.Thread(target=run, name="cyclictest", daemon=True)
             thread.start()
         else:
@@ -120,8 +122,14 @@ def bench_loop(cfg: GatewayConfig, config_path: str | None, seconds: float, warm
         }
         cr = cyclic.get("result")
         if cr is not None:
-            result["cyclictest"] = {"p50": cr.p50_us, "p99": cr.p99_us, "p99.9": cr.p999_us, "max": cr.max_us,
-                                    "samples": cr.samples, "command": " ".join(cr.command)}
+            result["cyclictest"] = {
+                "p50": cr.p50_us,
+                "p99": cr.p99_us,
+                "p99.9": cr.p999_us,
+                "max": cr.max_us,
+                "samples": cr.samples,
+                "command": " ".join(cr.command),
+            }
             if cr.p99_us:
                 result["lateness_p99_ratio_to_cyclictest"] = result["lateness_us"]["p99"] / cr.p99_us
         else:
@@ -135,8 +143,10 @@ def format_loop_result(r: dict[str, Any]) -> str:
     def row(name: str, s: dict) -> str:
         if "unavailable" in s:
             return f"  {name:<22} unavailable: {s['unavailable']}"
-        return (f"  {name:<22} p50 {s['p50']:>7.0f}  p99 {s['p99']:>7.0f}  p99.9 {s['p99.9']:>7.0f}  "
-                f"max {s['max']:>7.0f}  µs  ({s['samples']} samples)")
+        return (
+            f"  {name:<22} p50 {s['p50']:>7.0f}  p99 {s['p99']:>7.0f}  p99.9 {s['p99.9']:>7.0f}  "
+            f"max {s['max']:>7.0f}  µs  ({s['samples']} samples)"
+        )
 
     lines = [
         f"hdlr-gateway bench loop: {r['seconds']:.0f} s at {r['rate_hz']} Hz, {r['joints']} joints, "
@@ -145,7 +155,8 @@ def format_loop_result(r: dict[str, Any]) -> str:
         row("core loop lateness", r["lateness_us"]),
         row("cyclictest (floor)", r["cyclictest"]),
         row("per-tick compute", r["compute_us"]),
-        f"  ticks {r['ticks']}, deadline misses (late ≥ 1 period) {r['misses']}, overruns (periods skipped) {r['overruns']}",
+        f"  ticks {r['ticks']}, deadline misses (late ≥ 1 period) {r['misses']}, "
+        f"overruns (periods skipped) {r['overruns']}",
     ]
     if "lateness_p99_ratio_to_cyclictest" in r:
         lines.append(f"  lateness p99 / cyclictest p99 = {r['lateness_p99_ratio_to_cyclictest']:.2f} (target ≤ 1.5)")

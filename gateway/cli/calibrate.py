@@ -26,8 +26,12 @@ from gateway.tools.progress import ProgressBar
 
 EXIT_BAD_INPUT = 2
 # The command-line flag of each option of core.calibration.dispatch
-FLAG_OF_OPTION = {"method": "--method", "estimate_delay": "--estimate-delay", "deflection": "--estimate-deflection",
-                  "correspondence": "--correspondence"}
+FLAG_OF_OPTION = {
+    "method": "--method",
+    "estimate_delay": "--estimate-delay",
+    "deflection": "--estimate-deflection",
+    "correspondence": "--correspondence",
+}
 
 
 def option_error_text(exc: CalibrationOptionError) -> str:
@@ -38,14 +42,16 @@ def option_error_text(exc: CalibrationOptionError) -> str:
 
 def residual_table(result, kind: str) -> str:
     s = result.residual_stats()
-    rows = [("position RMSE", f"{1e3 * s['position_rmse_m']:.2f} mm"),
-            ("position max", f"{1e3 * s['position_max_m']:.2f} mm"),
-            ("orientation RMSE", f"{s['orientation_rmse_deg']:.3f} deg"),
-            ("orientation max", f"{s['orientation_max_deg']:.3f} deg"),
-            ("epsilon_calib", f"{1e3 * result.epsilon_calib:.2f} mm"),
-            ("outlier poses", f"{result.n_outliers}"),
-            ("time offset", f"{1e3 * result.time_offset_s:.1f} ms"),
-            ("iterations", f"{result.iterations}{'' if result.converged else ' (not converged)'}")]
+    rows = [
+        ("position RMSE", f"{1e3 * s['position_rmse_m']:.2f} mm"),
+        ("position max", f"{1e3 * s['position_max_m']:.2f} mm"),
+        ("orientation RMSE", f"{s['orientation_rmse_deg']:.3f} deg"),
+        ("orientation max", f"{s['orientation_max_deg']:.3f} deg"),
+        ("epsilon_calib", f"{1e3 * result.epsilon_calib:.2f} mm"),
+        ("outlier poses", f"{result.n_outliers}"),
+        ("time offset", f"{1e3 * result.time_offset_s:.1f} ms"),
+        ("iterations", f"{result.iterations}{'' if result.converged else ' (not converged)'}"),
+    ]
     width = max(len(r[0]) for r in rows)
     lines = [f"calibration {result.method} ({kind})", "-" * (width + 18)]
     lines += [f"{name:<{width}}  {value:>14}" for name, value in rows]
@@ -65,14 +71,21 @@ def _add_calibrate_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--kind", required=True, choices=("eye-in-hand", "eye-to-hand"))
     p.add_argument("--method", default="robust", choices=METHODS)
     p.add_argument("--estimate-delay", action="store_true", help="estimate the time offset δ (robust)")
-    p.add_argument("--estimate-deflection", action="store_true",
-                   help="estimate the gravity bending of the booms (robust; needs --joints)")
+    p.add_argument(
+        "--estimate-deflection",
+        action="store_true",
+        help="estimate the gravity bending of the booms (robust; needs --joints)",
+    )
     p.add_argument("--joints", help="CSV of joint readings (t, one column per joint) for --estimate-deflection")
     p.add_argument("--config", help="gateway config for the nominal chain (default: the bundled default.yaml)")
     p.add_argument("--correspondence", action="store_true", help="hmm: use the time stamps to pair poses")
-    p.add_argument("--mount-guess", choices=("config", "identity"), default="config",
-                   help="hmm/cpd/icp: start the coarse alignment from the sensor mount in --config "
-                        "(sources.slam or .marker extrinsics T_tcp_sensor; default) or from the identity")
+    p.add_argument(
+        "--mount-guess",
+        choices=("config", "identity"),
+        default="config",
+        help="hmm/cpd/icp: start the coarse alignment from the sensor mount in --config "
+        "(sources.slam or .marker extrinsics T_tcp_sensor; default) or from the identity",
+    )
     p.add_argument("--out", required=True, help="extrinsics YAML to write")
     p.add_argument("--report", help="directory for PNG figures of the residuals")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -111,8 +124,10 @@ def cmd_calibrate(args: argparse.Namespace, stdout: TextIO | None = None, stderr
             chain = load_config(cfg_path).kinematics.chain()
             t_q, q, names = read_joints_csv(args.joints, n_joints=chain.n_joints)
             if tuple(names) != tuple(chain.names):
-                return fail(f"--joints {args.joints}: columns {names} do not match the chain's joints "
-                            f"{list(chain.names)} of {cfg_path}")
+                return fail(
+                    f"--joints {args.joints}: columns {names} do not match the chain's joints "
+                    f"{list(chain.names)} of {cfg_path}"
+                )
             deflection = GravityDeflection(chain, lift_joint=1, tilt_joint=2)
             joints = (t_q, q)
         elif args.joints:
@@ -134,9 +149,17 @@ def cmd_calibrate(args: argparse.Namespace, stdout: TextIO | None = None, stderr
     progress = None if args.quiet else ProgressBar(f"{args.method:>6}", err_stream)
     try:
         warnings = motion_warnings(robot, sensor)
-        result = run_calibration(args.method, robot, sensor, estimate_delay=args.estimate_delay,
-                                 deflection=deflection, joints=joints, correspondence=args.correspondence,
-                                 progress=progress, mount_guess=mount_guess)
+        result = run_calibration(
+            args.method,
+            robot,
+            sensor,
+            estimate_delay=args.estimate_delay,
+            deflection=deflection,
+            joints=joints,
+            correspondence=args.correspondence,
+            progress=progress,
+            mount_guess=mount_guess,
+        )
     except CalibrationInputError as exc:
         return fail(str(exc))
     except CalibrationOptionError as exc:
@@ -165,16 +188,21 @@ def cmd_calibrate(args: argparse.Namespace, stdout: TextIO | None = None, stderr
 
 def register(subparsers) -> argparse.ArgumentParser:
     """Add ``calibrate`` to the top-level sub-parsers of ``hdlr-gateway``."""
-    p = subparsers.add_parser("calibrate", help="calibrate a visual sensor against the kinematic TCP",
-                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = subparsers.add_parser(
+        "calibrate",
+        help="calibrate a visual sensor against the kinematic TCP",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     _add_calibrate_arguments(p)
     p.set_defaults(func=cmd_calibrate)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="hdlr-gateway calibrate", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="hdlr-gateway calibrate", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     _add_calibrate_arguments(p)
     return cmd_calibrate(p.parse_args(argv))
 
@@ -190,22 +218,44 @@ def write_calibration_data(data, out_dir: str | Path) -> dict[str, Path]:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     files = {
-        "robot_tcp": write_tum(out / "robot_tcp.tum", data.t_robot, data.T_base_tcp,
-                               ["kinematic TCP T_base_tcp: nominal chain at the encoder readings"]),
+        "robot_tcp": write_tum(
+            out / "robot_tcp.tum",
+            data.t_robot,
+            data.T_base_tcp,
+            ["kinematic TCP T_base_tcp: nominal chain at the encoder readings"],
+        ),
         "joints": write_joints_csv(out / "joints.csv", data.t_robot, data.q_robot, data.joint_names),
-        "camera": write_tum(out / "camera.tum", data.t_sensor, data.T_vo_cam,
-                            ["eye-in-hand camera T_vo_cam (noise, outliers, time offset)"]),
-        "rigid_body": write_tum(out / "rigid_body.tum", data.t_sensor, data.T_mocap_rb,
-                                ["eye-to-hand rigid body T_mocap_rb (noise, outliers, time offset)"]),
-        "true_tcp": write_tum(out / "true_tcp.tum", data.t_robot, data.T_base_tcp_true,
-                              ["true TCP T_base_tcp (true chain and bending)"]),
-        "camera_true": write_tum(out / "camera_true.tum", data.t_sensor_true, data.T_vo_cam_true,
-                                 ["true camera pose T_vo_cam at the true instants (no noise, no offset)"]),
-        "rigid_body_true": write_tum(out / "rigid_body_true.tum", data.t_sensor_true, data.T_mocap_rb_true,
-                                     ["true rigid-body pose T_mocap_rb at the true instants"]),
+        "camera": write_tum(
+            out / "camera.tum",
+            data.t_sensor,
+            data.T_vo_cam,
+            ["eye-in-hand camera T_vo_cam (noise, outliers, time offset)"],
+        ),
+        "rigid_body": write_tum(
+            out / "rigid_body.tum",
+            data.t_sensor,
+            data.T_mocap_rb,
+            ["eye-to-hand rigid body T_mocap_rb (noise, outliers, time offset)"],
+        ),
+        "true_tcp": write_tum(
+            out / "true_tcp.tum", data.t_robot, data.T_base_tcp_true, ["true TCP T_base_tcp (true chain and bending)"]
+        ),
+        "camera_true": write_tum(
+            out / "camera_true.tum",
+            data.t_sensor_true,
+            data.T_vo_cam_true,
+            ["true camera pose T_vo_cam at the true instants (no noise, no offset)"],
+        ),
+        "rigid_body_true": write_tum(
+            out / "rigid_body_true.tum",
+            data.t_sensor_true,
+            data.T_mocap_rb_true,
+            ["true rigid-body pose T_mocap_rb at the true instants"],
+        ),
     }
-    files["truth"] = write_text_atomic(out / "truth.yaml", yaml.safe_dump(data.truth, sort_keys=False,
-                                                                          default_flow_style=None))
+    files["truth"] = write_text_atomic(
+        out / "truth.yaml", yaml.safe_dump(data.truth, sort_keys=False, default_flow_style=None)
+    )
     return files
 
 
@@ -234,29 +284,42 @@ def cmd_calibration_data(args: argparse.Namespace) -> int:
 
     try:
         options = CalibrationDataOptions(
-            poses=args.poses, rate_hz=args.rate_hz, robot_rate_hz=args.robot_rate_hz,
-            position_noise_m=args.position_noise_m, orientation_noise_deg=args.orientation_noise_deg,
-            outliers=args.outliers, time_offset_s=args.time_offset_s, bending=not args.no_bending,
-            dh_errors=args.dh_errors, seed=args.seed)
+            poses=args.poses,
+            rate_hz=args.rate_hz,
+            robot_rate_hz=args.robot_rate_hz,
+            position_noise_m=args.position_noise_m,
+            orientation_noise_deg=args.orientation_noise_deg,
+            outliers=args.outliers,
+            time_offset_s=args.time_offset_s,
+            bending=not args.no_bending,
+            dh_errors=args.dh_errors,
+            seed=args.seed,
+        )
         path = args.config or default_config_path()
         cfg = load_config(path)
         if cfg.sim is None:
             raise ValueError(f"{path}: no sim: section (the plant and the sensors' world frames)")
-        data = simulate_calibration_data(cfg.kinematics.chain(), cfg.sim.plant, cfg.sim.T_base_vo.matrix(),
-                                         cfg.sim.T_base_mocap.matrix(), options)
+        data = simulate_calibration_data(
+            cfg.kinematics.chain(), cfg.sim.plant, cfg.sim.T_base_vo.matrix(), cfg.sim.T_base_mocap.matrix(), options
+        )
     except (ValueError, ConfigError) as exc:
         print(f"hdlr-gateway sim calibration-data: error: {str(exc).splitlines()[0]}", file=sys.stderr)
         return EXIT_BAD_INPUT
     files = write_calibration_data(data, args.out)
-    print(f"wrote {len(data.t_sensor)} sensor poses, {len(data.t_robot)} robot poses to {args.out}: "
-          f"{', '.join(p.name for p in files.values())}")
+    print(
+        f"wrote {len(data.t_sensor)} sensor poses, {len(data.t_robot)} robot poses to {args.out}: "
+        f"{', '.join(p.name for p in files.values())}"
+    )
     return 0
 
 
 def register_calibration_data(sim_subparsers) -> argparse.ArgumentParser:
     """Add ``calibration-data`` under the ``sim`` sub-command's sub-parsers object."""
-    p = sim_subparsers.add_parser("calibration-data", help="write a simulated calibration data set with its truth",
-                                  description=cmd_calibration_data.__doc__)
+    p = sim_subparsers.add_parser(
+        "calibration-data",
+        help="write a simulated calibration data set with its truth",
+        description=cmd_calibration_data.__doc__,
+    )
     _add_data_arguments(p)
     p.set_defaults(func=cmd_calibration_data)
     return p

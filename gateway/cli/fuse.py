@@ -78,8 +78,10 @@ def read_tum(path: str | Path) -> Trajectory:
     t_ns = np.array(t, dtype=np.int64)
     bad = np.nonzero(np.diff(t_ns) <= 0)[0]
     if len(bad):
-        raise TumError(f"{path}: timestamps must increase; pose {bad[0] + 2} ({t_ns[bad[0] + 1] / 1e9:.9f} s) "
-                       f"is not after pose {bad[0] + 1} ({t_ns[bad[0]] / 1e9:.9f} s)")
+        raise TumError(
+            f"{path}: timestamps must increase; pose {bad[0] + 2} ({t_ns[bad[0] + 1] / 1e9:.9f} s) "
+            f"is not after pose {bad[0] + 1} ({t_ns[bad[0]] / 1e9:.9f} s)"
+        )
     q = a[:, [6, 3, 4, 5]]
     norms = np.linalg.norm(q, axis=1)
     if norms.min() < 1e-9:
@@ -138,15 +140,27 @@ def _sources(specs: list[str]) -> dict[str, str]:
 
 
 def _add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--source", action="append", required=True, metavar="NAME=FILE.tum",
-                   help="a source's TUM trajectory (repeat per source; the first is preferred)")
+    p.add_argument(
+        "--source",
+        action="append",
+        required=True,
+        metavar="NAME=FILE.tum",
+        help="a source's TUM trajectory (repeat per source; the first is preferred)",
+    )
     p.add_argument("--rate", type=float, default=1000.0, help="loop clock in Hz (default 1000)")
-    p.add_argument("--orientation", choices=["so3", "paper"],
-                   help="so3 (default): quaternion average, noise from residuals; paper: per variable, as P-IV")
+    p.add_argument(
+        "--orientation",
+        choices=["so3", "paper"],
+        help="so3 (default): quaternion average, noise from residuals; paper: per variable, as P-IV",
+    )
     p.add_argument("--out", required=True, help="fused TUM trajectory to write")
     p.add_argument("--telemetry", help="CSV of the fusion's state per tick")
-    p.add_argument("--timeout", type=float, default=0.1,
-                   help="a source is lost when its latest sample is older than this, in s (default 0.1)")
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=0.1,
+        help="a source is lost when its latest sample is older than this, in s (default 0.1)",
+    )
     p.add_argument("--config", help="gateway config: pipeline.fusion and each source's epsilon_calib")
 
 
@@ -159,7 +173,8 @@ def cmd_fuse(args: argparse.Namespace) -> int:
     prefilter: dict[str, Prefilter] = {}
     if args.config:
         from gateway.config import ConfigError, load_config
-        from gateway.wiring import fusion_params, prefilter as prefilter_of
+        from gateway.wiring import fusion_params
+        from gateway.wiring import prefilter as prefilter_of
 
         try:
             cfg = load_config(args.config)
@@ -182,30 +197,39 @@ def cmd_fuse(args: argparse.Namespace) -> int:
     except TumError as exc:
         print(f"hdlr-gateway fuse: {exc}", file=sys.stderr)
         return 2
-    run = fuse_trajectories(trajectories, params, args.rate, timeout_s=args.timeout, epsilon_calib=eps,
-                            prefilter=prefilter)
+    run = fuse_trajectories(
+        trajectories, params, args.rate, timeout_s=args.timeout, epsilon_calib=eps, prefilter=prefilter
+    )
     n = write_tum(args.out, run.t_ns[run.valid], run.position[run.valid], run.quaternion[run.valid])
     if args.telemetry:
         write_telemetry(args.telemetry, run)
     fused = int(np.sum(run.state == STATES.index("fused")))
-    print(f"hdlr-gateway fuse: {len(run.t_ns)} ticks at {args.rate:g} Hz ({params.orientation}), {n} poses to "
-          f"{args.out}; fused on {fused} ticks, gate rejections "
-          f"{dict(zip(run.names, run.rejections[-1].tolist()))}", file=sys.stderr)
+    print(
+        f"hdlr-gateway fuse: {len(run.t_ns)} ticks at {args.rate:g} Hz ({params.orientation}), {n} poses to "
+        f"{args.out}; fused on {fused} ticks, gate rejections "
+        f"{dict(zip(run.names, run.rejections[-1].tolist()))}",
+        file=sys.stderr,
+    )
     return 0
 
 
 def register(subparsers) -> argparse.ArgumentParser:
     """Add ``fuse`` to the ``hdlr-gateway`` sub-commands."""
-    p = subparsers.add_parser("fuse", help="fuse recorded TUM trajectories offline (the gateway's fusion)",
-                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = subparsers.add_parser(
+        "fuse",
+        help="fuse recorded TUM trajectories offline (the gateway's fusion)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     _add_arguments(p)
     p.set_defaults(func=cmd_fuse)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="hdlr-gateway fuse", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="hdlr-gateway fuse", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     _add_arguments(p)
     return cmd_fuse(p.parse_args(argv))
 

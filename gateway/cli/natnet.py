@@ -22,15 +22,37 @@ import select
 import socket
 import sys
 import time
+from collections.abc import Iterable, Iterator
 from pathlib import Path
-from typing import Any, Iterable, Iterator
+from typing import Any
 
-from drivers.natnet_protocol import (Connect, Control, FrameOfData, MessageId, ModelDef, NatNetDecodeError,
-                                     ServerInfo, Version, decode_packet, encode_packet, message_name)
+from drivers.natnet_protocol import (
+    Connect,
+    Control,
+    FrameOfData,
+    MessageId,
+    ModelDef,
+    NatNetDecodeError,
+    ServerInfo,
+    Version,
+    decode_packet,
+    encode_packet,
+    message_name,
+)
 from gateway.tools.pcapng import CaptureError, is_capture, read_udp
 
-GUESS_ORDER = [Version(4, 1), Version(4, 0), Version(3, 0), Version(2, 11), Version(2, 9), Version(2, 7),
-               Version(2, 6), Version(2, 3), Version(2, 1), Version(2, 0)]
+GUESS_ORDER = [
+    Version(4, 1),
+    Version(4, 0),
+    Version(3, 0),
+    Version(2, 11),
+    Version(2, 9),
+    Version(2, 7),
+    Version(2, 6),
+    Version(2, 3),
+    Version(2, 1),
+    Version(2, 0),
+]
 DEFAULT_PORTS = (1510, 1511)
 
 
@@ -89,11 +111,16 @@ class Dumper:
         self.stats["other"] += 1
         if isinstance(msg, ServerInfo):
             self.info = msg
-            conn = (f", clock {msg.clock_frequency_hz} Hz, data port {msg.data_port}, "
-                    f"{'multicast ' + str(msg.multicast_group) if msg.multicast else 'unicast'}"
-                    if msg.clock_frequency_hz is not None else "")
-            print(f"{where}: SERVERINFO {msg.app_name} {msg.app_version}, NatNet {msg.natnet_version}{conn}",
-                  file=self.err)
+            conn = (
+                f", clock {msg.clock_frequency_hz} Hz, data port {msg.data_port}, "
+                f"{'multicast ' + str(msg.multicast_group) if msg.multicast else 'unicast'}"
+                if msg.clock_frequency_hz is not None
+                else ""
+            )
+            print(
+                f"{where}: SERVERINFO {msg.app_name} {msg.app_version}, NatNet {msg.natnet_version}{conn}",
+                file=self.err,
+            )
         elif isinstance(msg, ModelDef):
             self.names.update(msg.rigid_body_names())
             bodies = ", ".join(f"{n!r} (id {i})" for i, n in sorted(msg.rigid_body_names().items())) or "none"
@@ -107,22 +134,37 @@ class Dumper:
             body: dict[str, Any] = {"id": rb.id}
             if rb.id in self.names:
                 body["name"] = self.names[rb.id]
-            body.update({"position": [_num(x) for x in rb.position],
-                         "quaternion": [_num(x) for x in rb.orientation],
-                         "mean_error": _num(rb.mean_error), "tracking_valid": rb.tracking_valid})
+            body.update(
+                {
+                    "position": [_num(x) for x in rb.position],
+                    "quaternion": [_num(x) for x in rb.orientation],
+                    "mean_error": _num(rb.mean_error),
+                    "tracking_valid": rb.tracking_valid,
+                }
+            )
             bodies.append(body)
         version = guessed or self.version
-        obj: dict[str, Any] = {"frame_number": f.frame_number, "timestamp": _num(f.timestamp),
-                               "rigid_bodies": bodies, "natnet_version": str(version)}
+        obj: dict[str, Any] = {
+            "frame_number": f.frame_number,
+            "timestamp": _num(f.timestamp),
+            "rigid_bodies": bodies,
+            "natnet_version": str(version),
+        }
         if guessed:
             obj["version_guessed"] = True
         freq = self.info.clock_frequency_hz if self.info is not None else None
         if freq and f.transmit is not None and f.camera_mid_exposure is not None:
             obj["latency_ms"] = round((f.transmit - f.camera_mid_exposure) / freq * 1e3, 3)
         obj["timecode"] = [f.timecode, f.timecode_subframe]
-        obj["counts"] = {"marker_sets": len(f.marker_sets), "unlabeled_markers": len(f.unlabeled_markers),
-                         "labeled_markers": len(f.labeled_markers), "skeletons": len(f.skeletons),
-                         "assets": len(f.assets), "force_plates": len(f.force_plates), "devices": len(f.devices)}
+        obj["counts"] = {
+            "marker_sets": len(f.marker_sets),
+            "unlabeled_markers": len(f.unlabeled_markers),
+            "labeled_markers": len(f.labeled_markers),
+            "skeletons": len(f.skeletons),
+            "assets": len(f.assets),
+            "force_plates": len(f.force_plates),
+            "devices": len(f.devices),
+        }
         return obj
 
     def summary(self) -> str:
@@ -155,8 +197,9 @@ def _file_packets(paths: Iterable[str], ports: set[int] | None) -> Iterator[tupl
                 yield d.payload, f"{path}#{i + 1}", extra
 
 
-def dump_files(paths: list[str], out, err, version: Version | None, count: int | None,
-               ports: set[int] | None) -> Dumper:
+def dump_files(
+    paths: list[str], out, err, version: Version | None, count: int | None, ports: set[int] | None
+) -> Dumper:
     dumper = Dumper(out, err, version, count)
     for data, where, extra in _file_packets(paths, ports):
         dumper.packet(data, where, extra)
@@ -165,8 +208,17 @@ def dump_files(paths: list[str], out, err, version: Version | None, count: int |
     return dumper
 
 
-def dump_live(server: str, command_port: int, local: str, multicast: str | None, out, err,
-              version: Version | None, count: int | None, duration_s: float | None) -> Dumper:
+def dump_live(
+    server: str,
+    command_port: int,
+    local: str,
+    multicast: str | None,
+    out,
+    err,
+    version: Version | None,
+    count: int | None,
+    duration_s: float | None,
+) -> Dumper:
     """CONNECT to Motive, ask for the model definitions, keep alive, print frames."""
     dumper = Dumper(out, err, version, count)
     cmd = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -264,8 +316,9 @@ def cmd_dump(args: argparse.Namespace) -> int:
     try:
         if args.live:
             host, port = args.live
-            dumper = dump_live(host, port, args.local, args.multicast, out, err, args.natnet_version, args.count,
-                               args.duration)
+            dumper = dump_live(
+                host, port, args.local, args.multicast, out, err, args.natnet_version, args.count, args.duration
+            )
         else:
             dumper = dump_files(args.files, out, err, args.natnet_version, args.count, args.ports)
     except (OSError, CaptureError) as exc:
@@ -281,19 +334,36 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Adds ``natnet`` (with ``dump``) to the ``hdlr-gateway`` command line."""
     n = subparsers.add_parser("natnet", help="OptiTrack NatNet field tools")
     nsub = n.add_subparsers(dest="natnet_command", required=True)
-    d = nsub.add_parser("dump", help="print Motive's frames as JSON lines (files, captures, or live)",
-                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    d = nsub.add_parser(
+        "dump",
+        help="print Motive's frames as JSON lines (files, captures, or live)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     d.add_argument("files", nargs="*", help="raw NatNet packet files (one UDP payload each) or .pcapng/.pcap")
-    d.add_argument("--live", type=_address, metavar="ADDRESS[:PORT]",
-                   help="connect to Motive at this address (command port 1510 by default)")
+    d.add_argument(
+        "--live",
+        type=_address,
+        metavar="ADDRESS[:PORT]",
+        help="connect to Motive at this address (command port 1510 by default)",
+    )
     d.add_argument("--local", default="0.0.0.0", help="local address to bind (live; default any)")
     d.add_argument("--multicast", metavar="GROUP", help="live: join this multicast group for the frames")
-    d.add_argument("--natnet-version", type=_version, default=None, metavar="auto|3.0|4.1",
-                   help="the stream's version when the input holds no SERVERINFO (default: auto)")
+    d.add_argument(
+        "--natnet-version",
+        type=_version,
+        default=None,
+        metavar="auto|3.0|4.1",
+        help="the stream's version when the input holds no SERVERINFO (default: auto)",
+    )
     d.add_argument("--count", type=int, help="stop after this many frames")
     d.add_argument("--duration", type=float, help="live: stop after this many seconds")
-    d.add_argument("--ports", type=_ports, default=set(DEFAULT_PORTS),
-                   help="captures: UDP ports to or from which packets are NatNet (default 1510,1511; 'any')")
+    d.add_argument(
+        "--ports",
+        type=_ports,
+        default=set(DEFAULT_PORTS),
+        help="captures: UDP ports to or from which packets are NatNet (default 1510,1511; 'any')",
+    )
     d.set_defaults(func=cmd_dump)
     return n
 

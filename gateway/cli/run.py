@@ -15,8 +15,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     cfg, path = load(args.config)
     logging.basicConfig(level=cfg.log_level, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
     gw = Gateway(cfg, path)
-    print(f"hdlr-gateway: {path}: key root {cfg.key_root}, zenoh {cfg.zenoh.mode} "
-          f"listen {cfg.zenoh.listen or '-'} connect {cfg.zenoh.connect or '-'}", file=sys.stderr, flush=True)
+    print(
+        f"hdlr-gateway: {path}: key root {cfg.key_root}, zenoh {cfg.zenoh.mode} "
+        f"listen {cfg.zenoh.listen or '-'} connect {cfg.zenoh.connect or '-'}",
+        file=sys.stderr,
+        flush=True,
+    )
     gw.start()
     return gw.run(args.duration)  # events were logged as they happened
 

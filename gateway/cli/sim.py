@@ -27,8 +27,12 @@ def cmd_sim(args: argparse.Namespace) -> int:
         signal.signal(sig, lambda *_: setattr(simulation, "stop_requested", True))
     try:
         simulation.open_zenoh(sim_zenoh_config(cfg))
-        print(f"hdlr-gateway sim: plant at {cfg.sim.rate_hz} Hz, shared memory {cfg.sim.shm_name!r}, "
-              f"truth on {cfg.key_root}/sim/truth/**", file=sys.stderr, flush=True)
+        print(
+            f"hdlr-gateway sim: plant at {cfg.sim.rate_hz} Hz, shared memory {cfg.sim.shm_name!r}, "
+            f"truth on {cfg.key_root}/sim/truth/**",
+            file=sys.stderr,
+            flush=True,
+        )
         simulation.run(args.duration)
     finally:
         simulation.close()

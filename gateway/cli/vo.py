@@ -128,9 +128,12 @@ def run_vo(args: argparse.Namespace) -> int:
         return 1
     write_tum(args.out, np.array(t_out, dtype=np.int64), np.array(p_out), np.array(q_out))
     ms = np.array(times) * 1e3
-    print(f"hdlr-gateway vo: {args.backend} on {index} frames of {seq_dir}: {len(t_out)} poses to {args.out} "
-          f"({n_lost} lost), {np.median(ms):.1f} ms/frame median, {np.percentile(ms, 95):.1f} p95"
-          f"{'' if rectifier is None else ', rectified here'}", file=sys.stderr)
+    print(
+        f"hdlr-gateway vo: {args.backend} on {index} frames of {seq_dir}: {len(t_out)} poses to {args.out} "
+        f"({n_lost} lost), {np.median(ms):.1f} ms/frame median, {np.percentile(ms, 95):.1f} p95"
+        f"{'' if rectifier is None else ', rectified here'}",
+        file=sys.stderr,
+    )
     return 0
 
 
@@ -169,9 +172,12 @@ def train_vocabulary_command(args: argparse.Namespace) -> int:
     except VocabularyError as exc:
         raise _UsageError(str(exc)) from None
     save_vocabulary(vocabulary, args.out)
-    print(f"hdlr-gateway vo train-vocabulary: {len(files)} images, {len(descriptors)} ORB descriptors -> "
-          f"{vocabulary.n_words} words (k={args.k}, L={args.levels}) in {args.out}, "
-          f"{time.perf_counter() - t0:.1f} s", file=sys.stderr)
+    print(
+        f"hdlr-gateway vo train-vocabulary: {len(files)} images, {len(descriptors)} ORB descriptors -> "
+        f"{vocabulary.n_words} words (k={args.k}, L={args.levels}) in {args.out}, "
+        f"{time.perf_counter() - t0:.1f} s",
+        file=sys.stderr,
+    )
     return 0
 
 
@@ -182,6 +188,7 @@ def _guarded(func):
         except _UsageError as exc:
             print(f"hdlr-gateway vo: {exc}", file=sys.stderr)
             return 2
+
     return run
 
 
@@ -208,15 +215,20 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
 
 def register(subparsers) -> argparse.ArgumentParser:
     """Add ``vo`` (and ``vo train-vocabulary``) to the ``hdlr-gateway`` sub-commands."""
-    p = subparsers.add_parser("vo", help="visual odometry over a stereo sequence; train ORB vocabularies",
-                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = subparsers.add_parser(
+        "vo",
+        help="visual odometry over a stereo sequence; train ORB vocabularies",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     _add_arguments(p)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="hdlr-gateway vo", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="hdlr-gateway vo", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     _add_arguments(p)
     args = p.parse_args(argv)
     return args.func(args)

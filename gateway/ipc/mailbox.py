@@ -111,7 +111,7 @@ class Slot:
         self.record = self._rec[0]  # the writer fills fields here between begin/commit
         self._scratch = np.zeros(1, entry.dtype)
         start = base + _aligned(SEQ.itemsize)
-        self._shared_bytes = buf[start:start + entry.dtype.itemsize]
+        self._shared_bytes = buf[start : start + entry.dtype.itemsize]
         self._scratch_bytes = memoryview(self._scratch.view(np.uint8).reshape(-1))
 
     def local(self) -> LocalRecord:
@@ -212,14 +212,15 @@ class Ring:
         self.dtype = entry.dtype
         self._head = np.ndarray((1,), SEQ, buf, entry.offset)  # records ever written
         stride = _aligned(SEQ.itemsize + entry.dtype.itemsize)
-        slot_dtype = np.dtype({"names": ["seq", "rec"], "formats": [SEQ, entry.dtype],
-                               "offsets": [0, SEQ.itemsize], "itemsize": stride})
+        slot_dtype = np.dtype(
+            {"names": ["seq", "rec"], "formats": [SEQ, entry.dtype], "offsets": [0, SEQ.itemsize], "itemsize": stride}
+        )
         self._slots = np.ndarray((entry.capacity,), slot_dtype, buf, entry.offset + ALIGN)
         self._seqs = self._slots["seq"]
         self._recs = self._slots["rec"]
         first = entry.offset + ALIGN + SEQ.itemsize
         size = entry.dtype.itemsize
-        self._rec_bytes = [buf[first + i * stride: first + i * stride + size] for i in range(entry.capacity)]
+        self._rec_bytes = [buf[first + i * stride : first + i * stride + size] for i in range(entry.capacity)]
         self.read_index = 0
         self.dropped = 0
 
@@ -353,7 +354,7 @@ class SharedSegment:
         except FileNotFoundError:
             pass
 
-    def __enter__(self) -> "SharedSegment":
+    def __enter__(self) -> SharedSegment:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -38,13 +38,21 @@ FUSION_STATES = ("none", "warmup", "single", "fused")
 FUSION_STATE_CODE = {name: i for i, name in enumerate(FUSION_STATES)}
 ORIENTATION_MODES = ("so3", "paper")
 FUSION_VARIABLES = {"so3": ("x", "y", "z", "orientation"), "paper": ("x", "y", "z", "a", "b", "c")}
-FUSION = np.dtype([
-    ("seq", "u8"), ("state", "i4"), ("orientation", "i4"), ("n_variables", "i4"), ("contributing", "u4"),
-    ("weights", "f8", (len(FUSION_SOURCES), FUSION_MAX_VARIABLES)),
-    ("variances", "f8", (len(FUSION_SOURCES), FUSION_MAX_VARIABLES)),
-    ("fused_variance", "f8", (FUSION_MAX_VARIABLES,)), ("window", "i4", (FUSION_MAX_VARIABLES,)),
-    ("smoothing", "?", (FUSION_MAX_VARIABLES,)), ("rejections", "u8", (len(FUSION_SOURCES),)),
-])
+FUSION = np.dtype(
+    [
+        ("seq", "u8"),
+        ("state", "i4"),
+        ("orientation", "i4"),
+        ("n_variables", "i4"),
+        ("contributing", "u4"),
+        ("weights", "f8", (len(FUSION_SOURCES), FUSION_MAX_VARIABLES)),
+        ("variances", "f8", (len(FUSION_SOURCES), FUSION_MAX_VARIABLES)),
+        ("fused_variance", "f8", (FUSION_MAX_VARIABLES,)),
+        ("window", "i4", (FUSION_MAX_VARIABLES,)),
+        ("smoothing", "?", (FUSION_MAX_VARIABLES,)),
+        ("rejections", "u8", (len(FUSION_SOURCES),)),
+    ]
+)
 
 
 def halt_reason_names(mask: int) -> list[str]:
@@ -52,13 +60,23 @@ def halt_reason_names(mask: int) -> list[str]:
 
 
 def joints_dtype(n: int) -> np.dtype:
-    return np.dtype([("t_ns", "i8"), ("positions", "f8", (n,)), ("velocities", "f8", (n,)),
-                     ("valid", "?", (n,)), ("count", "u8")])
+    return np.dtype(
+        [("t_ns", "i8"), ("positions", "f8", (n,)), ("velocities", "f8", (n,)), ("valid", "?", (n,)), ("count", "u8")]
+    )
 
 
 # A pose of a visual sensor in its own world frame (T_world_sensor), as the driver saw it.
-POSE_SAMPLE = np.dtype([("t_ns", "i8"), ("position", "f8", (3,)), ("quaternion", "f8", (4,)),
-                        ("valid", "?"), ("quality", "f8"), ("latency_ns", "i8"), ("count", "u8")])
+POSE_SAMPLE = np.dtype(
+    [
+        ("t_ns", "i8"),
+        ("position", "f8", (3,)),
+        ("quaternion", "f8", (4,)),
+        ("valid", "?"),
+        ("quality", "f8"),
+        ("latency_ns", "i8"),
+        ("count", "u8"),
+    ]
+)
 
 
 def command_dtype(m: int) -> np.dtype:
@@ -69,32 +87,84 @@ def telemetry_dtype(n: int, m: int) -> np.dtype:
     # Poses travel as 4x4 transforms: the core copies them as they are and the io process,
     # which has the time, turns them into quaternions for the messages.
     pose = [("T", "f8", (4, 4)), ("valid", "?"), ("t_ns", "i8")]
-    return np.dtype([
-        ("t_ns", "i8"), ("tick", "u8"), ("dt_ns", "i8"), ("lateness_ns", "i8"), ("compute_ns", "i8"),
-        ("overruns", "u8"), ("mode", "i4"), ("halt_mask", "u4"), ("selected", "i4"), ("controller", "i4"),
-        ("joints_t_ns", "i8"), ("joint_positions", "f8", (n,)), ("joint_valid", "?", (n,)),
-        ("kinematic", pose), ("slam", pose), ("marker", pose), ("fused", pose), ("fusion", FUSION),
-        ("valves", "f8", (m,)), ("valves_enabled", "?"),
-    ])
+    return np.dtype(
+        [
+            ("t_ns", "i8"),
+            ("tick", "u8"),
+            ("dt_ns", "i8"),
+            ("lateness_ns", "i8"),
+            ("compute_ns", "i8"),
+            ("overruns", "u8"),
+            ("mode", "i4"),
+            ("halt_mask", "u4"),
+            ("selected", "i4"),
+            ("controller", "i4"),
+            ("joints_t_ns", "i8"),
+            ("joint_positions", "f8", (n,)),
+            ("joint_valid", "?", (n,)),
+            ("kinematic", pose),
+            ("slam", pose),
+            ("marker", pose),
+            ("fused", pose),
+            ("fusion", FUSION),
+            ("valves", "f8", (m,)),
+            ("valves_enabled", "?"),
+        ]
+    )
 
 
-CORE_STATUS = np.dtype([("heartbeat", "u8"), ("t_ns", "i8"), ("mode", "i4"), ("halt_mask", "u4"),
-                        ("ticks", "u8"), ("overruns", "u8"), ("rate_hz", "f8"), ("sched_fifo", "?"),
-                        ("memory_locked", "?"), ("config_generation", "u8"), ("pid", "i8")])
-CORE_HIST = np.dtype([("lateness_us", "u8", (LATENCY_HIST_BINS,)), ("compute_us", "u8", (LATENCY_HIST_BINS,)),
-                      ("samples", "u8"), ("overruns", "u8")])
-PROCESS_STATUS = np.dtype([("heartbeat", "u8"), ("t_ns", "i8"), ("pid", "i8"), ("ready", "?"),
-                           ("output_path_ok", "?"), ("valves_safe", "?")])
+CORE_STATUS = np.dtype(
+    [
+        ("heartbeat", "u8"),
+        ("t_ns", "i8"),
+        ("mode", "i4"),
+        ("halt_mask", "u4"),
+        ("ticks", "u8"),
+        ("overruns", "u8"),
+        ("rate_hz", "f8"),
+        ("sched_fifo", "?"),
+        ("memory_locked", "?"),
+        ("config_generation", "u8"),
+        ("pid", "i8"),
+    ]
+)
+CORE_HIST = np.dtype(
+    [
+        ("lateness_us", "u8", (LATENCY_HIST_BINS,)),
+        ("compute_us", "u8", (LATENCY_HIST_BINS,)),
+        ("samples", "u8"),
+        ("overruns", "u8"),
+    ]
+)
+PROCESS_STATUS = np.dtype(
+    [("heartbeat", "u8"), ("t_ns", "i8"), ("pid", "i8"), ("ready", "?"), ("output_path_ok", "?"), ("valves_safe", "?")]
+)
 MAX_COUNTERS = 8  # a driver's named counters (Health.counters) carried to the health message
 COUNTER = np.dtype([("name", "S24"), ("value", "i8")])
-DRIVER_HEALTH = np.dtype([("name", f"S32"), ("state", "i4"), ("last_sample_ns", "i8"), ("errors", "u8"),
-                          ("detail", f"S{DETAIL_BYTES}"), ("n_counters", "i4"),
-                          ("counters", COUNTER, (MAX_COUNTERS,))])
-HEALTH_TABLE = np.dtype([("t_ns", "i8"), ("count", "i4"),
-                         ("drivers", DRIVER_HEALTH, (MAX_DRIVERS_PER_PROCESS,))])
-SUPERVISOR = np.dtype([("t_ns", "i8"), ("shutdown", "?"), ("halt_mask", "u4"), ("core_dead", "?"),
-                       ("restarts", "u4", (4,)), ("alive", "?", (4,)), ("pids", "i8", (4,)),
-                       ("supervisor_pid", "i8")])
+DRIVER_HEALTH = np.dtype(
+    [
+        ("name", "S32"),
+        ("state", "i4"),
+        ("last_sample_ns", "i8"),
+        ("errors", "u8"),
+        ("detail", f"S{DETAIL_BYTES}"),
+        ("n_counters", "i4"),
+        ("counters", COUNTER, (MAX_COUNTERS,)),
+    ]
+)
+HEALTH_TABLE = np.dtype([("t_ns", "i8"), ("count", "i4"), ("drivers", DRIVER_HEALTH, (MAX_DRIVERS_PER_PROCESS,))])
+SUPERVISOR = np.dtype(
+    [
+        ("t_ns", "i8"),
+        ("shutdown", "?"),
+        ("halt_mask", "u4"),
+        ("core_dead", "?"),
+        ("restarts", "u4", (4,)),
+        ("alive", "?", (4,)),
+        ("pids", "i8", (4,)),
+        ("supervisor_pid", "i8"),
+    ]
+)
 PROCESS_NAMES = ("core", "io", "camera", "sim")
 CONFIG_BLOB = np.dtype([("generation", "u8"), ("length", "u4"), ("data", "u1", (CONFIG_BLOB_BYTES,))])
 
@@ -102,11 +172,28 @@ CONFIG_BLOB = np.dtype([("generation", "u8"), ("length", "u4"), ("data", "u1", (
 # The camera process's marker view (drivers/aruco_markers.py TargetEstimator): the tool
 # marker and the OOI markers in the camera frame, and the tool-to-OOI offset.
 MAX_OOI_MARKERS = 8
-MARKER_POSE = np.dtype([("id", "i4"), ("seen", "?"), ("valid", "?"), ("position", "f8", (3,)),
-                        ("quaternion", "f8", (4,)), ("age_ms", "f8")])
-TARGET = np.dtype([("t_ns", "i8"), ("valid", "?"), ("count", "u8"), ("tool", MARKER_POSE),
-                   ("n_ooi", "i4"), ("ooi", MARKER_POSE, (MAX_OOI_MARKERS,)),
-                   ("offset", "f8", (3,)), ("distance_m", "f8")])
+MARKER_POSE = np.dtype(
+    [
+        ("id", "i4"),
+        ("seen", "?"),
+        ("valid", "?"),
+        ("position", "f8", (3,)),
+        ("quaternion", "f8", (4,)),
+        ("age_ms", "f8"),
+    ]
+)
+TARGET = np.dtype(
+    [
+        ("t_ns", "i8"),
+        ("valid", "?"),
+        ("count", "u8"),
+        ("tool", MARKER_POSE),
+        ("n_ooi", "i4"),
+        ("ooi", MARKER_POSE, (MAX_OOI_MARKERS,)),
+        ("offset", "f8", (3,)),
+        ("distance_m", "f8"),
+    ]
+)
 
 
 def control_request_dtype(n: int) -> np.dtype:
@@ -142,17 +229,28 @@ def layout_for(cfg) -> SegmentLayout:
 
 def sim_truth_dtype(n: int) -> np.dtype:
     pose = [("position", "f8", (3,)), ("quaternion", "f8", (4,))]
-    return np.dtype([("t_ns", "i8"), ("t_sim_s", "f8"), ("q_link", "f8", (n,)), ("qd", "f8", (n,)),
-                     ("tcp", pose), ("camera", pose), ("marker", pose), ("tool", pose),
-                     ("camera_in_vo", pose), ("rb_in_mocap", pose), ("valves_enabled", "?")])
+    return np.dtype(
+        [
+            ("t_ns", "i8"),
+            ("t_sim_s", "f8"),
+            ("q_link", "f8", (n,)),
+            ("qd", "f8", (n,)),
+            ("tcp", pose),
+            ("camera", pose),
+            ("marker", pose),
+            ("tool", pose),
+            ("camera_in_vo", pose),
+            ("rb_in_mocap", pose),
+            ("valves_enabled", "?"),
+        ]
+    )
 
 
 def sim_valves_dtype(m: int) -> np.dtype:
     return np.dtype([("t_ns", "i8"), ("valves", "f8", (m,)), ("enabled", "?")])
 
 
-SIM_FAULT_FLAGS = ("stop_encoders", "stop_marker", "stop_camera", "invalid_marker", "invalid_camera",
-                   "reject_valves")
+SIM_FAULT_FLAGS = ("stop_encoders", "stop_marker", "stop_camera", "invalid_marker", "invalid_camera", "reject_valves")
 SIM_FAULTS = np.dtype([(flag, "?") for flag in SIM_FAULT_FLAGS])
 
 

@@ -15,10 +15,10 @@ import signal
 import time
 
 from gateway.config import parse_config
-from gateway.runtime.driver_host import DriverHost, make_driver
 from gateway.ipc.links import SimLink
 from gateway.ipc.mailbox import SharedSegment
 from gateway.ipc.records import layout_for
+from gateway.runtime.driver_host import DriverHost, make_driver
 
 
 def camera_main(config_json: str, segment_name: str) -> None:
@@ -42,8 +42,14 @@ def camera_main(config_json: str, segment_name: str) -> None:
         while not stop.is_set():
             heartbeat += 1
             now = time.monotonic_ns()
-            status.write(heartbeat=heartbeat, t_ns=now, pid=os.getpid(), ready=host.all_up(),
-                         output_path_ok=True, valves_safe=True)
+            status.write(
+                heartbeat=heartbeat,
+                t_ns=now,
+                pid=os.getpid(),
+                ready=host.all_up(),
+                output_path_ok=True,
+                valves_safe=True,
+            )
             host.write_health(now)
             if supervisor.read()[0]["shutdown"]:
                 stop.set()

@@ -11,7 +11,6 @@ from __future__ import annotations
 import ctypes
 import gc
 import json
-import math
 import os
 import signal
 import sys
@@ -22,8 +21,15 @@ import numpy as np
 from core.pipeline import HALT, ControlRequestError, Pipeline, PipelineInputs, SourceSample
 from gateway.config import GatewayConfig, parse_config
 from gateway.ipc.mailbox import LocalRecord, SharedSegment
-from gateway.ipc.records import (CONTROLLERS, FUSION_SOURCES, FUSION_STATE_CODE, LATENCY_HIST_BINS, MODE_CODE,
-                             ORIENTATION_MODES, layout_for)
+from gateway.ipc.records import (
+    CONTROLLERS,
+    FUSION_SOURCES,
+    FUSION_STATE_CODE,
+    LATENCY_HIST_BINS,
+    MODE_CODE,
+    ORIENTATION_MODES,
+    layout_for,
+)
 from gateway.wiring import pipeline_params
 
 SLOW_INPUT_EVERY = 8  # supervisor / io status / requests are read every n-th tick
@@ -92,8 +98,15 @@ class CoreLoop:
             f = self.source_locals[name]
             sources[name] = SourceSample(position=f["position"], quaternion=f["quaternion"])
         self.inputs = PipelineInputs(0, j["positions"], j["valid"], sources)
-        self._src_scalars = [(self.inputs.sources[n], self.source_locals[n]["t_ns"], self.source_locals[n]["valid"],
-                              self.source_locals[n]["quality"]) for n in self.source_names]
+        self._src_scalars = [
+            (
+                self.inputs.sources[n],
+                self.source_locals[n]["t_ns"],
+                self.source_locals[n]["valid"],
+                self.source_locals[n]["quality"],
+            )
+            for n in self.source_names
+        ]
         t = self.tele
         self._tele_poses = {"kinematic": t.sub("kinematic")} | {n: t.sub(n) for n in self.source_names}
         self._tele_poses_order = [(self._tele_poses[n], n) for n in self.source_names]
@@ -137,8 +150,9 @@ class CoreLoop:
         if self.request_slot.read_local(self.request) and int(self.request["request"][0]) != self.last_request:
             self.last_request = int(self.request["request"][0])
             try:
-                self.pipeline.request_controller(CONTROLLERS[int(self.request["controller"][0])],
-                                                 self.request["target"].copy())
+                self.pipeline.request_controller(
+                    CONTROLLERS[int(self.request["controller"][0])], self.request["target"].copy()
+                )
             except (ControlRequestError, IndexError):
                 pass  # the io process validated it already; a bad one is dropped, never applied
         pending = int(self.config_slot.record["generation"])

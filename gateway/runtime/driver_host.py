@@ -15,11 +15,11 @@ from typing import Any
 import numpy as np
 
 from drivers.base import Driver, DriverContext, Health, HealthState
+from drivers.registry import driver_class
 from gateway.config import GatewayConfig, validate_driver_block
 from gateway.ipc.links import KinematicCameraPrediction, SimLink, SlotReader, SlotWriter, TargetWriter
 from gateway.ipc.mailbox import SharedSegment, Slot
 from gateway.ipc.records import MAX_COUNTERS, MAX_DRIVERS_PER_PROCESS
-from drivers.registry import driver_class
 
 log = logging.getLogger("hdlr.drivers")
 
@@ -27,17 +27,25 @@ log = logging.getLogger("hdlr.drivers")
 MAILBOX_OF = {"encoders": "joints", "slam": "slam", "marker": "marker", "valves": "command"}
 
 
-def make_driver(name: str, block: dict[str, Any], cfg: GatewayConfig, segment: SharedSegment,
-                sim: SimLink | None) -> Driver:
-    where = ("encoders", "driver") if name == "encoders" else ("valves", "driver") if name == "valves" \
+def make_driver(
+    name: str, block: dict[str, Any], cfg: GatewayConfig, segment: SharedSegment, sim: SimLink | None
+) -> Driver:
+    where = (
+        ("encoders", "driver")
+        if name == "encoders"
+        else ("valves", "driver")
+        if name == "valves"
         else ("sources", name, "driver")
+    )
     dcfg, problems = validate_driver_block(where, block)
     if dcfg is None:
         raise ValueError("; ".join(problems))
     cls = driver_class(block["type"])
     slot = segment.slot(MAILBOX_OF[name])
-    extras: dict[str, Any] = {"command_timeout_ms": cfg.valves.command_timeout_ms,
-                              "prismatic": np.array([j.type.value == "prismatic" for j in cfg.kinematics.joints])}
+    extras: dict[str, Any] = {
+        "command_timeout_ms": cfg.valves.command_timeout_ms,
+        "prismatic": np.array([j.type.value == "prismatic" for j in cfg.kinematics.joints]),
+    }
     if sim is not None:
         extras["sim"] = sim
     if name == "slam":  # the eye-in-hand camera also sees the tool and OOI markers
@@ -95,8 +103,7 @@ class DriverHost:
             await asyncio.sleep(period_s)
 
     def all_up(self) -> bool:
-        return all(self.drivers[n].health().state in (HealthState.OK, HealthState.DEGRADED)
-                   for n in self.drivers)
+        return all(self.drivers[n].health().state in (HealthState.OK, HealthState.DEGRADED) for n in self.drivers)
 
     def write_health(self, now_ns: int) -> None:
         rec = self.health_slot.begin()
@@ -150,7 +157,9 @@ def read_health_table(slot: Slot, now_ns: int) -> dict[str, dict[str, Any]]:
             "detail": d["detail"].decode("utf-8", "replace"),
             "last_sample_age_ms": round((now_ns - last) / 1e6, 3) if last else None,
             "errors": int(d["errors"]),
-            "counters": {d["counters"][k]["name"].decode(): int(d["counters"][k]["value"])
-                         for k in range(min(int(d["n_counters"]), MAX_COUNTERS))},
+            "counters": {
+                d["counters"][k]["name"].decode(): int(d["counters"][k]["value"])
+                for k in range(min(int(d["n_counters"]), MAX_COUNTERS))
+            },
         }
     return out

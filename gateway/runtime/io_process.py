@@ -20,16 +20,25 @@ import numpy as np
 
 from core.pipeline import ControlRequestError, Pipeline
 from drivers.base import cancel_and_wait
+from gateway.bus.messages import (
+    SOURCE_OF_CODE,
+    fused_pose_message,
+    fusion_message,
+    health_message,
+    joints_message,
+    loop_stats,
+    mode_name,
+    pose_message,
+    target_message,
+)
+from gateway.bus.session import CommandError, RateGate, ZenohBus
 from gateway.calibration.service import CalibrationService
 from gateway.config import ConfigError, GatewayConfig, load_config, parse_config
-from gateway.runtime.driver_host import DriverHost, make_driver, read_health_table
 from gateway.ipc.links import SimLink
 from gateway.ipc.mailbox import SharedSegment
-from gateway.bus.messages import (SOURCE_OF_CODE, fused_pose_message, fusion_message, health_message, joints_message,
-                               loop_stats, mode_name, pose_message, target_message)
 from gateway.ipc.records import CONFIG_BLOB_BYTES, CONTROLLERS, PROCESS_NAMES, layout_for
+from gateway.runtime.driver_host import DriverHost, make_driver, read_health_table
 from gateway.wiring import pipeline_params, restart_only_changes
-from gateway.bus.session import CommandError, RateGate, ZenohBus
 
 log = logging.getLogger("hdlr.io")
 
@@ -50,8 +59,7 @@ class IoService:
         self.segment = SharedSegment(layout_for(cfg), segment_name)
         self.sim = SimLink(cfg.sim.shm_name, len(cfg.kinematics.joints)) if cfg.sim is not None else None
         blocks = cfg.driver_blocks()
-        drivers = {name: make_driver(name, blocks[name], cfg, self.segment, self.sim)
-                   for name in io_driver_names(cfg)}
+        drivers = {name: make_driver(name, blocks[name], cfg, self.segment, self.sim) for name in io_driver_names(cfg)}
         self.valves = drivers["valves"]
         self.host = DriverHost(drivers, self.segment.slot("io_health"))
         self.valves.ctx.extras["force_safe"] = self._core_dead
@@ -76,8 +84,9 @@ class IoService:
         self.config_generation = 0
         self.request_counter = 0
         self._validator = Pipeline(pipeline_params(cfg))
-        self.calibration = CalibrationService(cfg, {name: self.segment.slot(name) for name in cfg.sources},
-                                              self.hand_config_to_core)
+        self.calibration = CalibrationService(
+            cfg, {name: self.segment.slot(name) for name in cfg.sources}, self.hand_config_to_core
+        )
 
     @staticmethod
     def _make_gates(cfg: GatewayConfig) -> dict[str, RateGate]:
@@ -141,12 +150,23 @@ class IoService:
         core = self.core_status_slot.read()[0]
         sup = self.supervisor_slot.read()[0]
         n = self.stats_filled
-        stats = loop_stats(self.lateness[:n], self.compute[:n], float(self.cfg.loop.rate_hz),
-                           int(core["overruns"]), int(core["ticks"]), bool(core["sched_fifo"]),
-                           bool(core["memory_locked"]))
-        processes = {name: {"alive": bool(sup["alive"][i]), "restarts": int(sup["restarts"][i]),
-                            "pid": int(sup["pids"][i]) or None}
-                     for i, name in enumerate(PROCESS_NAMES)}
+        stats = loop_stats(
+            self.lateness[:n],
+            self.compute[:n],
+            float(self.cfg.loop.rate_hz),
+            int(core["overruns"]),
+            int(core["ticks"]),
+            bool(core["sched_fifo"]),
+            bool(core["memory_locked"]),
+        )
+        processes = {
+            name: {
+                "alive": bool(sup["alive"][i]),
+                "restarts": int(sup["restarts"][i]),
+                "pid": int(sup["pids"][i]) or None,
+            }
+            for i, name in enumerate(PROCESS_NAMES)
+        }
         if self.last_rec is not None:
             rec = self.last_rec[0]
             mode_code, halt_mask = int(rec["mode"]), int(rec["halt_mask"])
@@ -170,7 +190,7 @@ class IoService:
     def cmd_reload(self, args: dict[str, Any]) -> dict[str, Any]:
         path = args.get("path", self.config_path)
         if not path:
-            raise CommandError("no config path: the gateway was started on the bundled default; pass {\"path\": ...}")
+            raise CommandError('no config path: the gateway was started on the bundled default; pass {"path": ...}')
         try:
             new = load_config(path)
         except ConfigError as exc:
@@ -185,7 +205,9 @@ class IoService:
         calibration/apply both come here)."""
         changed = restart_only_changes(self.cfg, new)
         if changed:
-            raise CommandError(f"config refused, the running one is kept: these keys need a restart: {', '.join(changed)}")
+            raise CommandError(
+                f"config refused, the running one is kept: these keys need a restart: {', '.join(changed)}"
+            )
         blob = json.dumps(new.model_dump(mode="json")).encode()
         if len(blob) > CONFIG_BLOB_BYTES:
             raise CommandError(f"config too large to hand to the core ({len(blob)} bytes > {CONFIG_BLOB_BYTES})")
@@ -267,9 +289,14 @@ class IoService:
                     break
                 self.heartbeat += 1
                 ready = ready or self.host.all_up()
-                self.status_slot.write(heartbeat=self.heartbeat, t_ns=now_ns, pid=os.getpid(), ready=ready,
-                                       output_path_ok=bool(getattr(self.valves, "output_path_ok", False)),
-                                       valves_safe=bool(getattr(self.valves, "outputs_safe", True)))
+                self.status_slot.write(
+                    heartbeat=self.heartbeat,
+                    t_ns=now_ns,
+                    pid=os.getpid(),
+                    ready=ready,
+                    output_path_ok=bool(getattr(self.valves, "output_path_ok", False)),
+                    valves_safe=bool(getattr(self.valves, "outputs_safe", True)),
+                )
                 with self.bus.lock:
                     self.drain_telemetry()
                     self.publish_target()
@@ -297,8 +324,14 @@ class IoService:
         # Valves first: outputs to their safe state before anything else stops.
         await self._valves_safe()
         await self.host.stop(["valves"])
-        self.status_slot.write(heartbeat=self.heartbeat + 1, t_ns=time.monotonic_ns(), pid=os.getpid(),
-                               ready=False, output_path_ok=False, valves_safe=True)
+        self.status_slot.write(
+            heartbeat=self.heartbeat + 1,
+            t_ns=time.monotonic_ns(),
+            pid=os.getpid(),
+            ready=False,
+            output_path_ok=False,
+            valves_safe=True,
+        )
         await self.host.stop([n for n in self.host.drivers if n != "valves"])
         self.calibration.close()
         self.bus.close()

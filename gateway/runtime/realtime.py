@@ -43,11 +43,7 @@ class RealtimeReport:
         """One line for the log / health detail."""
         sched = f"SCHED_FIFO {self.priority}" if self.sched_fifo else "SCHED_OTHER"
         mem = "memory locked" if self.memory_locked else "memory not locked"
-        cpus = (
-            f"CPUs {','.join(map(str, self.cpu_affinity))}"
-            if self.cpu_affinity is not None
-            else "CPUs not pinned"
-        )
+        cpus = f"CPUs {','.join(map(str, self.cpu_affinity))}" if self.cpu_affinity is not None else "CPUs not pinned"
         return f"{sched}, {mem}, {cpus}"
 
 
@@ -160,9 +156,7 @@ def _apply_mlock(messages: list[str]) -> bool:
     try:
         err = _mlockall(MCL_CURRENT | MCL_FUTURE)
     except (OSError, AttributeError) as exc:
-        messages.append(
-            f"mlockall unavailable ({exc}): memory may be paged out (latency spikes)"
-        )
+        messages.append(f"mlockall unavailable ({exc}): memory may be paged out (latency spikes)")
         return False
     if err:
         messages.append(
@@ -200,10 +194,7 @@ def _apply_fifo(priority: int, messages: list[str]) -> bool:
             valid = f"; valid SCHED_FIFO priorities are {lo}..{hi}, fix the configured priority"
         except OSError:
             valid = ""
-        messages.append(
-            f"SCHED_FIFO priority {priority} refused ({reason}): running with SCHED_OTHER"
-            + valid
-        )
+        messages.append(f"SCHED_FIFO priority {priority} refused ({reason}): running with SCHED_OTHER" + valid)
         return False
     return True
 

@@ -20,10 +20,10 @@ import numpy as np
 import zenoh
 
 from core.se3 import pose_from_transform, transform_inverse
+from gateway.bus.session import zenoh_config
 from gateway.config import GatewayConfig, ZenohConfig, parse_config
 from gateway.ipc.mailbox import SharedSegment, Slot, unlink_segment
 from gateway.ipc.records import SIM_FAULT_FLAGS, sim_layout
-from gateway.bus.session import zenoh_config
 from sim_drivers.can_devices import CanEncoderDevices
 from sim_drivers.modbus_valve_server import ModbusValveDevice
 from sim_drivers.natnet_server import NatNetServer
@@ -48,8 +48,14 @@ def _pose_fields(field: Any, T: np.ndarray) -> None:
 
 def _pose_msg(T: np.ndarray, t_ns: int, source: str) -> dict[str, Any]:
     p, q = pose_from_transform(T)
-    return {"t_ns": t_ns, "frame": "base", "position": [float(x) for x in p],
-            "quaternion": [float(x) for x in q], "valid": True, "source": source}
+    return {
+        "t_ns": t_ns,
+        "frame": "base",
+        "position": [float(x) for x in p],
+        "quaternion": [float(x) for x in q],
+        "valid": True,
+        "source": source,
+    }
 
 
 class Simulation:
@@ -120,9 +126,16 @@ class Simulation:
             # ("no SERVERINFO from Motive at ...") and this says why.
             log.error("%s (sim.natnet.command_port / data_port; another gateway or Motive on them?)", exc)
             return
-        log.info("simulated Motive: NatNet %s on %s command %d data %d, rigid body %r (id %d) at %g Hz",
-                 n.natnet_version, n.address, n.command_port, n.data_port, n.rigid_body_name, n.rigid_body_id,
-                 n.rate_hz)
+        log.info(
+            "simulated Motive: NatNet %s on %s command %d data %d, rigid body %r (id %d) at %g Hz",
+            n.natnet_version,
+            n.address,
+            n.command_port,
+            n.data_port,
+            n.rigid_body_name,
+            n.rigid_body_id,
+            n.rate_hz,
+        )
 
     def _start_can(self) -> None:
         """The CAN hub and CiA 406 encoder nodes when the encoders speak CANopen."""
@@ -145,8 +158,9 @@ class Simulation:
             log.error("simulated CAN bus not started: %s (sim.can.port taken?)", exc)
             self.can = None
             return
-        log.info("simulated CAN: socketcand hub on 127.0.0.1:%s, %d CiA 406 nodes", self.can.port,
-                 len(self.sim.can.nodes))
+        log.info(
+            "simulated CAN: socketcand hub on 127.0.0.1:%s, %d CiA 406 nodes", self.can.port, len(self.sim.can.nodes)
+        )
 
     def _start_valve_controller(self) -> None:
         """The Modbus TCP valve controller when the valves speak Modbus; it feeds the plant."""
@@ -193,9 +207,10 @@ class Simulation:
     # -- zenoh --------------------------------------------------------------------------
     def open_zenoh(self, z: ZenohConfig) -> None:
         self.session = zenoh.open(zenoh_config(z))
-        self._pubs = {k: self.session.declare_publisher(f"{self.root}/sim/truth/{k}",
-                                                        encoding=zenoh.Encoding.APPLICATION_JSON)
-                      for k in ("tcp", "camera", "marker", "tool", "joints")}
+        self._pubs = {
+            k: self.session.declare_publisher(f"{self.root}/sim/truth/{k}", encoding=zenoh.Encoding.APPLICATION_JSON)
+            for k in ("tcp", "camera", "marker", "tool", "joints")
+        }
         self._fault_q = self.session.declare_queryable(f"{self.root}/sim/fault", self._on_fault)
 
     def _on_fault(self, query: zenoh.Query) -> None:
@@ -253,11 +268,18 @@ class Simulation:
         self._pubs["camera"].put(json.dumps(_pose_msg(p.T_base_cam(), now_ns, "truth")))
         self._pubs["marker"].put(json.dumps(_pose_msg(p.T_base_rb(), now_ns, "truth")))
         self._pubs["tool"].put(json.dumps(_pose_msg(p.T_base_tool(), now_ns, "truth")))
-        self._pubs["joints"].put(json.dumps({"t_ns": now_ns, "names": list(self.cfg.joint_names),
-                                             "positions": [float(x) for x in p.q_link],
-                                             "valid": [True] * len(p.q_link),
-                                             "valves_enabled": bool(self.truth.record["valves_enabled"]),
-                                             "valves": [float(x) for x in self.valves.record["valves"]]}))
+        self._pubs["joints"].put(
+            json.dumps(
+                {
+                    "t_ns": now_ns,
+                    "names": list(self.cfg.joint_names),
+                    "positions": [float(x) for x in p.q_link],
+                    "valid": [True] * len(p.q_link),
+                    "valves_enabled": bool(self.truth.record["valves_enabled"]),
+                    "valves": [float(x) for x in self.valves.record["valves"]],
+                }
+            )
+        )
 
     def run(self, duration_s: float | None = None) -> None:
         period_ns = int(1e9 / self.sim.rate_hz)

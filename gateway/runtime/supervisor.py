@@ -16,20 +16,20 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import multiprocessing as mp
 import multiprocessing.connection
+import os
 import signal
 import time
-from dataclasses import dataclass, field
-from typing import Callable
+from collections.abc import Callable
+from dataclasses import dataclass
 
-from gateway.runtime.camera_process import camera_main
 from gateway.config import GatewayConfig
-from gateway.runtime.core_process import core_main
-from gateway.runtime.io_process import io_main
 from gateway.ipc.mailbox import SharedSegment, unlink_segment
 from gateway.ipc.records import MODES, PROCESS_NAMES, layout_for
+from gateway.runtime.camera_process import camera_main
+from gateway.runtime.core_process import core_main
+from gateway.runtime.io_process import io_main
 from gateway.runtime.sim_process import sim_main
 from gateway.runtime.systemd_notify import SystemdNotifier, WatchdogFeeder
 
@@ -126,14 +126,24 @@ class Gateway:
 
     def _write_supervisor(self, shutdown: bool = False, core_dead: bool = False) -> None:
         assert self.segment is not None
-        alive = [bool(c.process is not None and c.process.is_alive()) if (c := self.children.get(n)) else False
-                 for n in PROCESS_NAMES]
+        alive = [
+            bool(c.process is not None and c.process.is_alive()) if (c := self.children.get(n)) else False
+            for n in PROCESS_NAMES
+        ]
         restarts = [self.children[n].restarts if n in self.children else 0 for n in PROCESS_NAMES]
-        pids = [(c.process.pid or 0) if (c := self.children.get(n)) and c.process is not None else 0
-                for n in PROCESS_NAMES]
+        pids = [
+            (c.process.pid or 0) if (c := self.children.get(n)) and c.process is not None else 0 for n in PROCESS_NAMES
+        ]
         self.segment.slot("supervisor").write(
-            t_ns=time.monotonic_ns(), shutdown=shutdown, halt_mask=1 if self._halt_children else 0,
-            core_dead=core_dead, restarts=restarts, alive=alive, pids=pids, supervisor_pid=os.getpid())
+            t_ns=time.monotonic_ns(),
+            shutdown=shutdown,
+            halt_mask=1 if self._halt_children else 0,
+            core_dead=core_dead,
+            restarts=restarts,
+            alive=alive,
+            pids=pids,
+            supervisor_pid=os.getpid(),
+        )
 
     # -- watch --------------------------------------------------------------------------
     def run(self, duration_s: float | None = None) -> int:
@@ -245,8 +255,10 @@ class Gateway:
     def status_text(self) -> str:
         assert self.segment is not None
         st = self.segment.slot("core_status").read()[0]
-        return (f"mode {MODES[int(st['mode'])]}, {int(st['ticks'])} ticks at {self.cfg.loop.rate_hz} Hz, "
-                f"{int(st['overruns'])} overruns, SCHED_FIFO {'on' if st['sched_fifo'] else 'off'}")
+        return (
+            f"mode {MODES[int(st['mode'])]}, {int(st['ticks'])} ticks at {self.cfg.loop.rate_hz} Hz, "
+            f"{int(st['overruns'])} overruns, SCHED_FIFO {'on' if st['sched_fifo'] else 'off'}"
+        )
 
     def _notify(self) -> None:
         now = time.monotonic()

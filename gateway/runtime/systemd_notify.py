@@ -74,9 +74,9 @@ class SystemdNotifier:
         if not fields:
             return False
         try:
-            payload = "".join(
-                f"{str(k).upper()}={_format_value(v)}\n" for k, v in fields.items()
-            ).encode("utf-8", "replace")
+            payload = "".join(f"{str(k).upper()}={_format_value(v)}\n" for k, v in fields.items()).encode(
+                "utf-8", "replace"
+            )
             if self._sock is None:
                 sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
                 # A full receive queue must not stall the supervisor: fail, don't wait.

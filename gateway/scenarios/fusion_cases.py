@@ -30,7 +30,7 @@ import numpy as np
 from core.fusion import STATES, FusedRun, FusionParams, Trajectory, fuse_trajectories
 from core.se3 import euler_xyz_from_quat, quat_from_euler_xyz
 
-__all__ = ["register_scenario", "main", "run_cases", "simulate_sources"]
+__all__ = ["register", "main", "run_cases", "simulate_sources"]
 
 S = 1_000_000_000
 RED, GREEN, BLACK, MAGENTA = "#d62728", "#2ca02c", "black", "#e377c2"
@@ -45,15 +45,33 @@ SOURCES = {  # rate [Hz], position noise [m], orientation noise [deg], position 
 # --------------------------------------------------------------------------- simulated data
 def truth(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The TCP: position [m] and XYZ Euler angles [rad] at times t [s]."""
-    p = np.stack([3.0 + 0.25 * np.sin(2 * np.pi * t / 40.0), 0.5 + 0.20 * np.sin(2 * np.pi * t / 55.0 + 0.7),
-                  1.2 + 0.10 * np.sin(2 * np.pi * t / 33.0 + 1.9)], axis=1)
-    e = np.radians(np.stack([5.0 + 4.0 * np.sin(2 * np.pi * t / 50.0), -10.0 + 3.0 * np.sin(2 * np.pi * t / 45.0 + 1),
-                             30.0 + 5.0 * np.sin(2 * np.pi * t / 60.0 + 2)], axis=1))
+    p = np.stack(
+        [
+            3.0 + 0.25 * np.sin(2 * np.pi * t / 40.0),
+            0.5 + 0.20 * np.sin(2 * np.pi * t / 55.0 + 0.7),
+            1.2 + 0.10 * np.sin(2 * np.pi * t / 33.0 + 1.9),
+        ],
+        axis=1,
+    )
+    e = np.radians(
+        np.stack(
+            [
+                5.0 + 4.0 * np.sin(2 * np.pi * t / 50.0),
+                -10.0 + 3.0 * np.sin(2 * np.pi * t / 45.0 + 1),
+                30.0 + 5.0 * np.sin(2 * np.pi * t / 60.0 + 2),
+            ],
+            axis=1,
+        )
+    )
     return p, e
 
 
-def simulate_sources(duration_s: float, seed: int = 0, step_at_s: float | None = None,
-                     off: dict[str, list[tuple[float, float]]] | None = None) -> dict[str, Trajectory]:
+def simulate_sources(
+    duration_s: float,
+    seed: int = 0,
+    step_at_s: float | None = None,
+    off: dict[str, list[tuple[float, float]]] | None = None,
+) -> dict[str, Trajectory]:
     """Noisy SLAM and marker trajectories; ``step_at_s``: +0.15 m / +5° on SLAM from then on;
     ``off``: per source, intervals [s] without samples (the source is switched off)."""
     rng = np.random.default_rng(seed)
@@ -107,8 +125,15 @@ def _max_steps(run: FusedRun, t0_s: float) -> tuple[float, float]:
     return float(dp.max(initial=0.0)), float(dq.max(initial=0.0))
 
 
-def _row(case: str, variant: str, run: FusedRun, src: dict[str, Trajectory], t0: float, t1: float | None = None,
-         steps_from: float | None = None) -> dict[str, Any]:
+def _row(
+    case: str,
+    variant: str,
+    run: FusedRun,
+    src: dict[str, Trajectory],
+    t0: float,
+    t1: float | None = None,
+    steps_from: float | None = None,
+) -> dict[str, Any]:
     ep, eq = _errors(run, t0, t1)
     sp, sq = _source_errors(src["slam"], t0, t1)
     mp, mq = _source_errors(src["marker"], t0, t1)
@@ -119,15 +144,24 @@ def _row(case: str, variant: str, run: FusedRun, src: dict[str, Trajectory], t0:
     w = run.weights[sel, 0] if sel.any() else np.full((1, len(run.variables)), np.nan)
     nv = len(run.variables)
     row = {
-        "case": case, "variant": variant, "mode": "paper" if nv == 6 else "so3",
+        "case": case,
+        "variant": variant,
+        "mode": "paper" if nv == 6 else "so3",
         "window": f"{t0:g}-{t1:g} s" if t1 is not None else f"{t0:g} s-end",
-        "fused_pos_rms_mm": ep * 1e3, "slam_pos_rms_mm": sp * 1e3, "marker_pos_rms_mm": mp * 1e3,
-        "fused_rot_rms_deg": math.degrees(eq), "slam_rot_rms_deg": math.degrees(sq),
+        "fused_pos_rms_mm": ep * 1e3,
+        "slam_pos_rms_mm": sp * 1e3,
+        "marker_pos_rms_mm": mp * 1e3,
+        "fused_rot_rms_deg": math.degrees(eq),
+        "slam_rot_rms_deg": math.degrees(sq),
         "marker_rot_rms_deg": math.degrees(mq),
-        "w_slam_pos": float(np.nanmean(w[:, :3])), "w_slam_rot": float(np.nanmean(w[:, 3:])),
+        "w_slam_pos": float(np.nanmean(w[:, :3])),
+        "w_slam_rot": float(np.nanmean(w[:, 3:])),
         "N_median": float(np.median(run.window[sel])) if sel.any() else math.nan,
-        "rejections": int(run.rejections[np.nonzero(in_window)[0][-1]].sum()
-                          - run.rejections[np.nonzero(in_window)[0][0]].sum()) if in_window.any() else 0,
+        "rejections": int(
+            run.rejections[np.nonzero(in_window)[0][-1]].sum() - run.rejections[np.nonzero(in_window)[0][0]].sum()
+        )
+        if in_window.any()
+        else 0,
     }
     if steps_from is not None:
         dp, dq = _max_steps(run, steps_from)
@@ -201,15 +235,30 @@ def _figures(out: Path, runs: dict[str, FusedRun], srcs: dict[str, dict[str, Tra
     _save(fig, files[-1])
 
     for name, title, fn in (
-            ("fig04_case1_weights.png", "Fig. 4 — Case 1: weights (red SLAM, green marker)",
-             lambda ax, k: [ax.plot(t[::d], r1.weights[::d, 0, k], color=RED, lw=0.8),
-                            ax.plot(t[::d], r1.weights[::d, 1, k], color=GREEN, lw=0.8), ax.set_ylim(-0.05, 1.05)]),
-            ("fig05_case1_variances.png", "Fig. 5 — Case 1: sliding-window variances (black fused)",
-             lambda ax, k: [ax.semilogy(t[::d], r1.variances[::d, 0, k], color=RED, lw=0.8),
-                            ax.semilogy(t[::d], r1.variances[::d, 1, k], color=GREEN, lw=0.8),
-                            ax.semilogy(t[::d], r1.fused_variance[::d, k], color=BLACK, lw=0.8)]),
-            ("fig06_case1_windows.png", "Fig. 6 — Case 1: sliding window lengths N (eq. 7)",
-             lambda ax, k: [ax.plot(t[::d], r1.window[::d, k], color=BLACK, lw=0.8)])):
+        (
+            "fig04_case1_weights.png",
+            "Fig. 4 — Case 1: weights (red SLAM, green marker)",
+            lambda ax, k: [
+                ax.plot(t[::d], r1.weights[::d, 0, k], color=RED, lw=0.8),
+                ax.plot(t[::d], r1.weights[::d, 1, k], color=GREEN, lw=0.8),
+                ax.set_ylim(-0.05, 1.05),
+            ],
+        ),
+        (
+            "fig05_case1_variances.png",
+            "Fig. 5 — Case 1: sliding-window variances (black fused)",
+            lambda ax, k: [
+                ax.semilogy(t[::d], r1.variances[::d, 0, k], color=RED, lw=0.8),
+                ax.semilogy(t[::d], r1.variances[::d, 1, k], color=GREEN, lw=0.8),
+                ax.semilogy(t[::d], r1.fused_variance[::d, k], color=BLACK, lw=0.8),
+            ],
+        ),
+        (
+            "fig06_case1_windows.png",
+            "Fig. 6 — Case 1: sliding window lengths N (eq. 7)",
+            lambda ax, k: [ax.plot(t[::d], r1.window[::d, k], color=BLACK, lw=0.8)],
+        ),
+    ):
         fig, axes = plt.subplots(3, 2, figsize=(11, 7), sharex=True)
         for k, ax in enumerate(axes.T.ravel()):
             fn(ax, k)
@@ -219,8 +268,11 @@ def _figures(out: Path, runs: dict[str, FusedRun], srcs: dict[str, dict[str, Tra
         files.append(out / name)
         _save(fig, files[-1])
 
-    for key, fig_no, title in (("case2_Nmin", 7, "constant N = N_min"), ("case2_Nmax", 8, "constant N = N_max"),
-                               ("case2_adaptive", 9, "adaptive N (eq. 7)")):
+    for key, fig_no, title in (
+        ("case2_Nmin", 7, "constant N = N_min"),
+        ("case2_Nmax", 8, "constant N = N_max"),
+        ("case2_adaptive", 9, "adaptive N (eq. 7)"),
+    ):
         run = runs[key]
         tt = run.t_ns / S
         fig, axes = plt.subplots(6, 2, figsize=(11, 11), sharex=True)
@@ -246,8 +298,9 @@ def _figures(out: Path, runs: dict[str, FusedRun], srcs: dict[str, dict[str, Tra
         run = runs[key]
         tt = run.t_ns[run.valid] / S
         p, e = truth(tt)
-        axes[0].plot(tt[::d], 1e3 * np.linalg.norm(run.position[run.valid] - p, axis=1)[::d], color=color,
-                     lw=0.8, label=label)
+        axes[0].plot(
+            tt[::d], 1e3 * np.linalg.norm(run.position[run.valid] - p, axis=1)[::d], color=color, lw=0.8, label=label
+        )
         dots = np.abs(np.sum(run.quaternion[run.valid] * quat_from_euler_xyz(e), axis=1))
         axes[1].plot(tt[::d], np.degrees(2 * np.arccos(np.clip(dots, -1, 1)))[::d], color=color, lw=0.8)
     axes[0].set_ylabel("position error [mm]")
@@ -264,23 +317,32 @@ def _figures(out: Path, runs: dict[str, FusedRun], srcs: dict[str, dict[str, Tra
 
 
 # --------------------------------------------------------------------------- the cases
-def run_cases(out_dir: str | Path, duration_s: float = 60.0, seed: int = 0, rate_hz: float = 1000.0,
-              figures: bool = True) -> list[dict[str, Any]]:
+def run_cases(
+    out_dir: str | Path, duration_s: float = 60.0, seed: int = 0, rate_hz: float = 1000.0, figures: bool = True
+) -> list[dict[str, Any]]:
     """Run cases 1–3 (case 3 lasts 1.5 × ``duration_s``) and write the table and figures."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     D = float(duration_s)
     # Table 1 is for Ts = 1 ms; at another loop rate the windows keep their length in time.
     scale = rate_hz / 1000.0
-    base = FusionParams(orientation="paper", Ts=1.0 / rate_hz, N_min=max(2, round(200 * scale)),
-                        N_max=max(2, round(4000 * scale)), k_N=30e4 * scale)
+    base = FusionParams(
+        orientation="paper",
+        Ts=1.0 / rate_hz,
+        N_min=max(2, round(200 * scale)),
+        N_max=max(2, round(4000 * scale)),
+        k_N=30e4 * scale,
+    )
     so3 = dataclasses.replace(base, orientation="so3")
     t_init = base.N_max / rate_hz + 1.0
     step = D / 2
     D3 = 1.5 * D
     off = {"slam": [(D3 * 4 / 9, D3 * 5 / 9)], "marker": [(D3 * 13 / 18, D3 * 15 / 18)]}
-    srcs = {"case1": simulate_sources(D, seed), "case2": simulate_sources(D, seed + 1, step_at_s=step),
-            "case3": simulate_sources(D3, seed + 2, step_at_s=step, off=off)}
+    srcs = {
+        "case1": simulate_sources(D, seed),
+        "case2": simulate_sources(D, seed + 1, step_at_s=step),
+        "case3": simulate_sources(D3, seed + 2, step_at_s=step, off=off),
+    }
 
     def fuse(src, prm):
         return fuse_trajectories(src, prm, rate_hz, timeout_s=0.1, epsilon_calib=EPSILON_CALIB)
@@ -297,15 +359,25 @@ def run_cases(out_dir: str | Path, duration_s: float = 60.0, seed: int = 0, rate
         "case3_so3_smoothing": fuse(srcs["case3"], so3),
         "case3_so3_no_smoothing": fuse(srcs["case3"], dataclasses.replace(so3, smoothing=False)),
     }
-    rows = [_row("1 normal", "adaptive N", runs["case1_paper"], srcs["case1"], t_init),
-            _row("1 normal", "adaptive N", runs["case1_so3"], srcs["case1"], t_init)]
-    for key, variant in (("case2_Nmin", "N = N_min"), ("case2_Nmax", "N = N_max"), ("case2_adaptive", "adaptive N"),
-                         ("case2_adaptive_so3", "adaptive N")):
+    rows = [
+        _row("1 normal", "adaptive N", runs["case1_paper"], srcs["case1"], t_init),
+        _row("1 normal", "adaptive N", runs["case1_so3"], srcs["case1"], t_init),
+    ]
+    for key, variant in (
+        ("case2_Nmin", "N = N_min"),
+        ("case2_Nmax", "N = N_max"),
+        ("case2_adaptive", "adaptive N"),
+        ("case2_adaptive_so3", "adaptive N"),
+    ):
         t0 = t_init
         rows.append(_row("2 step", variant + ", before step", runs[key], srcs["case2"], t0, step))
         rows.append(_row("2 step", variant + ", after step", runs[key], srcs["case2"], step))
-    for key, variant in (("case3_smoothing", "smoothing"), ("case3_no_smoothing", "no smoothing"),
-                         ("case3_so3_smoothing", "smoothing"), ("case3_so3_no_smoothing", "no smoothing")):
+    for key, variant in (
+        ("case3_smoothing", "smoothing"),
+        ("case3_no_smoothing", "no smoothing"),
+        ("case3_so3_smoothing", "smoothing"),
+        ("case3_so3_no_smoothing", "no smoothing"),
+    ):
         rows.append(_row("3 loss", variant, runs[key], srcs["case3"], step + 1.0, None, steps_from=step + 1.0))
     _write_table(out, rows, D, rate_hz)
     if figures:
@@ -314,12 +386,24 @@ def run_cases(out_dir: str | Path, duration_s: float = 60.0, seed: int = 0, rate
     return rows
 
 
-COLUMNS = [("case", "case"), ("variant", "variant"), ("mode", "mode"), ("window", "evaluated"),
-           ("fused_pos_rms_mm", "fused pos RMS [mm]"), ("slam_pos_rms_mm", "SLAM pos [mm]"),
-           ("marker_pos_rms_mm", "marker pos [mm]"), ("fused_rot_rms_deg", "fused rot RMS [°]"),
-           ("slam_rot_rms_deg", "SLAM rot [°]"), ("marker_rot_rms_deg", "marker rot [°]"),
-           ("w_slam_pos", "w SLAM pos"), ("w_slam_rot", "w SLAM rot"), ("N_median", "N median"),
-           ("max_step_mm", "max step [mm]"), ("max_step_deg", "max step [°]"), ("rejections", "gate rejections")]
+COLUMNS = [
+    ("case", "case"),
+    ("variant", "variant"),
+    ("mode", "mode"),
+    ("window", "evaluated"),
+    ("fused_pos_rms_mm", "fused pos RMS [mm]"),
+    ("slam_pos_rms_mm", "SLAM pos [mm]"),
+    ("marker_pos_rms_mm", "marker pos [mm]"),
+    ("fused_rot_rms_deg", "fused rot RMS [°]"),
+    ("slam_rot_rms_deg", "SLAM rot [°]"),
+    ("marker_rot_rms_deg", "marker rot [°]"),
+    ("w_slam_pos", "w SLAM pos"),
+    ("w_slam_rot", "w SLAM rot"),
+    ("N_median", "N median"),
+    ("max_step_mm", "max step [mm]"),
+    ("max_step_deg", "max step [°]"),
+    ("rejections", "gate rejections"),
+]
 
 
 def _fmt(v: Any) -> str:
@@ -334,10 +418,15 @@ def _write_table(out: Path, rows: list[dict[str, Any]], D: float, rate_hz: float
         w.writeheader()
         for r in rows:
             w.writerow({k: r.get(k, "") for k, _ in COLUMNS})
-    lines = [f"# P-IV cases 1–3 on simulated data ({D:g} s, case 3 {1.5 * D:g} s, loop {rate_hz:g} Hz)", "",
-             "RMS errors against the simulated truth (position per axis); w SLAM: mean weight of SLAM on fused "
-             "ticks; max step: the largest change of the output in one tick after the step.", "",
-             "| " + " | ".join(h for _, h in COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
+    lines = [
+        f"# P-IV cases 1–3 on simulated data ({D:g} s, case 3 {1.5 * D:g} s, loop {rate_hz:g} Hz)",
+        "",
+        "RMS errors against the simulated truth (position per axis); w SLAM: mean weight of SLAM on fused "
+        "ticks; max step: the largest change of the output in one tick after the step.",
+        "",
+        "| " + " | ".join(h for _, h in COLUMNS) + " |",
+        "|" + "---|" * len(COLUMNS),
+    ]
     for r in rows:
         lines.append("| " + " | ".join(_fmt(r.get(k, "")) if k in r else "" for k, _ in COLUMNS) + " |")
     (out / "fusion_cases.md").write_text("\n".join(lines) + "\n")
@@ -346,26 +435,44 @@ def _write_table(out: Path, rows: list[dict[str, Any]], D: float, rate_hz: float
 # --------------------------------------------------------------------------- command line
 def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="directory for the PNG figures and fusion_cases.md / .csv")
-    p.add_argument("--duration", dest="scenario_duration", metavar="S", type=float, default=60.0,
-                   help="length of cases 1 and 2 in s (case 3: 1.5 x); events scale with it (default 60)")
+    p.add_argument(
+        "--duration",
+        dest="scenario_duration",
+        metavar="S",
+        type=float,
+        default=60.0,
+        help="length of cases 1 and 2 in s (case 3: 1.5 x); events scale with it (default 60)",
+    )
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--rate", dest="scenario_rate", metavar="HZ", type=float, default=1000.0,
-                   help="loop clock in Hz (default 1000, Table 1's Ts = 1 ms; the windows N_min, N_max and k_N "
-                        "are scaled so that they keep their length in seconds)")
+    p.add_argument(
+        "--rate",
+        dest="scenario_rate",
+        metavar="HZ",
+        type=float,
+        default=1000.0,
+        help="loop clock in Hz (default 1000, Table 1's Ts = 1 ms; the windows N_min, N_max and k_N "
+        "are scaled so that they keep their length in seconds)",
+    )
     p.add_argument("--no-figures", action="store_true", help="the table only")
 
 
 def cmd_fusion_cases(args: argparse.Namespace) -> int:
     if args.scenario_duration < 12.0 or not args.scenario_rate >= 50.0:
-        print("hdlr-gateway sim scenario fusion-cases: --duration must be at least 12 s (the fusion starts after "
-              "N_max = 4 s) and --rate at least 50 Hz", file=sys.stderr)
+        print(
+            "hdlr-gateway sim scenario fusion-cases: --duration must be at least 12 s (the fusion starts after "
+            "N_max = 4 s) and --rate at least 50 Hz",
+            file=sys.stderr,
+        )
         return 2
     if not args.no_figures:
         try:
             import matplotlib  # noqa: F401
         except ImportError:
-            print("hdlr-gateway sim scenario fusion-cases: the figures need matplotlib: "
-                  "pip install 'hdlr-gateway[figures]' (or pass --no-figures)", file=sys.stderr)
+            print(
+                "hdlr-gateway sim scenario fusion-cases: the figures need matplotlib: "
+                "pip install 'hdlr-gateway[figures]' (or pass --no-figures)",
+                file=sys.stderr,
+            )
             return 2
     rows = run_cases(args.out, args.scenario_duration, args.seed, args.scenario_rate, figures=not args.no_figures)
     print((Path(args.out) / "fusion_cases.md").read_text())
@@ -375,16 +482,23 @@ def cmd_fusion_cases(args: argparse.Namespace) -> int:
 
 def register(scenarios: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add ``fusion-cases`` to the ``sim scenario`` sub-parsers."""
-    p = scenarios.add_parser("fusion-cases", help="P-IV cases 1-3: figures like Figs. 3-10 and a table",
-                             description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = scenarios.add_parser(
+        "fusion-cases",
+        help="P-IV cases 1-3: figures like Figs. 3-10 and a table",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     _add_arguments(p)
     p.set_defaults(func=cmd_fusion_cases)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="hdlr-gateway sim scenario fusion-cases", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="hdlr-gateway sim scenario fusion-cases",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     _add_arguments(p)
     return cmd_fusion_cases(p.parse_args(argv))
 

@@ -214,23 +214,16 @@ def parse_cyclictest_histogram(text: str) -> CyclictestResult:
     else:
         max_us = float(max(nonzero))
     if avgs and len(avgs) == nthreads:
-        per_thread_samples = [
-            per_thread_hist[j] + (over_list[j] if j < len(over_list) else 0)
-            for j in range(nthreads)
-        ]
+        per_thread_samples = [per_thread_hist[j] + (over_list[j] if j < len(over_list) else 0) for j in range(nthreads)]
         weight = sum(per_thread_samples)
         if weight:
             avg_us = sum(a * n for a, n in zip(avgs, per_thread_samples)) / weight
         else:
             avg_us = float(sum(avgs)) / len(avgs)
     else:  # estimate from the buckets (overflows counted at the histogram edge)
-        avg_us = (
-            sum(k * v for k, v in counts.items()) + overflows * histogram_max_us
-        ) / samples
+        avg_us = (sum(k * v for k, v in counts.items()) + overflows * histogram_max_us) / samples
 
-    p50, p99, p999 = percentiles_from_histogram(
-        counts, overflows, [50, 99, 99.9], overflow_value=max_us
-    )
+    p50, p99, p999 = percentiles_from_histogram(counts, overflows, [50, 99, 99.9], overflow_value=max_us)
     return CyclictestResult(
         samples=samples,
         p50_us=p50,
@@ -299,10 +292,7 @@ def run_cyclictest_with_reason(
         return None, f"cyclictest could not be started ({exc}): {' '.join(cmd)}"
     stderr = " ".join(proc.stderr.split())[-500:]
     if proc.returncode != 0:
-        return None, (
-            f"cyclictest exited with status {proc.returncode}: {stderr or 'no message'}"
-            f" ({' '.join(cmd)})"
-        )
+        return None, (f"cyclictest exited with status {proc.returncode}: {stderr or 'no message'} ({' '.join(cmd)})")
     try:
         result = parse_cyclictest_histogram(proc.stdout)
     except ValueError as exc:
@@ -320,9 +310,7 @@ def run_cyclictest(
     cpu: int | None = None,
 ) -> CyclictestResult | None:
     """Run cyclictest and parse its histogram; ``None`` (reason logged) on failure."""
-    result, reason = run_cyclictest_with_reason(
-        seconds, interval_us, priority, timeout_margin_s, histogram_max_us, cpu
-    )
+    result, reason = run_cyclictest_with_reason(seconds, interval_us, priority, timeout_margin_s, histogram_max_us, cpu)
     if result is None:
         log.warning("cyclictest: %s", reason)
     return result

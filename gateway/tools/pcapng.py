@@ -12,8 +12,9 @@ The writer produces pcapng with Ethernet/IPv4/UDP framing, for tests and tools.
 from __future__ import annotations
 
 import struct
+from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import BinaryIO, Iterator
+from typing import BinaryIO
 
 PCAPNG_SHB = 0x0A0D0D0A
 BYTE_ORDER_MAGIC = 0x1A2B3C4D
@@ -92,7 +93,7 @@ def _network_layer(link: int, frame: bytes) -> bytes | None:
                 at += 4
                 continue
             break
-        return frame[at + 2:] if ethertype == 0x0800 else None
+        return frame[at + 2 :] if ethertype == 0x0800 else None
     if link in (LINK_RAW, LINK_RAW_ALT, LINK_IPV4):
         return frame
     if link == LINK_NULL:
@@ -177,7 +178,7 @@ def _pcapng_frames(f: BinaryIO) -> Iterator[tuple[int, float | None, bytes]]:
                     break
                 if code == 9 and olen >= 1 and at < len(body):
                     r = body[at]
-                    resolution = 2.0 ** -(r & 0x7F) if r & 0x80 else 10.0 ** -r
+                    resolution = 2.0 ** -(r & 0x7F) if r & 0x80 else 10.0**-r
                 at += (olen + 3) // 4 * 4
             interfaces.append((link, resolution))
         elif block_type in (6, 2):  # enhanced packet / obsolete packet
@@ -192,14 +193,14 @@ def _pcapng_frames(f: BinaryIO) -> Iterator[tuple[int, float | None, bytes]]:
             if iface >= len(interfaces):
                 raise CaptureError(f"pcapng: packet on interface {iface}, only {len(interfaces)} described")
             link, res = interfaces[iface]
-            yield link, ((hi << 32) | lo) * res, body[20:20 + cap]
+            yield link, ((hi << 32) | lo) * res, body[20 : 20 + cap]
         elif block_type == 3:  # simple packet: interface 0, no time
             if not interfaces:
                 raise CaptureError("pcapng: simple packet block before any interface description")
             if len(body) < 4:
                 raise CaptureError("pcapng: short simple packet block")
             orig = struct.unpack_from(endian + "I", body, 0)[0]
-            yield interfaces[0][0], None, body[4:4 + min(orig, len(body) - 4)]
+            yield interfaces[0][0], None, body[4 : 4 + min(orig, len(body) - 4)]
 
 
 def _pcap_frames(f: BinaryIO) -> Iterator[tuple[int, float | None, bytes]]:

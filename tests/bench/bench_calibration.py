@@ -33,12 +33,11 @@ import time
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from core.calibration.dispatch import robot_at_sensor_stamps, run_calibration
 from core.calibration.trajectory import CalibrationResult, PoseTrajectory
 from core.se3 import make_transform, transform_inverse
-from core.calibration.dispatch import robot_at_sensor_stamps, run_calibration
 from gateway.config import default_config_path, load_config
 from sim_drivers.calibration_data import CalibrationDataOptions, simulate_calibration_data
-
 
 PARK_MAX_POSES = 500
 
@@ -48,8 +47,12 @@ def tcp_error(result_X: np.ndarray, result_Z: np.ndarray, B_true: np.ndarray, T_
     dp = np.linalg.norm(T_hat[:, :3, 3] - T_true[:, :3, 3], axis=1)
     dR = np.einsum("nji,njk->nik", T_hat[:, :3, :3], T_true[:, :3, :3])
     ang = np.degrees(np.arccos(np.clip((np.trace(dR, axis1=1, axis2=2) - 1) / 2, -1, 1)))
-    return {"pos_mean_mm": 1e3 * dp.mean(), "pos_max_mm": 1e3 * dp.max(), "rot_mean_deg": ang.mean(),
-            "rot_max_deg": ang.max()}
+    return {
+        "pos_mean_mm": 1e3 * dp.mean(),
+        "pos_max_mm": 1e3 * dp.max(),
+        "rot_mean_deg": ang.mean(),
+        "rot_max_deg": ang.max(),
+    }
 
 
 def _project_rotation(M: np.ndarray) -> np.ndarray:
@@ -66,12 +69,18 @@ def opencv_solvers(A: np.ndarray, B: np.ndarray):
     # OpenCV's robot-world-hand-eye: ^cT_w · ^wT_b = ^cT_g · ^gT_b, i.e. (B⁻¹)(Z⁻¹) = (X⁻¹)(A⁻¹)
     cam_T_world = transform_inverse(B)
     gripper_T_base = transform_inverse(A)
-    for name, flag in (("opencv SHAH", cv2.CALIB_ROBOT_WORLD_HAND_EYE_SHAH),
-                       ("opencv LI", cv2.CALIB_ROBOT_WORLD_HAND_EYE_LI)):
+    for name, flag in (
+        ("opencv SHAH", cv2.CALIB_ROBOT_WORLD_HAND_EYE_SHAH),
+        ("opencv LI", cv2.CALIB_ROBOT_WORLD_HAND_EYE_LI),
+    ):
         t0 = time.perf_counter()
         R_wb, t_wb, R_cg, t_cg = cv2.calibrateRobotWorldHandEye(
-            list(cam_T_world[:, :3, :3]), list(cam_T_world[:, :3, 3:4]),
-            list(gripper_T_base[:, :3, :3]), list(gripper_T_base[:, :3, 3:4]), method=flag)
+            list(cam_T_world[:, :3, :3]),
+            list(cam_T_world[:, :3, 3:4]),
+            list(gripper_T_base[:, :3, :3]),
+            list(gripper_T_base[:, :3, 3:4]),
+            method=flag,
+        )
         seconds = time.perf_counter() - t0
         Z = transform_inverse(make_transform(np.asarray(R_wb), np.asarray(t_wb).reshape(3)))
         X = transform_inverse(make_transform(np.asarray(R_cg), np.asarray(t_cg).reshape(3)))
@@ -81,9 +90,13 @@ def opencv_solvers(A: np.ndarray, B: np.ndarray):
     step = max(1, int(np.ceil(len(A) / PARK_MAX_POSES)))
     A_park, cam_park = A[::step], cam_T_world[::step]
     t0 = time.perf_counter()
-    R_cg, t_cg = cv2.calibrateHandEye(list(A_park[:, :3, :3]), list(A_park[:, :3, 3:4]),
-                                      list(cam_park[:, :3, :3]), list(cam_park[:, :3, 3:4]),
-                                      method=cv2.CALIB_HAND_EYE_PARK)
+    R_cg, t_cg = cv2.calibrateHandEye(
+        list(A_park[:, :3, :3]),
+        list(A_park[:, :3, 3:4]),
+        list(cam_park[:, :3, :3]),
+        list(cam_park[:, :3, 3:4]),
+        method=cv2.CALIB_HAND_EYE_PARK,
+    )
     X = make_transform(np.asarray(R_cg), np.asarray(t_cg).reshape(3))  # cam2gripper = T_tcp_sensor
     Zs = A @ X @ transform_inverse(B)
     Z = make_transform(_project_rotation(Zs[:, :3, :3].sum(axis=0)), Zs[:, :3, 3].mean(axis=0))
@@ -97,15 +110,26 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--sensor", choices=("camera", "rigid_body"), default="camera")
     ap.add_argument("--time-offset-s", type=float, default=0.0)
-    ap.add_argument("--methods", default="robust+deflection,robust,hmm,hmm+correspondence,cpd,lsq,icp,opencv",
-                    help="comma-separated subset")
+    ap.add_argument(
+        "--methods",
+        default="robust+deflection,robust,hmm,hmm+correspondence,cpd,lsq,icp,opencv",
+        help="comma-separated subset",
+    )
     args = ap.parse_args()
     wanted = set(args.methods.split(","))
 
     cfg = load_config(default_config_path())
     chain = cfg.kinematics.chain()
-    opts = CalibrationDataOptions(poses=args.poses, rate_hz=30.0, position_noise_m=0.01, orientation_noise_deg=0.5,
-                                  outliers=0.03, time_offset_s=args.time_offset_s, bending=True, seed=args.seed)
+    opts = CalibrationDataOptions(
+        poses=args.poses,
+        rate_hz=30.0,
+        position_noise_m=0.01,
+        orientation_noise_deg=0.5,
+        outliers=0.03,
+        time_offset_s=args.time_offset_s,
+        bending=True,
+        seed=args.seed,
+    )
     t0 = time.perf_counter()
     d = simulate_calibration_data(chain, cfg.sim.plant, cfg.sim.T_base_vo.matrix(), cfg.sim.T_base_mocap.matrix(), opts)
     sim_s = time.perf_counter() - t0
@@ -125,11 +149,16 @@ def main() -> None:
     # CLI does from the config): the drawings' rotation, rounded to whole degrees, no lever arm.
     X_true = np.asarray(d.truth["T_tcp_cam" if args.sensor == "camera" else "T_tcp_rb"])
     nominal = np.eye(4)
-    nominal[:3, :3] = Rotation.from_euler("xyz", np.round(Rotation.from_matrix(X_true[:3, :3]).as_euler(
-        "xyz", degrees=True)), degrees=True).as_matrix()
+    nominal[:3, :3] = Rotation.from_euler(
+        "xyz", np.round(Rotation.from_matrix(X_true[:3, :3]).as_euler("xyz", degrees=True)), degrees=True
+    ).as_matrix()
     runs = {
-        "robust+deflection": dict(method="robust", estimate_delay=args.time_offset_s != 0.0, deflection=deflection,
-                                  joints=(d.t_robot, d.q_robot)),
+        "robust+deflection": dict(
+            method="robust",
+            estimate_delay=args.time_offset_s != 0.0,
+            deflection=deflection,
+            joints=(d.t_robot, d.q_robot),
+        ),
         "robust": dict(method="robust", estimate_delay=args.time_offset_s != 0.0),
         "hmm": dict(method="hmm", mount_guess=nominal),
         "hmm+correspondence": dict(method="hmm", correspondence=True, mount_guess=nominal),
@@ -156,8 +185,14 @@ def main() -> None:
             rows.append((label, None, time.perf_counter() - t0, f"{type(exc).__name__}: {exc}"[:80]))
             continue
         seconds = time.perf_counter() - t0
-        rows.append((label, tcp_error(res.T_tcp_sensor, res.T_base_world, B_true, T_true), seconds,
-                     f"δ̂ {1e3 * res.time_offset_s:.1f} ms" + (f", p̂ {res.deflection}" if res.deflection else "")))
+        rows.append(
+            (
+                label,
+                tcp_error(res.T_tcp_sensor, res.T_base_world, B_true, T_true),
+                seconds,
+                f"δ̂ {1e3 * res.time_offset_s:.1f} ms" + (f", p̂ {res.deflection}" if res.deflection else ""),
+            )
+        )
     if "opencv" in wanted:
         paired_robot, paired_sensor = robot_at_sensor_stamps(robot, sensor)
         keep = np.isin(d.t_sensor, paired_sensor.t)
@@ -165,20 +200,29 @@ def main() -> None:
             rows.append((name, tcp_error(X, Z, B_true[keep], T_true[keep]), seconds, ""))
 
     shah = next((r[1] for r in rows if r[0] == "opencv SHAH" and r[1] is not None), None)
-    print(f"# calibration benchmark: {args.poses} {args.sensor} poses at 30 Hz, 10 mm / 0.5° noise, 3 % outliers, "
-          f"bending on, δ = {1e3 * args.time_offset_s:.0f} ms; truth: deflection p = "
-          f"{d.truth['deflection_parameters']}")
-    print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, python {platform.python_version()}; "
-          f"simulating the data set took {sim_s:.1f} s\n")
-    print("| method | pos mean [mm] | pos max [mm] | rot mean [deg] | rot max [deg] | wall [s] | Shah / method (pos mean) | notes |")
+    print(
+        f"# calibration benchmark: {args.poses} {args.sensor} poses at 30 Hz, 10 mm / 0.5° noise, 3 % outliers, "
+        f"bending on, δ = {1e3 * args.time_offset_s:.0f} ms; truth: deflection p = "
+        f"{d.truth['deflection_parameters']}"
+    )
+    print(
+        f"# {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, python {platform.python_version()}; "
+        f"simulating the data set took {sim_s:.1f} s\n"
+    )
+    print(
+        "| method | pos mean [mm] | pos max [mm] | rot mean [deg] | rot max [deg] | wall [s] "
+        "| Shah / method (pos mean) | notes |"
+    )
     print("|---|---:|---:|---:|---:|---:|---:|---|")
     for label, err, seconds, note in rows:
         if err is None:
             print(f"| {label} | – | – | – | – | {seconds:.2f} | – | failed: {note} |")
             continue
         ratio = f"{shah['pos_mean_mm'] / err['pos_mean_mm']:.1f}×" if shah else "–"
-        print(f"| {label} | {err['pos_mean_mm']:.2f} | {err['pos_max_mm']:.2f} | {err['rot_mean_deg']:.3f} | "
-              f"{err['rot_max_deg']:.3f} | {seconds:.2f} | {ratio} | {note} |")
+        print(
+            f"| {label} | {err['pos_mean_mm']:.2f} | {err['pos_max_mm']:.2f} | {err['rot_mean_deg']:.3f} | "
+            f"{err['rot_max_deg']:.3f} | {seconds:.2f} | {ratio} | {note} |"
+        )
 
 
 if __name__ == "__main__":

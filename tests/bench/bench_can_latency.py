@@ -33,6 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # tests/ (can_sim_
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # the repository
 
 from can_sim_helper import CanSimProcess  # noqa: E402
+
 from drivers.base import DriverContext  # noqa: E402
 from drivers.canopen_encoders import CanopenEncoders  # noqa: E402
 from gateway.ipc.links import SlotWriter  # noqa: E402
@@ -64,25 +65,33 @@ class TimedWriter:
 def stats_us(lat_ns: np.ndarray) -> str:
     us = lat_ns / 1e3
     p = np.percentile(us, [50, 90, 99, 99.9])
-    return (f"p50 {p[0]:7.0f}  p90 {p[1]:7.0f}  p99 {p[2]:7.0f}  p99.9 {p[3]:7.0f}  max {us.max():7.0f} us"
-            f"  (n={len(us)})")
+    return (
+        f"p50 {p[0]:7.0f}  p90 {p[1]:7.0f}  p99 {p[2]:7.0f}  p99.9 {p[3]:7.0f}  max {us.max():7.0f} us  (n={len(us)})"
+    )
 
 
 def pdos_sent(sim: CanSimProcess) -> int:
     return sum(n["pdos"] for n in sim.status()["nodes"].values())
 
 
-async def run_driver(sim: CanSimProcess, n_nodes: int, names: list[str], event_ms: int, seconds: float,
-                     t0_ns: int, warmup_s: float) -> tuple[np.ndarray, dict, float]:
+async def run_driver(
+    sim: CanSimProcess, n_nodes: int, names: list[str], event_ms: int, seconds: float, t0_ns: int, warmup_s: float
+) -> tuple[np.ndarray, dict, float]:
     port = sim.port
     layout = SegmentLayout()
     layout.add_slot("joints", joints_dtype(n_nodes))
     seg = SharedSegment(layout, create=True)
     writer = TimedWriter(seg.slot("joints"), int((seconds + warmup_s + 2) * n_nodes * 1000 / event_ms * 1.5))
-    cfg = CanopenEncoders.Config.model_validate({
-        "type": "canopen_encoders", "bus": {"interface": "socketcand", "port": port},
-        "nodes": [{"joint": j, "node_id": i + 1} | SCALING for i, j in enumerate(names)],
-        "tpdo": {"event_timer_ms": event_ms, "speed": "off"}, "heartbeat_ms": 100, "pdo_timeout_ms": 50})
+    cfg = CanopenEncoders.Config.model_validate(
+        {
+            "type": "canopen_encoders",
+            "bus": {"interface": "socketcand", "port": port},
+            "nodes": [{"joint": j, "node_id": i + 1} | SCALING for i, j in enumerate(names)],
+            "tpdo": {"event_timer_ms": event_ms, "speed": "off"},
+            "heartbeat_ms": 100,
+            "pdo_timeout_ms": 50,
+        }
+    )
     drv = CanopenEncoders(cfg, DriverContext(name="encoders", output=writer, joint_names=tuple(names)))
     try:
         await drv.start()
@@ -97,8 +106,17 @@ async def run_driver(sim: CanSimProcess, n_nodes: int, names: list[str], event_m
         seg.unlink()
     t_sample = t0_ns + writer.newest[i0:i1] * 1e9  # metres of the 1 m/s ramp -> ns after t0
     lat = writer.t_write[i0:i1] - t_sample
-    return lat[np.isfinite(lat)], {"writes": i1 - i0, "sent": s1 - s0, "state": health.state.name,
-                                   "detail": health.detail, "counters": health.counters}, cpu
+    return (
+        lat[np.isfinite(lat)],
+        {
+            "writes": i1 - i0,
+            "sent": s1 - s0,
+            "state": health.state.name,
+            "detail": health.detail,
+            "counters": health.counters,
+        },
+        cpu,
+    )
 
 
 def run_baseline(sim: CanSimProcess, n_nodes: int, seconds: float, t0_ns: int) -> tuple[np.ndarray, float, int]:
@@ -135,31 +153,46 @@ def main() -> None:
     names = [f"j{k + 1}" for k in range(args.nodes)]
     t0_ns = time.monotonic_ns()
     spec = {"kind": "ramp", "t0_s": t0_ns / 1e9, "rate": 1.0, "n": args.nodes}
-    sim = CanSimProcess({"port": 0, "nodes": [{"joint": j, "node_id": i + 1, "speed": False} | SCALING
-                                              for i, j in enumerate(names)]}, names, spec).start()
+    sim = CanSimProcess(
+        {"port": 0, "nodes": [{"joint": j, "node_id": i + 1, "speed": False} | SCALING for i, j in enumerate(names)]},
+        names,
+        spec,
+    ).start()
     try:
-        lat_drv, info, cpu_drv = asyncio.run(run_driver(sim, args.nodes, names, args.event_timer_ms,
-                                                        args.seconds, t0_ns, warmup_s=1.0))
+        lat_drv, info, cpu_drv = asyncio.run(
+            run_driver(sim, args.nodes, names, args.event_timer_ms, args.seconds, t0_ns, warmup_s=1.0)
+        )
         lat_base, cpu_base, sent_base = run_baseline(sim, args.nodes, args.seconds, t0_ns)
         hub = sim.status()["hub"]
     finally:
         sim.stop()
     expected = args.nodes * 1000 / args.event_timer_ms
-    print(f"python {platform.python_version()}, python-can {can.__version__}, {platform.machine()}, "
-          f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f}; {args.nodes} nodes x "
-          f"{1000 / args.event_timer_ms:.0f} Hz event timer over socketcand 127.0.0.1, {args.seconds:.0f} s each")
+    print(
+        f"python {platform.python_version()}, python-can {can.__version__}, {platform.machine()}, "
+        f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f}; {args.nodes} nodes x "
+        f"{1000 / args.event_timer_ms:.0f} Hz event timer over socketcand 127.0.0.1, {args.seconds:.0f} s each"
+    )
     print(f"baseline: python-can socketcand client, decode only   {stats_us(lat_base)}")
-    print(f"          received {len(lat_base) / args.seconds:7.0f} PDO/s; the nodes sent {sent_base / args.seconds:.0f}"
-          f" PDO/s ({expected:.0f} nominal); receiving process CPU {100 * cpu_base:.0f} %")
+    print(
+        f"          received {len(lat_base) / args.seconds:7.0f} PDO/s; the nodes sent {sent_base / args.seconds:.0f}"
+        f" PDO/s ({expected:.0f} nominal); receiving process CPU {100 * cpu_base:.0f} %"
+    )
     print(f"driver:   node sample -> joints mailbox write        {stats_us(lat_drv)}")
-    print(f"          {info['writes'] / args.seconds:7.0f} writes/s (one per PDO); the nodes sent "
-          f"{info['sent'] / args.seconds:.0f} PDO/s; driver process CPU "
-          f"{100 * cpu_drv:.0f} %; health {info['state']}: {info['detail']}")
+    print(
+        f"          {info['writes'] / args.seconds:7.0f} writes/s (one per PDO); the nodes sent "
+        f"{info['sent'] / args.seconds:.0f} PDO/s; driver process CPU "
+        f"{100 * cpu_drv:.0f} %; health {info['state']}: {info['detail']}"
+    )
     c = info["counters"]
-    print(f"          counters: pdo_timeouts {c.get('pdo_timeouts')}, late_frames {c.get('late_frames')}, "
-          f"bad_frames {c.get('bad_frames')}; hub: {hub['frames']} frames, {hub['overruns']} overruns")
-    print(f"driver overhead over the baseline: p50 {np.percentile(lat_drv, 50) / 1e3 - np.percentile(lat_base, 50) / 1e3:+.0f} us, "
-          f"p99 {np.percentile(lat_drv, 99) / 1e3 - np.percentile(lat_base, 99) / 1e3:+.0f} us")
+    print(
+        f"          counters: pdo_timeouts {c.get('pdo_timeouts')}, late_frames {c.get('late_frames')}, "
+        f"bad_frames {c.get('bad_frames')}; hub: {hub['frames']} frames, {hub['overruns']} overruns"
+    )
+    print(
+        "driver overhead over the baseline: "
+        f"p50 {np.percentile(lat_drv, 50) / 1e3 - np.percentile(lat_base, 50) / 1e3:+.0f} us, "
+        f"p99 {np.percentile(lat_drv, 99) / 1e3 - np.percentile(lat_base, 99) / 1e3:+.0f} us"
+    )
 
 
 if __name__ == "__main__":

@@ -58,8 +58,10 @@ class Case:
     def __init__(self, mode: str, n: int, N_max: int, inputs) -> None:
         self.poses, self.stamps = inputs
         self.n = n
-        self.f = PoseFusion(FusionParams(orientation=mode, N_min=min(200, N_max), N_max=N_max),
-                            [FusionSource(f"s{i}", 0.03) for i in range(n)])
+        self.f = PoseFusion(
+            FusionParams(orientation=mode, N_min=min(200, N_max), N_max=N_max),
+            [FusionSource(f"s{i}", 0.03) for i in range(n)],
+        )
         self.k = 0
         self.avail, self.st, self.ps = [True] * n, [0] * n, [None] * n
         self.samples: list[np.ndarray] = []
@@ -140,22 +142,28 @@ def main() -> None:
     args = ap.parse_args()
     Ns = [int(x) for x in args.N.split(",")]
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    print(f"python {platform.python_version()}, numpy {np.__version__}, {platform.machine()}, "
-          f"{os.cpu_count()} CPUs, load average {load:.2f}; {args.ticks} ticks measured per case, gc off")
+    print(
+        f"python {platform.python_version()}, numpy {np.__version__}, {platform.machine()}, "
+        f"{os.cpu_count()} CPUs, load average {load:.2f}; {args.ticks} ticks measured per case, gc off"
+    )
     fk = pct(baseline_fk(args.ticks))
     print(f"baseline: DHChain.forward, 6 joints          p50 {fk[0]:6.1f}  p99 {fk[1]:6.1f}  p99.9 {fk[2]:6.1f} µs")
     for n in (2, 4):
         inputs = make_inputs(n, 2 * max(Ns) + 2000 + args.ticks)
         lp = pct(baseline_loop(n, args.ticks, inputs))
-        print(f"baseline: the input loop alone, n = {n}         p50 {lp[0]:6.1f}  p99 {lp[1]:6.1f}  p99.9 {lp[2]:6.1f} µs")
+        print(
+            f"baseline: the input loop alone, n = {n}         p50 {lp[0]:6.1f}  p99 {lp[1]:6.1f}  p99.9 {lp[2]:6.1f} µs"
+        )
         for mode in args.modes.split(","):
             res = bench_all(mode, n, Ns, args.ticks, inputs)
             ref = pct(res[Ns[0]])
             for N_max in Ns:
                 c = pct(res[N_max])
-                print(f"fusion {mode:5s} n = {n}  N_max = {N_max:4d}        p50 {c[0]:6.1f}  p99 {c[1]:6.1f}  "
-                      f"p99.9 {c[2]:6.1f} µs   vs N_max={Ns[0]}: p50 x{c[0] / ref[0]:.2f}, p99 x{c[1] / ref[1]:.2f}; "
-                      f"p99 = {c[1] / fk[1]:.2f} x FK p99")
+                print(
+                    f"fusion {mode:5s} n = {n}  N_max = {N_max:4d}        p50 {c[0]:6.1f}  p99 {c[1]:6.1f}  "
+                    f"p99.9 {c[2]:6.1f} µs   vs N_max={Ns[0]}: p50 x{c[0] / ref[0]:.2f}, p99 x{c[1] / ref[1]:.2f}; "
+                    f"p99 = {c[1] / fk[1]:.2f} x FK p99"
+                )
 
 
 if __name__ == "__main__":

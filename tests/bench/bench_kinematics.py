@@ -21,14 +21,16 @@ PI = math.pi
 
 
 def hiab_chain() -> DHChain:
-    return DHChain([
-        DHJoint("rotation", alpha=PI / 2, a=0.2, d=1.0),
-        DHJoint("lift", a=2.5),
-        DHJoint("tilt", alpha=PI / 2, a=0.3, d=2.0, offset=PI / 2),
-        DHJoint("wrist1", alpha=PI / 2, d=0.2),
-        DHJoint("wrist2", alpha=-PI / 2),
-        DHJoint("wrist3", d=0.15),
-    ])
+    return DHChain(
+        [
+            DHJoint("rotation", alpha=PI / 2, a=0.2, d=1.0),
+            DHJoint("lift", a=2.5),
+            DHJoint("tilt", alpha=PI / 2, a=0.3, d=2.0, offset=PI / 2),
+            DHJoint("wrist1", alpha=PI / 2, d=0.2),
+            DHJoint("wrist2", alpha=-PI / 2),
+            DHJoint("wrist3", d=0.15),
+        ]
+    )
 
 
 def us_per_call(fn, number: int, repeat: int = 7) -> float:
@@ -47,20 +49,17 @@ def main() -> None:
         return A0 @ A1 @ A2 @ A3 @ A4 @ A5
 
     n = 20000
-    print(f"python {platform.python_version()}, numpy {np.__version__}, "
-          f"{platform.machine()}; best of 7 x {n} calls")
+    print(f"python {platform.python_version()}, numpy {np.__version__}, {platform.machine()}; best of 7 x {n} calls")
     t_base = us_per_call(baseline, n)
     t_fwd = us_per_call(lambda: chain.forward(q), n)
     print(f"baseline: numpy product of six 4x4 matrices   {t_base:7.2f} us/call")
-    print(f"DHChain.forward(q), 6 joints, q ndarray (6,)  {t_fwd:7.2f} us/call "
-          f"({t_fwd / t_base:.2f} x baseline)")
+    print(f"DHChain.forward(q), 6 joints, q ndarray (6,)  {t_fwd:7.2f} us/call ({t_fwd / t_base:.2f} x baseline)")
     ql = q.tolist()
-    print(f"DHChain.forward(q), q as a list               "
-          f"{us_per_call(lambda: chain.forward(ql), n):7.2f} us/call")
-    print(f"DHChain.jacobian(q), single pose              "
-          f"{us_per_call(lambda: chain.jacobian(q), n // 4):7.2f} us/call")
-    print(f"DHChain.frames(q), single pose                "
-          f"{us_per_call(lambda: chain.frames(q), n // 4):7.2f} us/call")
+    print(f"DHChain.forward(q), q as a list               {us_per_call(lambda: chain.forward(ql), n):7.2f} us/call")
+    print(
+        f"DHChain.jacobian(q), single pose              {us_per_call(lambda: chain.jacobian(q), n // 4):7.2f} us/call"
+    )
+    print(f"DHChain.frames(q), single pose                {us_per_call(lambda: chain.frames(q), n // 4):7.2f} us/call")
     qb = rng.uniform(-1.0, 1.0, (1000, 6))
     t_batch = us_per_call(lambda: chain.forward(qb), 20, repeat=5)
     print(f"DHChain.forward(q (1000, 6)) batch            {t_batch / 1000:7.2f} us/pose")

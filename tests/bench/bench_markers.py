@@ -119,29 +119,39 @@ def main() -> None:
                 errors[m]["raw_average"].append(np.linalg.norm(last_raw[m][:3, 3] - T_true[:3, 3]))
 
     n_frames = args.poses * args.frames
-    print(f"# ArUco marker position error at {DEPTH_M:g} m, {WIDTH}x{HEIGHT}, fx {args.fx:g} px, "
-          f"{SIZE_M * 100:g} cm marker ({args.fx * SIZE_M / DEPTH_M:.0f} px), {args.frames}-frame average")
-    print(f"{args.poses} random poses (tilt <= {args.max_tilt_deg:g} deg, any spin), noise sigma {args.noise:g} "
-          f"grey levels, blur sigma {args.blur_px:g} px, jitter {args.jitter_mm:g} mm / {args.jitter_deg:g} deg "
-          f"per axis per frame, seed {args.seed}; "
-          f"{platform.processor() or platform.machine()}, OpenCV {cv2.__version__}, 1 thread; "
-          f"render {render_s / n_frames * 1e3:.1f} ms/frame\n")
-    print("| refinement | detected | ambiguous | full windows | single frame mean / p95 (mm) "
-          "| 10-frame mean (mm) | p95 (mm) | max (mm) | OpenCV corners uncorrected: mean / p95 (mm) | detect ms/frame "
-          f"| p95 <= {TARGET_MM:g} mm |")
+    print(
+        f"# ArUco marker position error at {DEPTH_M:g} m, {WIDTH}x{HEIGHT}, fx {args.fx:g} px, "
+        f"{SIZE_M * 100:g} cm marker ({args.fx * SIZE_M / DEPTH_M:.0f} px), {args.frames}-frame average"
+    )
+    print(
+        f"{args.poses} random poses (tilt <= {args.max_tilt_deg:g} deg, any spin), noise sigma {args.noise:g} "
+        f"grey levels, blur sigma {args.blur_px:g} px, jitter {args.jitter_mm:g} mm / {args.jitter_deg:g} deg "
+        f"per axis per frame, seed {args.seed}; "
+        f"{platform.processor() or platform.machine()}, OpenCV {cv2.__version__}, 1 thread; "
+        f"render {render_s / n_frames * 1e3:.1f} ms/frame\n"
+    )
+    print(
+        "| refinement | detected | ambiguous | full windows | single frame mean / p95 (mm) "
+        "| 10-frame mean (mm) | p95 (mm) | max (mm) | OpenCV corners uncorrected: mean / p95 (mm) | detect ms/frame "
+        f"| p95 <= {TARGET_MM:g} mm |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for m in methods:
         single = np.array(errors[m]["single"]) * 1e3
         average = np.array(errors[m]["average"]) * 1e3
         raw = np.array(errors[m]["raw_average"]) * 1e3
+
         def stat(a, q):
             return f"{np.percentile(a, q):.2f}" if a.size else "-"
+
         mean = lambda a: f"{a.mean():.2f}" if a.size else "-"  # noqa: E731
         ok = average.size == args.poses and np.percentile(average, 95) <= TARGET_MM
-        print(f"| {m} | {detected[m] / n_frames:.1%} | {ambiguous[m] / max(detected[m], 1):.1%} "
-              f"| {full_windows[m]}/{args.poses} | {mean(single)} / {stat(single, 95)} | {mean(average)} "
-              f"| {stat(average, 95)} | {f'{average.max():.2f}' if average.size else '-'} "
-              f"| {mean(raw)} / {stat(raw, 95)} | {detect_s[m] / n_frames * 1e3:.1f} | {'yes' if ok else 'no'} |")
+        print(
+            f"| {m} | {detected[m] / n_frames:.1%} | {ambiguous[m] / max(detected[m], 1):.1%} "
+            f"| {full_windows[m]}/{args.poses} | {mean(single)} / {stat(single, 95)} | {mean(average)} "
+            f"| {stat(average, 95)} | {f'{average.max():.2f}' if average.size else '-'} "
+            f"| {mean(raw)} / {stat(raw, 95)} | {detect_s[m] / n_frames * 1e3:.1f} | {'yes' if ok else 'no'} |"
+        )
 
 
 if __name__ == "__main__":

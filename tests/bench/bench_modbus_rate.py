@@ -27,8 +27,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # tests/: valve
 
 
 def block(port: int, rate_hz: float) -> dict:
-    return {"type": "modbus_valves", "host": "127.0.0.1", "port": port, "rate_hz": rate_hz,
-            "request_timeout_ms": 50, "channels": [{"address": 2 + i} for i in range(6)]}
+    return {
+        "type": "modbus_valves",
+        "host": "127.0.0.1",
+        "port": port,
+        "rate_hz": rate_hz,
+        "request_timeout_ms": 50,
+        "channels": [{"address": 2 + i} for i in range(6)],
+    }
 
 
 async def baseline(port: int, seconds: float) -> tuple[float, list[float]]:
@@ -54,9 +60,9 @@ async def baseline(port: int, seconds: float) -> tuple[float, list[float]]:
 
 async def sink_rate(port: int, rate_hz: float, seconds: float, device) -> tuple[float, float, int]:
     import numpy as np
+    from valve_rig import FakeCore
 
     from drivers.modbus_valves import ModbusValves, ModbusValvesConfig
-    from valve_rig import FakeCore
 
     core = FakeCore()
     core.command(np.full(6, 0.3), enabled=True)
@@ -90,20 +96,25 @@ def main() -> None:
     rates = [float(r) for r in args.rates.split(",") if r]
 
     import pymodbus
-
     from valve_rig import DeviceProcess
 
-    print(f"python {platform.python_version()}, pymodbus {pymodbus.__version__}, {os.cpu_count()} CPUs, "
-          f"load average {os.getloadavg()[0]:.2f}")
+    print(
+        f"python {platform.python_version()}, pymodbus {pymodbus.__version__}, {os.cpu_count()} CPUs, "
+        f"load average {os.getloadavg()[0]:.2f}"
+    )
     with DeviceProcess("modbus", block(1502, 200), {"watchdog_timeout_ms": 100}, port=0) as device:
         rate, rtt = asyncio.run(baseline(device.port, args.seconds))
-        print(f"baseline: bare pymodbus client, write 8 + read 3 registers back to back: {rate:8.0f} cycles/s, "
-              f"round trip p50 {pct(rtt, 50) * 1e3:.2f} ms, p99 {pct(rtt, 99) * 1e3:.2f} ms, "
-              f"max {max(rtt) * 1e3:.2f} ms ({len(rtt)} cycles)")
+        print(
+            f"baseline: bare pymodbus client, write 8 + read 3 registers back to back: {rate:8.0f} cycles/s, "
+            f"round trip p50 {pct(rtt, 50) * 1e3:.2f} ms, p99 {pct(rtt, 99) * 1e3:.2f} ms, "
+            f"max {max(rtt) * 1e3:.2f} ms ({len(rtt)} cycles)"
+        )
         for r in rates:
             achieved, accepted, errors = asyncio.run(sink_rate(device.port, r, args.seconds, device))
-            print(f"modbus_valves rate_hz {r:6.0f}: {achieved:8.1f} cycles/s written, "
-                  f"{accepted:8.1f} writes/s accepted by the controller, {errors} errors")
+            print(
+                f"modbus_valves rate_hz {r:6.0f}: {achieved:8.1f} cycles/s written, "
+                f"{accepted:8.1f} writes/s accepted by the controller, {errors} errors"
+            )
 
 
 if __name__ == "__main__":

@@ -41,13 +41,14 @@ def main(argv: list[str] | None = None) -> int:
     fx = ZED_FX_AT_672 * args.width / 672.0
     texel = min(0.02, max(0.002, WALL_DISTANCE_M / fx / 2.0))
     t0 = time.perf_counter()
-    scene = Scene.facing_camera(motion(0.0), texel_m=texel, T_tcp_cam=motion.params.T_tcp_cam,
-                                T_tcp_tool=motion.params.T_tcp_tool)
+    scene = Scene.facing_camera(
+        motion(0.0), texel_m=texel, T_tcp_cam=motion.params.T_tcp_cam, T_tcp_tool=motion.params.T_tcp_tool
+    )
     t_scene = time.perf_counter() - t0
     calib = StereoCalibration.ideal(args.width, args.height, fx, 0.12)
     renderer = StereoRenderer(scene, calib, effects=preset(args.preset)["effects"])
     poses = [motion(i / 30.0) for i in range(args.frames)]
-    renderer.render(poses[0], 0.0)                         # warm-up (allocations, caches)
+    renderer.render(poses[0], 0.0)  # warm-up (allocations, caches)
     times = []
     for i, T in enumerate(poses):
         t0 = time.perf_counter()
@@ -73,16 +74,24 @@ def main(argv: list[str] | None = None) -> int:
     first_left, _ = renderer.render(poses[0], 0.0)
     n_fast = len(cv2.FastFeatureDetector_create(threshold=20).detect(first_left))
     n_orb = len(cv2.ORB_create(nfeatures=3000).detect(first_left))
-    print(f"stereo render {args.width}x{args.height}, preset {args.preset}, OpenCV threads {args.threads}, "
-          f"{args.frames} pairs along the crane motion")
-    print(f"  scene build: {t_scene:.2f} s ({scene.texture_shape[1]}x{scene.texture_shape[0]} texels of {texel*1e3:.1f} mm)")
-    print(f"  per pair: median {np.median(ms):.2f} ms, p90 {np.percentile(ms, 90):.2f} ms, max {ms.max():.2f} ms, "
-          f"min {ms.min():.2f} ms (the least disturbed by other load) -> {1e3 / np.median(ms):.0f} pairs/s")
-    print(f"  baseline (2 plain remaps of the texture, same run): median {base_ms:.2f} ms, min {base_min_ms:.2f} ms "
-          f"-> the full render costs {np.median(ms) / base_ms:.1f}x the baseline (median), "
-          f"{ms.min() / base_min_ms:.1f}x (min)")
-    print(f"  target: <= 10 ms per pair; load average during the run {os.getloadavg()[0]:.2f} on "
-          f"{os.cpu_count()} CPUs")
+    print(
+        f"stereo render {args.width}x{args.height}, preset {args.preset}, OpenCV threads {args.threads}, "
+        f"{args.frames} pairs along the crane motion"
+    )
+    print(
+        f"  scene build: {t_scene:.2f} s "
+        f"({scene.texture_shape[1]}x{scene.texture_shape[0]} texels of {texel * 1e3:.1f} mm)"
+    )
+    print(
+        f"  per pair: median {np.median(ms):.2f} ms, p90 {np.percentile(ms, 90):.2f} ms, max {ms.max():.2f} ms, "
+        f"min {ms.min():.2f} ms (the least disturbed by other load) -> {1e3 / np.median(ms):.0f} pairs/s"
+    )
+    print(
+        f"  baseline (2 plain remaps of the texture, same run): median {base_ms:.2f} ms, min {base_min_ms:.2f} ms "
+        f"-> the full render costs {np.median(ms) / base_ms:.1f}x the baseline (median), "
+        f"{ms.min() / base_min_ms:.1f}x (min)"
+    )
+    print(f"  target: <= 10 ms per pair; load average during the run {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
     print(f"  first frame corners: FAST(20) {n_fast}, ORB {n_orb}")
     return 0
 

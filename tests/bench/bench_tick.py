@@ -17,9 +17,9 @@ import numpy as np
 
 from core.se3 import pose_from_transform, transform_inverse
 from gateway.config import default_config_path, load_config
-from gateway.runtime.core_process import CoreLoop
 from gateway.ipc.mailbox import SharedSegment
 from gateway.ipc.records import layout_for
+from gateway.runtime.core_process import CoreLoop
 
 
 def main() -> None:

@@ -79,8 +79,10 @@ def _ensure_vocabulary(work: Path, images: int) -> Path:
     t0 = time.perf_counter()
     desc, index = extract_orb_descriptors(lefts, n_features=1000)
     save_vocabulary(train_vocabulary(desc, index, k=10, levels=4), voc)
-    print(f"trained {voc} from {len(lefts)} images ({len(desc)} descriptors) in {time.perf_counter() - t0:.0f} s",
-          file=sys.stderr)
+    print(
+        f"trained {voc} from {len(lefts)} images ({len(desc)} descriptors) in {time.perf_counter() - t0:.0f} s",
+        file=sys.stderr,
+    )
     return voc
 
 
@@ -123,7 +125,7 @@ def _metrics(poses, truth: np.ndarray) -> dict:
     R, t = fit_rigid(est, gt)
     ate = float(np.sqrt(np.mean(np.sum((est @ R.T + t - gt) ** 2, axis=1))))
     last = int(np.nonzero(ok)[0][-1])
-    travelled = float(np.sum(np.linalg.norm(np.diff(truth[:last + 1], axis=0), axis=1)))
+    travelled = float(np.sum(np.linalg.norm(np.diff(truth[: last + 1], axis=0), axis=1)))
     drift = float(np.linalg.norm(est[-1] - gt[-1]) / travelled)
     return {"tracked": int(ok.sum()), "lost": int((~ok).sum()), "ate": ate, "drift": drift, "travelled": travelled}
 
@@ -153,10 +155,14 @@ def main(argv: list[str] | None = None) -> int:
             cv2.setNumThreads(1)
             vo = OpenCvStereoVO(K, b, w, h, static_mask=mask)
             poses, times, states, cpu = _run(vo, frames, None)
-            rows[("opencv", label)] = dict(_metrics(poses, truth), p50=np.median(times),
-                                           p95=np.percentile(times, 95), cpu=cpu,
-                                           extra=f"{vo.n_relocalisations} relocalisations, {vo.n_reanchors} "
-                                                 f"re-anchors, {len(vo.keyframes)} keyframes")
+            rows[("opencv", label)] = dict(
+                _metrics(poses, truth),
+                p50=np.median(times),
+                p95=np.percentile(times, 95),
+                cpu=cpu,
+                extra=f"{vo.n_relocalisations} relocalisations, {vo.n_reanchors} "
+                f"re-anchors, {len(vo.keyframes)} keyframes",
+            )
         if "orbslam3" in args.backends:
             from drivers.vo_orbslam3 import Orbslam3VO
 
@@ -165,26 +171,38 @@ def main(argv: list[str] | None = None) -> int:
                 poses, times, states, cpu = _run(vo, frames, vo.worker_pid)
             finally:
                 vo.close()
-            rows[("orbslam3", label)] = dict(_metrics(poses, truth), p50=np.median(times),
-                                             p95=np.percentile(times, 95), cpu=cpu,
-                                             extra=f"{vo.restarts} worker restarts")
-    print(f"\nVO on {args.frames} frames, preset hard, {w}x{h} @ 30 Hz "
-          f"(path {next(iter(rows.values()))['travelled']:.2f} m; load average {os.getloadavg()[0]:.1f} "
-          f"on {os.cpu_count()} CPUs)\n")
-    print("| backend | tool marker | tracked | lost | ATE [mm] | drift [% of path] | p50 [ms] | p95 [ms] | "
-          "CPU/frame [ms] | notes |")
+            rows[("orbslam3", label)] = dict(
+                _metrics(poses, truth),
+                p50=np.median(times),
+                p95=np.percentile(times, 95),
+                cpu=cpu,
+                extra=f"{vo.restarts} worker restarts",
+            )
+    print(
+        f"\nVO on {args.frames} frames, preset hard, {w}x{h} @ 30 Hz "
+        f"(path {next(iter(rows.values()))['travelled']:.2f} m; load average {os.getloadavg()[0]:.1f} "
+        f"on {os.cpu_count()} CPUs)\n"
+    )
+    print(
+        "| backend | tool marker | tracked | lost | ATE [mm] | drift [% of path] | p50 [ms] | p95 [ms] | "
+        "CPU/frame [ms] | notes |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|")
     for (name, label), r in rows.items():
         cpu = f"{r['cpu'] * 1e3:.1f}"
-        print(f"| {name} | {label} | {r['tracked']} | {r['lost']} | {r['ate'] * 1e3:.1f} | {r['drift'] * 100:.2f} | "
-              f"{r['p50'] * 1e3:.1f} | {r['p95'] * 1e3:.1f} | {cpu} | {r['extra']} |")
+        print(
+            f"| {name} | {label} | {r['tracked']} | {r['lost']} | {r['ate'] * 1e3:.1f} | {r['drift'] * 100:.2f} | "
+            f"{r['p50'] * 1e3:.1f} | {r['p95'] * 1e3:.1f} | {cpu} | {r['extra']} |"
+        )
     for _label, _mask in variants:
         if ("opencv", _label) in rows and ("orbslam3", _label) in rows:
             a, o = rows[("opencv", _label)], rows[("orbslam3", _label)]
-            print(f"| opencv/orbslam3 | {_label} | | | {a['ate'] / o['ate']:.2f} | "
-                  f"{a['drift'] / max(o['drift'], 1e-12):.2f} | {a['p50'] / o['p50']:.2f} | "
-                  f"{a['p95'] / o['p95']:.2f} | "
-                  f"{a['cpu'] / o['cpu']:.2f} | targets: ATE <= 1.5, time <= 0.5 |")
+            print(
+                f"| opencv/orbslam3 | {_label} | | | {a['ate'] / o['ate']:.2f} | "
+                f"{a['drift'] / max(o['drift'], 1e-12):.2f} | {a['p50'] / o['p50']:.2f} | "
+                f"{a['p95'] / o['p95']:.2f} | "
+                f"{a['cpu'] / o['cpu']:.2f} | targets: ATE <= 1.5, time <= 0.5 |"
+            )
     return 0
 
 
