@@ -45,10 +45,16 @@ class Health:
         return (now_ns - self.last_sample_ns) / 1e6
 
 
-class DriverConfig(BaseModel):
-    """Base of every driver's own config model: unknown keys are rejected."""
+class StrictModel(BaseModel):
+    """Base of every config model of the project: an unknown key is an error, never ignored
+    (a misspelt key would otherwise silently keep its default)."""
 
     model_config = ConfigDict(extra="forbid")
+
+
+class DriverConfig(StrictModel):
+    """Base of every driver's own config model."""
+
     type: str
 
 

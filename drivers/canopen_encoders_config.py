@@ -10,17 +10,13 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 
-from drivers.base import DriverConfig
+from drivers.base import DriverConfig, StrictModel
 from drivers.cia406 import EncoderScaling
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-
-class BusConfig(_Strict):
+class BusConfig(StrictModel):
     interface: str = Field(default="socketcan", description="python-can interface name")
     channel: str = "can0"
     host: str | None = Field(default=None, description="socketcand: server address (default 127.0.0.1)")
@@ -29,7 +25,7 @@ class BusConfig(_Strict):
     options: dict[str, Any] = Field(default_factory=dict, description="more keyword arguments for can.Bus")
 
 
-class TpdoConfig(_Strict):
+class TpdoConfig(StrictModel):
     mode: Literal["event_timer", "sync"] = "event_timer"
     event_timer_ms: int = Field(default=1, ge=1, le=0xFFFF, description="0x1800 sub 5 in event_timer mode")
     sync_every: int = Field(default=1, ge=1, le=240, description="transmission type n: every n-th SYNC")
@@ -38,7 +34,7 @@ class TpdoConfig(_Strict):
     cob_id: int | None = Field(default=None, ge=0x001, le=0x7FF, description="default 0x180 + 0x100 (n-1) + node id")
 
 
-class SyncConfig(_Strict):
+class SyncConfig(StrictModel):
     producer: bool = False
     period_ms: float = Field(default=1.0, ge=0.1, le=65.0, description="the bus's SYNC period")
     cob_id: int = Field(default=0x80, ge=1, le=0x7FF)

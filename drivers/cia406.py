@@ -34,7 +34,9 @@ import math
 import struct
 from typing import TYPE_CHECKING, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
+
+from drivers.base import StrictModel
 
 if TYPE_CHECKING:  # canopen (and python-can with it) only where a dictionary is built
     from canopen.objectdictionary import ObjectDictionary, ODVariable
@@ -113,11 +115,7 @@ def decode_emcy(data: bytes) -> tuple[int, int, bytes]:
 # -- scaling -------------------------------------------------------------------------------
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-
-class CylinderGeometry(_Strict):
+class CylinderGeometry(StrictModel):
     """A hydraulic cylinder between two pivots at distances ``a`` and ``b`` from the joint axis."""
 
     a: float = Field(gt=0, description="joint axis to the cylinder's base pivot [m]")
@@ -125,7 +123,7 @@ class CylinderGeometry(_Strict):
     length_at_zero: float = Field(gt=0, description="pin-to-pin length at zero stroke (zero_counts) [m]")
 
 
-class EncoderScaling(_Strict):
+class EncoderScaling(StrictModel):
     """How the counts of one encoder map to its joint (see the module docstring)."""
 
     counts_per_rev: int | None = Field(

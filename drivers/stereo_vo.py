@@ -35,10 +35,10 @@ import time
 from typing import Any, ClassVar, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 
 from core.se3 import pose_from_transform
-from drivers.base import Driver, DriverConfig, HealthState
+from drivers.base import Driver, DriverConfig, HealthState, StrictModel
 from drivers.stereo_types import FrameSource, StereoFrame, TrackingState, VisualOdometry
 
 _STATE_TEXT = {
@@ -49,10 +49,9 @@ _STATE_TEXT = {
 }
 
 
-class MarkersConfig(BaseModel):
+class MarkersConfig(StrictModel):
     """ArUco markers seen by the eye-in-hand camera (P-V): one on the tool, some on OOIs."""
 
-    model_config = ConfigDict(extra="forbid")
     dictionary: str = "DICT_4X4_50"
     refinement: Literal["apriltag", "edge", "subpix", "contour", "none"] = "apriltag"
     size_m: float = Field(default=0.10, gt=0)  # side of the black square

@@ -35,9 +35,9 @@ import math
 from typing import Any, ClassVar
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
-from drivers.base import Backoff, DriverConfig, DriverContext, HealthState, ValveSink, cancel_and_wait
+from drivers.base import Backoff, DriverConfig, DriverContext, HealthState, StrictModel, ValveSink, cancel_and_wait
 
 
 class LinkDown(Exception):
@@ -52,11 +52,7 @@ class MapMismatch(Exception):
     """The register map / symbol names of the config do not exist on the controller."""
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-
-class ChannelScale(_Strict):
+class ChannelScale(StrictModel):
     """Signed scaling of one valve channel: ``full_scale`` counts are +100 % spool opening."""
 
     full_scale: int = Field(default=10000, ge=1, le=32767)
@@ -73,7 +69,7 @@ class ChannelScale(_Strict):
         return min(max(value, -1.0), 1.0)
 
 
-class StatusBits(_Strict):
+class StatusBits(StrictModel):
     """How the controller's status word is read (bit masks on the first status value)."""
 
     every: int = Field(default=1, ge=1, le=1000)  # read status every n-th cycle

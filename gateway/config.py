@@ -18,11 +18,11 @@ from typing import Annotated, Any, Literal
 
 import numpy as np
 import yaml
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import AfterValidator, BaseModel, Field, ValidationError, field_validator, model_validator
 
 from core.kinematics import DHChain, DHJoint, JointType
 from core.se3 import transform_from_pose
-from drivers.base import DriverConfig
+from drivers.base import DriverConfig, StrictModel
 from sim_drivers.can_config import SimCanConfig
 from sim_drivers.modbus_valve_server import ModbusValveDeviceConfig
 from sim_drivers.natnet_server import NatNetServerConfig
@@ -37,14 +37,10 @@ class ConfigError(ValueError):
         super().__init__(f"{path}: invalid configuration:\n" + "\n".join(f"  - {p}" for p in problems))
 
 
-class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 
 
-class PoseConfig(Strict):
+class PoseConfig(StrictModel):
     """A rigid transform: position [m] and unit quaternion [w, x, y, z]."""
 
     position: tuple[FiniteFloat, FiniteFloat, FiniteFloat] = (0.0, 0.0, 0.0)
@@ -62,7 +58,7 @@ class PoseConfig(Strict):
         return transform_from_pose(np.array(self.position), np.array(self.quaternion))
 
 
-class JointConfig(Strict):
+class JointConfig(StrictModel):
     name: str
     type: JointType = JointType.REVOLUTE
     alpha: FiniteFloat = 0.0
@@ -80,7 +76,7 @@ class JointConfig(Strict):
         return self
 
 
-class KinematicsConfig(Strict):
+class KinematicsConfig(StrictModel):
     joints: list[JointConfig] = Field(min_length=1, max_length=8)
     T_base_root: PoseConfig = PoseConfig()
     T_last_tcp: PoseConfig = PoseConfig()
@@ -101,7 +97,7 @@ class KinematicsConfig(Strict):
         )
 
 
-class LoopConfig(Strict):
+class LoopConfig(StrictModel):
     rate_hz: Literal[500, 1000] = 1000
     sched_fifo_priority: int | None = Field(default=80, ge=1, le=99)
     lock_memory: bool = True
@@ -109,7 +105,7 @@ class LoopConfig(Strict):
     telemetry_ring: int = Field(default=4096, ge=64, le=1 << 20)
 
 
-class ProcessesConfig(Strict):
+class ProcessesConfig(StrictModel):
     restart_children: bool = True
     max_restarts: int = Field(default=5, ge=0)
     # A child that *dies* is seen at once through its process sentinel; this is for one that
@@ -135,7 +131,7 @@ DEFAULT_RATES_HZ = {
 }
 
 
-class ZenohConfig(Strict):
+class ZenohConfig(StrictModel):
     mode: Literal["peer", "client"] = "peer"
     listen: list[str] = []
     connect: list[str] = []
@@ -190,7 +186,7 @@ def _as_json(block: dict[str, Any]) -> dict[str, Any]:
 DriverBlock = Annotated[dict[str, Any], AfterValidator(_as_json)]
 
 
-class ExtrinsicsConfig(Strict):
+class ExtrinsicsConfig(StrictModel):
     """How a visual source's sensor is tied to the manipulator (docs/architecture.md frames).
 
     ``T_base_world`` maps the sensor's world frame (``vo`` or ``mocap``) into ``base``;
@@ -204,7 +200,7 @@ class ExtrinsicsConfig(Strict):
     epsilon_calib: FiniteFloat = Field(default=0.01, ge=0)
 
 
-class SourceConfig(Strict):
+class SourceConfig(StrictModel):
     driver: DriverBlock
     timeout_ms: float = Field(default=100.0, gt=0)
     max_deviation_m: float = Field(default=0.5, gt=0)
@@ -212,25 +208,25 @@ class SourceConfig(Strict):
     extrinsics: ExtrinsicsConfig = ExtrinsicsConfig()
 
 
-class EncodersConfig(Strict):
+class EncodersConfig(StrictModel):
     driver: DriverBlock
     timeout_ms: float = Field(default=50.0, gt=0)
 
 
-class ValvesConfig(Strict):
+class ValvesConfig(StrictModel):
     driver: DriverBlock
     rate_hz: float = Field(default=100.0, gt=0, le=1000)
     command_timeout_ms: float = Field(default=50.0, gt=0)
 
 
-class ControllerConfig(Strict):
+class ControllerConfig(StrictModel):
     kp: FiniteFloat = Field(default=2.0, gt=0)
     max_command: FiniteFloat = Field(default=0.6, gt=0, le=1.0)
     deadband_compensation: FiniteFloat = Field(default=0.05, ge=0, lt=1.0)
     goto_tolerance: FiniteFloat = Field(default=0.002, gt=0)
 
 
-class PrefilterConfig(Strict):
+class PrefilterConfig(StrictModel):
     """Geometric moving average on a source's samples before fusion (P-II eq. 5, P-IV eq. 12)."""
 
     alpha: FiniteFloat = Field(gt=0, le=1.0)
@@ -238,7 +234,7 @@ class PrefilterConfig(Strict):
     orientation: bool = True
 
 
-class GateConfig(Strict):
+class GateConfig(StrictModel):
     """χ² gate on each source's innovation (``so3`` mode only)."""
 
     enabled: bool = True
@@ -248,7 +244,7 @@ class GateConfig(Strict):
     floor_deg: FiniteFloat = Field(default=0.1, ge=0)
 
 
-class FusionConfig(Strict):
+class FusionConfig(StrictModel):
     """Redundant TCP fusion (P-IV); defaults are the paper's Table 1 (Ts is the loop period)."""
 
     orientation: Literal["so3", "paper"] = "so3"
@@ -273,13 +269,13 @@ class FusionConfig(Strict):
         return self
 
 
-class PipelineConfig(Strict):
+class PipelineConfig(StrictModel):
     preferred_source: Literal["marker", "slam"] = "marker"
     controller: ControllerConfig = ControllerConfig()
     fusion: FusionConfig = FusionConfig()
 
 
-class SimConfig(Strict):
+class SimConfig(StrictModel):
     """The embedded simulation: the plant and its devices, started by ``run``."""
 
     embedded: bool = True
@@ -301,7 +297,7 @@ class SimConfig(Strict):
     valve_controller: ModbusValveDeviceConfig = ModbusValveDeviceConfig()
 
 
-class CalibrationConfig(Strict):
+class CalibrationConfig(StrictModel):
     """Live calibration over Zenoh (``cmd/calibration/*``, docs/methods.md §6)."""
 
     # Where ``cmd/calibration/apply`` writes the extrinsics YAML (the systemd unit's
@@ -313,7 +309,7 @@ class CalibrationConfig(Strict):
     method: Literal["robust", "hmm", "cpd", "lsq", "icp"] = "robust"  # stop's default method
 
 
-class GatewayConfig(Strict):
+class GatewayConfig(StrictModel):
     machine: str = Field(pattern=r"^[A-Za-z0-9_-]+$")
     boom: str = Field(pattern=r"^[A-Za-z0-9_-]+$")
     loop: LoopConfig = LoopConfig()

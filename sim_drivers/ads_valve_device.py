@@ -34,9 +34,10 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
 from drivers.ads_valves import AdsValvesConfig, import_pyads
+from drivers.base import StrictModel
 from sim_drivers.modbus_valve_server import (
     FAULTS,
     STATUS_ENABLED,
@@ -53,8 +54,7 @@ ADSERR_DEVICE_SYMBOLNOTFOUND = 0x710
 Apply = Callable[[int, np.ndarray, bool], None]
 
 
-class AdsValveDeviceConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+class AdsValveDeviceConfig(StrictModel):
     watchdog_timeout_ms: float = Field(default=100.0, gt=0, le=60000)
     apply_rate_hz: float = Field(default=500.0, gt=0, le=5000)
     latch_after_watchdog: bool = True

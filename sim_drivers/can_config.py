@@ -8,8 +8,9 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import Field, field_validator
 
+from drivers.base import StrictModel
 from drivers.cia406 import EncoderScaling
 
 
@@ -25,9 +26,7 @@ class SimNodeConfig(EncoderScaling):
     phase_ms: float | None = Field(default=None, ge=0, description="event-timer phase; default random (seeded)")
 
 
-class SimCanConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
+class SimCanConfig(StrictModel):
     host: Literal["127.0.0.1"] = "127.0.0.1"
     port: int = Field(default=29536, ge=0, le=65535)
     channel: str = Field(default="can0", pattern=r"^[A-Za-z0-9_.-]{1,15}$")

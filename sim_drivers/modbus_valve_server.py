@@ -40,8 +40,9 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
+from drivers.base import StrictModel
 from drivers.modbus_valves import ModbusValvesConfig
 
 log = logging.getLogger("hdlr.sim.modbus_valves")
@@ -53,10 +54,9 @@ STATUS_FIXED_WORDS = 3  # status word, watchdog trips, last heartbeat; then one 
 Apply = Callable[[int, np.ndarray, bool], None]
 
 
-class ModbusValveDeviceConfig(BaseModel):
+class ModbusValveDeviceConfig(StrictModel):
     """The simulated controller's own settings (its register map is the driver's)."""
 
-    model_config = ConfigDict(extra="forbid")
     watchdog_timeout_ms: float = Field(default=100.0, gt=0, le=60000)
     apply_rate_hz: float = Field(default=500.0, gt=0, le=5000)
     latch_after_watchdog: bool = True

@@ -33,8 +33,9 @@ from collections.abc import Callable, Mapping
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import Field, field_validator
 
+from drivers.base import StrictModel
 from drivers.natnet_protocol import (
     Connect,
     Control,
@@ -69,10 +70,8 @@ WAND_POSITION = (0.5, 0.0, 0.5)
 PoseSample = tuple[int, np.ndarray, np.ndarray]
 
 
-class NatNetServerConfig(BaseModel):
+class NatNetServerConfig(StrictModel):
     """``sim.natnet`` of the config: the simulated Motive (README "sim.natnet")."""
-
-    model_config = ConfigDict(extra="forbid")
 
     address: str = "127.0.0.1"
     command_port: int = Field(default=1510, ge=1, le=65535)
