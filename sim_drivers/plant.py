@@ -37,7 +37,15 @@ from typing import Any
 import numpy as np
 
 from core.kinematics import DHChain, DHJoint, JointType
-from core.se3 import check_rigid_transform, make_transform, pose_from_transform, so3_exp, transform_from_pose
+from core.se3 import make_transform, pose_from_transform, so3_exp
+from sim_drivers.plant_config import (
+    BendingConfig,
+    HydraulicJointConfig,
+    PlantConfig,
+    ScriptConfig,
+    check_fields,
+    parse_plant_config,
+)
 
 G = 9.81  # m/s^2
 
@@ -69,14 +77,7 @@ class HydraulicJointParams:
     speed_noise: float = 0.0
 
     def __post_init__(self) -> None:
-        _check_fields(
-            self,
-            max_speed=(">", 0.0),
-            deadband=("[0,1)", None),
-            time_constant_s=(">", 0.0),
-            backlash=(">=", 0.0),
-            speed_noise=(">=", 0.0),
-        )
+        check_fields(HydraulicJointConfig, self)
 
 
 @dataclass
@@ -108,27 +109,7 @@ class BendingParams:
     tilt_joint: int | None = 2
 
     def __post_init__(self) -> None:
-        _check_fields(
-            self,
-            compliance_lift=(">=", 0.0),
-            compliance_tilt=(">=", 0.0),
-            boom_mass_kg=(">=", 0.0),
-            payload_kg=(">=", 0.0),
-        )
-        if self.tilt_joint is not None and self.tilt_joint == self.lift_joint:
-            raise ValueError(f"BendingParams: tilt_joint and lift_joint are the same joint ({self.lift_joint})")
-
-
-def _check_fields(obj, **rules) -> None:
-    """ValueError naming the field when a numeric field breaks its rule."""
-    for name, (rule, bound) in rules.items():
-        v = getattr(obj, name)
-        ok = isinstance(v, (int, float, np.floating, np.integer)) and not isinstance(v, bool) and math.isfinite(v)
-        if ok:
-            ok = {">": lambda: v > bound, ">=": lambda: v >= bound, "[0,1)": lambda: 0.0 <= v < 1.0}[rule]()
-        if not ok:
-            want = "in [0, 1)" if rule == "[0,1)" else f"{rule} {bound}"
-            raise ValueError(f"{type(obj).__name__}.{name}: expected a finite number {want}, got {v!r}")
+        check_fields(BendingConfig, self)
 
 
 class ScriptedMotion:
@@ -531,8 +512,8 @@ def default_hiab033_params(**overrides) -> PlantParams:
 # --------------------------------------------------------------------------------------
 _ACTUATOR_KEYS = tuple(f.name for f in dataclasses.fields(HydraulicJointParams))
 _BENDING_KEYS = tuple(f.name for f in dataclasses.fields(BendingParams))
-_SCRIPT_KEYS = ("centre", "amplitude", "period_s", "phase")
-_TOP_KEYS = ("dh_errors", "actuators", "bending", "q_initial", "T_tcp_cam", "T_tcp_rb", "T_tcp_tool", "script")
+_POSE_KEYS = ("T_tcp_cam", "T_tcp_rb", "T_tcp_tool")
+_REQUIRED_BEYOND_HIAB = ("dh_errors", "actuators", "q_initial", "script")  # no defaults for other chains
 
 
 def _pose_dict(T: np.ndarray) -> dict:
@@ -558,87 +539,57 @@ def plant_params_to_dict(params: PlantParams) -> dict:
     }
 
 
-def _mapping(v: Any, where: str, allowed: Sequence[str]) -> Mapping:
-    prefix = f"{where}: " if where else ""
-    if not isinstance(v, Mapping):
-        raise ValueError(f"{prefix}expected a mapping with keys {list(allowed)}, got {type(v).__name__} {v!r}")
-    unknown = [k for k in v if k not in allowed]
-    if unknown:
-        raise ValueError(f"{prefix}unknown key {unknown[0]!r} (expected some of {list(allowed)})")
-    return v
-
-
-def _number(
-    v: Any,
-    where: str,
-    *,
-    gt: float | None = None,
-    ge: float | None = None,
-    lt: float | None = None,
-    allow_inf: bool = False,
-) -> float:
-    if (
-        isinstance(v, bool)
-        or not isinstance(v, (int, float, np.floating, np.integer))
-        or math.isnan(v)
-        or (math.isinf(v) and not (allow_inf and v > 0))
-    ):
-        raise ValueError(f"{where}: expected a finite number, got {v!r}")
-    v = float(v)
-    if gt is not None and not v > gt:
-        raise ValueError(f"{where}: expected a number > {gt}, got {v}")
-    if ge is not None and not v >= ge:
-        raise ValueError(f"{where}: expected a number >= {ge}, got {v}")
-    if lt is not None and not v < lt:
-        raise ValueError(f"{where}: expected a number < {lt}, got {v}")
-    return v
-
-
-def _vector(v: Any, where: str, n: int | None = None) -> np.ndarray:
-    if isinstance(v, (str, bytes, Mapping)) or not hasattr(v, "__len__"):
-        raise ValueError(f"{where}: expected a list of numbers, got {v!r}")
-    out = np.array([_number(x, f"{where}[{i}]") for i, x in enumerate(v)], dtype=float)
-    if n is not None and out.size != n:
-        raise ValueError(f"{where}: expected {n} values (one per joint), got {out.size}")
-    return out
-
-
-def _per_joint(v: Any, where: str, n: int, names: Sequence[str]) -> list:
-    """A list of n entries, or a mapping keyed by joint name (missing joints -> None)."""
-    if isinstance(v, Mapping):
+def _in_chain_order(v: list | dict, where: str, names: Sequence[str]) -> list:
+    """A per-joint section as a list in chain order (a joint missing from a mapping: None)."""
+    if isinstance(v, dict):
         unknown = [k for k in v if k not in names]
         if unknown:
             raise ValueError(f"{where}: unknown joint {unknown[0]!r} (joints are {list(names)})")
         return [v.get(nm) for nm in names]
-    if isinstance(v, (str, bytes)) or not hasattr(v, "__len__") or len(v) != n:
+    if len(v) != len(names):
         raise ValueError(
-            f"{where}: expected a list of {n} entries (one per joint) or a mapping by joint name, got {v!r}"
+            f"{where}: expected a list of {len(names)} entries (one per joint) or a mapping by joint name, "
+            f"got {len(v)} entries"
         )
     return list(v)
 
 
-def _pose(v: Any, where: str) -> np.ndarray:
-    if isinstance(v, Mapping):
-        _mapping(v, where, ("position", "quaternion"))
-        p = _vector(v.get("position", [0.0, 0.0, 0.0]), f"{where}.position", 3)
-        q = _vector(v.get("quaternion", [1.0, 0.0, 0.0, 0.0]), f"{where}.quaternion", 4)
-        if abs(np.linalg.norm(q) - 1.0) > 1e-3:
-            raise ValueError(
-                f"{where}.quaternion: expected a unit quaternion [w, x, y, z], norm is {np.linalg.norm(q):.6f}"
-            )
-        return transform_from_pose(p, q)
-    try:
-        T = np.array([_vector(row, f"{where}[{i}]", 4) for i, row in enumerate(v)])
-    except TypeError:
-        T = np.zeros(0)
-    if T.shape != (4, 4):
-        raise ValueError(
-            f"{where}: expected {{position: [x, y, z], quaternion: [w, x, y, z]}} or a 4x4 matrix, got {v!r}"
-        )
-    return check_rigid_transform(T, where)
+def _joint_values(v: list, where: str, n: int) -> np.ndarray:
+    if len(v) != n:
+        raise ValueError(f"{where}: expected {n} values (one per joint), got {len(v)}")
+    return np.array(v, dtype=float)
 
 
-def plant_params_from_dict(d: Mapping, nominal: DHChain) -> PlantParams:
+def _bending(cfg: BendingConfig, default: BendingParams, nominal: DHChain) -> BendingParams:
+    """The given keys over ``default``; the joints must be revolute joints of the chain."""
+    vals: dict[str, Any] = {
+        k: getattr(cfg if k in cfg.model_fields_set else default, k)
+        for k in ("compliance_lift", "compliance_tilt", "boom_mass_kg", "payload_kg")
+    }
+    n, names = nominal.n_joints, nominal.names
+    for k in ("lift_joint", "tilt_joint"):
+        idx = getattr(cfg, k)
+        if idx is not None:
+            if not 0 <= idx < n:
+                raise ValueError(f"bending.{k}: expected a joint index in 0..{n - 1}, got {idx!r}")
+            if nominal.joints[idx].type != JointType.REVOLUTE:
+                raise ValueError(f"bending.{k}: joint {idx} ({names[idx]!r}) is not revolute")
+        vals[k] = idx
+    return BendingParams(**vals)
+
+
+def _script(cfg: ScriptConfig, n: int) -> ScriptedMotion:
+    centre = _joint_values(cfg.centre, "script.centre", n)
+    rows = {"amplitude": cfg.amplitude, "period_s": cfg.period_s, "phase": cfg.phase}
+    for k, v in rows.items():
+        if v is not None and len(v) != n:
+            raise ValueError(f"script.{k}: expected a list of {n} entries (one per joint), got {len(v)} entries")
+    amp = np.array(cfg.amplitude, dtype=float)
+    phase = np.zeros_like(amp) if cfg.phase is None else np.array(cfg.phase, dtype=float)
+    return ScriptedMotion(centre, amp, np.array(cfg.period_s, dtype=float), phase)
+
+
+def plant_params_from_dict(d: Mapping | None, nominal: DHChain) -> PlantParams:
     """Plant parameters from a plain dict (the ``sim.plant`` YAML section); SI units.
 
     Keys (all optional; a missing key takes the :func:`default_hiab033_params` value, which
@@ -654,21 +605,26 @@ def plant_params_from_dict(d: Mapping, nominal: DHChain) -> PlantParams:
                     (all joints), or a single mapping applied to every joint
         bending:    {compliance_lift: rad/(N·m), compliance_tilt: rad/(N·m), boom_mass_kg,
                     payload_kg, lift_joint: index (1), tilt_joint: index or null (2)}
+                    (numbers not given: the HIAB033's on 6-joint chains, else 0)
         q_initial:  [rad or m] per joint, inside the joint limits
         T_tcp_cam, T_tcp_rb, T_tcp_tool: {position: [x, y, z] m, quaternion: [w, x, y, z]}
                     or a 4x4 matrix
         script:     {centre: per joint, amplitude: per joint (or per joint a list of k),
                     period_s: same shape (> 0, inf allowed), phase: same shape (rad, 0)}
 
+    A key given as null counts as missing.  The schema is
+    :class:`sim_drivers.plant_config.PlantConfig`; what depends on the chain (joint count,
+    names, limits, revolute bending joints, defaults) is checked here after it.
+
     Raises ValueError whose message starts with the key path, e.g.
     ``actuators[2].max_speed: expected a number > 0.0, got -1.0``.
     """
-    d = _mapping(d, "", _TOP_KEYS) if d is not None else {}
     n, names = nominal.n_joints, list(nominal.names)
+    cfg: PlantConfig = parse_plant_config(d, names)
     if n == 6:
-        base = default_hiab033_params(nominal=nominal)
+        base: PlantParams | None = default_hiab033_params(nominal=nominal)
     else:
-        missing = [k for k in ("dh_errors", "actuators", "q_initial", "script") if k not in d]
+        missing = [k for k in _REQUIRED_BEYOND_HIAB if getattr(cfg, k) is None]
         if missing:
             raise ValueError(
                 f"{missing[0]}: required for a {n}-joint chain (defaults exist only for the 6-joint HIAB033)"
@@ -676,102 +632,42 @@ def plant_params_from_dict(d: Mapping, nominal: DHChain) -> PlantParams:
         base = None
 
     kw: dict[str, Any] = {"nominal": nominal}
-    if "dh_errors" in d:
-        errs = []
-        for i, e in enumerate(_per_joint(d["dh_errors"], "dh_errors", n, names)):
-            where = f"dh_errors[{i}]"
-            e = _mapping({} if e is None else e, where, _DH_KEYS)
-            errs.append({k: _number(e.get(k, 0.0), f"{where}.{k}") for k in _DH_KEYS})
-        kw["dh_errors"] = errs
-    if "actuators" in d:
-        a = d["actuators"]
-        single = isinstance(a, Mapping) and set(a) <= set(_ACTUATOR_KEYS)
-        entries = [a] * n if single else _per_joint(a, "actuators", n, names)
-        acts = []
-        for i, e in enumerate(entries):
-            where = "actuators" if single else f"actuators[{i}]"
-            if e is None:
-                raise ValueError(f"actuators: joint {names[i]!r} missing")
-            e = _mapping(e, where, _ACTUATOR_KEYS)
-            if "max_speed" not in e:
-                raise ValueError(f"{where}.max_speed: required")
-            acts.append(
-                HydraulicJointParams(
-                    max_speed=_number(e["max_speed"], f"{where}.max_speed", gt=0.0),
-                    deadband=_number(e.get("deadband", 0.05), f"{where}.deadband", ge=0.0, lt=1.0),
-                    time_constant_s=_number(e.get("time_constant_s", 0.15), f"{where}.time_constant_s", gt=0.0),
-                    backlash=_number(e.get("backlash", 0.0), f"{where}.backlash", ge=0.0),
-                    speed_noise=_number(e.get("speed_noise", 0.0), f"{where}.speed_noise", ge=0.0),
-                )
-            )
-        kw["actuators"] = acts
-    if "bending" in d:
-        b = _mapping(d["bending"], "bending", _BENDING_KEYS)
-        dflt = base.bending if base is not None else BendingParams(0.0, 0.0, 0.0, 0.0)
-        vals = {}
-        for k in ("compliance_lift", "compliance_tilt", "boom_mass_kg", "payload_kg"):
-            vals[k] = _number(b.get(k, getattr(dflt, k)), f"bending.{k}", ge=0.0)
-        for k in ("lift_joint", "tilt_joint"):
-            v = b.get(k, getattr(dflt, k))
-            if v is None and k == "tilt_joint":
-                vals[k] = None
-                continue
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 0 <= v < n:
-                raise ValueError(f"bending.{k}: expected a joint index in 0..{n - 1}, got {v!r}")
-            if nominal.joints[v].type != JointType.REVOLUTE:
-                raise ValueError(f"bending.{k}: joint {v} ({names[v]!r}) is not revolute")
-            vals[k] = int(v)
-        if vals["tilt_joint"] == vals["lift_joint"]:
-            raise ValueError(f"bending.tilt_joint: same joint as lift_joint ({vals['lift_joint']})")
-        kw["bending"] = BendingParams(**vals)
+    if cfg.dh_errors is not None:
+        errs = _in_chain_order(cfg.dh_errors, "dh_errors", names)
+        kw["dh_errors"] = [{k: 0.0 for k in _DH_KEYS} if e is None else e.model_dump() for e in errs]
+    if cfg.actuators is not None:
+        if isinstance(cfg.actuators, HydraulicJointConfig):
+            acts = [cfg.actuators] * n
+        else:
+            acts = _in_chain_order(cfg.actuators, "actuators", names)
+        for name, a in zip(names, acts):
+            if a is None:
+                raise ValueError(f"actuators: joint {name!r} missing")
+        kw["actuators"] = [HydraulicJointParams(**a.model_dump()) for a in acts]
+    if cfg.bending is not None:
+        default = base.bending if base is not None else BendingParams(0.0, 0.0, 0.0, 0.0)
+        kw["bending"] = _bending(cfg.bending, default, nominal)
     elif base is None:
         kw["bending"] = BendingParams(0.0, 0.0, 0.0, 0.0, lift_joint=0, tilt_joint=None)
-    if "q_initial" in d:
-        q0 = _vector(d["q_initial"], "q_initial", n)
+    if cfg.q_initial is not None:
+        q0 = _joint_values(cfg.q_initial, "q_initial", n)
         for i, j in enumerate(nominal.joints):
             if not j.lower <= q0[i] <= j.upper:
                 raise ValueError(f"q_initial[{i}]: {q0[i]} outside joint {j.name!r} limits [{j.lower}, {j.upper}]")
         kw["q_initial"] = q0
-    for k in ("T_tcp_cam", "T_tcp_rb", "T_tcp_tool"):
-        if k in d:
-            kw[k] = _pose(d[k], k)
+    for k in _POSE_KEYS:
+        T = getattr(cfg, k)
+        if T is not None:
+            kw[k] = T
         elif base is None:
             kw[k] = np.eye(4)
-    if "script" in d:
-        s = _mapping(d["script"], "script", _SCRIPT_KEYS)
-        for k in ("centre", "amplitude", "period_s"):
-            if k not in s:
-                raise ValueError(f"script.{k}: required")
-
-        def arr(k):
-            v = s[k]
-            if isinstance(v, (str, bytes, Mapping)) or not hasattr(v, "__len__") or len(v) != n:
-                raise ValueError(f"script.{k}: expected a list of {n} entries (one per joint), got {v!r}")
-            rows = [
-                [
-                    _number(x, f"script.{k}[{i}][{m}]", **({"gt": 0.0, "allow_inf": True} if k == "period_s" else {}))
-                    for m, x in enumerate(row)
-                ]
-                if hasattr(row, "__len__") and not isinstance(row, str)
-                else [_number(row, f"script.{k}[{i}]", **({"gt": 0.0, "allow_inf": True} if k == "period_s" else {}))]
-                for i, row in enumerate(v)
-            ]
-            if len({len(r) for r in rows}) != 1:
-                raise ValueError(f"script.{k}: rows have different lengths")
-            return np.array(rows)
-
-        centre = _vector(s["centre"], "script.centre", n)
-        amp, per = arr("amplitude"), arr("period_s")
-        ph = arr("phase") if "phase" in s else np.zeros_like(amp)
-        for k, a in (("period_s", per), ("phase", ph)):
-            if a.shape != amp.shape:
-                raise ValueError(f"script.{k}: shape {a.shape} differs from script.amplitude {amp.shape}")
-        kw["script"] = ScriptedMotion(centre, amp, per, ph)
-    elif base is not None and "q_initial" in d:
+    if cfg.script is not None:
+        kw["script"] = _script(cfg.script, n)
+    elif base is not None and cfg.q_initial is not None:
         kw["script"] = ScriptedMotion(kw["q_initial"], base.script.amplitude, base.script.period_s, base.script.phase)
 
     params = dataclasses.replace(base, **kw) if base is not None else PlantParams(**kw)
-    if "q_initial" not in d:
+    if cfg.q_initial is None:
         for i, j in enumerate(nominal.joints):
             if not j.lower <= params.q_initial[i] <= j.upper:
                 raise ValueError(
