@@ -8,7 +8,8 @@ and read-only status symbols, by position: [status word (bit 0 outputs live, bit
 watchdog tripped, bit 2 controller fault), watchdog trips, last heartbeat, actual output
 of each channel in counts...].  Outputs go to the plant through ``apply(t_ns, valves,
 enabled)`` at ``apply_rate_hz`` and after every accepted write, from the device's own
-thread.
+thread.  The controller's logic (watchdog, latch, outputs, status words) is
+``sim_drivers.valve_controller.ValveController``; this module is its ADS adapter.
 
 pyads' ``AdsTestServer`` listens on TCP 48898 by default, the port a TwinCAT router
 listens on; ``port=0`` takes a free one (read ``device.port`` after ``start``), which the
@@ -30,34 +31,20 @@ import logging
 import struct
 import threading
 import time
-from collections.abc import Callable
 from typing import Any
 
-import numpy as np
 from pydantic import Field
 
 from drivers.ads_valves import AdsValvesConfig, import_pyads
-from drivers.base import StrictModel
-from sim_drivers.modbus_valve_server import (
-    FAULTS,
-    STATUS_ENABLED,
-    STATUS_FAULT,
-    STATUS_WATCHDOG,
-    ValveOutputs,
-)
+from sim_drivers.valve_controller import Apply, ValveController, ValveControllerConfig, next_tick
 
 log = logging.getLogger("hdlr.sim.ads_valves")
 ADS_TCP_PORT = 48898
 ADSERR_DEVICE_INVALIDACCESS = 0x704
 ADSERR_DEVICE_SYMBOLNOTFOUND = 0x710
 
-Apply = Callable[[int, np.ndarray, bool], None]
 
-
-class AdsValveDeviceConfig(StrictModel):
-    watchdog_timeout_ms: float = Field(default=100.0, gt=0, le=60000)
-    apply_rate_hz: float = Field(default=500.0, gt=0, le=5000)
-    latch_after_watchdog: bool = True
+class AdsValveDeviceConfig(ValveControllerConfig):
     reject_error_code: int = Field(default=ADSERR_DEVICE_INVALIDACCESS, ge=0x700, le=0x73F)
 
 
@@ -111,8 +98,11 @@ def _make_handler(device: AdsValveDevice) -> Any:
     return ValveHandler()
 
 
-class AdsValveDevice:
+class AdsValveDevice(ValveController):
     """A TwinCAT-like valve controller behind pyads' ADS test server, in its own threads."""
+
+    log = log  # the controller logs (apply() errors) under this module's logger
+    _reentrant_lock = True  # as it always was here: the handler holds the lock across pyads serving a request
 
     def __init__(
         self,
@@ -124,25 +114,13 @@ class AdsValveDevice:
         config: AdsValveDeviceConfig | dict[str, Any] | None = None,
     ) -> None:
         self.map = symbol_map if isinstance(symbol_map, AdsValvesConfig) else AdsValvesConfig.model_validate(symbol_map)
-        self.cfg = (
-            config if isinstance(config, AdsValveDeviceConfig) else AdsValveDeviceConfig.model_validate(config or {})
-        )
+        cfg = config if isinstance(config, AdsValveDeviceConfig) else AdsValveDeviceConfig.model_validate(config or {})
         if host not in ("127.0.0.1", "localhost"):
             raise ValueError(f"the simulated ADS valve controller listens on loopback only, not {host!r}")
+        super().__init__(self.map.channels, self.map.enable_value, cfg, apply)
+        self.cfg: AdsValveDeviceConfig = cfg
         self.host, self.port = host, port
-        self.apply = apply
-        self.n = len(self.map.channels)
-        self._lock = threading.RLock()
-        self._faults = {name: False for name in FAULTS}
-        self._outputs = np.zeros(self.n)
-        self._live = False
-        self._tripped = False
-        self._trips = 0
-        self._last_heartbeat: int | None = None
-        self._last_feed_ns: int | None = None
-        self._writes = self._rejected = self._dropped = 0
-        self._apply_errors = 0
-        self._apply_lock = threading.Lock()
+        self._status_names: list[str] = []
         self._handler: Any = None
         self._vars: dict[str, Any] = {}
         self._formats: dict[str, str] = {}
@@ -190,19 +168,19 @@ class AdsValveDevice:
         return struct.unpack(fmt, raw[:size])[0]
 
     def _refresh_status_locked(self) -> None:
-        words = [self._status_word(), self._trips & 0xFFFF, self._last_heartbeat or 0]
-        words += [self.map.channels[i].counts(float(self._outputs[i])) & 0xFFFF for i in range(self.n)]
         for i, name in enumerate(self._status_names):
-            w = words[i] if i < len(words) else 0
-            self._vars[name].value = struct.pack("<H", w)
+            self._vars[name].value = struct.pack("<H", self._status_register(i))
 
-    def _status_word(self) -> int:
-        word = STATUS_ENABLED if self._live else 0
-        if self._tripped:
-            word |= STATUS_WATCHDOG
-        if self._faults["controller_fault"]:
-            word |= STATUS_FAULT
-        return word
+    # the controller's view of the written symbols (lock held)
+    def _enable_word(self) -> int:
+        return self._value(self.map.enable_symbol)
+
+    def _setpoint_counts(self, channel: int) -> int:
+        return self._value(self.map.channels[channel].symbol)
+
+    def _outputs_changed_locked(self) -> None:
+        if self._vars:
+            self._refresh_status_locked()
 
     # -- lifecycle ----------------------------------------------------------------------------
     def start(self, timeout_s: float = 10.0) -> None:
@@ -220,10 +198,7 @@ class AdsValveDevice:
             self._tick.join(timeout_s)
             self._tick = None
         self._unlisten()
-        with self._lock:
-            self._live = False
-            self._outputs[:] = 0.0
-        self._apply(time.monotonic_ns())
+        self._switch_off()
 
     def __enter__(self) -> AdsValveDevice:
         self.start()
@@ -263,11 +238,7 @@ class AdsValveDevice:
             pass
 
     def set_fault(self, name: str, on: bool, timeout_s: float = 5.0) -> None:
-        if name not in FAULTS:
-            raise ValueError(f"unknown fault {name!r}; known: {', '.join(FAULTS)}")
-        with self._lock:
-            was = self._faults[name]
-            self._faults[name] = bool(on)
+        was = self._set_fault_flag(name, on)
         if name == "drop_connection" and bool(on) != was and self._tick is not None:
             if on:
                 self._unlisten()
@@ -275,76 +246,17 @@ class AdsValveDevice:
                 self._listen()
         self._evaluate(time.monotonic_ns())
 
-    def faults(self) -> dict[str, bool]:
-        return dict(self._faults)
-
-    def outputs(self) -> ValveOutputs:
-        with self._lock:
-            return ValveOutputs(
-                t_ns=time.monotonic_ns(),
-                valves=self._outputs.copy(),
-                enabled=self._live,
-                status_word=self._status_word(),
-                watchdog_trips=self._trips,
-                heartbeat=int(self._last_heartbeat or 0),
-                writes=self._writes,
-                rejected=self._rejected,
-                dropped=self._dropped,
-            )
-
-    # -- the controller's logic ---------------------------------------------------------------
+    # -- feeding the controller ---------------------------------------------------------------
     def _tick_main(self) -> None:
         period = 1.0 / self.cfg.apply_rate_hz
         deadline = time.monotonic()
         while not self._stop.is_set():
             self._evaluate(time.monotonic_ns())
-            deadline += period
             now = time.monotonic()
-            if deadline < now - period:
-                deadline = now
+            deadline = next_tick(deadline, period, now)
             self._stop.wait(max(deadline - now, 0.0))
 
     def _on_write(self, now_ns: int) -> None:
         with self._lock:
-            hb = self._value(self.map.heartbeat_symbol)
-            if hb != self._last_heartbeat:
-                self._last_heartbeat = hb
-                self._last_feed_ns = now_ns
+            self._feed_locked(self._value(self.map.heartbeat_symbol), now_ns)
         self._evaluate(now_ns)
-
-    def _evaluate(self, now_ns: int) -> None:
-        m = self.map
-        with self._lock:
-            fresh = self._last_feed_ns is not None and now_ns - self._last_feed_ns <= int(
-                self.cfg.watchdog_timeout_ms * 1e6
-            )
-            enable_word = self._value(m.enable_symbol) == m.enable_value
-            if self._last_feed_ns is not None and not fresh and not self._tripped:
-                self._tripped = True
-                self._trips += 1
-            if self._tripped and fresh and (not enable_word or not self.cfg.latch_after_watchdog):
-                self._tripped = False
-            live = enable_word and fresh and not self._tripped and not self._faults["controller_fault"]
-            self._live = live
-            if live:
-                for i, ch in enumerate(m.channels):
-                    self._outputs[i] = ch.fraction(self._value(ch.symbol))
-            else:
-                self._outputs[:] = 0.0
-            if self._vars:
-                self._refresh_status_locked()
-        self._apply(now_ns)
-
-    def _apply(self, now_ns: int) -> None:
-        """Hand the outputs to the plant; calls are serialised and their times never go back."""
-        if self.apply is None:
-            return
-        with self._apply_lock:
-            with self._lock:
-                valves, live = self._outputs.copy(), self._live
-            try:
-                self.apply(time.monotonic_ns(), valves, live)
-            except Exception as exc:  # the controller keeps running whatever its consumer does
-                self._apply_errors += 1
-                if self._apply_errors == 1:
-                    log.error("simulated valve controller: apply() raised %s: %s", type(exc).__name__, exc)

@@ -16,6 +16,8 @@ describes both sides) and behaves like a valve amplifier with a comms watchdog:
 It feeds the plant through ``apply(t_ns, valves, enabled)`` -- valve fractions in
 [-1, 1] per channel -- at ``apply_rate_hz`` and after every accepted write, from its own
 thread, so the caller's loop (the sim process's plant loop) is never blocked by Modbus.
+The controller's logic (watchdog, latch, outputs, status words) is
+``sim_drivers.valve_controller.ValveController``; this module is its Modbus adapter.
 
 Fault injection (``set_fault(name, on)``):
 
@@ -35,47 +37,44 @@ import asyncio
 import logging
 import threading
 import time
-from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
 from pydantic import Field
 
-from drivers.base import StrictModel
 from drivers.modbus_valves import ModbusValvesConfig
+from sim_drivers.valve_controller import (
+    FAULTS,
+    STATUS_ENABLED,
+    STATUS_FAULT,
+    STATUS_FIXED_WORDS,
+    STATUS_WATCHDOG,
+    Apply,
+    ValveController,
+    ValveControllerConfig,
+    ValveOutputs,
+    next_tick,
+)
 
 log = logging.getLogger("hdlr.sim.modbus_valves")
 
-FAULTS = ("drop_connection", "stop_answering", "reject_writes", "controller_fault")
-STATUS_ENABLED, STATUS_WATCHDOG, STATUS_FAULT = 0x0001, 0x0002, 0x0004
-STATUS_FIXED_WORDS = 3  # status word, watchdog trips, last heartbeat; then one output per channel
+# The controller's constants and outputs, also importable from here as before.
+__all__ = [
+    "FAULTS",
+    "STATUS_ENABLED",
+    "STATUS_FAULT",
+    "STATUS_FIXED_WORDS",
+    "STATUS_WATCHDOG",
+    "Apply",
+    "ModbusValveDevice",
+    "ModbusValveDeviceConfig",
+    "ValveOutputs",
+]
 
-Apply = Callable[[int, np.ndarray, bool], None]
 
-
-class ModbusValveDeviceConfig(StrictModel):
+class ModbusValveDeviceConfig(ValveControllerConfig):
     """The simulated controller's own settings (its register map is the driver's)."""
 
-    watchdog_timeout_ms: float = Field(default=100.0, gt=0, le=60000)
-    apply_rate_hz: float = Field(default=500.0, gt=0, le=5000)
-    latch_after_watchdog: bool = True
     reject_exception_code: int = Field(default=4, ge=1, le=11)
-
-
-@dataclass(frozen=True)
-class ValveOutputs:
-    """What the simulated controller drives, as the plant sees it."""
-
-    t_ns: int
-    valves: np.ndarray  # fraction per channel, -1..1 (zero unless live)
-    enabled: bool  # outputs live
-    status_word: int
-    watchdog_trips: int
-    heartbeat: int
-    writes: int  # accepted write requests
-    rejected: int  # write requests answered with an exception
-    dropped: int  # requests left unanswered (stop_answering)
 
 
 def _int16(v: int) -> int:
@@ -83,8 +82,10 @@ def _int16(v: int) -> int:
     return v - 0x10000 if v & 0x8000 else v
 
 
-class ModbusValveDevice:
+class ModbusValveDevice(ValveController):
     """A Modbus TCP valve controller in its own thread and asyncio loop."""
+
+    log = log  # the controller logs (apply() errors) under this module's logger
 
     def __init__(
         self,
@@ -100,35 +101,23 @@ class ModbusValveDevice:
             if isinstance(register_map, ModbusValvesConfig)
             else ModbusValvesConfig.model_validate(register_map)
         )
-        self.cfg = (
+        cfg = (
             config
             if isinstance(config, ModbusValveDeviceConfig)
             else ModbusValveDeviceConfig.model_validate(config or {})
         )
         if host not in ("127.0.0.1", "localhost", "::1"):
             raise ValueError(f"the simulated valve controller listens on loopback only, not {host!r}")
+        super().__init__(self.map.channels, self.map.enable_value, cfg, apply)
+        self.cfg: ModbusValveDeviceConfig = cfg
         self.host = host
         self.port = self.map.port if port is None else port
-        self.apply = apply
-        n = len(self.map.channels)
-        self.n = n
         self._written = {self.map.heartbeat_address: 0, self.map.enable_address: 0}
         for ch in self.map.channels:
             self._written[ch.address] = 0
         st = self.map.status
         self.status_address = st.address if st is not None else 16
-        self.status_count = STATUS_FIXED_WORDS + n
-        self._faults = {name: False for name in FAULTS}
-        self._lock = threading.Lock()
-        self._outputs = np.zeros(n)
-        self._live = False
-        self._tripped = False
-        self._trips = 0
-        self._last_heartbeat: int | None = None
-        self._last_feed_ns: int | None = None
-        self._writes = self._rejected = self._dropped = 0
-        self._apply_errors = 0
-        self._apply_lock = threading.Lock()
+        self.status_count = STATUS_FIXED_WORDS + self.n
         self._thread: threading.Thread | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._server: Any = None
@@ -175,30 +164,12 @@ class ModbusValveDevice:
         self._thread = None
 
     def set_fault(self, name: str, on: bool, timeout_s: float = 5.0) -> None:
-        if name not in FAULTS:
-            raise ValueError(f"unknown fault {name!r}; known: {', '.join(FAULTS)}")
+        self._check_fault_name(name)
         if self._loop is None or self._thread is None:
-            self._faults[name] = bool(on)
+            self._set_fault_flag(name, on)
             return
         fut = asyncio.run_coroutine_threadsafe(self._set_fault(name, bool(on)), self._loop)
         fut.result(timeout_s)
-
-    def faults(self) -> dict[str, bool]:
-        return dict(self._faults)
-
-    def outputs(self) -> ValveOutputs:
-        with self._lock:
-            return ValveOutputs(
-                t_ns=time.monotonic_ns(),
-                valves=self._outputs.copy(),
-                enabled=self._live,
-                status_word=self._status_word(),
-                watchdog_trips=self._trips,
-                heartbeat=int(self._written[self.map.heartbeat_address]),
-                writes=self._writes,
-                rejected=self._rejected,
-                dropped=self._dropped,
-            )
 
     def __enter__(self) -> ModbusValveDevice:
         self.start()
@@ -237,20 +208,15 @@ class ModbusValveDevice:
         try:
             while not self._stop_evt.is_set():
                 self._evaluate(time.monotonic_ns())
-                deadline += period
                 now = loop.time()
-                if deadline < now - period:
-                    deadline = now
+                deadline = next_tick(deadline, period, now)
                 try:
                     await asyncio.wait_for(self._stop_evt.wait(), timeout=max(deadline - now, 0.0))
                 except TimeoutError:
                     pass
         finally:
             await self._unlisten()
-            with self._lock:
-                self._live = False
-                self._outputs[:] = 0.0
-            self._apply(time.monotonic_ns())  # switched off: the plant sees zero, disabled
+            self._switch_off()  # the plant sees zero, disabled
 
     async def _listen(self) -> None:
         from pymodbus.server import ModbusTcpServer
@@ -271,8 +237,7 @@ class ModbusValveDevice:
                 log.debug("modbus valve server shutdown: %s", exc)
 
     async def _set_fault(self, name: str, on: bool) -> None:
-        was = self._faults[name]
-        self._faults[name] = on
+        was = self._set_fault_flag(name, on)
         if name == "drop_connection" and on != was:
             if on:
                 await self._unlisten()
@@ -319,10 +284,7 @@ class ModbusValveDevice:
                     if address + i in self._written:
                         self._written[address + i] = int(v) & 0xFFFF
                 self._writes += 1
-                hb = self._written[self.map.heartbeat_address]
-                if hb != self._last_heartbeat:
-                    self._last_heartbeat = hb
-                    self._last_feed_ns = now
+                self._feed_locked(self._written[self.map.heartbeat_address], now)
             self._evaluate(now)
             return None
         with self._lock:
@@ -330,61 +292,14 @@ class ModbusValveDevice:
                 registers[address + i - start_address] = self._register(address + i)
         return None
 
-    # -- the controller's logic (device thread; state under self._lock) ---------------------
+    # -- the registers (device thread; state under self._lock) ----------------------------
     def _register(self, address: int) -> int:
         if address in self._written:
             return self._written[address]
-        k = address - self.status_address
-        if k == 0:
-            return self._status_word()
-        if k == 1:
-            return self._trips & 0xFFFF
-        if k == 2:
-            return self._written[self.map.heartbeat_address]
-        ch = k - STATUS_FIXED_WORDS
-        if 0 <= ch < self.n:
-            return self.map.channels[ch].counts(float(self._outputs[ch])) & 0xFFFF
-        return 0
+        return self._status_register(address - self.status_address)
 
-    def _status_word(self) -> int:
-        word = STATUS_ENABLED if self._live else 0
-        if self._tripped:
-            word |= STATUS_WATCHDOG
-        if self._faults["controller_fault"]:
-            word |= STATUS_FAULT
-        return word
+    def _enable_word(self) -> int:
+        return self._written[self.map.enable_address]
 
-    def _evaluate(self, now_ns: int) -> None:
-        m = self.map
-        with self._lock:
-            fresh = self._last_feed_ns is not None and now_ns - self._last_feed_ns <= int(
-                self.cfg.watchdog_timeout_ms * 1e6
-            )
-            enable_word = self._written[m.enable_address] == m.enable_value
-            if self._last_feed_ns is not None and not fresh and not self._tripped:
-                self._tripped = True
-                self._trips += 1
-            if self._tripped and fresh and (not enable_word or not self.cfg.latch_after_watchdog):
-                self._tripped = False
-            live = enable_word and fresh and not self._tripped and not self._faults["controller_fault"]
-            self._live = live
-            if live:
-                for i, ch in enumerate(m.channels):
-                    self._outputs[i] = ch.fraction(_int16(self._written[ch.address]))
-            else:
-                self._outputs[:] = 0.0
-        self._apply(now_ns)
-
-    def _apply(self, now_ns: int) -> None:
-        """Hand the outputs to the plant; calls are serialised and their times never go back."""
-        if self.apply is None:
-            return
-        with self._apply_lock:
-            with self._lock:
-                valves, live = self._outputs.copy(), self._live
-            try:
-                self.apply(time.monotonic_ns(), valves, live)
-            except Exception as exc:  # the controller keeps running whatever its consumer does
-                self._apply_errors += 1
-                if self._apply_errors == 1:
-                    log.error("simulated valve controller: apply() raised %s: %s", type(exc).__name__, exc)
+    def _setpoint_counts(self, channel: int) -> int:
+        return _int16(self._written[self.map.channels[channel].address])
