@@ -21,8 +21,10 @@ import enum
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Literal, overload
 
 import numpy as np
+import numpy.typing as npt
 
 from core.se3 import check_rigid_transform
 
@@ -30,6 +32,12 @@ __all__ = ["JointType", "DHJoint", "DHChain", "MAX_JOINTS"]
 
 #: Longest chain accepted (mining booms have up to 8 joints, docs/methods.md §1).
 MAX_JOINTS = 8
+
+#: Scalar-path parameters of one joint: (prismatic, θ constant part, d constant part, a, cos α, sin α,
+#: cos θ, sin θ); see DHChain.__init__.
+_JointParams = tuple[bool, float, float, float, float, float, float, float]
+#: A 3x4 block of a transform, row-major floats (12 values).
+_Rows = tuple[float, ...]
 
 
 class JointType(enum.StrEnum):
@@ -83,7 +91,7 @@ class DHJoint:
             raise ValueError(f"DH joint {self.name!r}: lower limit {self.lower} is above upper limit {self.upper}")
 
 
-def _check_rigid(T, name: str) -> np.ndarray:
+def _check_rigid(T: npt.ArrayLike | None, name: str) -> npt.NDArray[np.float64]:
     return np.eye(4) if T is None else check_rigid_transform(T, name)
 
 
@@ -96,7 +104,12 @@ class DHChain:
     other DH parameters.
     """
 
-    def __init__(self, joints: Sequence[DHJoint], T_base_root=None, T_last_tcp=None):
+    def __init__(
+        self,
+        joints: Sequence[DHJoint],
+        T_base_root: npt.ArrayLike | None = None,
+        T_last_tcp: npt.ArrayLike | None = None,
+    ) -> None:
         joints = tuple(joints)
         n = len(joints)
         if not 1 <= n <= MAX_JOINTS:
@@ -115,14 +128,14 @@ class DHChain:
         self._T_last_tcp = _check_rigid(T_last_tcp, "T_last_tcp")
         self._T_base_root.setflags(write=False)
         self._T_last_tcp.setflags(write=False)
-        self._base_rows = tuple(self._T_base_root[:3].ravel().tolist())
+        self._base_rows: _Rows = tuple(self._T_base_root[:3].ravel().tolist())
         self._base_identity = bool(np.array_equal(self._T_base_root, np.eye(4)))
-        self._tcp_rows = (
+        self._tcp_rows: _Rows | None = (
             None if np.array_equal(self._T_last_tcp, np.eye(4)) else tuple(self._T_last_tcp[:3].ravel().tolist())
         )
 
         # scalar-path parameters, one tuple per joint
-        params = []
+        params: list[_JointParams] = []
         for j in joints:
             prism = j.type is JointType.PRISMATIC
             params.append(
@@ -154,11 +167,11 @@ class DHChain:
         return self._joints
 
     @property
-    def T_base_root(self) -> np.ndarray:
+    def T_base_root(self) -> npt.NDArray[np.float64]:
         return self._T_base_root.copy()
 
     @property
-    def T_last_tcp(self) -> np.ndarray:
+    def T_last_tcp(self) -> npt.NDArray[np.float64]:
         return self._T_last_tcp.copy()
 
     def with_joints(self, joints: Sequence[DHJoint]) -> DHChain:
@@ -169,7 +182,7 @@ class DHChain:
         return f"DHChain({self.n_joints} joints: {', '.join(self.names)})"
 
     # ------------------------------------------------------------------ validation
-    def _check_q(self, q) -> np.ndarray:
+    def _check_q(self, q: npt.ArrayLike) -> npt.NDArray[np.float64]:
         n = self.n_joints
         if not (type(q) is np.ndarray and q.dtype == np.float64):
             try:
@@ -183,7 +196,7 @@ class DHChain:
             )
         return q
 
-    def _bad_joint(self, q: np.ndarray) -> ValueError:
+    def _bad_joint(self, q: npt.NDArray[np.float64]) -> ValueError:
         bad = np.argwhere(~np.isfinite(q))[0]
         i = int(bad[-1])
         where = f" at batch index {tuple(int(b) for b in bad[:-1])}" if q.ndim > 1 else ""
@@ -192,10 +205,14 @@ class DHChain:
         )
 
     # ------------------------------------------------------------------ scalar path
-    def _chain_1d(self, ql: list, keep_frames: bool):
+    @overload
+    def _chain_1d(self, ql: list[float], keep_frames: Literal[True]) -> tuple[_Rows, list[_Rows]]: ...
+    @overload
+    def _chain_1d(self, ql: list[float], keep_frames: Literal[False]) -> tuple[_Rows, None]: ...
+    def _chain_1d(self, ql: list[float], keep_frames: bool) -> tuple[_Rows, list[_Rows] | None]:
         """Rows (3x4, row-major floats) of T_base_root·T_1…T_n, and optionally of every
         intermediate frame. ``ql`` is a list of n finite floats."""
-        frames = [self._base_rows] if keep_frames else None
+        frames: list[_Rows] | None = [self._base_rows] if keep_frames else None
         cos, sin = math.cos, math.sin
         joints = zip(self._params, ql)
         if self._base_identity:  # rows of T_1 directly: saves one 3x4 product
@@ -208,7 +225,7 @@ class DHChain:
             r00, r01, r02, r03 = ct, -st * ca, st * sa, a * ct
             r10, r11, r12, r13 = st, ct * ca, -ct * sa, a * st
             r20, r21, r22, r23 = 0.0, sa, ca, d
-            if keep_frames:
+            if frames is not None:  # keep_frames
                 frames.append((r00, r01, r02, r03, r10, r11, r12, r13, r20, r21, r22, r23))
         else:
             r00, r01, r02, r03, r10, r11, r12, r13, r20, r21, r22, r23 = self._base_rows
@@ -225,16 +242,16 @@ class DHChain:
             r10, r11, r12, r13 = u, v * ca + r12 * sa, r12 * ca - v * sa, a * u + d * r12 + r13
             u, v = r20 * ct + r21 * st, r21 * ct - r20 * st
             r20, r21, r22, r23 = u, v * ca + r22 * sa, r22 * ca - v * sa, a * u + d * r22 + r23
-            if keep_frames:
+            if frames is not None:  # keep_frames
                 frames.append((r00, r01, r02, r03, r10, r11, r12, r13, r20, r21, r22, r23))
         return (r00, r01, r02, r03, r10, r11, r12, r13, r20, r21, r22, r23), frames
 
-    def _tcp_1d(self, rows):
+    def _tcp_1d(self, rows: Sequence[float]) -> Sequence[float]:
         t = self._tcp_rows
         if t is None:
             return rows
         t00, t01, t02, t03, t10, t11, t12, t13, t20, t21, t22, t23 = t
-        out = []
+        out: list[float] = []
         for k in (0, 4, 8):
             x, y, z, w = rows[k], rows[k + 1], rows[k + 2], rows[k + 3]
             out += (
@@ -245,15 +262,15 @@ class DHChain:
             )
         return out
 
-    def _list_1d(self, q: np.ndarray) -> list:
-        ql = q.tolist()
+    def _list_1d(self, q: npt.NDArray[np.float64]) -> list[float]:
+        ql: list[float] = q.tolist()
         if not math.isfinite(sum(ql)):
             if not np.isfinite(q).all():
                 raise self._bad_joint(q)
         return ql
 
     # ------------------------------------------------------------------ batch path
-    def _dh_batch(self, q: np.ndarray) -> np.ndarray:
+    def _dh_batch(self, q: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
         """DH link transforms (..., n, 4, 4) for q (..., n)."""
         theta = np.where(self._prism, self._th0, self._th0 + q)
         d = np.where(self._prism, self._d0 + q, self._d0)
@@ -274,7 +291,7 @@ class DHChain:
         A[..., 3, 3] = 1.0
         return A
 
-    def _frames_batch(self, q: np.ndarray) -> np.ndarray:
+    def _frames_batch(self, q: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
         A = self._dh_batch(q)
         F = np.empty(q.shape[:-1] + (self.n_joints + 1, 4, 4))
         F[..., 0, :, :] = self._T_base_root
@@ -285,7 +302,7 @@ class DHChain:
         return F
 
     # ------------------------------------------------------------------ public API
-    def forward(self, q) -> np.ndarray:
+    def forward(self, q: npt.ArrayLike) -> npt.NDArray[np.float64]:
         """TCP pose ``T_base_tcp``: (4, 4) for q of shape (n,), (..., 4, 4) for (..., n).
 
         Joint limits are not enforced. ValueError on a wrong q shape or a non-finite joint
@@ -294,8 +311,8 @@ class DHChain:
         q = self._check_q(q)
         if q.ndim == 1:
             rows, _ = self._chain_1d(self._list_1d(q), False)
-            rows = self._tcp_1d(rows)
-            return np.array((*rows, 0.0, 0.0, 0.0, 1.0)).reshape(4, 4)
+            tcp = self._tcp_1d(rows)
+            return np.array((*tcp, 0.0, 0.0, 0.0, 1.0)).reshape(4, 4)
         if not np.isfinite(q).all():
             raise self._bad_joint(q)
         A = self._dh_batch(q)
@@ -304,7 +321,7 @@ class DHChain:
             T = T @ A[..., i, :, :]
         return T @ self._T_last_tcp
 
-    def frames(self, q) -> np.ndarray:
+    def frames(self, q: npt.ArrayLike) -> npt.NDArray[np.float64]:
         """All DH frames in the base frame: (..., n+1, 4, 4).
 
         Index 0 is ``T_base_root`` (DH frame 0); index i (1…n) is
@@ -322,7 +339,7 @@ class DHChain:
             raise self._bad_joint(q)
         return self._frames_batch(q)
 
-    def jacobian(self, q) -> np.ndarray:
+    def jacobian(self, q: npt.ArrayLike) -> npt.NDArray[np.float64]:
         """Geometric Jacobian at the TCP in the base frame: (6, n), or (..., 6, n).
 
         Rows are ``[v; ω]`` (linear velocity of the TCP origin, then angular velocity),
@@ -357,7 +374,7 @@ class DHChain:
         Jw = np.where(rev, z, 0.0)
         return np.swapaxes(np.concatenate([Jv, Jw], axis=-1), -1, -2)
 
-    def within_limits(self, q) -> bool | np.ndarray:
+    def within_limits(self, q: npt.ArrayLike) -> bool | npt.NDArray[np.bool_]:
         """True where every joint satisfies ``lower <= q_i <= upper`` (inclusive): a bool
         for q (n,), a bool array (...) for q (..., n). ValueError on non-finite q."""
         q = self._check_q(q)

@@ -13,17 +13,18 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import ItemsView, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 from scipy.spatial.transform import Rotation
 
 from core.se3 import check_rigid_transform, quat_from_matrix, transform_inverse
 
 
-def _finite_matrix(value, name: str, shape: tuple[int, ...]) -> np.ndarray:
+def _finite_matrix(value: npt.ArrayLike, name: str, shape: tuple[int, ...]) -> npt.NDArray[np.float64]:
     try:
         a = np.asarray(value, dtype=float)
     except (TypeError, ValueError) as exc:
@@ -35,12 +36,13 @@ def _finite_matrix(value, name: str, shape: tuple[int, ...]) -> np.ndarray:
     return a
 
 
-def _check_transform(T, name: str) -> np.ndarray:
+def _check_transform(T: npt.ArrayLike, name: str) -> npt.NDArray[np.float64]:
     return check_rigid_transform(_finite_matrix(T, name, (4, 4)), name)
 
 
-def _poses_by_id(poses, what: str) -> dict[int, np.ndarray]:
+def _poses_by_id(poses: Iterable[Any] | Mapping[int, npt.ArrayLike], what: str) -> dict[int, npt.NDArray[np.float64]]:
     """``{id: T_cam_marker}`` from a list of observations or a mapping id -> 4x4."""
+    items: ItemsView[int, npt.ArrayLike] | list[tuple[Any, Any]]
     if isinstance(poses, Mapping):
         items = poses.items()
     else:
@@ -55,7 +57,7 @@ def _poses_by_id(poses, what: str) -> dict[int, np.ndarray]:
     return {int(i): _check_transform(T, f"T_cam_marker of marker {i}") for i, T in items}
 
 
-def _mean_pose(Ts: Sequence[np.ndarray]) -> np.ndarray:
+def _mean_pose(Ts: Sequence[npt.NDArray[np.float64]]) -> npt.NDArray[np.float64]:
     out = np.eye(4)
     out[:3, 3] = np.mean([T[:3, 3] for T in Ts], axis=0)
     # Rotation.mean is Markley's quaternion average (sign-invariant, the chordal L2 mean).
@@ -85,12 +87,12 @@ class MarkerPoseAverager:
         self.window = int(window)
         self.jump_position_m = float(jump_position_m)
         self.jump_angle_rad = float(jump_angle_rad)
-        self._history: dict[int, deque] = {}
-        self._average: dict[int, np.ndarray] = {}
+        self._history: dict[int, deque[npt.NDArray[np.float64]]] = {}
+        self._average: dict[int, npt.NDArray[np.float64]] = {}
         self.resets = 0  # windows restarted by a jump (not by id loss)
         self.flips_resolved = 0
 
-    def update(self, poses: Iterable[Any] | Mapping[int, np.ndarray]) -> dict[int, np.ndarray]:
+    def update(self, poses: Iterable[Any] | Mapping[int, npt.ArrayLike]) -> dict[int, npt.NDArray[np.float64]]:
         """Add one frame's poses; returns the averaged ``T_cam_marker`` of each marker in it."""
         if not isinstance(poses, Mapping):
             poses = list(poses)
@@ -134,14 +136,14 @@ class MarkerPoseAverager:
         self._history.clear()
         self._average.clear()
 
-    def _jumped(self, average: np.ndarray, T: np.ndarray) -> bool:
+    def _jumped(self, average: npt.NDArray[np.float64], T: npt.NDArray[np.float64]) -> bool:
         return (
-            np.linalg.norm(T[:3, 3] - average[:3, 3]) > self.jump_position_m
+            float(np.linalg.norm(T[:3, 3] - average[:3, 3])) > self.jump_position_m
             or _rotation_angle(average, T) > self.jump_angle_rad
         )
 
 
-def _rotation_angle(Ta: np.ndarray, Tb: np.ndarray) -> float:
+def _rotation_angle(Ta: npt.NDArray[np.float64], Tb: npt.NDArray[np.float64]) -> float:
     cos_angle = (np.trace(Ta[:3, :3].T @ Tb[:3, :3]) - 1.0) / 2.0
     return math.acos(min(1.0, max(-1.0, cos_angle)))
 
@@ -152,7 +154,7 @@ class MarkerTrack:
     within the estimator's ``max_age_ns``; ``age_ns`` since it was last seen."""
 
     id: int
-    T_cam_marker: np.ndarray | None
+    T_cam_marker: npt.NDArray[np.float64] | None
     valid: bool
     age_ns: int | None
 
@@ -172,15 +174,15 @@ class TargetState:
     t_ns: int
     tool: MarkerTrack
     ooi: tuple[MarkerTrack, ...]
-    T_cam_ooi: np.ndarray | None
-    T_tool_ooi: np.ndarray | None
-    offset_cam: np.ndarray | None
-    offset_tool: np.ndarray | None
+    T_cam_ooi: npt.NDArray[np.float64] | None
+    T_tool_ooi: npt.NDArray[np.float64] | None
+    offset_cam: npt.NDArray[np.float64] | None
+    offset_tool: npt.NDArray[np.float64] | None
     distance_m: float | None
     valid: bool
 
 
-def _pose_fields(T: np.ndarray | None) -> tuple[list[float] | None, list[float] | None]:
+def _pose_fields(T: npt.NDArray[np.float64] | None) -> tuple[list[float] | None, list[float] | None]:
     if T is None:
         return None, None
     return [float(x) for x in T[:3, 3]], [float(x) for x in quat_from_matrix(T[:3, :3])]
@@ -208,9 +210,9 @@ class TargetEstimator:
         self.tool_id = int(tool_id)
         self.ooi_ids = tuple(ooi_ids)
         self.max_age_ns = int(max_age_ns)
-        self._last: dict[int, tuple[int, np.ndarray]] = {}
+        self._last: dict[int, tuple[int, npt.NDArray[np.float64]]] = {}
 
-    def update(self, t_ns: int, poses: Iterable[Any] | Mapping[int, np.ndarray]) -> TargetState:
+    def update(self, t_ns: int, poses: Iterable[Any] | Mapping[int, npt.ArrayLike]) -> TargetState:
         t_ns = int(t_ns)
         for marker_id, T in _poses_by_id(poses, "TargetEstimator.update").items():
             if marker_id == self.tool_id or marker_id in self.ooi_ids:
@@ -227,8 +229,9 @@ class TargetEstimator:
         tool = self._track(self.tool_id, t_ns)
         ooi = tuple(self._track(i, t_ns) for i in self.ooi_ids)
         T_cam_ooi = T_tool_ooi = offset_cam = offset_tool = distance = None
+        ooi_poses = [o.T_cam_marker for o in ooi if o.T_cam_marker is not None]  # all of them, inside the if
         if tool.T_cam_marker is not None and all(o.T_cam_marker is not None for o in ooi):
-            T_cam_ooi = _mean_pose([o.T_cam_marker for o in ooi]) if len(ooi) > 1 else ooi[0].T_cam_marker.copy()
+            T_cam_ooi = _mean_pose(ooi_poses) if len(ooi) > 1 else ooi_poses[0].copy()
             T_tool_ooi = transform_inverse(tool.T_cam_marker) @ T_cam_ooi
             offset_cam = T_cam_ooi[:3, 3] - tool.T_cam_marker[:3, 3]
             offset_tool = T_tool_ooi[:3, 3].copy()
@@ -236,12 +239,12 @@ class TargetEstimator:
         valid = tool.valid and all(o.valid for o in ooi)
         return TargetState(t_ns, tool, ooi, T_cam_ooi, T_tool_ooi, offset_cam, offset_tool, distance, valid)
 
-    def to_message(self, t_ns: int) -> dict:
+    def to_message(self, t_ns: int) -> dict[str, Any]:
         """The Zenoh ``target`` message (docs/architecture.md): plain JSON types, positions in m in ``cam``,
         quaternions [w, x, y, z]; fields of a marker never seen are null."""
         s = self.state(t_ns)
 
-        def marker(track: MarkerTrack) -> dict:
+        def marker(track: MarkerTrack) -> dict[str, Any]:
             position, quaternion = _pose_fields(track.T_cam_marker)
             return {
                 "id": track.id,

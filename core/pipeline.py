@@ -275,6 +275,7 @@ class Pipeline:
         if inputs.external_halt:
             halt |= HALT_SUPERVISOR
         out.halt_mask = halt
+        # (the ignore: selected is None only with HALT_NO_VISUAL set, so the lookup never gets None)
         out.mode = HALT if halt else FUSED if out.selected == "fused" else SINGLE_SOURCE_MODE[out.selected]  # type: ignore[index]
 
         self._control(out, q)

@@ -22,8 +22,10 @@ Pure computation: numpy only, no I/O, no state.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
+import numpy.typing as npt
 
 __all__ = [
     "quat_from_matrix",
@@ -69,7 +71,7 @@ _f64 = np.float64
 
 
 # --------------------------------------------------------------------------- helpers
-def _as_array(x, name: str, tail: tuple[int, ...], *, finite: bool = True) -> np.ndarray:
+def _as_array(x: npt.ArrayLike, name: str, tail: tuple[int, ...], *, finite: bool = True) -> npt.NDArray[np.float64]:
     """``x`` as a float64 array whose trailing shape is ``tail``; ValueError otherwise."""
     try:
         a = np.asarray(x, dtype=_f64)
@@ -91,7 +93,7 @@ def _bad_quat(norm: float, name: str = "quaternion") -> ValueError:
     return ValueError(f"{name} has norm {norm:.3g} (below {QUAT_MIN_NORM:g}); a zero quaternion is not a rotation")
 
 
-def _canonical_sign(q: np.ndarray) -> np.ndarray:
+def _canonical_sign(q: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
     """Flip each quaternion in ``q`` (..., 4) so that w > 0, or if w == 0 the first
     non-zero of x, y, z is positive."""
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
@@ -105,7 +107,9 @@ def _canon_scalar(w: float, x: float, y: float, z: float) -> tuple[float, float,
     return w, x, y, z
 
 
-def _quat_from_rows(r00, r01, r02, r10, r11, r12, r20, r21, r22):
+def _quat_from_rows(
+    r00: float, r01: float, r02: float, r10: float, r11: float, r12: float, r20: float, r21: float, r22: float
+) -> tuple[float, float, float, float]:
     """Shepperd's method on Python floats; returns the canonical unit quaternion."""
     tr = r00 + r11 + r22
     if tr >= r00 and tr >= r11 and tr >= r22:
@@ -123,7 +127,7 @@ def _quat_from_rows(r00, r01, r02, r10, r11, r12, r20, r21, r22):
     return _canon_scalar(w * n, x * n, y * n, z * n)
 
 
-def _rows_from_quat(w, x, y, z):
+def _rows_from_quat(w: float, x: float, y: float, z: float) -> tuple[float, ...]:
     """Rotation-matrix entries (row-major) from a quaternion of Python floats."""
     n2 = w * w + x * x + y * y + z * z
     if not (n2 > QUAT_MIN_NORM * QUAT_MIN_NORM and n2 < math.inf):
@@ -136,7 +140,7 @@ def _rows_from_quat(w, x, y, z):
 
 
 # ----------------------------------------------------------------------- quaternions
-def quat_from_matrix(R) -> np.ndarray:
+def quat_from_matrix(R: npt.ArrayLike) -> npt.NDArray[np.float64]:
     """Unit quaternion ``[w, x, y, z]`` (..., 4) of rotation matrices ``R`` (..., 3, 3).
 
     Shepperd's method (the branch on the largest of trace and diagonal, as scipy does), so
@@ -170,7 +174,7 @@ def quat_from_matrix(R) -> np.ndarray:
     return _canonical_sign(q)
 
 
-def matrix_from_quat(q) -> np.ndarray:
+def matrix_from_quat(q: npt.ArrayLike) -> npt.NDArray[np.float64]:
     """Rotation matrices (..., 3, 3) of quaternions ``q = [w, x, y, z]`` (..., 4).
 
     The input is normalised first. Raises ValueError if a quaternion has NaN/inf
@@ -196,22 +200,22 @@ def matrix_from_quat(q) -> np.ndarray:
     return R
 
 
-def quat_normalize(q) -> np.ndarray:
+def quat_normalize(q: npt.ArrayLike) -> npt.NDArray[np.float64]:
     """``q / |q|`` over the last axis (sign kept). ValueError on NaN/inf or zero norm."""
     q = _as_array(q, "quaternion", (4,))
-    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    n: npt.NDArray[np.float64] = np.linalg.norm(q, axis=-1, keepdims=True)
     if np.any(n < QUAT_MIN_NORM):
         raise _bad_quat(float(np.min(n)))
     return q / n
 
 
-def quat_conjugate(q) -> np.ndarray:
+def quat_conjugate(q: npt.ArrayLike) -> npt.NDArray[np.float64]:
     """Conjugate ``[w, -x, -y, -z]``; for a unit quaternion this is the inverse rotation."""
     q = _as_array(q, "quaternion", (4,), finite=False)
-    return q * np.array([1.0, -1.0, -1.0, -1.0])
+    return q * np.array([1.0, -1.0, -1.0, -1.0], dtype=_f64)
 
 
-def quat_multiply(q1, q2) -> np.ndarray:
+def quat_multiply(q1: npt.ArrayLike, q2: npt.ArrayLike) -> npt.NDArray[np.float64]:
     """Hamilton product ``q1 ⊗ q2`` (broadcasting); the rotation ``R(q1) · R(q2)``.
 
     Inputs are not normalised (the product of unit quaternions is unit).
@@ -242,7 +246,7 @@ def quat_multiply(q1, q2) -> np.ndarray:
     )
 
 
-def quat_angle(q1, q2) -> float | np.ndarray:
+def quat_angle(q1: npt.ArrayLike, q2: npt.ArrayLike) -> float | npt.NDArray[np.float64]:
     """Angle (rad, in [0, π]) of the relative rotation between ``q1`` and ``q2``.
 
     Sign-invariant (q and −q give the same angle); computed as ``2·atan2(|v|, |w|)`` of
@@ -253,7 +257,7 @@ def quat_angle(q1, q2) -> float | np.ndarray:
     return ang if ang.ndim else float(ang)
 
 
-def quat_slerp(q0, q1, s) -> np.ndarray:
+def quat_slerp(q0: npt.ArrayLike, q1: npt.ArrayLike, s: npt.ArrayLike) -> npt.NDArray[np.float64]:
     """Spherical linear interpolation from ``q0`` (s = 0) to ``q1`` (s = 1).
 
     Takes the shortest path: ``q1`` is sign-flipped when needed, so ``slerp(q0, -q1, s)``
@@ -280,7 +284,7 @@ def quat_slerp(q0, q1, s) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------ Euler XYZ
-def matrix_from_euler_xyz(angles) -> np.ndarray:
+def matrix_from_euler_xyz(angles: npt.ArrayLike) -> npt.NDArray[np.float64]:
     """Rotation matrices (..., 3, 3) from intrinsic X-Y-Z Euler angles ``[a, b, c]`` (rad).
 
     ``R = Rx(a) · Ry(b) · Rz(c)`` — identical to scipy
@@ -302,7 +306,7 @@ def matrix_from_euler_xyz(angles) -> np.ndarray:
     return R
 
 
-def euler_xyz_from_matrix(R) -> np.ndarray:
+def euler_xyz_from_matrix(R: npt.ArrayLike) -> npt.NDArray[np.float64]:
     """Intrinsic X-Y-Z Euler angles ``[a, b, c]`` (..., 3) with ``R = Rx(a)·Ry(b)·Rz(c)``.
 
     Ranges: a, c in (−π, π], b in [−π/2, π/2]; away from gimbal lock the result equals
@@ -337,7 +341,7 @@ def euler_xyz_from_matrix(R) -> np.ndarray:
     return np.stack([a, b, c], axis=-1)
 
 
-def quat_from_euler_xyz(angles) -> np.ndarray:
+def quat_from_euler_xyz(angles: npt.ArrayLike) -> npt.NDArray[np.float64]:
     """Canonical unit quaternion (..., 4) of intrinsic X-Y-Z Euler angles (rad)."""
     ang = _as_array(angles, "Euler angles", (3,))
     h = 0.5 * ang
@@ -357,14 +361,14 @@ def quat_from_euler_xyz(angles) -> np.ndarray:
     return _canonical_sign(q)
 
 
-def euler_xyz_from_quat(q) -> np.ndarray:
+def euler_xyz_from_quat(q: npt.ArrayLike) -> npt.NDArray[np.float64]:
     """Intrinsic X-Y-Z Euler angles (..., 3) of quaternions; see :func:`euler_xyz_from_matrix`
     for ranges and the gimbal-lock convention."""
     return euler_xyz_from_matrix(matrix_from_quat(q))
 
 
 # ----------------------------------------------------------------- exp / log maps
-def so3_exp(rotvec) -> np.ndarray:
+def so3_exp(rotvec: npt.ArrayLike) -> npt.NDArray[np.float64]:
     """Rotation matrices (..., 3, 3) of rotation vectors (..., 3) (axis · angle, rad).
 
     Rodrigues' formula ``R = cos θ I + (sin θ/θ) [w]× + ((1 − cos θ)/θ²) w wᵀ`` with the
@@ -389,7 +393,7 @@ def so3_exp(rotvec) -> np.ndarray:
     return R
 
 
-def _rotvec_from_quat(q: np.ndarray) -> np.ndarray:
+def _rotvec_from_quat(q: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
     """Rotation vectors of canonical (w >= 0) unit quaternions; angle in [0, π]."""
     v = q[..., 1:]
     n = np.linalg.norm(v, axis=-1)
@@ -398,7 +402,7 @@ def _rotvec_from_quat(q: np.ndarray) -> np.ndarray:
     return v * k[..., None]
 
 
-def so3_log(R) -> np.ndarray:
+def so3_log(R: npt.ArrayLike) -> npt.NDArray[np.float64]:
     """Rotation vectors (..., 3) of rotation matrices (..., 3, 3); angle in [0, π].
 
     Computed through the Shepperd quaternion and ``θ = 2·atan2(|v|, w)``, so it is
@@ -408,14 +412,20 @@ def so3_log(R) -> np.ndarray:
     return _rotvec_from_quat(quat_from_matrix(R))
 
 
-def rotation_angle(R) -> float | np.ndarray:
+def rotation_angle(R: npt.ArrayLike) -> float | npt.NDArray[np.float64]:
     """Rotation angle (rad, in [0, π]) of rotation matrices (..., 3, 3); float for one."""
     q = quat_from_matrix(R)
     ang = 2.0 * np.arctan2(np.linalg.norm(q[..., 1:], axis=-1), q[..., 0])
     return ang if ang.ndim else float(ang)
 
 
-def _series_or(th, exact, c0, c2, c4):
+def _series_or(
+    th: npt.NDArray[np.float64],
+    exact: Callable[[npt.NDArray[np.float64]], npt.NDArray[np.float64]],
+    c0: float,
+    c2: float,
+    c4: float,
+) -> npt.NDArray[np.float64]:
     """``exact(th)`` for th >= _SERIES_ANGLE, else c0 + c2 θ² + c4 θ⁴."""
     t2 = th * th
     small = th < _SERIES_ANGLE
@@ -423,7 +433,7 @@ def _series_or(th, exact, c0, c2, c4):
     return np.where(small, c0 + t2 * (c2 + t2 * c4), exact(safe))
 
 
-def se3_exp(xi) -> np.ndarray:
+def se3_exp(xi: npt.ArrayLike) -> npt.NDArray[np.float64]:
     """Transforms (..., 4, 4) of twists ``xi = [v, w]`` (..., 6): **translation part first**
     (v, m), then the rotation vector w (rad).
 
@@ -444,7 +454,7 @@ def se3_exp(xi) -> np.ndarray:
     return T
 
 
-def se3_log(T) -> np.ndarray:
+def se3_log(T: npt.ArrayLike) -> npt.NDArray[np.float64]:
     """Twists ``[v, w]`` (..., 6) of transforms (..., 4, 4), inverse of :func:`se3_exp`
     (translation part first); rotation angle in [0, π].
 
@@ -464,7 +474,7 @@ def se3_log(T) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------- transforms
-def make_transform(R, p) -> np.ndarray:
+def make_transform(R: npt.ArrayLike, p: npt.ArrayLike) -> npt.NDArray[np.float64]:
     """Homogeneous transforms (..., 4, 4) from rotations (..., 3, 3) and translations
     (..., 3); leading axes broadcast. R is not checked for orthonormality."""
     R = _as_array(R, "rotation matrix", (3, 3))
@@ -477,7 +487,7 @@ def make_transform(R, p) -> np.ndarray:
     return T
 
 
-def transform_from_pose(p, q) -> np.ndarray:
+def transform_from_pose(p: npt.ArrayLike, q: npt.ArrayLike) -> npt.NDArray[np.float64]:
     """Transform (..., 4, 4) from position ``p`` (..., 3) and quaternion ``q`` (..., 4).
 
     ``q`` is normalised; ValueError on NaN/inf in p or q, or a zero quaternion.
@@ -494,7 +504,7 @@ def transform_from_pose(p, q) -> np.ndarray:
     return make_transform(matrix_from_quat(q), p)
 
 
-def pose_from_transform(T) -> tuple[np.ndarray, np.ndarray]:
+def pose_from_transform(T: npt.ArrayLike) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
     """``(p, q)``: positions (..., 3) and canonical unit quaternions (..., 4) of transforms
     (..., 4, 4). ValueError on NaN/inf in the rotation part."""
     if type(T) is np.ndarray and T.shape == (4, 4):
@@ -504,7 +514,7 @@ def pose_from_transform(T) -> tuple[np.ndarray, np.ndarray]:
     return T[..., :3, 3].copy(), quat_from_matrix(T[..., :3, :3])
 
 
-def transform_inverse(T) -> np.ndarray:
+def transform_inverse(T: npt.ArrayLike) -> npt.NDArray[np.float64]:
     """Inverse of rigid transforms (..., 4, 4): ``[Rᵀ, −Rᵀ p; 0, 1]`` (no general matrix
     inverse; assumes an orthonormal R). Not checked for NaN (hot path)."""
     if type(T) is np.ndarray and T.shape == (4, 4):
@@ -538,20 +548,21 @@ def transform_inverse(T) -> np.ndarray:
     return out
 
 
-def transform_compose(*Ts) -> np.ndarray:
+def transform_compose(*Ts: npt.ArrayLike) -> npt.NDArray[np.float64]:
     """Product ``Ts[0] · Ts[1] · …`` taken left to right (leading axes broadcast), e.g.
     ``transform_compose(T_a_b, T_b_c) == T_a_c``. Needs at least one transform."""
     if not Ts:
         raise ValueError("transform_compose needs at least one transform")
-    out = None
+    out: npt.NDArray[np.float64] | None = None
     for k, T in enumerate(Ts):
         if not (type(T) is np.ndarray and T.dtype == _f64 and T.shape[-2:] == (4, 4)):
             T = _as_array(T, f"transform #{k}", (4, 4), finite=False)
         out = T if out is None else out @ T
+    assert out is not None  # Ts is not empty
     return out.copy() if len(Ts) == 1 else out
 
 
-def transform_point(T, p) -> np.ndarray:
+def transform_point(T: npt.ArrayLike, p: npt.ArrayLike) -> npt.NDArray[np.float64]:
     """Points (..., 3) mapped by transforms (..., 4, 4): ``R p + t`` (leading axes
     broadcast, so one T can map an (N, 3) array of points)."""
     T = _as_array(T, "transform", (4, 4), finite=False)
@@ -559,7 +570,7 @@ def transform_point(T, p) -> np.ndarray:
     return (T[..., :3, :3] @ p[..., None])[..., 0] + T[..., :3, 3]
 
 
-def rotation_problem(R) -> str | None:
+def rotation_problem(R: npt.ArrayLike) -> str | None:
     """Why ``R`` is not a proper 3x3 rotation, in words (``None``: it is one, within
     :data:`RIGID_TOL`)."""
     a = np.asarray(R)
@@ -578,7 +589,7 @@ def rotation_problem(R) -> str | None:
     return None
 
 
-def rigid_transform_problem(T) -> str | None:
+def rigid_transform_problem(T: npt.ArrayLike) -> str | None:
     """Why ``T`` is not a rigid transform ``[R p; 0 0 0 1]`` with R a proper rotation, in
     words (``None``: it is one, within :data:`RIGID_TOL`)."""
     a = np.asarray(T)
@@ -595,7 +606,7 @@ def rigid_transform_problem(T) -> str | None:
     return None
 
 
-def check_rigid_transform(T, name: str) -> np.ndarray:
+def check_rigid_transform(T: npt.ArrayLike, name: str) -> npt.NDArray[np.float64]:
     """``T`` as a float64 copy made exactly rigid (R the nearest rotation, last row exact);
     ``ValueError`` naming ``name`` and the problem when it is not rigid within
     :data:`RIGID_TOL`."""

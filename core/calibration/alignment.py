@@ -24,6 +24,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
+import numpy.typing as npt
 from scipy.spatial.transform import Rotation
 
 from core.calibration.trajectory import CalibrationInputError, CalibrationResult, DegenerateMotionError, PoseTrajectory
@@ -47,7 +48,7 @@ def invert_transform(T: np.ndarray) -> np.ndarray:
     return make_transform(R.T, -R.T @ T[:3, 3])
 
 
-def _points(name: str, P) -> np.ndarray:
+def _points(name: str, P: npt.ArrayLike) -> npt.NDArray[np.float64]:
     P = np.asarray(P, dtype=float)
     if P.ndim != 2 or P.shape[1] != 3:
         raise CalibrationInputError(f"{name}: expected an (N, 3) array of points, got shape {P.shape}")
@@ -57,7 +58,9 @@ def _points(name: str, P) -> np.ndarray:
     return P
 
 
-def fit_rigid(P, Q, weights=None) -> tuple[np.ndarray, np.ndarray]:
+def fit_rigid(
+    P: npt.ArrayLike, Q: npt.ArrayLike, weights: npt.ArrayLike | None = None
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
     """``(R, t)`` minimising ``Σ w_i ‖Q_i − (R P_i + t)‖²`` (Arun et al. 1987, Umeyama 1991, no scale).
 
     P, Q: (N, 3) corresponding points, N ≥ 3; weights: (N,) non-negative, default all 1.
@@ -87,7 +90,7 @@ def fit_rigid(P, Q, weights=None) -> tuple[np.ndarray, np.ndarray]:
     return R, mu_q - R @ mu_p
 
 
-def rotation_from_cross_covariance(H: np.ndarray) -> np.ndarray:
+def rotation_from_cross_covariance(H: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
     """The rotation R maximising tr(R H) (P-III eq. 9): ``R = V diag(1, 1, det(V Uᵀ)) Uᵀ``, H = U S Vᵀ."""
     if not np.all(np.isfinite(H)):
         raise CalibrationInputError("cross-covariance has NaN or infinite entries")
@@ -98,7 +101,8 @@ def rotation_from_cross_covariance(H: np.ndarray) -> np.ndarray:
             "move the manipulator along a curve that spans at least a plane"
         )
     D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0])
-    return Vt.T @ D @ U.T
+    R: npt.NDArray[np.float64] = Vt.T @ D @ U.T  # svd's U, Vt are typed dtype[Any]
+    return R
 
 
 def pair_by_time(robot: PoseTrajectory, sensor: PoseTrajectory, max_gap_s: float) -> tuple[np.ndarray, np.ndarray]:
@@ -140,10 +144,11 @@ def coarse_frame_alignment(
     if guess.shape != (4, 4) or not np.all(np.isfinite(guess)):
         raise CalibrationInputError(f"T_tcp_sensor_guess must be a finite 4x4 transform, got shape {guess.shape}")
     i0 = int(np.argmin(np.abs(robot.t - sensor.t[0])))
-    return robot.T[i0] @ guess @ invert_transform(sensor.T[0])
+    T_cfa: npt.NDArray[np.float64] = robot.T[i0] @ guess @ invert_transform(sensor.T[0])
+    return T_cfa
 
 
-def transform_positions(T: np.ndarray, P: np.ndarray) -> np.ndarray:
+def transform_positions(T: npt.NDArray[np.float64], P: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
     return P @ T[:3, :3].T + T[:3, 3]
 
 
@@ -153,8 +158,8 @@ def mount_rotation(
     T_base_world: np.ndarray,
     robot_index: np.ndarray,
     sensor_index: np.ndarray,
-    weights=None,
-) -> np.ndarray:
+    weights: npt.ArrayLike | None = None,
+) -> npt.NDArray[np.float64]:
     """R_tcp_sensor = mean_i R_base_tcp,iᵀ · R_base_world · R_world_sensor,i (the chordal L2 mean).
 
     This is P-III eq. 18 on SO(3): eq. 18 shifts every calibrated Euler angle by the
@@ -164,7 +169,8 @@ def mount_rotation(
     alone, so that one noisy pose does not set it.
     """
     R = np.einsum("nji,jk,nkl->nil", robot.rotations[robot_index], T_base_world[:3, :3], sensor.rotations[sensor_index])
-    return Rotation.from_matrix(R).mean(weights=weights).as_matrix()
+    R_mean: npt.NDArray[np.float64] = Rotation.from_matrix(R).mean(weights=weights).as_matrix()
+    return R_mean
 
 
 def pose_residuals(
@@ -194,9 +200,9 @@ def finish_result(
     max_gap_s: float,
     iterations: int,
     converged: bool,
-    sensor_weights=None,
+    sensor_weights: npt.ArrayLike | None = None,
     warnings: list[str] | None = None,
-    extra: dict | None = None,
+    extra: dict[str, object] | None = None,
 ) -> CalibrationResult:
     """The :class:`CalibrationResult` of a registration: mount rotation, residuals, eq. 18 value.
 

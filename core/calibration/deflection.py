@@ -33,13 +33,20 @@ Pure computation: numpy only.
 from __future__ import annotations
 
 import numpy as np
+import numpy.typing as npt
 
 from core.kinematics import DHChain, JointType
 
 __all__ = ["GravityDeflection", "axis_rotations"]
 
+#: What the bending depends on at q (see :meth:`GravityDeflection.geometry`): rigid TCP poses (N, 4, 4), bending
+#: axes and points (N, k, 3), horizontal levers (N, k).
+Geometry = tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64]]
 
-def axis_rotations(axis: np.ndarray, point: np.ndarray, angle: np.ndarray) -> np.ndarray:
+
+def axis_rotations(
+    axis: npt.NDArray[np.float64], point: npt.NDArray[np.float64], angle: npt.NDArray[np.float64]
+) -> npt.NDArray[np.float64]:
     """(N, 4, 4) rotations by ``angle`` (N,) about unit axes (N, 3) through points (N, 3)."""
     x, y, z = axis[:, 0], axis[:, 1], axis[:, 2]
     c, s = np.cos(angle), np.sin(angle)
@@ -62,7 +69,7 @@ class GravityDeflection:
     length unit of the chain (the chain and the poses it is applied to must share it).
     """
 
-    def __init__(self, chain: DHChain, lift_joint: int = 1, tilt_joint: int | None = 2):
+    def __init__(self, chain: DHChain, lift_joint: int = 1, tilt_joint: int | None = 2) -> None:
         if not isinstance(chain, DHChain):
             raise ValueError(f"GravityDeflection: chain must be a core.kinematics.DHChain, got {type(chain).__name__}")
         named = [("lift_joint", lift_joint)] + ([("tilt_joint", tilt_joint)] if tilt_joint is not None else [])
@@ -92,13 +99,13 @@ class GravityDeflection:
     def n_params(self) -> int:
         return len(self.param_names)
 
-    def _check_q(self, q) -> np.ndarray:
+    def _check_q(self, q: npt.ArrayLike | None) -> npt.NDArray[np.float64]:  # None: ValueError below
         q = np.asarray(q, dtype=float)
         if q.ndim != 2 or q.shape[1] != self.chain.n_joints:
             raise ValueError(f"GravityDeflection: q must have shape (N, {self.chain.n_joints}), got {q.shape}")
         return q
 
-    def _check_params(self, params) -> np.ndarray:
+    def _check_params(self, params: npt.ArrayLike) -> npt.NDArray[np.float64]:
         params = np.asarray(params, dtype=float)
         if params.shape != (self.n_params,) or not np.isfinite(params).all():
             raise ValueError(
@@ -107,24 +114,24 @@ class GravityDeflection:
             )
         return params
 
-    def rigid_poses(self, q) -> np.ndarray:
+    def rigid_poses(self, q: npt.ArrayLike) -> npt.NDArray[np.float64]:
         """Nominal rigid TCP poses ``T_base_tcp`` (N, 4, 4)."""
         return self.chain.forward(self._check_q(q))
 
-    def levers(self, q) -> np.ndarray:
+    def levers(self, q: npt.ArrayLike) -> npt.NDArray[np.float64]:
         """Horizontal levers (N, n_params) [m] of the TCP about each bending axis, params order."""
         _, _, _, lev = self._geometry(self._check_q(q))
         out = np.empty_like(lev)
         out[:, list(self._slots)] = lev
         return out
 
-    def geometry(self, q) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def geometry(self, q: npt.ArrayLike) -> Geometry:
         """What the bending depends on at q, independent of the parameters (cache it when q is
         fixed): rigid TCP poses (N, 4, 4), the bending axes and points (N, k, 3) and horizontal
         levers (N, k), chain order."""
         return self._geometry(self._check_q(q))
 
-    def _geometry(self, q: np.ndarray):
+    def _geometry(self, q: npt.NDArray[np.float64]) -> Geometry:
         F = self.chain.frames(q)
         T = F[:, -1] @ self._T_last_tcp
         Fk = F[:, list(self._joints)]  # (N, k, 4, 4): the bending joints, chain order
@@ -134,11 +141,13 @@ class GravityDeflection:
         lever = z[..., 1] * r[..., 0] - z[..., 0] * r[..., 1]
         return T, z, o, lever
 
-    def correction_and_twists(self, q, params, geometry=None):
+    def correction_and_twists(
+        self, q: npt.ArrayLike | None, params: npt.ArrayLike, geometry: Geometry | None = None
+    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64]]:
         """``(D, ω, c, lever)``: the corrections D (N, 4, 4) with ``T_bent = D · T_rigid``, and
         for each parameter (params order) the unit twist axis ω (N, k, 3) through c (N, k, 3)
         and the lever (N, k) so that ``∂(D·T)/∂p_k = lever_k · twist(ω_k, c_k) · D·T``.
-        ``geometry``: the output of :meth:`geometry` at the same q, to skip the chain."""
+        ``geometry``: the output of :meth:`geometry` at the same q, to skip the chain (q is then not read)."""
         params = self._check_params(params)
         if geometry is None:
             geometry = self._geometry(self._check_q(q))
@@ -156,11 +165,11 @@ class GravityDeflection:
             D = D @ axis_rotations(z[:, j], o[:, j], params[slot] * lever[:, j])
         return D, axes, points, levers
 
-    def correction(self, q, params) -> np.ndarray:
+    def correction(self, q: npt.ArrayLike, params: npt.ArrayLike) -> npt.NDArray[np.float64]:
         """``D`` (N, 4, 4): the bent TCP is ``D · T_rigid``."""
         return self.correction_and_twists(q, params)[0]
 
-    def tcp_poses(self, q, params) -> np.ndarray:
+    def tcp_poses(self, q: npt.ArrayLike, params: npt.ArrayLike) -> npt.NDArray[np.float64]:
         """Bent TCP poses ``T_base_tcp`` (N, 4, 4) at joint positions q (N, n)."""
         geometry = self._geometry(self._check_q(q))
         return self.correction_and_twists(q, params, geometry)[0] @ geometry[0]

@@ -24,6 +24,7 @@ trip through OpenCV's argument lists.  Pure computation: numpy only.
 from __future__ import annotations
 
 import numpy as np
+import numpy.typing as npt
 
 from core.calibration.trajectory import CalibrationInputError, DegenerateMotionError
 
@@ -38,7 +39,7 @@ MIN_POSES = 3
 _NULL_SPACE_TOL = 1e-6
 
 
-def _check_poses(M, name: str) -> np.ndarray:
+def _check_poses(M: npt.ArrayLike, name: str) -> npt.NDArray[np.float64]:
     try:
         M = np.asarray(M, dtype=float)
     except (TypeError, ValueError):
@@ -51,14 +52,15 @@ def _check_poses(M, name: str) -> np.ndarray:
     return M
 
 
-def project_to_so3(M: np.ndarray) -> np.ndarray:
+def project_to_so3(M: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
     """The rotation nearest to the 3x3 matrix ``M`` in the Frobenius norm (SVD, det +1)."""
     U, _, Vt = np.linalg.svd(M)
     D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    return U @ D @ Vt
+    R: npt.NDArray[np.float64] = U @ D @ Vt  # svd's U, Vt are typed dtype[Any]
+    return R
 
 
-def solve_ax_zb(A, B) -> tuple[np.ndarray, np.ndarray]:
+def solve_ax_zb(A: npt.ArrayLike, B: npt.ArrayLike) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
     """Closed-form ``X, Z`` (4x4 each) with ``A[i] @ X ≈ Z @ B[i]`` in the least-squares sense.
 
     ``A``, ``B``: (N, 4, 4), paired by index, N ≥ 3.  Units of length are whatever the

@@ -48,6 +48,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
+import numpy.typing as npt
 from scipy.spatial import cKDTree
 from scipy.spatial.distance import cdist
 from scipy.spatial.transform import Rotation
@@ -120,7 +121,14 @@ class Candidates:
     again every iteration; ``fixed``: a given padded (N, K) index array with a mask.
     """
 
-    def __init__(self, kind: str, M: int, index=None, mask=None, k: int = K_NEAREST):
+    def __init__(
+        self,
+        kind: Literal["dense", "knn", "fixed"],
+        M: int,
+        index: npt.NDArray[np.intp] | None = None,
+        mask: npt.NDArray[np.bool_] | None = None,
+        k: int = K_NEAREST,
+    ) -> None:
         self.kind = kind
         self.M = M
         self.index = index
@@ -132,29 +140,35 @@ class Candidates:
             _, self.index = cKDTree(Z).query(X, k=self.k)
             self.index = self.index.reshape(len(X), self.k)
 
-    def log_prior(self) -> np.ndarray | float:
+    def log_prior(self) -> npt.NDArray[np.float64] | float:
         if self.kind == "fixed":
-            return -np.log(self.mask.sum(axis=1, keepdims=True))
-        return -np.log(self.M)
+            assert self.mask is not None  # "fixed" candidates come with their mask
+            prior: npt.NDArray[np.float64] = -np.log(self.mask.sum(axis=1, keepdims=True))
+            return prior
+        return float(-np.log(self.M))
 
     def gather(self, A: np.ndarray) -> np.ndarray:
         return A[self.index]
 
-    def weighted_sum(self, P: np.ndarray, A: np.ndarray) -> np.ndarray:
+    def weighted_sum(self, P: npt.NDArray[np.float64], A: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
         """Σ_m P_nm A_m for each n."""
         if self.kind == "dense":
             return P @ A
-        return np.einsum("nk,nk...->n...", P, A[self.index])
+        sums: npt.NDArray[np.float64] = np.einsum("nk,nk...->n...", P, A[self.index])
+        return sums
 
-    def column_sums(self, P: np.ndarray) -> np.ndarray:
+    def column_sums(self, P: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
         if self.kind == "dense":
-            return P.sum(axis=0)
-        return np.bincount(self.index.ravel(), weights=P.ravel(), minlength=self.M)
+            sums: npt.NDArray[np.float64] = P.sum(axis=0)
+            return sums
+        assert self.index is not None  # set by the constructor ("fixed") or by update ("knn")
+        # numpy's stubs type bincount as intp even with float weights (it returns float64 then)
+        return np.bincount(self.index.ravel(), weights=P.ravel(), minlength=self.M)  # type: ignore[return-value]
 
 
 def _log_vmf_normaliser(kappa: float) -> float:
     """log(κ / (2π (e^κ − e^−κ))) (eq. 2), without overflow for large κ or loss for small."""
-    return np.log(kappa) - np.log(2.0 * np.pi) - kappa - np.log(-np.expm1(-2.0 * kappa))
+    return float(np.log(kappa) - np.log(2.0 * np.pi) - kappa - np.log(-np.expm1(-2.0 * kappa)))
 
 
 def _uniform_log_density(X: np.ndarray) -> float:
@@ -198,7 +212,7 @@ def register_mixture(
             raise CalibrationInputError(f"{label}: {name} must be a finite (n ≥ 3, 3) array, got shape {A.shape}")
     N, M = len(X), len(Y)
     oriented = X_hat is not None
-    if oriented and (
+    if X_hat is not None and (
         Y_hat is None
         or x_valid is None
         or y_valid is None
@@ -216,6 +230,7 @@ def register_mixture(
     position_outlier_log_density = _uniform_log_density(X)
     outlier_log_density = position_outlier_log_density - (_LOG_4PI if oriented else 0.0)
     if oriented:
+        assert X_hat is not None and Y_hat is not None and x_valid is not None and y_valid is not None  # see above
         Xh = np.where(x_valid[:, None], X_hat, 0.0)
         Yh = np.where(y_valid[:, None], Y_hat, 0.0)
 
@@ -246,6 +261,7 @@ def register_mixture(
         if oriented:
             # Pairs where either axis is undefined get the uniform 1/4π; Xh, Yh are zero
             # there, so κ·dot vanishes and only the normaliser needs the mask.
+            assert x_valid is not None and y_valid is not None  # oriented
             Yr = Yh @ R.T
             if candidates.kind == "dense":
                 L += kappa * (Xh @ Yr.T)
@@ -297,6 +313,7 @@ def register_mixture(
         )
         sigma2 = max(residual / (3.0 * N_P), sigma2_floor)
         if oriented:
+            assert x_valid is not None and y_valid is not None  # oriented
             W_valid = float(np.sum(candidates.weighted_sum(P, y_valid.astype(float)) * x_valid))
             r1 = np.trace(R @ H2) / W_valid if W_valid > 0 else 0.0
             norm_x = np.linalg.norm(X - mu_x, axis=1)
@@ -361,7 +378,8 @@ def inlier_probability(
     d2 = np.sum((transform_positions(T_base_world, sensor.positions) - robot.positions[nearest]) ** 2, axis=1)
     log_in = np.log1p(-outlier_weight) - 1.5 * np.log(2 * np.pi * registration.sigma2) - d2 / (2 * registration.sigma2)
     log_out = (np.log(outlier_weight) if outlier_weight > 0 else -np.inf) + registration.position_outlier_log_density
-    return np.exp(log_in - np.logaddexp(log_in, log_out))
+    posterior: npt.NDArray[np.float64] = np.exp(log_in - np.logaddexp(log_in, log_out))
+    return posterior
 
 
 def calibrate_mixture(
@@ -409,7 +427,7 @@ def calibrate_mixture(
     # Centre both clouds so the M-step's sums do not lose digits to a far-off origin.
     cx = X[sensor_index].mean(axis=0)
     cy = Y[robot_index].mean(axis=0)
-    args = (X[sensor_index] - cx, Y[robot_index] - cy)
+    args: tuple[np.ndarray, ...] = (X[sensor_index] - cx, Y[robot_index] - cy)
     if oriented:
         args += (X_hat[sensor_index], Y_hat[robot_index], x_valid[sensor_index], y_valid[robot_index])
     registration = register_mixture(

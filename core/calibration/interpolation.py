@@ -15,6 +15,7 @@ Pure computation: numpy/scipy only.
 from __future__ import annotations
 
 import numpy as np
+import numpy.typing as npt
 from scipy.interpolate import CubicSpline
 from scipy.spatial.transform import Rotation, RotationSpline
 
@@ -26,7 +27,7 @@ __all__ = ["PoseInterpolant", "SeriesInterpolant", "overlap_mask", "MIN_SPLINE_P
 MIN_SPLINE_POSES = 4
 
 
-def _check_times(t, span: tuple[float, float], name: str) -> np.ndarray:
+def _check_times(t: npt.ArrayLike, span: tuple[float, float], name: str) -> npt.NDArray[np.float64]:
     t = np.asarray(t, dtype=float)
     if not np.isfinite(t).all():
         raise CalibrationInputError(f"{name}: query times contain NaN or infinite values")
@@ -38,7 +39,7 @@ def _check_times(t, span: tuple[float, float], name: str) -> np.ndarray:
     return t
 
 
-def overlap_mask(t_query, span: tuple[float, float], margin: float = 0.0) -> np.ndarray:
+def overlap_mask(t_query: npt.ArrayLike, span: tuple[float, float], margin: float = 0.0) -> npt.NDArray[np.bool_]:
     """True where ``t_query`` lies in ``[span[0] + margin, span[1] − margin]``."""
     t = np.asarray(t_query, dtype=float)
     return (t >= span[0] + margin) & (t <= span[1] - margin)
@@ -47,14 +48,14 @@ def overlap_mask(t_query, span: tuple[float, float], margin: float = 0.0) -> np.
 class PoseInterpolant:
     """C² interpolant of a :class:`PoseTrajectory` ``T(t)`` (e.g. ``T_base_tcp``)."""
 
-    def __init__(self, trajectory: PoseTrajectory):
+    def __init__(self, trajectory: PoseTrajectory) -> None:
         trajectory.require(MIN_SPLINE_POSES)
         self.name = trajectory.name
         self.span = (float(trajectory.t[0]), float(trajectory.t[-1]))
         self._position = CubicSpline(trajectory.t, trajectory.positions, axis=0)
         self._rotation = RotationSpline(trajectory.t, Rotation.from_matrix(trajectory.rotations))
 
-    def poses(self, t) -> np.ndarray:
+    def poses(self, t: npt.ArrayLike) -> npt.NDArray[np.float64]:
         """``T(t)``: (N, 4, 4) for N query times inside the span."""
         t = _check_times(t, self.span, self.name)
         T = np.zeros(t.shape + (4, 4))
@@ -63,7 +64,7 @@ class PoseInterpolant:
         T[..., 3, 3] = 1.0
         return T
 
-    def velocities(self, t) -> tuple[np.ndarray, np.ndarray]:
+    def velocities(self, t: npt.ArrayLike) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
         """``(v, ω_body)`` at the query times: the linear velocity of the origin in the outer
         frame (N, 3) and the angular velocity in the moving frame (N, 3), so that
         ``dR/dt = R [ω_body]×`` (RotationSpline's convention, checked in the tests)."""
@@ -74,7 +75,7 @@ class PoseInterpolant:
 class SeriesInterpolant:
     """Cubic spline of a vector series (e.g. joint positions ``q(t)``, shape (N, n))."""
 
-    def __init__(self, t, values, name: str = "series"):
+    def __init__(self, t: npt.ArrayLike, values: npt.ArrayLike, name: str = "series") -> None:
         t = np.asarray(t, dtype=float)
         values = np.asarray(values, dtype=float)
         self.name = name
@@ -94,5 +95,6 @@ class SeriesInterpolant:
         self.span = (float(t[0]), float(t[-1]))
         self._spline = CubicSpline(t, values, axis=0)
 
-    def __call__(self, t) -> np.ndarray:
-        return self._spline(_check_times(t, self.span, self.name))
+    def __call__(self, t: npt.ArrayLike) -> npt.NDArray[np.float64]:
+        values: npt.NDArray[np.float64] = self._spline(_check_times(t, self.span, self.name))
+        return values

@@ -37,7 +37,8 @@ import math
 from collections.abc import Callable
 
 import numpy as np
-from scipy.optimize import least_squares
+import numpy.typing as npt
+from scipy.optimize import OptimizeResult, least_squares
 from scipy.spatial.transform import Rotation
 
 from core.calibration.deflection import GravityDeflection
@@ -66,9 +67,31 @@ _DELAY_GRID_POSES = 400
 #: Time step of the forward difference of the bending correction D in the δ column [s].
 _FD_DELAY_STEP_S = 1e-4
 
+_FloatArray = npt.NDArray[np.float64]
+
+#: The bending model at the robot instants: D (N, 4, 4) and its twists (ω, c/L, lever/L), see _Problem.robot_poses.
+_Bending = tuple[_FloatArray, _FloatArray, _FloatArray, _FloatArray]
+#: _Problem._parts: residuals (N, 6) and (R_X, t_X, R_Z, δ, u, R_A, R_P, t_P, Z t_B, e, bending).
+_Parts = tuple[
+    _FloatArray,
+    tuple[
+        _FloatArray,
+        _FloatArray,
+        _FloatArray,
+        float,
+        _FloatArray,
+        _FloatArray,
+        _FloatArray,
+        _FloatArray,
+        _FloatArray,
+        _FloatArray,
+        _Bending | None,
+    ],
+]
+
 
 # ----------------------------------------------------------------------------- SO(3) helpers
-def _skew(v: np.ndarray) -> np.ndarray:
+def _skew(v: _FloatArray) -> _FloatArray:
     S = np.zeros(v.shape[:-1] + (3, 3))
     S[..., 0, 1], S[..., 0, 2] = -v[..., 2], v[..., 1]
     S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
@@ -76,11 +99,12 @@ def _skew(v: np.ndarray) -> np.ndarray:
     return S
 
 
-def _exp(w: np.ndarray) -> np.ndarray:
-    return Rotation.from_rotvec(w).as_matrix()
+def _exp(w: _FloatArray) -> _FloatArray:
+    R: _FloatArray = Rotation.from_rotvec(w).as_matrix()
+    return R
 
 
-def _left_jacobian(w: np.ndarray) -> np.ndarray:
+def _left_jacobian(w: _FloatArray) -> _FloatArray:
     """``Exp(w + dw) ≈ Exp(J_l(w) dw) Exp(w)``; ``J_r(w) = J_l(w)ᵀ``."""
     th = float(np.linalg.norm(w))
     K = _skew(w)
@@ -89,7 +113,7 @@ def _left_jacobian(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + (1 - math.cos(th)) / th**2 * K + (th - math.sin(th)) / th**3 * K @ K
 
 
-def _right_jacobian_inverse(e: np.ndarray) -> np.ndarray:
+def _right_jacobian_inverse(e: _FloatArray) -> _FloatArray:
     """(N, 3, 3): ``log(Exp(e) Exp(dx)) ≈ e + J_r⁻¹(e) dx``."""
     th = np.linalg.norm(e, axis=1)
     K = _skew(e)
@@ -102,7 +126,7 @@ def _right_jacobian_inverse(e: np.ndarray) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- robust loss
-def _loss_derivatives(z: np.ndarray, loss: str) -> tuple[np.ndarray, np.ndarray]:
+def _loss_derivatives(z: _FloatArray, loss: str) -> tuple[_FloatArray, _FloatArray]:
     """ρ′(z), ρ″(z) of scipy's loss ρ(z), z = (r / f_scale)²."""
     if loss == "linear":
         return np.ones_like(z), np.zeros_like(z)
@@ -113,18 +137,19 @@ def _loss_derivatives(z: np.ndarray, loss: str) -> tuple[np.ndarray, np.ndarray]
     return 1.0 / (1.0 + z), -1.0 / (1.0 + z) ** 2  # cauchy
 
 
-def _pose_mean_z(z: np.ndarray) -> np.ndarray:
-    return z.reshape(-1, 6).mean(axis=1)
+def _pose_mean_z(z: _FloatArray) -> _FloatArray:
+    mean: _FloatArray = z.reshape(-1, 6).mean(axis=1)
+    return mean
 
 
-def _pose_loss(loss: str):
+def _pose_loss(loss: str) -> Callable[[_FloatArray], _FloatArray]:
     """A scipy loss callable that applies ``loss`` per pose, to the mean of its 6 squared
     standardised residuals: a gross outlier (a VO jump corrupts position and orientation
     together) then loses all its components at once, where an element-wise loss would
     keep the pull of its components that happen to be small.  ρ″ is left out (0): scipy
     then takes plain IRLS steps, whose fixed point is the same since the gradient is exact."""
 
-    def rho(z):
+    def rho(z: _FloatArray) -> _FloatArray:
         s = _pose_mean_z(z)
         if loss == "huber":
             value = np.where(s <= 1.0, s, 2.0 * np.sqrt(np.maximum(s, 1.0)) - 1.0)
@@ -139,7 +164,7 @@ def _pose_loss(loss: str):
     return rho
 
 
-def _robust_scale(r: np.ndarray) -> float:
+def _robust_scale(r: _FloatArray) -> float:
     return float(_MAD_TO_SIGMA * np.median(np.abs(r - np.median(r))))
 
 
@@ -149,14 +174,14 @@ class _Problem:
 
     def __init__(
         self,
-        t_s,
-        B,
+        t_s: _FloatArray,
+        B: _FloatArray,
         interp: PoseInterpolant,
         L: float,
         estimate_delay: bool,
         deflection: GravityDeflection | None,
         q_interp: SeriesInterpolant | None,
-    ):
+    ) -> None:
         self.t_s, self.L = t_s, L
         self.RB, self.tB = B[:, :3, :3], B[:, :3, 3] / L
         self.interp, self.estimate_delay = interp, estimate_delay
@@ -164,12 +189,17 @@ class _Problem:
         self.n_def = deflection.n_params if deflection is not None else 0
         self.n = 12 + int(estimate_delay) + self.n_def
         self._fixed_A = None if estimate_delay else interp.poses(t_s)
-        self._cache = None
+        self._cache: tuple[bytes, _Parts] | None = None
         # with δ fixed, the robot instants are fixed: so is everything the bending depends on
-        self._fixed_geometry = None if (estimate_delay or deflection is None) else deflection.geometry(q_interp(t_s))
+        # (a deflection model comes with joints, so q_interp is set with it: calibrate_robust checks)
+        self._fixed_geometry = (
+            None if (estimate_delay or deflection is None or q_interp is None) else deflection.geometry(q_interp(t_s))
+        )
 
     # parameter vector: ω_X, ρ_X, ω_Z, ρ_Z, [δ], [u = p·L]
-    def unpack(self, x, X0, Z0):
+    def unpack(
+        self, x: _FloatArray, X0: _FloatArray, Z0: _FloatArray
+    ) -> tuple[_FloatArray, _FloatArray, _FloatArray, _FloatArray, float, _FloatArray]:
         RX = X0[:3, :3] @ _exp(x[0:3])
         tX = X0[:3, 3] / self.L + x[3:6]
         RZ = _exp(x[6:9]) @ Z0[:3, :3]
@@ -178,7 +208,7 @@ class _Problem:
         u = x[12 + int(self.estimate_delay) :]
         return RX, tX, RZ, tZ, delay, u
 
-    def robot_poses(self, delay: float, u: np.ndarray):
+    def robot_poses(self, delay: float, u: _FloatArray) -> tuple[_FloatArray, _Bending | None]:
         """A (dimensionless lengths) at t_s − δ, and with a bending model (D, twists (ω, c/L,
         lever/L))."""
         if self._fixed_A is not None:
@@ -186,7 +216,11 @@ class _Problem:
             geometry = self._fixed_geometry
         else:
             A = self.interp.poses(self.t_s - delay)
-            geometry = None if self.q_interp is None else self.deflection.geometry(self.q_interp(self.t_s - delay))
+            geometry = (
+                None
+                if self.q_interp is None or self.deflection is None
+                else self.deflection.geometry(self.q_interp(self.t_s - delay))
+            )
         bending = None
         if self.deflection is not None:
             D, axes, points, levers = self.deflection.correction_and_twists(None, u / self.L, geometry)
@@ -195,7 +229,7 @@ class _Problem:
         A[:, :3, 3] /= self.L
         return A, bending
 
-    def _parts(self, x, X0, Z0):
+    def _parts(self, x: _FloatArray, X0: _FloatArray, Z0: _FloatArray) -> _Parts:
         key = x.tobytes()
         if self._cache is not None and self._cache[0] == key:  # least_squares asks fun, then jac, at one x
             return self._cache[1]
@@ -213,20 +247,21 @@ class _Problem:
         self._cache = (key, out)
         return out
 
-    def residuals(self, x, X0, Z0):
+    def residuals(self, x: _FloatArray, X0: _FloatArray, Z0: _FloatArray) -> _FloatArray:
         return self._parts(x, X0, Z0)[0].ravel().copy()  # a copy: trf scales f in place
 
-    def _bending_rate(self, delay: float, u: np.ndarray, D: np.ndarray):
+    def _bending_rate(self, delay: float, u: _FloatArray, D: _FloatArray) -> tuple[_FloatArray, _FloatArray]:
         """Spatial twist (ω_D, v_D) of ``Ḋ D⁻¹`` at t_s − δ (dimensionless v_D), by a forward
         difference of D alone: an analytic Ḋ would need the time derivative of every frame of
         the chain, and D changes slowly (its rate is a small part of the δ column)."""
+        assert self.deflection is not None and self.q_interp is not None  # called only with a bending model
         h = _FD_DELAY_STEP_S
         q_next = self.q_interp(self.t_s - delay + h)
         D_next = self.deflection.correction_and_twists(None, u / self.L, self.deflection.geometry(q_next))[0]
         M = D_next @ np.linalg.inv(D)
         return Rotation.from_matrix(M[:, :3, :3]).as_rotvec() / h, M[:, :3, 3] / (h * self.L)
 
-    def jacobian(self, x, X0, Z0):
+    def jacobian(self, x: _FloatArray, X0: _FloatArray, Z0: _FloatArray) -> _FloatArray:
         r, (RX, tX, RZ, delay, u, RA, RP, tP, ZtB, e, bending) = self._parts(x, X0, Z0)
         N = len(r)
         J = np.zeros((N, 6, self.n))
@@ -255,6 +290,7 @@ class _Problem:
             J[:, 3:, col] = -np.einsum("nij,nj->ni", Jri, rot_rate)
             col += 1
         if self.deflection is not None:
+            assert bending is not None  # robot_poses bends A whenever there is a deflection model
             _, axes, points, levers = bending
             for k in range(self.n_def):
                 w = axes[:, k]
@@ -264,7 +300,15 @@ class _Problem:
 
 
 # ----------------------------------------------------------------------------- entry point
-def _check_options(robot, sensor, loss, f_scale, max_delay_s, deflection, joints):
+def _check_options(
+    robot: PoseTrajectory,
+    sensor: PoseTrajectory,
+    loss: str,
+    f_scale: float | None,
+    max_delay_s: float,
+    deflection: GravityDeflection | None,
+    joints: tuple[np.ndarray, np.ndarray] | None,
+) -> None:
     for label, traj in (("robot", robot), ("sensor", sensor)):
         if not isinstance(traj, PoseTrajectory):
             raise CalibrationInputError(
@@ -290,6 +334,7 @@ def _check_options(robot, sensor, loss, f_scale, max_delay_s, deflection, joints
     if joints is not None:
         if not (isinstance(joints, tuple) and len(joints) == 2):
             raise CalibrationInputError("calibrate_robust: joints must be a tuple (t (M,), q (M, n))")
+        assert deflection is not None  # checked above: both or neither
         q = np.asarray(joints[1], dtype=float)
         if q.ndim != 2 or q.shape[1] != deflection.chain.n_joints:
             raise CalibrationInputError(
@@ -298,7 +343,9 @@ def _check_options(robot, sensor, loss, f_scale, max_delay_s, deflection, joints
             )
 
 
-def _pair(robot, sensor, spans, margin):
+def _pair(
+    robot: PoseTrajectory, sensor: PoseTrajectory, spans: list[tuple[float, float]], margin: float
+) -> npt.NDArray[np.bool_]:
     """Sensor stamps whose robot instant (any allowed δ) lies inside every interpolant span."""
     mask = np.ones(len(sensor), dtype=bool)
     for span in spans:
@@ -319,7 +366,7 @@ def _pair(robot, sensor, spans, margin):
     return mask
 
 
-def _initial_guess(problem: _Problem, B, max_delay_s: float):
+def _initial_guess(problem: _Problem, B: _FloatArray, max_delay_s: float) -> tuple[_FloatArray, _FloatArray, float]:
     """Closed form at δ = 0, or at the best δ of a coarse grid (median residual, so that
     outliers do not pick the grid point)."""
     if not problem.estimate_delay:
@@ -440,7 +487,7 @@ def calibrate_robust(
     r0 = problem.residuals(x0, *args)
     scale = f_scale / L if f_scale is not None else max(_TUNING[loss] * _robust_scale(r0), _MIN_F_SCALE)
 
-    def solve(x_start, f_scale_now):
+    def solve(x_start: _FloatArray, f_scale_now: float) -> OptimizeResult:
         return least_squares(
             problem.residuals,
             x_start,
@@ -522,7 +569,7 @@ def calibrate_robust(
     )
 
 
-def _uncertainty(J: np.ndarray, r: np.ndarray, loss: str, scale: float) -> np.ndarray:
+def _uncertainty(J: _FloatArray, r: _FloatArray, loss: str, scale: float) -> _FloatArray:
     """1-σ of every parameter: the M-estimator sandwich, per residual kind (module doc), with
     the per-pose loss: ψ_k = ρ′(s) r_k and ∂ψ_k/∂r_k = ρ′(s) + ρ″(s) z_k / 3, s the pose's mean z."""
     N = len(r)
@@ -543,4 +590,5 @@ def _uncertainty(J: np.ndarray, r: np.ndarray, loss: str, scale: float) -> np.nd
     if not info.any():
         return np.zeros(n)
     cov = np.linalg.pinv(info)
-    return np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    sigma: _FloatArray = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    return sigma

@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+import numpy.typing as npt
 
 from core.se3 import RIGID_TOL
 
@@ -60,9 +61,9 @@ class PoseTrajectory:
             ortho = np.abs(np.einsum("nji,njk->nik", R, R) - np.eye(3)).max(axis=(1, 2))
             det = np.linalg.det(R)
             last = np.abs(T[:, 3] - (0.0, 0.0, 0.0, 1.0)).max(axis=1)
-            bad = np.flatnonzero((ortho > RIGID_TOL) | (det < 0) | (last > RIGID_TOL))
-            if len(bad):
-                i = int(bad[0])
+            bad_poses = np.flatnonzero((ortho > RIGID_TOL) | (det < 0) | (last > RIGID_TOL))
+            if len(bad_poses):
+                i = int(bad_poses[0])
                 raise CalibrationInputError(
                     f"{self.name}: pose {i} is not a rigid transform (|RᵀR − I| = {ortho[i]:.2e}, "
                     f"det R = {det[i]:.3f}, last row {T[i, 3].tolist()})"
@@ -89,7 +90,7 @@ class PoseTrajectory:
         T[:, :3, 3] *= factor
         return PoseTrajectory(self.t.copy(), T, self.name)
 
-    def sliced(self, index) -> PoseTrajectory:
+    def sliced(self, index: slice | npt.NDArray[np.bool_] | npt.NDArray[np.intp]) -> PoseTrajectory:
         return PoseTrajectory(self.t[index], self.T[index], self.name)
 
 

@@ -7,11 +7,12 @@ uses the same formulas on Python floats.
 from __future__ import annotations
 
 import numpy as np
+import numpy.typing as npt
 
 __all__ = ["inverse_variance_weights", "fused_variance", "window_length", "gma_filter", "smoothing_step"]
 
 
-def inverse_variance_weights(variances, axis: int = 0) -> np.ndarray:
+def inverse_variance_weights(variances: npt.ArrayLike, axis: int = 0) -> npt.NDArray[np.float64]:
     """Weights ``w_i = (1/σ_i²) / Σ_j (1/σ_j²)`` along ``axis`` (P-IV eq. 4, as corrected in
     docs/methods.md §3: the printed eq. 4 lacks the division, which the minimiser of eq. 3 under
     ``Σ w_i = 1`` has).  Non-negative and summing to 1.  A zero variance takes all the
@@ -21,18 +22,20 @@ def inverse_variance_weights(variances, axis: int = 0) -> np.ndarray:
         raise ValueError("variances must be finite and non-negative")
     zero = var == 0
     any_zero = np.any(zero, axis=axis, keepdims=True)
-    inv = np.where(any_zero, zero.astype(float), 1.0 / np.where(zero, 1.0, var))
-    return inv / inv.sum(axis=axis, keepdims=True)
+    inv: npt.NDArray[np.float64] = np.where(any_zero, zero.astype(float), 1.0 / np.where(zero, 1.0, var))
+    total: npt.NDArray[np.float64] = inv.sum(axis=axis, keepdims=True)
+    return inv / total
 
 
-def fused_variance(weights, variances, axis: int = 0) -> np.ndarray:
+def fused_variance(weights: npt.ArrayLike, variances: npt.ArrayLike, axis: int = 0) -> npt.NDArray[np.float64] | float:
     """``σ_F² = Σ w_i² σ_i²`` (P-IV eq. 3, the variance of the weighted sum of independent
     inputs; docs/methods.md §3).  With the weights of eq. 4 this is ``1 / Σ 1/σ_i²`` ≤ min σ_i²."""
     w = np.asarray(weights, dtype=float)
-    return np.sum(w * w * np.asarray(variances, dtype=float), axis=axis)
+    fused: npt.NDArray[np.float64] | float = np.sum(w * w * np.asarray(variances, dtype=float), axis=axis)
+    return fused  # a float (numpy.float64) for 1-d inputs
 
 
-def window_length(means, k_N: float, N_min: int, N_max: int) -> np.ndarray | int:
+def window_length(means: npt.ArrayLike, k_N: float, N_min: int, N_max: int) -> npt.NDArray[np.int_] | int:
     """Next sliding-window length ``N = round(k_N · max_j |μ_1 − μ_j|)`` clamped to
     ``[N_min, N_max]`` (P-IV eq. 7).  ``means`` (n, ...): the window means of the n ≥ 2
     sources, the first being the reference μ_1; one N per trailing element."""
@@ -44,7 +47,7 @@ def window_length(means, k_N: float, N_min: int, N_max: int) -> np.ndarray | int
     return int(N) if N.ndim == 0 else N
 
 
-def gma_filter(x, alpha: float, axis: int = 0) -> np.ndarray:
+def gma_filter(x: npt.ArrayLike, alpha: float, axis: int = 0) -> npt.NDArray[np.float64]:
     """Geometric moving average ``X_i = (1 − α) X_{i−1} + α x_i`` with ``X_0 = x_0``
     (P-II eq. 5, P-IV eq. 12), along ``axis``."""
     if not 0.0 < alpha <= 1.0:

@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import cast
 
 import numpy as np
 
@@ -58,7 +59,7 @@ from core.fusion.rotations import (
     rows_from_euler_xyz,
     unwrap_to,
 )
-from core.fusion.track import Track, pair_diff
+from core.fusion.track import PoseLike, Quat, Track, pair_diff
 from core.se3 import _quat_from_rows, _rows_from_quat
 
 __all__ = ["PoseFusion", "FusionOutput", "STATES"]
@@ -66,6 +67,8 @@ __all__ = ["PoseFusion", "FusionOutput", "STATES"]
 STATE_NONE, STATE_WARMUP, STATE_SINGLE, STATE_FUSED = "none", "warmup", "single", "fused"
 STATES = (STATE_NONE, STATE_WARMUP, STATE_SINGLE, STATE_FUSED)
 NAN = math.nan
+#: What a tick fuses to: ``(values,)`` (paper: x y z a b c) or ``(position, quaternion)`` (so3).
+_Target = tuple[Sequence[float]] | tuple[list[float], Quat]
 
 
 class FusionOutput:
@@ -139,7 +142,7 @@ class PoseFusion:
         self._xhat = [0.0] * 6  # paper: last output x y z a b c
         self._phat = [0.0, 0.0, 0.0]  # so3: last output position …
         self._qhat = (1.0, 0.0, 0.0, 0.0)  # … and orientation
-        self._target = None
+        self._target: _Target | None = None
         self._mask = 0
         self._smoothing_active = False
         self._window_end = [self.N[v] for v in range(self.V)]
@@ -148,7 +151,9 @@ class PoseFusion:
         self.out.window[:] = self.N
 
     # -- one tick -------------------------------------------------------------------------
-    def step(self, t_ns: int, available: Sequence[bool], sample_t_ns: Sequence[int], poses: Sequence) -> FusionOutput:
+    def step(
+        self, t_ns: int, available: Sequence[bool], sample_t_ns: Sequence[int], poses: Sequence[PoseLike]
+    ) -> FusionOutput:
         """Fuse one tick.  ``poses[i]``: source i's pose in the common frame, a 4x4 transform
         or ``(px, py, pz, qw, qx, qy, qz)``; read only when ``sample_t_ns[i]`` is new."""
         prm = self.params
@@ -229,6 +234,7 @@ class PoseFusion:
         out = self.out
         if not contributing and first is None:
             return self._invalid(out)
+        assert first is not None  # a contributing source is also the first one
         if mask != self._mask:
             dirty = True
             self._mask = mask
@@ -289,7 +295,7 @@ class PoseFusion:
             ws[:] = zeros
         out.fused_variance[:] = self._nans
 
-    def _weighted(self, contributing: list[Track], out: FusionOutput):
+    def _weighted(self, contributing: list[Track], out: FusionOutput) -> _Target:
         """Inverse-variance weights per variable (eq. 4 corrected), fused values (eq. 1) and
         fused variances (eq. 3).  Returns the fused target: (values,) or (position, q)."""
         V = self.V
@@ -348,7 +354,7 @@ class PoseFusion:
             )
         return (fused[:3], q)
 
-    def _weighted_so3_pair(self, a: Track, b: Track, out: FusionOutput):
+    def _weighted_so3_pair(self, a: Track, b: Track, out: FusionOutput) -> tuple[list[float], Quat]:
         """:meth:`_weighted` for two sources in so3 mode, unrolled (the common case, per sample)."""
         if len(self.tracks) > 2:
             for ws in out.weights:
@@ -423,7 +429,7 @@ class PoseFusion:
             self.out.window[:] = N
         return changed
 
-    def _emit(self, out: FusionOutput, target, dt: float) -> None:
+    def _emit(self, out: FusionOutput, target: _Target, dt: float) -> None:
         """Transition smoothing (eq. 8–11) and the output pose."""
         prm = self.params
         frac = dt / (prm.t2 - prm.t1)
@@ -433,7 +439,7 @@ class PoseFusion:
         eps = self.epsilon
         active = False
         if self.paper:
-            (values,) = target
+            (values,) = cast("tuple[Sequence[float]]", target)  # paper
             xh = self._xhat
             for v in range(6):
                 x = values[v]
@@ -453,7 +459,7 @@ class PoseFusion:
                     q = (-q[0], -q[1], -q[2], -q[3])
             p = xh[:3]
         else:
-            p_t, q_t = target
+            p_t, q_t = cast("tuple[list[float], Quat]", target)  # so3
             if smooth:
                 ph = self._phat
                 qh = self._qhat

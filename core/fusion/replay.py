@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -111,11 +112,12 @@ def fuse_trajectories(
     samples = [np.concatenate([tr.position, tr.quaternion], axis=1).tolist() for tr in trajs]
     stamps = [tr.t_ns.tolist() for tr in trajs]
     V = fusion.V
+    out_sel: list[str | None]
     out_valid, out_state, out_sel = [], [], []
     out_p, out_q, out_e = [], [], []
     out_w, out_v, out_fv, out_N, out_s, out_r = [], [], [], [], [], []
     state_code = {s: k for k, s in enumerate(STATES)}
-    poses: list = [None] * n
+    poses: list[Any] = [None] * n  # None until a source's first sample: it is unavailable then, not read
     st = [0] * n
     idx_l = idx.tolist()
     avail_l = avail.tolist()

@@ -19,6 +19,7 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
+import numpy.typing as npt
 
 from core.se3 import GIMBAL_LOCK_TOL
 
@@ -35,7 +36,7 @@ __all__ = [
 TWO_PI = 2.0 * math.pi
 
 
-def quat_average(q, w=None) -> np.ndarray:
+def quat_average(q: npt.ArrayLike, w: npt.ArrayLike | None = None) -> npt.NDArray[np.float64]:
     """Weighted average (n, 4) → (4,) of unit quaternions ``[w, x, y, z]`` by Markley's
     eigenvector method; sign-invariant in each input.  The result has w ≥ 0."""
     q = np.asarray(q, dtype=float)
@@ -44,7 +45,8 @@ def quat_average(q, w=None) -> np.ndarray:
     w = np.ones(len(q)) if w is None else np.asarray(w, dtype=float)
     if w.shape != (len(q),) or np.any(w < 0) or not np.isfinite(w).all() or w.sum() <= 0:
         raise ValueError(f"quat_average: weights must be {len(q)} non-negative finite numbers, not all zero")
-    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    norms: npt.NDArray[np.float64] = np.linalg.norm(q, axis=1, keepdims=True)
+    q = q / norms
     M = np.einsum("i,ij,ik->jk", w, q, q)
     vals, vecs = np.linalg.eigh(M)
     out = vecs[:, -1]
@@ -112,7 +114,7 @@ def quat_average_iter(
     out = quat_average(np.array(qs, dtype=float), np.array(ws, dtype=float))
     if float(np.dot(out, start)) < 0.0:
         out = -out
-    return tuple(out.tolist())  # type: ignore[return-value]
+    return tuple(out.tolist())
 
 
 def nlerp(q0: Sequence[float], q1: Sequence[float], s: float) -> tuple[float, float, float, float]:
@@ -146,7 +148,9 @@ def rotvec_between(qa: Sequence[float], qb: Sequence[float]) -> tuple[float, flo
     return (x * k, y * k, z * k)
 
 
-def euler_xyz_rows(r00, r01, r02, r10, r11, r12, r20, r21, r22) -> tuple[float, float, float]:
+def euler_xyz_rows(
+    r00: float, r01: float, r02: float, r10: float, r11: float, r12: float, r20: float, r21: float, r22: float
+) -> tuple[float, float, float]:
     """Intrinsic XYZ Euler angles ``(a, b, c)`` of a rotation matrix given row-major as
     floats; the scalar form of ``se3.euler_xyz_from_matrix`` (same ranges, same gimbal-lock
     convention)."""

@@ -4,8 +4,10 @@ and in ``so3`` mode its noise estimate and χ² gate."""
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
+import numpy.typing as npt
 
 from core.fusion.params import NOISE_READY_SAMPLES, PAPER, FusionParams, FusionSource
 from core.fusion.rotations import euler_xyz_rows, nlerp, rotvec_between, unwrap_to
@@ -20,8 +22,13 @@ NOISE_GROUPS = ((0,), (1,), (2,), (3, 4, 5))
 GATE_GROUPS = ((0, 1, 2), (3, 4, 5))
 GATE_EVERY = 8  # the gate's long windows change slowly: refreshed every 8th residual
 
+#: A unit quaternion ``(w, x, y, z)`` as Python floats.
+Quat = tuple[float, float, float, float]
+#: A source's pose as :func:`read_pose` takes it: a 4x4 transform, or 7 numbers ``px py pz qw qx qy qz``.
+PoseLike = npt.NDArray[np.float64] | Sequence[float]
 
-def read_pose(pose) -> tuple[list[float], tuple[float, float, float, float]]:
+
+def read_pose(pose: PoseLike) -> tuple[list[float], Quat]:
     """(position, unit quaternion w-x-y-z) of a 4x4 transform or of 7 numbers
     ``px py pz qw qx qy qz``."""
     if type(pose) is np.ndarray and pose.shape == (4, 4):
@@ -76,12 +83,13 @@ class Track:
         self.mean = [NAN] * V
         self.have_value = False
         self.pair_ref: Track | None = None
-        self.pair_due: tuple | None = None  # so3: a change of the difference to book (eq. 7)
+        # so3: a change of the difference to book (eq. 7): (tick, reference p, q, own p, q)
+        self.pair_due: tuple[int, list[float], Quat, list[float], Quat] | None = None
         self.var_seq = getattr(self, "var_seq", 0) + 1  # counts changes of ``var``
         self.var_seq_out = -1
         self.consecutive = 0
-        self._h1 = None  # so3: last accepted sample (t, p, q)
-        self._h2 = None  # … and the one before
+        self._h1: tuple[int, list[float], Quat] | None = None  # so3: last accepted sample (t, p, q)
+        self._h2: tuple[int, list[float], Quat] | None = None  # … and the one before
         self._omega = (0.0, 0.0, 0.0)  # body-frame rotation increment h2 → h1
         self.raw_var = [NAN] * 6  # so3: per-channel noise variance of the raw samples
         self.gate_var = [NAN] * 6  # so3: the same over N_max ticks, for the gate
@@ -93,11 +101,12 @@ class Track:
             self.pair.reset()
 
     # -- samples ----------------------------------------------------------------------------
-    def sample_paper(self, pose, output_euler: list[float] | None) -> None:
+    def sample_paper(self, pose: PoseLike, output_euler: list[float] | None) -> None:
         p, q = read_pose(pose)
         r = _rows_from_quat(*q)
         a, b, c = euler_xyz_rows(*r)
         v = self.value
+        ref: list[float] | None
         if self.have_value:
             ref = v[3:]
         else:
@@ -114,7 +123,7 @@ class Track:
             alpha = ap if k < 3 else aq
             v[k] = new[k] if alpha == 0.0 else v[k] + alpha * (new[k] - v[k])
 
-    def sample_so3(self, t_ns: int, pose, tick: int) -> bool:
+    def sample_so3(self, t_ns: int, pose: PoseLike, tick: int) -> bool:
         """A new sample: χ² gate against the source's own constant-velocity prediction, then
         the value (after the prefilter); its residual goes into the noise window on the
         next tick.  Returns False when the gate rejected it (the last value is held)."""
@@ -172,12 +181,13 @@ class Track:
 
     def flush_noise(self, tick: int, N: list[int]) -> None:
         """so3: the residual of the last sample into the noise window, and new variances."""
+        assert self.pending is not None  # PoseFusion.step calls this only when a residual is pending
         stamp, residual = self.pending
         self.pending = None
         self.noise.push(stamp, residual)
         self.update_noise(tick, N)
 
-    def _rejected(self, r) -> bool:
+    def _rejected(self, r: Sequence[float]) -> bool:
         prm = self.params
         v = self.gate_var
         fm, fr = prm.gate_floor_m**2, prm.gate_floor_rad**2
@@ -215,7 +225,7 @@ class Track:
         return pair_diff(ref.p, ref.q, self.p, self.q)
 
 
-def pair_diff(rp, rq, p, q) -> tuple[float, ...]:
+def pair_diff(rp: Sequence[float], rq: Sequence[float], p: Sequence[float], q: Sequence[float]) -> tuple[float, ...]:
     """so3, eq. 7: a source's difference from the reference source: position, and the
     rotation vector of its orientation seen from the reference's."""
     r = rotvec_between(rq, q)
