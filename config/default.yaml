@@ -55,19 +55,23 @@ sources:
     timeout_ms: 200
     max_deviation_m: 0.25
     driver:                   # the stereo VO on the synthetic stereo camera (sim_drivers/sim_stereo_vo.py)
-      type: sim_stereo_vo
-      width: 672              # the ZED at VGA: 672x376 per eye, fx 350 px, 12 cm baseline
-      height: 376
-      fps: 20
-      preset: easy            # or hard: blur, exposure changes, left/right gain mismatch, noise
-      seed: 1
-      backend: opencv         # or orbslam3 (GPL-3.0; needs `vocabulary:`, see README)
-      features: 500
+      type: stereo_vo
+      camera:
+        type: sim
+        width: 672            # the ZED at VGA: 672x376 per eye, fx 350 px, 12 cm baseline
+        height: 376
+        fps: 20
+        preset: easy          # or hard: blur, exposure changes, left/right gain mismatch, noise
+        seed: 1
+        tool_marker_id: 0     # markers.tool_id below
+      backend:
+        type: opencv          # or orbslam3 (GPL-3.0; needs `vocabulary:`, see README)
+        features: 500
       markers:                # the tool tip's marker and the OOI markers on the wall (P-V)
         dictionary: DICT_4X4_50
         refinement: apriltag
         tool_id: 0
-        ooi_ids: [1, 2, 3]    # the simulated wall's markers (sim_stereo_vo ooi_markers)
+        ooi_ids: [1, 2, 3]    # the simulated wall's markers (camera ooi_markers)
         size_m: 0.25
         sizes_m: {0: 0.04}    # the tool tip's marker
         average_frames: 10

@@ -67,13 +67,15 @@ sources:
     max_deviation_m: 0.25
     driver:
       type: stereo_vo
-      camera: zed                # ZED over UVC (side-by-side frames)
-      device: /dev/video0
-      resolution: 672x376        # per eye: 672x376, 1280x720, 1920x1080, 2208x1242
-      fps: 30
-      calibration_file: /etc/hdlr-gateway/SN10027281.conf   # the camera's factory calibration
-      backend: opencv            # or orbslam3 (GPL-3.0 extra; needs `vocabulary:`)
-      features: 1000
+      camera:
+        type: zed                # ZED over UVC (side-by-side frames)
+        device: /dev/video0
+        resolution: 672x376      # per eye: 672x376, 1280x720, 1920x1080, 2208x1242
+        fps: 30
+        calibration_file: /etc/hdlr-gateway/SN10027281.conf   # the camera's factory calibration
+      backend:
+        type: opencv             # or orbslam3 (GPL-3.0 extra; needs `vocabulary:`)
+        features: 1000
       markers:                   # ArUco: the tool tip and the objects of interest (P-V)
         dictionary: DICT_4X4_50
         refinement: apriltag

@@ -70,19 +70,51 @@ class CommandReader(Protocol):
     def read(self) -> Any: ...
 
 
+class SimulationLink(Protocol):
+    """What the simulated drivers read and write in the simulation (the gateway's
+    ``SimLink`` over the simulator's shared memory; duck-typed, so drivers import nothing
+    from ``gateway``)."""
+
+    def truth(self) -> Any: ...  # the plant's latest truth record, or None before the first
+    def faults(self) -> Any: ...  # the sim/fault flags in force
+    def write_valves(self, t_ns: int, valves: Any, enabled: bool) -> None: ...
+
+
 @dataclass
 class DriverContext:
-    """Everything the gateway hands a driver; drivers import nothing from ``gateway``."""
+    """Everything the gateway hands a driver; drivers import nothing from ``gateway``.
+
+    Every field a driver may need is named here; a driver that needs one the gateway did
+    not wire fails at construction, by name, rather than running on a default."""
 
     name: str
+    #: Sources: the mailbox writer of their samples.
     output: SampleWriter | None = None
+    #: Sinks: the reader of the core's latest command.
     commands: CommandReader | None = None
     clock_ns: Callable[[], int] = time.monotonic_ns
     logger: logging.Logger = field(default_factory=lambda: logging.getLogger("hdlr.driver"))
-    # Joint names / valve channel names of the boom, for drivers that map per joint.
+    #: Joint names of the boom, in chain order (encoder and valve channels map onto them).
     joint_names: tuple[str, ...] = ()
-    # Extra attachments wired by the gateway (e.g. the simulation's shared memory).
-    extras: dict[str, Any] = field(default_factory=dict)
+    #: Per joint, in chain order: True where the joint variable is a length (m), not an angle.
+    prismatic: tuple[bool, ...] = ()
+    #: Valve sinks: a core command older than this drives zero (``valves.command_timeout_ms``).
+    command_timeout_ms: float | None = None
+    #: Valve sinks: True once the supervisor has seen the core process die.
+    core_lost: Callable[[], bool] | None = None
+    #: Simulated drivers: the running simulation.
+    sim: SimulationLink | None = None
+    #: The eye-in-hand camera: the writer of the ``target`` mailbox, ``target(message, count)``.
+    target: Callable[[dict[str, Any], int], None] | None = None
+    #: The eye-in-hand camera: where the encoders and extrinsics put the camera in the vo
+    #: frame at a time (``T_vo_cam``), or None without a fresh prediction.
+    predict_camera_pose: Callable[[int], Any] | None = None
+
+    def require(self, *names: str) -> None:
+        """ValueError naming every one of ``names`` the gateway left unset."""
+        missing = [n for n in names if getattr(self, n) is None]
+        if missing:
+            raise ValueError(f"driver {self.name!r}: the gateway did not wire {', '.join(missing)}")
 
 
 @dataclass
@@ -122,11 +154,23 @@ async def cancel_and_wait(task: asyncio.Task | None) -> None:
 
 
 class Driver(abc.ABC):
-    """One device.  Subclasses set ``role`` and ``Config``."""
+    """One device.  Subclasses derive from :class:`JointSource`, :class:`PoseSource` or
+    :class:`ValveSink` (the role the config loader checks) and set ``Config``.
 
-    role: ClassVar[str] = "source"  # "source" or "sink"
+    Lifecycle contract:
+
+    * ``start()`` opens, configures and activates the device, and raises a clear error if
+      the device is wrong or absent.  When it raises it must leave nothing running (no task,
+      thread, socket or child process of its own); the driver host then calls ``stop()``
+      all the same and retries ``start()`` later with backoff.
+    * ``stop()`` puts outputs in their safe state first, then releases the device.  It must
+      be safe to call at any time: before ``start()``, after a failed ``start()``, twice.
+    * ``health()`` reports; it never changes what it reports.  No exception leaves a driver
+      at run time: a fault becomes a health state.
+    """
+
+    role: ClassVar[str] = "source"  # "source" (writes ctx.output) or "sink" (reads ctx.commands)
     Config: ClassVar[type[DriverConfig]] = DriverConfig
-
     def __init__(self, config: DriverConfig, ctx: DriverContext) -> None:
         self.config = config
         self.ctx = ctx
@@ -138,11 +182,11 @@ class Driver(abc.ABC):
 
     @abc.abstractmethod
     async def start(self) -> None:
-        """Open, configure, activate.  Raise a clear error if the device is wrong."""
+        """Open, configure, activate (see the class's lifecycle contract)."""
 
     @abc.abstractmethod
     async def stop(self) -> None:
-        """Outputs to their safe state first, then release the device."""
+        """Outputs to their safe state first, then release the device (idempotent)."""
 
     def health(self) -> Health:
         return self._health
@@ -154,8 +198,18 @@ class Driver(abc.ABC):
             setattr(self._health, key, value)
 
 
+class JointSource(Driver):
+    """A source of joint readings (``encoders.driver``): writes ``positions``, ``velocities``
+    and per-joint ``valid`` into the joints mailbox."""
+
+
+class PoseSource(Driver):
+    """A source of a visual sensor's pose (``sources.<name>.driver``): writes
+    ``T_world_sensor`` as ``position``/``quaternion`` with ``quality`` and ``latency_ns``."""
+
+
 class ValveSink(Driver):
-    """A sink that drives valves from the core's command mailbox.
+    """A sink that drives valves from the core's command mailbox (``valves.driver``).
 
     The io process relies on three things of every valve sink:
 
@@ -166,25 +220,28 @@ class ValveSink(Driver):
       else.  ``stop()`` must also leave the outputs safe.
 
     And it must write zero, disabled outputs whenever the command is older than
-    ``ctx.extras["command_timeout_ms"]``, not enabled, or ``ctx.extras["force_safe"]()``
-    is true -- "on any doubt the outputs go to zero".
+    ``ctx.command_timeout_ms``, not enabled, or ``ctx.core_lost()`` is true -- "on any doubt
+    the outputs go to zero".  Both must be wired: a sink is not built without them.
     """
 
     role: ClassVar[str] = "sink"
 
     def __init__(self, config: DriverConfig, ctx: DriverContext) -> None:
         super().__init__(config, ctx)
+        ctx.require("commands", "command_timeout_ms", "core_lost")
         self.output_path_ok = False
         self.outputs_safe = True
 
     def command_timeout_ns(self) -> int:
-        return int(float(self.ctx.extras.get("command_timeout_ms", 50.0)) * 1e6)
+        assert self.ctx.command_timeout_ms is not None  # required in __init__
+        return int(self.ctx.command_timeout_ms * 1e6)
 
     def must_be_safe(self, command: Any, now_ns: int) -> str | None:
         """Why the outputs must be zero now (None: drive the command)."""
         if not (0 <= now_ns - int(command["t_ns"]) <= self.command_timeout_ns()):
             return "core command stale"
-        if self.ctx.extras.get("force_safe", lambda: False)():
+        assert self.ctx.core_lost is not None  # required in __init__
+        if self.ctx.core_lost():
             return "core process lost"
         if not bool(command["enabled"]):
             return "disabled"

@@ -56,7 +56,7 @@ from canopen.objectdictionary import ObjectDictionary, ODVariable, import_od
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
 
 from drivers import cia406 as od406
-from drivers.base import Backoff, Driver, DriverConfig, DriverContext, Health, HealthState, cancel_and_wait
+from drivers.base import Backoff, DriverConfig, DriverContext, Health, HealthState, JointSource, cancel_and_wait
 from drivers.canopen_bus import BusListener, SyncProducer, open_bus
 from drivers.canopen_encoders_config import CanopenEncodersConfig, NodeConfig, TpdoConfig
 from drivers.canopen_setup import WrongDeviceError, check_device, map_tpdo
@@ -124,7 +124,7 @@ class _Channel:
         return len(self.mapped) > 1
 
 
-class CanopenEncoders(Driver):
+class CanopenEncoders(JointSource):
     """CiA 406 encoders on CANopen, one node per joint (see the module docstring)."""
 
     role: ClassVar[str] = "source"

@@ -28,7 +28,8 @@ import numpy as np
 import yaml
 
 from core.se3 import rigid_transform_problem
-from drivers.stereo_types import StereoCalibration, StereoCalibrationError, StereoFrame
+from drivers.base import DriverContext
+from drivers.stereo_types import CameraConfig, StereoCalibration, StereoCalibrationError, StereoCamera, StereoFrame
 
 CAMERAS = ("cam0", "cam1")
 DATA_CSV_HEADER = "#timestamp [ns],filename"
@@ -346,8 +347,14 @@ class EurocWriter:
 # -- reader --------------------------------------------------------------------------------
 
 
-class EurocSequence:
-    """A :class:`FrameSource` playing a EuRoC folder (``path`` is the root or its ``mav0``).
+class EurocSequenceConfig(CameraConfig):
+    """``camera: {type: euroc, sequence: DIR}``: a recorded sequence in EuRoC layout."""
+
+    sequence: str  # the folder (mav0/ inside, or mav0 itself)
+
+
+class EurocSequence(StereoCamera):
+    """A :class:`StereoCamera` playing a EuRoC folder (``path`` is the root or its ``mav0``).
 
     Left and right images are paired by equal timestamp; images present in one camera only
     are skipped (counted in ``unpaired``).  The calibration comes from the two
@@ -375,6 +382,15 @@ class EurocSequence:
             )
         self._rectified = is_rectified_rig(self.calibration)
         self._cursor: int | None = None
+        spacing = np.diff([t for t, _, _ in self._pairs])
+        self.fps = float(1e9 / np.median(spacing)) if len(spacing) else 20.0
+
+    Config = EurocSequenceConfig
+    live_clock = False
+
+    @classmethod
+    def from_config(cls, config: EurocSequenceConfig, ctx: DriverContext) -> EurocSequence:
+        return cls(config.sequence)
 
     def __len__(self) -> int:
         return len(self._pairs)

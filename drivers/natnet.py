@@ -31,7 +31,7 @@ from typing import Any
 
 from pydantic import Field, StrictInt, StrictStr, field_validator
 
-from drivers.base import Driver, DriverConfig, HealthState, cancel_and_wait
+from drivers.base import DriverConfig, HealthState, PoseSource, cancel_and_wait
 from drivers.natnet_protocol import (
     Connect,
     Control,
@@ -143,7 +143,7 @@ COUNTERS = (
 )
 
 
-class NatNetMarker(Driver):
+class NatNetMarker(PoseSource):
     """Motive's pose of one rigid body -> the marker mailbox."""
 
     Config = NatNetConfig

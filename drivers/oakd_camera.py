@@ -27,9 +27,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from pydantic import Field
 
+from drivers.base import DriverContext
 from drivers.stereo_calibration_file import parse_resolution
-from drivers.stereo_types import StereoCalibration, StereoCalibrationError, StereoFrame
+from drivers.stereo_types import CameraConfig, StereoCalibration, StereoCalibrationError, StereoCamera, StereoFrame
 
 #  Output sizes of the OAK-D's OV9282 mono sensors (native 1280x800) that keep its aspect
 #  ratio or crop to 720p; depthai scales the intrinsics accordingly.
@@ -249,8 +251,17 @@ def build_pipeline(pipeline: Any, width: int, height: int, fps: float, imu_rate_
     return queues
 
 
-class OakdCamera:
-    """A :class:`FrameSource` over an OAK-D's mono pair (``calibration`` is set by ``open``).
+class OakdCameraConfig(CameraConfig):
+    """``camera: {type: oakd, ...}``: a Luxonis OAK-D over depthai 3."""
+
+    mxid: str | None = None  # the device's id (None: the first found)
+    resolution: str = "640x400"
+    fps: float = Field(default=30.0, gt=0, le=120)
+    imu: bool = True  # stream the IMU where present
+
+
+class OakdCamera(StereoCamera):
+    """A :class:`StereoCamera` over an OAK-D's mono pair (``calibration`` is set by ``open``).
 
     ``read`` waits at most ``frame_timeout_s`` for a left/right pair and returns ``None``
     when none came; it raises :class:`OakdCameraError` when the device is gone.
@@ -289,6 +300,12 @@ class OakdCamera:
         self._pairer = StereoPairer()
         self._imu_buffer = ImuBuffer()
         self._index = 0
+
+    Config = OakdCameraConfig
+
+    @classmethod
+    def from_config(cls, config: OakdCameraConfig, ctx: DriverContext) -> OakdCamera:
+        return cls(mxid=config.mxid, resolution=config.resolution, fps=config.fps, imu=config.imu)
 
     def open(self) -> None:
         import depthai as dai

@@ -14,10 +14,28 @@ The YAML file holds one :class:`StereoCalibration`, OpenCV conventions throughou
     T_body_left: [[...] x 4]       # optional: the left camera in the rig's body frame (4x4)
 
 Unknown keys are refused, so that a misspelt key is not silently ignored.
+
+The factory calibration ``SN<serial>.conf`` (downloaded from calib.stereolabs.com, found in
+``/usr/local/zed/settings/``) is an INI file::
+
+    [LEFT_CAM_VGA]            # also _HD, _FHD, _2K; the same for RIGHT_CAM_<mode>
+    fx=... fy=... cx=... cy=... k1=... k2=... p1=... p2=... k3=...
+    [STEREO]
+    Baseline=119.9            # mm, the right camera's x in the left camera's frame
+    TY=... TZ=...             # mm (older files: TY_<mode>, TZ_<mode>)
+    CV_VGA=... RX_VGA=... RZ_VGA=...   # Rodrigues vector (rx, cv, rz) per mode, radians
+
+We read ``(Baseline, TY, TZ)`` and ``Rodrigues(RX, CV, RZ)`` together as the right camera's
+pose in the left camera frame (``T_left_right``; the SDK calls it the left-to-right
+"stereo transform"), and turn it into OpenCV's ``p_right = R p_left + T``:
+``R = R_left_rightᵀ``, ``T = -R_left_rightᵀ · t_left_right`` (≈ ``[-baseline, 0, 0]``).
+Stereolabs' own OpenCV sample passes ``(Baseline, TY, TZ)`` to ``stereoRectify`` unchanged,
+which puts the right camera on the left; we do not copy that.
 """
 
 from __future__ import annotations
 
+import configparser
 import os
 import re
 from pathlib import Path
@@ -167,9 +185,6 @@ def load_calibration_file(path: str | os.PathLike, resolution: str | None = None
     if not path.is_file():
         raise StereoCalibrationError(f"{path}: no such calibration file")
     if _looks_like_zed_conf(path):
-        # Imported here: zed_camera itself loads calibrations through this module.
-        from drivers.zed_camera import load_zed_conf
-
         return load_zed_conf(path, resolution if resolution is not None else "672x376")
     calib = load_stereo_calibration(path)
     if resolution is not None:
@@ -182,3 +197,84 @@ def load_calibration_file(path: str | os.PathLike, resolution: str | None = None
                 f"{path}: calibrated for {calib.width}x{calib.height}, but the camera runs at {width}x{height}"
             )
     return calib
+
+
+# -- factory calibration -------------------------------------------------------------------
+
+
+def _section(parser: configparser.ConfigParser, path: Path, name: str) -> configparser.SectionProxy:
+    # Section names are case-sensitive in configparser; the factory files are upper case but
+    # hand-edited copies are not always.
+    for section in parser.sections():
+        if section.strip().upper() == name:
+            return parser[section]
+    raise StereoCalibrationError(f"{path}: missing section [{name}]")
+
+
+def _value(path: Path, section: configparser.SectionProxy, key: str, default: float | None = None) -> float:
+    raw = section.get(key.lower())
+    if raw is None:
+        if default is None:
+            raise StereoCalibrationError(f"{path}: missing key '{key}' in [{section.name}]")
+        return default
+    try:
+        value = float(raw)
+    except ValueError as exc:
+        raise StereoCalibrationError(f"{path}: [{section.name}] {key} = {raw!r} is not a number") from exc
+    if not np.isfinite(value):
+        raise StereoCalibrationError(f"{path}: [{section.name}] {key} = {raw!r} is not finite")
+    return value
+
+
+def _intrinsics(path: Path, section: configparser.SectionProxy) -> tuple[np.ndarray, np.ndarray]:
+    fx, fy, cx, cy = (_value(path, section, key) for key in ("fx", "fy", "cx", "cy"))
+    if fx <= 0 or fy <= 0:
+        raise StereoCalibrationError(f"{path}: [{section.name}] focal lengths must be positive, got fx={fx} fy={fy}")
+    k1, k2 = _value(path, section, "k1"), _value(path, section, "k2")
+    # Older factory files stop at k2; their p1, p2, k3 are zero by construction.
+    p1, p2, k3 = (_value(path, section, key, 0.0) for key in ("p1", "p2", "k3"))
+    K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    return K, np.array([k1, k2, p1, p2, k3])
+
+
+def load_zed_conf(path: str | os.PathLike, resolution: str = "672x376") -> StereoCalibration:
+    """The ZED factory calibration ``SN<serial>.conf`` at one resolution, in OpenCV form."""
+    import cv2
+
+    path = Path(path)
+    try:
+        mode, width, height = parse_resolution(resolution)
+    except ValueError as exc:
+        raise StereoCalibrationError(f"{path}: {exc}") from exc
+    if mode is None:
+        raise StereoCalibrationError(
+            f"{path}: {width}x{height} is not a ZED resolution; the factory file covers"
+            f" {', '.join(f'{m} {w}x{h}' for m, (w, h) in ZED_RESOLUTIONS.items())}"
+        )
+    parser = configparser.ConfigParser(interpolation=None, strict=False)
+    try:
+        with path.open() as handle:
+            parser.read_file(handle)
+    except OSError as exc:
+        raise StereoCalibrationError(f"{path}: cannot read the ZED calibration ({exc.strerror})") from exc
+    except configparser.Error as exc:
+        raise StereoCalibrationError(f"{path}: not a ZED calibration file (INI): {exc}") from exc
+    K_left, D_left = _intrinsics(path, _section(parser, path, f"LEFT_CAM_{mode}"))
+    K_right, D_right = _intrinsics(path, _section(parser, path, f"RIGHT_CAM_{mode}"))
+    stereo = _section(parser, path, "STEREO")
+    baseline_mm = _value(path, stereo, "Baseline")
+    if baseline_mm <= 0:
+        raise StereoCalibrationError(f"{path}: [STEREO] Baseline must be positive (mm), got {baseline_mm}")
+    ty_mm = _value(path, stereo, f"TY_{mode}", _value(path, stereo, "TY", 0.0))
+    tz_mm = _value(path, stereo, f"TZ_{mode}", _value(path, stereo, "TZ", 0.0))
+    rotation_vector = np.array(
+        [_value(path, stereo, f"RX_{mode}"), _value(path, stereo, f"CV_{mode}"), _value(path, stereo, f"RZ_{mode}")]
+    )
+    R_left_right, _ = cv2.Rodrigues(rotation_vector)
+    t_left_right = np.array([baseline_mm, ty_mm, tz_mm]) * 1e-3
+    try:
+        return StereoCalibration(
+            width, height, K_left, D_left, K_right, D_right, R_left_right.T, -R_left_right.T @ t_left_right
+        )
+    except StereoCalibrationError as exc:
+        raise StereoCalibrationError(f"{path}: {exc}") from exc

@@ -1,7 +1,8 @@
 """What the eye-in-hand stereo pipeline passes around: calibration, frames, VO results.
 
 Every frame source (ZED, OAK-D, an EuRoC image sequence, the simulated camera) yields
-:class:`StereoFrame`; every VO backend implements :class:`VisualOdometry`.  Images are
+:class:`StereoFrame` and is a :class:`StereoCamera` plug-in; every VO backend is a
+:class:`VoBackend` plug-in.  Images are
 ``uint8`` grey (H, W) arrays.  A source delivers *rectified* pairs when
 ``StereoFrame.rectified`` is true; otherwise the consumer rectifies with
 ``StereoCalibration.rectifier()``.
@@ -9,14 +10,16 @@ Every frame source (ZED, OAK-D, an EuRoC image sequence, the simulated camera) y
 
 from __future__ import annotations
 
+import abc
 import enum
 from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, ClassVar
 
 import numpy as np
 
 from core.se3 import rotation_problem
+from drivers.base import DriverContext, StrictModel
 
 
 class StereoCalibrationError(ValueError):
@@ -141,14 +144,53 @@ class StereoFrame:
     imu: np.ndarray | None = None  # (k, 7) [t_s, gx, gy, gz, ax, ay, az] since the previous frame, if any
 
 
-class FrameSource(Protocol):
-    """A stereo camera or recording.  ``open`` raises a clear error if the device is wrong."""
+class CameraConfig(StrictModel):
+    """Base of each camera plug-in's config block (``camera: {type: ..., ...}``)."""
 
+    type: str
+
+
+class StereoCamera(abc.ABC):
+    """A stereo camera or recording: the ``camera`` plug-in of the ``stereo_vo`` driver
+    (registry ``drivers.registry.CAMERAS``, entry-point group ``hdlr_gateway.cameras``).
+
+    ``from_config`` builds it from its validated ``Config`` block and the driver's context;
+    ``open`` raises a clear error if the device is wrong and, when it raises, leaves nothing
+    open; ``read`` returns the next frame (None: no frame yet), raising when the device is
+    lost; ``close`` releases everything and may be called more than once.  After ``open``,
+    ``calibration`` and ``fps`` describe the stream."""
+
+    Config: ClassVar[type[CameraConfig]] = CameraConfig
+    #: Frame stamps are this machine's monotonic clock (a live device); a recording's are not.
+    live_clock: ClassVar[bool] = True
     calibration: StereoCalibration
+    fps: float
 
+    @classmethod
+    @abc.abstractmethod
+    def from_config(cls, config: Any, ctx: DriverContext) -> StereoCamera: ...
+
+    @abc.abstractmethod
     def open(self) -> None: ...
-    def read(self) -> StereoFrame | None: ...  # None: no frame now (timeout); raises on device loss
+
+    @abc.abstractmethod
+    def read(self) -> StereoFrame | None: ...
+
+    @abc.abstractmethod
     def close(self) -> None: ...
+
+    def known_pose(self, frame: StereoFrame) -> np.ndarray | None:
+        """``T_vo_cam`` of ``frame`` where the camera knows it without odometry (the
+        simulation knows its truth); None on a real camera."""
+        return None
+
+    def rigid_regions(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Left/right masks (1: masked) of image regions rigid with the camera that it knows
+        of itself (the simulated tool plate); None: none known."""
+        return None
+
+
+FrameSource = StereoCamera  # what the offline tools call a camera or recording
 
 
 class TrackingState(enum.IntEnum):
@@ -168,14 +210,56 @@ class VoResult:
     detail: str = ""
 
 
-class VisualOdometry(Protocol):
-    """A VO backend.  Backends that start new sessions by themselves (a worker restarted, a
-    new map after loss), re-anchored internally on their last good pose, count them in an
-    ``int`` attribute ``sessions``, so the driver can anchor each one anew."""
+class VoBackendConfig(StrictModel):
+    """Base of each VO backend's config block (``backend: {type: ..., ...}``)."""
 
+    type: str
+
+
+@dataclass(frozen=True)
+class VoSetup:
+    """What a VO backend is built for: the rectified left camera ``K`` and the baseline,
+    the image size, the camera's frame rate, the masks of regions rigid with the camera, and
+    how long a frame may take before the backend counts as hung."""
+
+    K: np.ndarray
+    baseline_m: float
+    width: int
+    height: int
+    fps: float
+    static_mask: tuple[np.ndarray, np.ndarray] | None = None
+    frame_timeout_s: float = 2.0
+
+
+class VoBackend(abc.ABC):
+    """A VO backend: the ``backend`` plug-in of the ``stereo_vo`` driver (registry
+    ``drivers.registry.VO_BACKENDS``, entry-point group ``hdlr_gateway.vo_backends``).
+
+    ``track`` takes a rectified pair and returns the left camera's pose in the session's
+    frame.  Backends that start new sessions by themselves (a worker restarted, a new map
+    after loss), re-anchored internally on their last good pose, count them in
+    ``sessions`` so that the driver anchors each one anew; backends with a worker process
+    count its restarts in ``restarts``.  ``None``: the backend has no such notion."""
+
+    Config: ClassVar[type[VoBackendConfig]] = VoBackendConfig
+    sessions: int | None = None
+    restarts: int | None = None
+
+    @classmethod
+    @abc.abstractmethod
+    def from_config(cls, config: Any, setup: VoSetup) -> VoBackend: ...
+
+    @abc.abstractmethod
     def track(self, left: np.ndarray, right: np.ndarray, t_s: float) -> VoResult: ...
+
+    @abc.abstractmethod
     def reset(self) -> None: ...
+
+    @abc.abstractmethod
     def close(self) -> None: ...
+
+
+VisualOdometry = VoBackend
 
 
 def iterate(source: FrameSource) -> Iterator[StereoFrame]:

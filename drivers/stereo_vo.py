@@ -2,12 +2,15 @@
 
 ``type: stereo_vo`` composes three parts, each its own module:
 
-* a frame source -- ``drivers/zed_camera.py`` (UVC), ``drivers/oakd_camera.py``
-  (depthai), ``drivers/euroc_sequence.py`` (a recorded image sequence), or the simulated
-  camera of ``sim_drivers/sim_stereo_vo.py``;
-* a VO backend behind ``drivers.stereo_types.VisualOdometry`` -- ``opencv``
-  (``drivers/vo_opencv.py``, the default, permissive licence) or ``orbslam3``
-  (``drivers/vo_orbslam3.py``, GPL-3.0, in a watched worker process);
+* a camera plug-in (``camera: {type: ...}``, :class:`drivers.stereo_types.StereoCamera`) --
+  ``zed`` (``drivers/zed_camera.py``, UVC), ``oakd`` (``drivers/oakd_camera.py``, depthai),
+  ``euroc`` (``drivers/euroc_sequence.py``, a recorded image sequence), ``sim`` (the
+  rendered camera of ``sim_drivers/sim_stereo_vo.py``), or a third party's through the
+  ``hdlr_gateway.cameras`` entry-point group;
+* a VO backend plug-in (``backend: {type: ...}``, :class:`drivers.stereo_types.VoBackend`)
+  -- ``opencv`` (``drivers/vo_opencv.py``, the default, permissive licence) or ``orbslam3``
+  (``drivers/vo_orbslam3.py``, GPL-3.0, in a watched worker process), or a third party's
+  through ``hdlr_gateway.vo_backends``;
 * optionally the ArUco marker pipeline (``drivers/aruco_markers.py``) for the tool and the
   objects of interest, written to the ``target`` mailbox.
 
@@ -35,11 +38,19 @@ import time
 from typing import Any, ClassVar, Literal
 
 import numpy as np
-from pydantic import Field, model_validator
+from pydantic import Field, PrivateAttr, model_validator
 
 from core.se3 import pose_from_transform
-from drivers.base import Driver, DriverConfig, HealthState, StrictModel
-from drivers.stereo_types import FrameSource, StereoFrame, TrackingState, VisualOdometry
+from drivers.base import DriverConfig, HealthState, PoseSource, StrictModel
+from drivers.stereo_types import (
+    CameraConfig,
+    StereoCamera,
+    StereoFrame,
+    TrackingState,
+    VoBackend,
+    VoBackendConfig,
+    VoSetup,
+)
 
 _STATE_TEXT = {
     TrackingState.NOT_INITIALIZED: "initialising",
@@ -75,40 +86,54 @@ class MarkersConfig(StrictModel):
 
 
 class StereoVoConfig(DriverConfig):
-    camera: Literal["zed", "oakd", "euroc"] = "zed"
-    device: str = "/dev/video0"  # zed: the UVC device
-    resolution: str = "672x376"  # per eye
-    fps: float = Field(default=30.0, gt=0, le=120)
-    calibration_file: str | None = None  # zed: SN<serial>.conf or the project's stereo YAML
-    mxid: str | None = None  # oakd: the device's id (None: the first found)
-    imu: bool = True  # oakd: stream the IMU where present
-    sequence: str | None = None  # euroc: the sequence folder (mav0/ inside)
-    backend: Literal["opencv", "orbslam3"] = "opencv"
-    vocabulary: str | None = None  # orbslam3: DBoW2 text vocabulary (vo train-vocabulary)
-    features: int | None = Field(default=None, ge=100, le=10000)  # None: the backend's own (500 / 2000)
+    """``type: stereo_vo``: a camera plug-in, a VO backend plug-in, and the markers.
+
+    ``camera`` and ``backend`` are blocks with a ``type:`` naming the plug-in
+    (``drivers.registry.CAMERAS`` / ``VO_BACKENDS``), each validated by that plug-in's own
+    ``Config``, so a third-party camera brings its own keys."""
+
+    camera: dict[str, Any]
+    backend: dict[str, Any] = Field(default_factory=lambda: {"type": "opencv"})
     # Image regions rigid with the camera (the tool, the boom tip) in pixels of the rectified
     # images: polygons [[u, v], ...]; features there would vote for "no motion".
     static_mask: dict[Literal["left", "right"], list[list[tuple[float, float]]]] | None = None
     frame_timeout_ms: float = Field(default=2000.0, gt=0)  # no frame (or no VO answer) for this long: FAULT
     markers: MarkersConfig | None = None
+    _camera_config: Any = PrivateAttr(default=None)
+    _backend_config: Any = PrivateAttr(default=None)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _blocks(cls, data: Any) -> Any:
+        if isinstance(data, dict):
+            for key in ("camera", "backend"):
+                if isinstance(data.get(key), str):
+                    raise ValueError(
+                        f"{key}: expected a block like {{type: {data[key]}, ...}} holding that {key}'s own "
+                        f"options (device, resolution, vocabulary, ...), got the bare name {data[key]!r}"
+                    )
+        return data
 
     @model_validator(mode="after")
-    def _needs(self) -> StereoVoConfig:
-        if self.backend == "orbslam3" and not self.vocabulary:
-            raise ValueError(
-                "backend orbslam3 needs `vocabulary:` (a DBoW2 text file; "
-                "make one with `hdlr-gateway vo train-vocabulary`)"
-            )
-        if self.camera == "euroc" and not self.sequence:
-            raise ValueError("camera euroc needs `sequence:` (a folder in EuRoC layout)")
-        if self.camera == "zed" and not self.calibration_file:
-            raise ValueError(
-                "camera zed needs `calibration_file:` (the factory SN<serial>.conf or a stereo calibration YAML)"
-            )
+    def _plugins(self) -> StereoVoConfig:
+        from drivers.registry import CAMERAS, VO_BACKENDS, validate_plugin_block
+
+        self._camera_config, camera_problems = validate_plugin_block(CAMERAS, self.camera, "camera")
+        self._backend_config, backend_problems = validate_plugin_block(VO_BACKENDS, self.backend, "backend")
+        if camera_problems or backend_problems:
+            raise ValueError("; ".join(camera_problems + backend_problems))
         return self
 
+    @property
+    def camera_config(self) -> CameraConfig:
+        return self._camera_config
 
-class StereoVo(Driver):
+    @property
+    def backend_config(self) -> VoBackendConfig:
+        return self._backend_config
+
+
+class StereoVo(PoseSource):
     role: ClassVar[str] = "source"
     Config: ClassVar[type[DriverConfig]] = StereoVoConfig
 
@@ -116,8 +141,8 @@ class StereoVo(Driver):
         super().__init__(config, ctx)
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
-        self._source: FrameSource | None = None
-        self._vo: VisualOdometry | None = None
+        self._source: StereoCamera | None = None
+        self._vo: VoBackend | None = None
         self.frames = 0
         self.tracked = 0
         self.lost = 0
@@ -130,62 +155,44 @@ class StereoVo(Driver):
         self._needs_anchor = True
         self._last_frame_mono = 0.0
 
-    # -- the parts (subclasses replace the source) ----------------------------------------
-    def make_source(self) -> FrameSource:
-        c = self.config
-        if c.camera == "zed":
-            from drivers.zed_camera import ZedCamera
+    # -- the parts: plug-ins named by the config ---------------------------------------------
+    def make_source(self) -> StereoCamera:
+        from drivers.registry import CAMERAS
 
-            return ZedCamera(device=c.device, resolution=c.resolution, fps=c.fps, calibration_file=c.calibration_file)
-        if c.camera == "oakd":
-            from drivers.oakd_camera import OakdCamera
+        camera = self.config.camera_config
+        return CAMERAS.load(camera.type).from_config(camera, self.ctx)
 
-            return OakdCamera(mxid=c.mxid, resolution=c.resolution, fps=c.fps, imu=c.imu)
-        from drivers.euroc_sequence import EurocSequence
+    def make_backend(self, setup: VoSetup) -> VoBackend:
+        from drivers.registry import VO_BACKENDS
 
-        return EurocSequence(c.sequence)
+        backend = self.config.backend_config
+        return VO_BACKENDS.load(backend.type).from_config(backend, setup)
 
     def anchor_pose(self, frame: StereoFrame, first: bool) -> np.ndarray | None:
-        """Where the camera is in the vo frame at ``frame``, to anchor a new VO session there:
-        the kinematic prediction ``T_base_world⁻¹ · T_base_tcp(q) · T_tcp_sensor`` from the
-        joint encoders and the extrinsics (``ctx.extras["predicted_pose"]``, wired by the
-        gateway) -- the coarse alignment from the known pose of docs/methods.md §6.1, within the
-        kinematic model's few centimetres.  None: no prediction (then the last good pose,
-        or at the very start the identity)."""
-        predict = self.ctx.extras.get("predicted_pose")
+        """Where the camera is in the vo frame at ``frame``, to anchor a new VO session there.
+        The first session: where the camera itself knows it is (the simulation's truth), else
+        like every later one: the kinematic prediction ``T_base_world⁻¹ · T_base_tcp(q) ·
+        T_tcp_sensor`` from the joint encoders and the extrinsics (``ctx.predict_camera_pose``)
+        -- the coarse alignment from the known pose of docs/methods.md §6.1, within the
+        kinematic model's few centimetres.  None: no prediction (then the last good pose, or
+        at the very start the identity)."""
+        if first and self._source is not None:
+            known = self._source.known_pose(frame)
+            if known is not None:
+                return known
+        predict = self.ctx.predict_camera_pose
         return predict(int(frame.t_ns)) if predict is not None and self.live_clock() else None
 
     def live_clock(self) -> bool:
         """Whether frame stamps are on this machine's monotonic clock (a recording's are not)."""
-        return self.config.camera != "euroc"
-
-    def make_backend(self, K: np.ndarray, baseline_m: float, width: int, height: int) -> VisualOdometry:
-        c = self.config
-        if c.backend == "orbslam3":
-            from drivers.vo_orbslam3 import Orbslam3VO
-
-            settings = {"ORBextractor.nFeatures": c.features} if c.features else None
-            return Orbslam3VO(
-                K,
-                baseline_m,
-                width,
-                height,
-                c.vocabulary,
-                settings=settings,
-                fps=c.fps,
-                frame_timeout_s=c.frame_timeout_ms / 1e3,
-                static_mask=self.static_mask(width, height),
-            )
-        from drivers.vo_opencv import OpenCvStereoVO
-
-        kw = {"n_features": c.features} if c.features else {}
-        return OpenCvStereoVO(K, baseline_m, width, height, static_mask=self.static_mask(width, height), **kw)
+        return self._source is None or type(self._source).live_clock
 
     def static_mask(self, width: int, height: int) -> tuple[np.ndarray, np.ndarray] | None:
-        """Left/right masks of the regions rigid with the camera, from ``static_mask:``."""
+        """Left/right masks of the regions rigid with the camera: the config's ``static_mask``
+        polygons, else what the camera knows of itself (the simulated tool plate)."""
         polygons = self.config.static_mask
         if not polygons:
-            return None
+            return self._source.rigid_regions() if self._source is not None else None
         import cv2
 
         masks = []
@@ -202,15 +209,15 @@ class StereoVo(Driver):
         # Opening a camera and loading a vocabulary take seconds: off the event loop, which
         # keeps writing the process's heartbeat meanwhile.
         await asyncio.to_thread(self._open_parts, source)  # raises a clear error if the camera is wrong
-        self._source = source
         self._stop.clear()
         self.set_health(HealthState.STARTING, "waiting for the first frame")
         self._last_frame_mono = time.monotonic()
         self._thread = threading.Thread(target=self._run, name=f"driver-{self.name}", daemon=True)
         self._thread.start()
 
-    def _open_parts(self, source: FrameSource) -> None:
+    def _open_parts(self, source: StereoCamera) -> None:
         source.open()
+        self._source = source  # its calibration and rigid regions are needed below
         try:
             calib = source.calibration
             self._rectifier = calib.rectifier()
@@ -218,19 +225,31 @@ class StereoVo(Driver):
             # poses of the rectified left camera map back to the physical one through R_left
             self._T_rect_cam = np.eye(4)
             self._T_rect_cam[:3, :3] = self._rectifier.R_left
-            self._vo = self.make_backend(K, self._rectifier.baseline_m, int(calib.width), int(calib.height))
+            width, height = int(calib.width), int(calib.height)
+            setup = VoSetup(
+                K,
+                self._rectifier.baseline_m,
+                width,
+                height,
+                float(source.fps),
+                self.static_mask(width, height),
+                self.config.frame_timeout_ms / 1e3,
+            )
+            self._vo = self.make_backend(setup)
             self._markers = self._make_markers(K) if self.config.markers is not None else None
         except BaseException:
             if self._vo is not None:
                 self._vo.close()
                 self._vo = None
             source.close()
+            self._source = None
             raise
 
     async def stop(self) -> None:
         self._stop.set()
         if self._thread is not None:
             await asyncio.to_thread(self._thread.join, 5.0)
+            self._thread = None
         for part in (self._vo, self._source):
             if part is not None:
                 try:
@@ -243,7 +262,7 @@ class StereoVo(Driver):
     def health(self):
         h = self._health
         h.counters.update(frames=self.frames, tracked=self.tracked, lost=self.lost, anchors=self.anchors)
-        restarts = getattr(self._vo, "restarts", None)  # the orbslam3 backend's worker restarts
+        restarts = self._vo.restarts if self._vo is not None else None  # a worker's restarts
         if restarts is not None:
             h.counters["vo_restarts"] = int(restarts)
         if self._thread is not None and self._thread.is_alive() and h.state in (HealthState.OK, HealthState.DEGRADED):
@@ -283,7 +302,7 @@ class StereoVo(Driver):
         ok = result.state == TrackingState.OK and result.T_vo_cam is not None
         if ok:
             T_session_cam = self._T_rect_cam.T @ result.T_vo_cam @ self._T_rect_cam
-            sessions = getattr(self._vo, "sessions", None)
+            sessions = self._vo.sessions
             if sessions is not None and sessions != self._backend_sessions:
                 # the backend began a new session and re-anchored it on its last good pose,
                 # which is off by whatever moved during the gap: anchor it from the encoders
@@ -345,7 +364,7 @@ class StereoVo(Driver):
     def _update_markers(self, left: np.ndarray, t_ns: int) -> None:
         detector, averager, estimator = self._markers
         estimator.update(t_ns, averager.update(detector.detect(left)))
-        writer = self.ctx.extras.get("target")
+        writer = self.ctx.target
         if writer is None:
             return
         msg = estimator.to_message(t_ns)

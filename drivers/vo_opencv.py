@@ -36,9 +36,10 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from pydantic import Field
 from scipy.optimize import least_squares
 
-from drivers.stereo_types import TrackingState, VoResult
+from drivers.stereo_types import TrackingState, VoBackend, VoBackendConfig, VoResult, VoSetup
 
 __all__ = ["OpenCvStereoVO", "static_masks"]
 
@@ -91,12 +92,31 @@ def _invert(T: np.ndarray) -> np.ndarray:
     return out
 
 
-class OpenCvStereoVO:
-    """:class:`~drivers.stereo_types.VisualOdometry` on rectified grey stereo pairs.
+class OpenCvVoConfig(VoBackendConfig):
+    """``backend: {type: opencv, ...}``: the project's own VO (permissive licence)."""
+
+    features: int = Field(default=500, ge=100, le=10000)  # corners tracked per keyframe
+
+
+class OpenCvStereoVO(VoBackend):
+    """:class:`~drivers.stereo_types.VoBackend` on rectified grey stereo pairs.
 
     ``K`` is the rectified left matrix, ``baseline_m`` the rectified baseline.  The
     quality of a result is the number of PnP inliers.
     """
+
+    Config = OpenCvVoConfig
+
+    @classmethod
+    def from_config(cls, config: OpenCvVoConfig, setup: VoSetup) -> OpenCvStereoVO:
+        return cls(
+            setup.K,
+            setup.baseline_m,
+            setup.width,
+            setup.height,
+            n_features=config.features,
+            static_mask=setup.static_mask,
+        )
 
     def __init__(
         self,

@@ -33,9 +33,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from pydantic import Field
 
 from drivers.orb_vocabulary import check_vocabulary_file
-from drivers.stereo_types import TrackingState, VoResult
+from drivers.stereo_types import TrackingState, VoBackend, VoBackendConfig, VoResult, VoSetup
 
 __all__ = ["Orbslam3VO", "Orbslam3Error", "orbslam3_settings", "write_settings"]
 
@@ -187,8 +188,15 @@ def _finalize(process, tmpdir: str) -> None:
     shutil.rmtree(tmpdir, ignore_errors=True)
 
 
-class Orbslam3VO:
-    """:class:`~drivers.stereo_types.VisualOdometry` by ORB-SLAM3 Stereo in a watched worker process.
+class Orbslam3VoConfig(VoBackendConfig):
+    """``backend: {type: orbslam3, vocabulary: FILE}``: ORB-SLAM3 (GPL-3.0 extra)."""
+
+    vocabulary: str  # DBoW2 text vocabulary (hdlr-gateway vo train-vocabulary)
+    features: int | None = Field(default=None, ge=100, le=10000)  # ORBextractor.nFeatures (None: 2000)
+
+
+class Orbslam3VO(VoBackend):
+    """:class:`~drivers.stereo_types.VoBackend` by ORB-SLAM3 Stereo in a watched worker process.
 
         ``K`` is the rectified left camera's matrix, ``baseline_m`` the rectified baseline;
         images given to :meth:`track` must be rectified grey ``uint8`` of ``width`` x ``height``.
@@ -197,6 +205,23 @@ class Orbslam3VO:
     camera: tool, boom) is blurred out of the images before ORB-SLAM3 sees them.
         The constructor blocks until the worker has loaded the vocabulary (``start_timeout_s``).
     """
+
+    Config = Orbslam3VoConfig
+
+    @classmethod
+    def from_config(cls, config: Orbslam3VoConfig, setup: VoSetup) -> Orbslam3VO:
+        settings = {"ORBextractor.nFeatures": config.features} if config.features else None
+        return cls(
+            setup.K,
+            setup.baseline_m,
+            setup.width,
+            setup.height,
+            config.vocabulary,
+            settings=settings,
+            fps=setup.fps,
+            frame_timeout_s=setup.frame_timeout_s,
+            static_mask=setup.static_mask,
+        )
 
     def __init__(
         self,

@@ -5,37 +5,23 @@ side-by-side image (left | right, 2·width × height) per grab; this driver spli
 it grey and stamps it.  The SDK is not used: it needs CUDA, and the gateway only needs the
 raw pair and the factory calibration.
 
-The factory calibration ``SN<serial>.conf`` (downloaded from calib.stereolabs.com, found in
-``/usr/local/zed/settings/``) is an INI file::
-
-    [LEFT_CAM_VGA]            # also _HD, _FHD, _2K; the same for RIGHT_CAM_<mode>
-    fx=... fy=... cx=... cy=... k1=... k2=... p1=... p2=... k3=...
-    [STEREO]
-    Baseline=119.9            # mm, the right camera's x in the left camera's frame
-    TY=... TZ=...             # mm (older files: TY_<mode>, TZ_<mode>)
-    CV_VGA=... RX_VGA=... RZ_VGA=...   # Rodrigues vector (rx, cv, rz) per mode, radians
-
-We read ``(Baseline, TY, TZ)`` and ``Rodrigues(RX, CV, RZ)`` together as the right camera's
-pose in the left camera frame (``T_left_right``; the SDK calls it the left-to-right
-"stereo transform"), and turn it into OpenCV's ``p_right = R p_left + T``:
-``R = R_left_rightᵀ``, ``T = -R_left_rightᵀ · t_left_right`` (≈ ``[-baseline, 0, 0]``).
-Stereolabs' own OpenCV sample passes ``(Baseline, TY, TZ)`` to ``stereoRectify`` unchanged,
-which puts the right camera on the left; we do not copy that.
+The factory calibration file ``SN<serial>.conf`` is read by
+:func:`drivers.stereo_calibration_file.load_zed_conf`.
 """
 
 from __future__ import annotations
 
-import configparser
 import os
 import time
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 import numpy as np
+from pydantic import Field
 
+from drivers.base import DriverContext
 from drivers.stereo_calibration_file import ZED_RESOLUTIONS, load_calibration_file, parse_resolution
-from drivers.stereo_types import StereoCalibration, StereoCalibrationError, StereoFrame
+from drivers.stereo_types import CameraConfig, StereoCalibration, StereoCamera, StereoFrame
 
 #  Frame rates the ZED firmware offers per mode (ZED / ZED 2 / ZED Mini datasheets).
 ZED_FRAME_RATES = {"VGA": (15, 30, 60, 100), "HD": (15, 30, 60), "FHD": (15, 30), "2K": (15,)}
@@ -49,87 +35,6 @@ class ZedWrongImageError(ZedCameraError):
     """The device delivers images of the wrong size or kind: not a ZED, or not in this mode."""
 
 
-# -- factory calibration -------------------------------------------------------------------
-
-
-def _section(parser: configparser.ConfigParser, path: Path, name: str) -> configparser.SectionProxy:
-    # Section names are case-sensitive in configparser; the factory files are upper case but
-    # hand-edited copies are not always.
-    for section in parser.sections():
-        if section.strip().upper() == name:
-            return parser[section]
-    raise StereoCalibrationError(f"{path}: missing section [{name}]")
-
-
-def _value(path: Path, section: configparser.SectionProxy, key: str, default: float | None = None) -> float:
-    raw = section.get(key.lower())
-    if raw is None:
-        if default is None:
-            raise StereoCalibrationError(f"{path}: missing key '{key}' in [{section.name}]")
-        return default
-    try:
-        value = float(raw)
-    except ValueError as exc:
-        raise StereoCalibrationError(f"{path}: [{section.name}] {key} = {raw!r} is not a number") from exc
-    if not np.isfinite(value):
-        raise StereoCalibrationError(f"{path}: [{section.name}] {key} = {raw!r} is not finite")
-    return value
-
-
-def _intrinsics(path: Path, section: configparser.SectionProxy) -> tuple[np.ndarray, np.ndarray]:
-    fx, fy, cx, cy = (_value(path, section, key) for key in ("fx", "fy", "cx", "cy"))
-    if fx <= 0 or fy <= 0:
-        raise StereoCalibrationError(f"{path}: [{section.name}] focal lengths must be positive, got fx={fx} fy={fy}")
-    k1, k2 = _value(path, section, "k1"), _value(path, section, "k2")
-    # Older factory files stop at k2; their p1, p2, k3 are zero by construction.
-    p1, p2, k3 = (_value(path, section, key, 0.0) for key in ("p1", "p2", "k3"))
-    K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-    return K, np.array([k1, k2, p1, p2, k3])
-
-
-def load_zed_conf(path: str | os.PathLike, resolution: str = "672x376") -> StereoCalibration:
-    """The ZED factory calibration ``SN<serial>.conf`` at one resolution, in OpenCV form."""
-    import cv2
-
-    path = Path(path)
-    try:
-        mode, width, height = parse_resolution(resolution)
-    except ValueError as exc:
-        raise StereoCalibrationError(f"{path}: {exc}") from exc
-    if mode is None:
-        raise StereoCalibrationError(
-            f"{path}: {width}x{height} is not a ZED resolution; the factory file covers"
-            f" {', '.join(f'{m} {w}x{h}' for m, (w, h) in ZED_RESOLUTIONS.items())}"
-        )
-    parser = configparser.ConfigParser(interpolation=None, strict=False)
-    try:
-        with path.open() as handle:
-            parser.read_file(handle)
-    except OSError as exc:
-        raise StereoCalibrationError(f"{path}: cannot read the ZED calibration ({exc.strerror})") from exc
-    except configparser.Error as exc:
-        raise StereoCalibrationError(f"{path}: not a ZED calibration file (INI): {exc}") from exc
-    K_left, D_left = _intrinsics(path, _section(parser, path, f"LEFT_CAM_{mode}"))
-    K_right, D_right = _intrinsics(path, _section(parser, path, f"RIGHT_CAM_{mode}"))
-    stereo = _section(parser, path, "STEREO")
-    baseline_mm = _value(path, stereo, "Baseline")
-    if baseline_mm <= 0:
-        raise StereoCalibrationError(f"{path}: [STEREO] Baseline must be positive (mm), got {baseline_mm}")
-    ty_mm = _value(path, stereo, f"TY_{mode}", _value(path, stereo, "TY", 0.0))
-    tz_mm = _value(path, stereo, f"TZ_{mode}", _value(path, stereo, "TZ", 0.0))
-    rotation_vector = np.array(
-        [_value(path, stereo, f"RX_{mode}"), _value(path, stereo, f"CV_{mode}"), _value(path, stereo, f"RZ_{mode}")]
-    )
-    R_left_right, _ = cv2.Rodrigues(rotation_vector)
-    t_left_right = np.array([baseline_mm, ty_mm, tz_mm]) * 1e-3
-    try:
-        return StereoCalibration(
-            width, height, K_left, D_left, K_right, D_right, R_left_right.T, -R_left_right.T @ t_left_right
-        )
-    except StereoCalibrationError as exc:
-        raise StereoCalibrationError(f"{path}: {exc}") from exc
-
-
 # -- the camera ----------------------------------------------------------------------------
 
 
@@ -139,8 +44,17 @@ def _default_capture_factory(device: str | int, api: int) -> Any:
     return cv2.VideoCapture(device, api)
 
 
-class ZedCamera:
-    """A :class:`FrameSource` over a ZED's UVC stream (``/dev/videoN``, via OpenCV's V4L2 backend).
+class ZedCameraConfig(CameraConfig):
+    """``camera: {type: zed, ...}``: a ZED over UVC (side-by-side frames)."""
+
+    device: str = "/dev/video0"  # the UVC device
+    resolution: str = "672x376"  # per eye: 672x376, 1280x720, 1920x1080, 2208x1242
+    fps: int = Field(default=30, gt=0, le=120)
+    calibration_file: str  # the factory SN<serial>.conf, or the project's stereo YAML
+
+
+class ZedCamera(StereoCamera):
+    """A :class:`StereoCamera` over a ZED's UVC stream (``/dev/videoN``, via OpenCV's V4L2 backend).
 
     ``capture_factory(device, api)`` builds the capture object (``cv2.VideoCapture`` by
     default; tests inject a fake).  ``read`` stamps each frame with the monotonic clock
@@ -186,6 +100,12 @@ class ZedCamera:
         self._reopen_failures = 0
         self._last_reopen = -float("inf")
         self.reopens = 0
+
+    Config = ZedCameraConfig
+
+    @classmethod
+    def from_config(cls, config: ZedCameraConfig, ctx: DriverContext) -> ZedCamera:
+        return cls(config.device, config.resolution, config.fps, calibration_file=config.calibration_file)
 
     # lifecycle
     def open(self) -> None:

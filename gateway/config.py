@@ -428,6 +428,38 @@ def _format_pydantic(
     return problems
 
 
+def _role_of(where: tuple[Any, ...]) -> tuple[type, str]:
+    """The driver base class the block at ``where`` must resolve to, and its role in words."""
+    from drivers.base import JointSource, PoseSource, ValveSink
+
+    if where[0] == "encoders":
+        return JointSource, "a joint source (JointSource)"
+    if where[0] == "valves":
+        return ValveSink, "a valve sink (ValveSink)"
+    return PoseSource, "a pose source (PoseSource)"
+
+
+def _role_problem(where: tuple[Any, ...], type_name: str, cls: type) -> str | None:
+    """Why driver class ``cls`` cannot serve the block at ``where`` (an encoder driver as the
+    valves, say), naming the types that can; None when it can."""
+    from drivers.registry import DRIVERS, UnknownDriverError
+
+    base, role = _role_of(where)
+    if issubclass(cls, base):
+        return None
+    fitting = []
+    for name in DRIVERS.names():
+        try:
+            if issubclass(DRIVERS.load(name), base):
+                fitting.append(name)
+        except (UnknownDriverError, ImportError):
+            continue
+    return (
+        f"{_loc(where + ('type',))} = {type_name!r}: {cls.__name__} is not {role}, which {_loc(where)} needs; "
+        f"types that are: {', '.join(fitting) or '(none installed)'}"
+    )
+
+
 def validate_driver_block(where: tuple[Any, ...], block: Any) -> tuple[DriverConfig | None, list[str]]:
     from drivers.registry import UnknownDriverError, available_types, driver_class
 
@@ -442,6 +474,9 @@ def validate_driver_block(where: tuple[Any, ...], block: Any) -> tuple[DriverCon
         cls = driver_class(block["type"])
     except UnknownDriverError as exc:
         return None, [f"{_loc(where + ('type',))} = {block['type']!r}: {exc}"]
+    role_problem = _role_problem(where, block["type"], cls)
+    if role_problem is not None:
+        return None, [role_problem]
     try:
         return cls.Config.model_validate(block), []
     except ValidationError as exc:

@@ -2,10 +2,11 @@
 
 They implement the real driver contract (``drivers.base``) and write into the same
 mailboxes the real drivers use, but read the plant's truth from the simulation's shared
-memory instead of a device.  The gateway hands them a ``sim`` link in
-``ctx.extras["sim"]`` (duck-typed: ``truth()``, ``faults()``, ``write_valves()``), so this
+memory instead of a device.  The gateway hands them the simulation link ``ctx.sim``
+(``drivers.base.SimulationLink``: ``truth()``, ``faults()``, ``write_valves()``), so this
 module imports nothing from ``gateway``.  The protocol-true simulated devices (CANopen,
-NatNet, Modbus) replace these in the field-bus, NatNet and camera issues.
+NatNet, Modbus, the rendered camera) stand in for real devices where those are tested;
+these light ones serve the tests and the extra machines of a simulated site.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from typing import Any
 import numpy as np
 from pydantic import Field
 
-from drivers.base import Driver, DriverConfig, HealthState, ValveSink, cancel_and_wait
+from drivers.base import Driver, DriverConfig, HealthState, JointSource, PoseSource, ValveSink, cancel_and_wait
 
 
 class _PeriodicSource(Driver):
@@ -33,7 +34,7 @@ class _PeriodicSource(Driver):
 
     @property
     def sim(self) -> Any:
-        return self.ctx.extras.get("sim")
+        return self.ctx.sim
 
     async def start(self) -> None:
         if self.sim is None:
@@ -46,6 +47,7 @@ class _PeriodicSource(Driver):
 
     async def stop(self) -> None:
         await cancel_and_wait(self._task)
+        self._task = None
         self.set_health(HealthState.STOPPED, "stopped")
 
     async def _run(self) -> None:
@@ -84,7 +86,7 @@ class SimEncodersConfig(DriverConfig):
     seed: int = 0
 
 
-class SimEncoders(_PeriodicSource):
+class SimEncoders(_PeriodicSource, JointSource):
     """Absolute joint encoders: the plant's link positions, quantised to counts."""
 
     Config = SimEncodersConfig
@@ -98,7 +100,7 @@ class SimEncoders(_PeriodicSource):
             return
         q = np.asarray(truth["q_link"], dtype=float)
         res = 2 * math.pi / self.config.counts_per_rev
-        prismatic = self.ctx.extras.get("prismatic", np.zeros(len(q), bool))
+        prismatic = np.asarray(self.ctx.prismatic, bool) if self.ctx.prismatic else np.zeros(len(q), bool)
         step = np.where(prismatic, self.config.linear_resolution_m, res)
         measured = np.round(q / step) * step
         self.samples += 1
@@ -137,7 +139,7 @@ def _noisy_pose(
     return p, qn / np.linalg.norm(qn)
 
 
-class _SimPoseSource(_PeriodicSource):
+class _SimPoseSource(_PeriodicSource, PoseSource):
     truth_field: str
     stop_flag: str
     invalid_flag: str
@@ -218,8 +220,7 @@ class SimValves(ValveSink):
         self.writes = 0
 
     async def start(self) -> None:
-        sim = self.ctx.extras.get("sim")
-        if sim is None:
+        if self.ctx.sim is None:
             raise RuntimeError(f"{self.name}: sim_valves needs the simulation")
         self._task = asyncio.create_task(self._run(), name=f"driver-{self.name}")
 
@@ -235,7 +236,7 @@ class SimValves(ValveSink):
             await asyncio.sleep(period)
 
     def _write_once(self) -> None:
-        sim = self.ctx.extras["sim"]
+        sim = self.ctx.sim
         now = self.ctx.clock_ns()
         if sim.truth() is None:
             self.output_path_ok = False
@@ -261,7 +262,8 @@ class SimValves(ValveSink):
 
     async def stop(self) -> None:
         await cancel_and_wait(self._task)
-        sim = self.ctx.extras.get("sim")
+        self._task = None
+        sim = self.ctx.sim
         if sim is not None and sim.truth() is not None:
             sim.write_valves(self.ctx.clock_ns(), np.zeros(len(self.ctx.joint_names)), False)
         self.outputs_safe = True
@@ -270,7 +272,7 @@ class SimValves(ValveSink):
 
     async def safe_state(self) -> None:
         """Zero and disable now (HALT, core lost, shutdown)."""
-        sim = self.ctx.extras.get("sim")
+        sim = self.ctx.sim
         if sim is not None and sim.truth() is not None:
             sim.write_valves(self.ctx.clock_ns(), np.zeros(len(self.ctx.joint_names)), False)
         self.outputs_safe = True

@@ -1,16 +1,19 @@
-"""``type: sim_stereo_vo``: the stereo_vo driver on the synthetic stereo camera.
+"""``camera: {type: sim}``: the synthetic stereo camera as a camera plug-in of ``stereo_vo``.
 
-The embedded simulation's eye-in-hand source.  It is :class:`drivers.stereo_vo.StereoVo`
--- the same VO backends and marker pipeline as on the machine -- with the frame source
-replaced by :class:`sim_drivers.sim_stereo_camera.SimStereoCamera`, which renders the rock
-wall and the markers from the plant's true camera pose (the simulation's truth slot,
-through ``ctx.extras["sim"]``; duck-typed, nothing imported from ``gateway``).
+The embedded simulation's eye-in-hand source is :class:`drivers.stereo_vo.StereoVo` -- the
+same VO backends and marker pipeline as on the machine -- with this camera, which renders
+the rock wall and the markers from the plant's true camera pose
+(:class:`sim_drivers.sim_stereo_camera.SimStereoCamera` over the simulation's truth,
+reached through ``ctx.sim``; nothing is imported from ``gateway``).
 
-The scene is placed from the truth at start: the wall square-on to the camera's pose in
+The scene is placed from the truth at open: the wall square-on to the camera's pose in
 the configured VO start frame (``sim.T_base_vo``), the tool marker where ``T_tcp_tool``
-puts it.  The first tracked pose is anchored at the camera's true pose in that frame
-(as if the VO frame had been calibrated); later sessions (after a backend restart) are
-anchored from the encoders as on the machine; everything else is the VO's own estimate.
+puts it.  The camera knows its true pose, so the driver anchors the first VO session
+there (as if the VO frame had been calibrated); later sessions (after a backend restart)
+are anchored from the encoders as on the machine; everything else is the VO's own
+estimate.  It also knows where the tool's plate is in the image, and offers it as a rigid
+region to mask (a boom-tip camera sees the tool in the same place in every frame; features
+there vote for "no motion" and ORB-SLAM3 then stalls).
 
 Faults (``sim/fault``): ``stop_camera`` stops the frames (the driver goes FAULT after
 ``frame_timeout_ms``); ``invalid_camera`` covers the lens (black frames: tracking is lost,
@@ -21,19 +24,17 @@ from __future__ import annotations
 
 import threading
 import time
-from typing import Any, ClassVar, Literal
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import Field
 
 from core.se3 import transform_from_pose, transform_inverse
-from drivers.base import DriverConfig
-from drivers.stereo_types import StereoCalibration, StereoFrame
-from drivers.stereo_vo import StereoVo, StereoVoConfig
+from drivers.base import DriverContext, SimulationLink
+from drivers.stereo_types import CameraConfig, StereoCalibration, StereoCamera, StereoFrame
 
 
-class SimStereoVoConfig(StereoVoConfig):
-    camera: Literal["sim"] = "sim"  # type: ignore[assignment]
+class SimulatedCameraConfig(CameraConfig):
     width: int = Field(default=672, ge=64, le=4096)
     height: int = Field(default=376, ge=48, le=4096)
     fx: float = Field(default=350.0, gt=0)  # the ZED at VGA
@@ -46,6 +47,7 @@ class SimStereoVoConfig(StereoVoConfig):
     wall_size_m: tuple[float, float] = (60.0, 30.0)
     texel_m: float = Field(default=0.01, gt=0)
     tool_marker: bool = True
+    tool_marker_id: int = Field(default=0, ge=0)
     tool_marker_size_m: float = Field(default=0.04, gt=0)
     # OOI markers on the wall: (id, size_m, x_m, y_m, angle_rad) in the wall plane, centred
     # on the camera's start view; 25 cm squares are ~35 px at 2.5 m on the VGA ZED.
@@ -58,19 +60,32 @@ def _pose(rec: Any, name: str) -> np.ndarray:
     return transform_from_pose(np.asarray(rec[name]["position"], float), np.asarray(rec[name]["quaternion"], float))
 
 
-class _SimCameraWithFaults:
-    """The simulated camera with the ``sim/fault`` flags applied, and the true pose in the vo
-    frame of each rendered frame kept for the anchor."""
+class SimulatedStereoCamera(StereoCamera):
+    """The rendered camera with the ``sim/fault`` flags applied; the true pose in the vo
+    frame of each rendered frame is kept for :meth:`known_pose`."""
 
-    def __init__(self, driver: SimStereoVo) -> None:
-        self.driver = driver
-        self.camera = None
-        self.calibration: StereoCalibration | None = None
+    Config = SimulatedCameraConfig
+
+    def __init__(self, config: SimulatedCameraConfig, sim: SimulationLink) -> None:
+        self.config = config
+        self.sim = sim
+        self.fps = float(config.fps)
+        self.camera: Any = None
+        self.scene: Any = None
         self.truth_in_vo: dict[int, np.ndarray] = {}
         self._lock = threading.Lock()
 
+    @classmethod
+    def from_config(cls, config: SimulatedCameraConfig, ctx: DriverContext) -> SimulatedStereoCamera:
+        if ctx.sim is None:
+            raise RuntimeError(
+                f"{ctx.name}: camera type 'sim' needs the simulation (a sim: section in the config, "
+                "or `hdlr-gateway sim` running)"
+            )
+        return cls(config, ctx.sim)
+
     def _pose_source(self) -> tuple[int, np.ndarray] | None:
-        rec = self.driver.sim.truth()
+        rec = self.sim.truth()
         if rec is None or int(rec["t_ns"]) == 0:
             return None
         t_ns = int(rec["t_ns"])
@@ -86,8 +101,8 @@ class _SimCameraWithFaults:
         from sim_drivers.stereo_scene import Scene
         from sim_drivers.stereo_sequence import preset
 
-        c = self.driver.config
-        rec = self.driver.sim.truth()
+        c = self.config
+        rec = self.sim.truth()
         if rec is None or int(rec["t_ns"]) == 0:
             raise RuntimeError("simulation not running (no truth published yet)")
         T_base_cam, T_base_tcp = _pose(rec, "camera"), _pose(rec, "tcp")
@@ -99,7 +114,6 @@ class _SimCameraWithFaults:
             if c.tool_marker
             else {}
         )
-        tool_id = c.markers.tool_id if c.markers is not None else 0
         scene = Scene.facing_camera(
             T_base_vo,
             distance_m=c.wall_distance_m,
@@ -107,20 +121,19 @@ class _SimCameraWithFaults:
             seed=c.seed,
             wall_size_m=tuple(c.wall_size_m),
             ooi=[tuple(m) for m in c.ooi_markers],
-            tool_marker_id=tool_id,
+            tool_marker_id=c.tool_marker_id,
             **marker_kw,
         )
         calib = StereoCalibration.ideal(c.width, c.height, c.fx, c.baseline_m)
         renderer = StereoRenderer(scene, calib, seed=c.seed, effects=preset(c.preset)["effects"])
-        self.camera = SimStereoCamera(renderer, self._pose_source, c.fps)
-        self.calibration = calib
-        self.scene = scene
-        self.camera.open()
+        camera = SimStereoCamera(renderer, self._pose_source, c.fps)
+        camera.open()
+        self.camera, self.calibration, self.scene = camera, calib, scene
 
     def read(self) -> StereoFrame | None:
-        faults = self.driver.sim.faults()
+        faults = self.sim.faults()
         if faults["stop_camera"]:
-            time.sleep(1.0 / self.driver.config.fps)
+            time.sleep(1.0 / self.fps)
             return None
         frame = self.camera.read()
         if frame is not None and faults["invalid_camera"]:
@@ -131,41 +144,18 @@ class _SimCameraWithFaults:
     def close(self) -> None:
         if self.camera is not None:
             self.camera.close()
+            self.camera = None
 
+    def known_pose(self, frame: StereoFrame) -> np.ndarray | None:
+        with self._lock:
+            return self.truth_in_vo.get(int(frame.t_ns))
 
-class SimStereoVo(StereoVo):
-    Config: ClassVar[type[DriverConfig]] = SimStereoVoConfig
-
-    @property
-    def sim(self) -> Any:
-        return self.ctx.extras.get("sim")
-
-    def make_source(self):
-        if self.sim is None:
-            raise RuntimeError(
-                f"{self.name}: sim_stereo_vo needs the simulation (a sim: section in the config, "
-                "or `hdlr-gateway sim` running)"
-            )
-        self._sim_source = _SimCameraWithFaults(self)
-        return self._sim_source
-
-    def anchor_pose(self, frame: StereoFrame, first: bool) -> np.ndarray | None:
-        if not first:  # a restarted session: from the encoders, as on the machine
-            return super().anchor_pose(frame, first)
-        with self._sim_source._lock:
-            return self._sim_source.truth_in_vo.get(int(frame.t_ns))
-
-    def live_clock(self) -> bool:
-        return True
-
-    def static_mask(self, width: int, height: int) -> tuple[np.ndarray, np.ndarray] | None:
-        """The tool marker's plate (rigid with the camera) masked in both images, unless the
-        config gives its own ``static_mask``: a boom-tip camera sees the tool in the same place
-        in every frame, and features there vote for "no motion" (ORB-SLAM3 then stalls)."""
-        if self.config.static_mask or self._sim_source.scene.tool_marker is None:
-            return super().static_mask(width, height)
+    def rigid_regions(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The tool marker's plate (rigid with the camera) in both images."""
+        if self.scene is None or self.scene.tool_marker is None:
+            return None
         from sim_drivers.stereo_scene import marker_plate_masks
 
-        spec = self._sim_source.scene.tool_marker
+        spec = self.scene.tool_marker
         half = 0.5 * spec.size_m * (1.0 + 2.0 * spec.margin) * 1.1  # the plate and some slack
-        return marker_plate_masks(spec.T_ref_marker, half, self._sim_source.calibration, dilate_px=9)
+        return marker_plate_masks(spec.T_ref_marker, half, self.calibration, dilate_px=9)

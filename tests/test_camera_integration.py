@@ -37,10 +37,12 @@ def _wait_tracking(probe: Probe, timeout: float, what: str) -> dict:
         ) from None
 
 
-def _camera_config(tmp_path, timeout_ms: float | None = None, **driver):
+def _camera_config(tmp_path, timeout_ms: float | None = None, backend: dict | None = None):
     def mutate(data):
         d = data["sources"]["slam"]["driver"]
-        d.update(fps=10, **driver)
+        d["camera"]["fps"] = 10
+        if backend is not None:
+            d["backend"] = backend
         if timeout_ms is not None:
             data["sources"]["slam"]["timeout_ms"] = timeout_ms
 
@@ -118,7 +120,7 @@ def test_killed_orbslam3_worker_makes_slam_unavailable_and_is_restarted(tmp_path
     # ORB-SLAM3 with its mapping threads shares these 2 cores with the whole gateway: a pose
     # arrives up to ~0.5 s after its frame here, so the source's freshness bound is relaxed
     path, data = _camera_config(
-        tmp_path, timeout_ms=1500, backend="orbslam3", vocabulary=str(vocabulary), features=1000
+        tmp_path, timeout_ms=1500, backend={"type": "orbslam3", "vocabulary": str(vocabulary), "features": 1000}
     )
     gw = GatewayProcess(path)
     probe = None

@@ -59,7 +59,7 @@ def test_check_config_accepts_the_repository_default():
     assert result.stderr == ""
     assert result.stdout == (
         "config/default.yaml: OK (6 joints, key root hdlr/sim/boom1, drivers: "
-        "encoders=canopen_encoders, valves=modbus_valves, slam=sim_stereo_vo, marker=natnet)\n"
+        "encoders=canopen_encoders, valves=modbus_valves, slam=stereo_vo, marker=natnet)\n"
     )
 
 
@@ -150,14 +150,14 @@ def test_check_config_on_hiab033_passes():
 
 def test_hiab033_camera_block_refuses_what_the_camera_needs(tmp_path):
     data = yaml.safe_load(HIAB033_YAML.read_text())
-    del data["sources"]["slam"]["driver"]["calibration_file"]
-    data["sources"]["slam"]["driver"]["backend"] = "orbslam3"
+    del data["sources"]["slam"]["driver"]["camera"]["calibration_file"]
+    data["sources"]["slam"]["driver"]["backend"] = {"type": "orbslam3"}
     path = tmp_path / "hiab033-no-calib.yaml"
     path.write_text(yaml.safe_dump(data))
     with pytest.raises(ConfigError) as info:
         load_config(path)
     text = str(info.value)
-    assert "sources.slam.driver" in text and "vocabulary" in text
+    assert "sources.slam.driver" in text and "backend.vocabulary" in text and "camera.calibration_file" in text
 
 
 def test_hiab033_validates_with_simulated_drivers_in_their_place(tmp_path):
@@ -222,14 +222,14 @@ def test_hiab033_is_the_default_crane_with_real_drivers():
     }
 
     slam = hiab["sources"]["slam"]["driver"]
-    assert {k: slam[k] for k in ("type", "camera", "device", "resolution", "backend")} == {
-        "type": "stereo_vo",
-        "camera": "zed",
+    assert slam["type"] == "stereo_vo" and slam["backend"]["type"] == "opencv"
+    camera = slam["camera"]
+    assert {k: camera[k] for k in ("type", "device", "resolution")} == {
+        "type": "zed",
         "device": "/dev/video0",
         "resolution": "672x376",
-        "backend": "opencv",
     }
-    assert slam["calibration_file"].endswith(".conf")  # the ZED's factory calibration
+    assert camera["calibration_file"].endswith(".conf")  # the ZED's factory calibration
     assert slam["markers"]["tool_id"] not in slam["markers"]["ooi_ids"]
 
     valves = hiab["valves"]["driver"]

@@ -118,7 +118,7 @@ def test_default_config_loads_with_the_values_of_the_file():
     assert {k: v["type"] for k, v in cfg.driver_blocks().items()} == {
         "encoders": "canopen_encoders",
         "valves": "modbus_valves",
-        "slam": "sim_stereo_vo",
+        "slam": "stereo_vo",
         "marker": "natnet",
     }
     assert [n["counts_per_rev"] for n in cfg.encoders.driver["nodes"] if "counts_per_rev" in n] == [16384] * 5

@@ -21,5 +21,6 @@ def test_the_camera_example_is_a_valid_stereo_vo_block():
     assert blocks, "README has no sources: example"
     driver = blocks[0]["sources"]["slam"]["driver"]
     cfg = StereoVoConfig.model_validate(driver)
-    assert cfg.camera == "oakd" and cfg.backend == "orbslam3" and cfg.vocabulary
+    assert cfg.camera["type"] == "oakd" and cfg.camera_config.fps == 30
+    assert cfg.backend["type"] == "orbslam3" and cfg.backend_config.vocabulary
     assert cfg.static_mask is not None and cfg.markers is not None

@@ -84,10 +84,10 @@ def test_a_hung_camera_process_is_restarted_after_its_own_timeout(tmp_path):
 
 SLOW_DRIVER = '''
 import asyncio
-from drivers.base import Driver
+from drivers.base import PoseSource
 
 
-class SlowToFail(Driver):
+class SlowToFail(PoseSource):
     """A plugin source whose device never comes up, and whose every retry waits 2 s on it
     (a connect timeout on a real network) before it fails."""
 

@@ -1,4 +1,4 @@
-"""sim_stereo_vo end to end in one process: the synthetic stereo camera rendered from a
+"""The stereo_vo driver on the sim camera, end to end in one process: the synthetic stereo camera rendered from a
 moving plant, tracked by the real VO backend, markers detected; what reaches the SLAM and
 target mailboxes.  (The gateway-level test is in tests/test_camera_integration.py.)"""
 
@@ -12,9 +12,9 @@ import pytest
 
 from core.se3 import pose_from_transform, transform_from_pose, transform_inverse
 from drivers.base import DriverContext, HealthState
+from drivers.stereo_vo import StereoVo, StereoVoConfig
 from gateway.ipc.records import SIM_FAULTS, sim_truth_dtype
 from sim_drivers.plant import Plant, default_hiab033_params
-from sim_drivers.sim_stereo_vo import SimStereoVo, SimStereoVoConfig
 
 
 class FakeSim:
@@ -58,16 +58,16 @@ class Samples:
 
 
 def _driver(sim, **cfg):
-    config = SimStereoVoConfig(
-        type="sim_stereo_vo",
-        fps=10,
+    config = StereoVoConfig(
+        type="stereo_vo",
+        camera={"type": "sim", "fps": 10},
         markers={"tool_id": 0, "ooi_ids": [1, 2, 3], "size_m": 0.25, "sizes_m": {0: 0.04}},
         **cfg,
     )
     targets = []
     out = Samples()
-    ctx = DriverContext(name="slam", output=out, extras={"sim": sim, "target": lambda msg, n: targets.append(msg)})
-    return SimStereoVo(config, ctx), out, targets
+    ctx = DriverContext(name="slam", output=out, sim=sim, target=lambda msg, n: targets.append(msg))
+    return StereoVo(config, ctx), out, targets
 
 
 @pytest.mark.timeout(90)
@@ -174,7 +174,7 @@ def test_stopped_frames_are_a_fault_after_the_timeout():
 
 
 def test_without_the_simulation_start_fails_clearly():
-    config = SimStereoVoConfig(type="sim_stereo_vo")
-    drv = SimStereoVo(config, DriverContext(name="slam", output=Samples()))
+    config = StereoVoConfig(type="stereo_vo", camera={"type": "sim"})
+    drv = StereoVo(config, DriverContext(name="slam", output=Samples()))
     with pytest.raises(RuntimeError, match="needs the simulation"):
         asyncio.run(drv.start())

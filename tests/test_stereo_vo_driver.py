@@ -11,7 +11,7 @@ import pytest
 
 from core.se3 import make_transform, so3_exp, transform_from_pose
 from drivers.base import DriverContext, HealthState
-from drivers.stereo_types import StereoCalibration, StereoFrame, TrackingState, VoResult
+from drivers.stereo_types import StereoCalibration, StereoCamera, StereoFrame, TrackingState, VoBackend, VoResult
 from drivers.stereo_vo import StereoVo, StereoVoConfig
 from gateway.config import ConfigError, parse_config
 
@@ -24,8 +24,10 @@ class _Writer:
         self.samples.append({"t_ns": t_ns, "valid": bool(valid), **fields})
 
 
-class _ScriptedSource:
+class _ScriptedSource(StereoCamera):
     """Frames 0..n-1 (then the end, like a recording), optionally failing once."""
+
+    fps = 30.0
 
     def __init__(self, n: int, calibration: StereoCalibration, rectified: bool = True, fail_at: int | None = None):
         self.n, self.calibration, self.rectified, self.fail_at = n, calibration, rectified, fail_at
@@ -51,8 +53,12 @@ class _ScriptedSource:
     def close(self):
         self.closed = True
 
+    @classmethod
+    def from_config(cls, config, ctx):
+        raise AssertionError("the tests build their source themselves")
 
-class _ScriptedVO:
+
+class _ScriptedVO(VoBackend):
     """Returns the poses (or states) it was given, one per frame."""
 
     def __init__(self, script):
@@ -73,6 +79,10 @@ class _ScriptedVO:
     def close(self):
         self.closed = True
 
+    @classmethod
+    def from_config(cls, config, setup):
+        raise AssertionError("the tests build their backend themselves")
+
 
 def _pose(x: float, yaw: float = 0.0) -> np.ndarray:
     return make_transform(so3_exp(np.array([0.0, 0.0, yaw])), np.array([x, 0.0, 0.0]))
@@ -83,8 +93,8 @@ def _driver(source, vo, initial=None, live=False, markers=None):
         def make_source(self):
             return source
 
-        def make_backend(self, K, baseline_m, width, height):
-            self.backend_args = (K, baseline_m, width, height)
+        def make_backend(self, setup):
+            self.backend_args = (setup.K, setup.baseline_m, setup.width, setup.height)
             return vo
 
         def anchor_pose(self, frame, first):
@@ -94,7 +104,7 @@ def _driver(source, vo, initial=None, live=False, markers=None):
         def live_clock(self):
             return live
 
-    cfg = StereoVoConfig(type="stereo_vo", camera="euroc", sequence="/nonexistent", markers=markers)
+    cfg = StereoVoConfig(type="stereo_vo", camera={"type": "euroc", "sequence": "/nonexistent"}, markers=markers)
     writer = _Writer()
     drv = Scripted(cfg, DriverContext(name="slam", output=writer))
     drv.anchor_calls = []
@@ -170,12 +180,12 @@ def test_a_new_session_is_anchored_where_the_encoders_put_the_camera():
         def make_source(self):
             return _ScriptedSource(5, CALIB)
 
-        def make_backend(self, K, baseline_m, width, height):
+        def make_backend(self, setup):
             return _ScriptedVO([np.eye(4), _pose(0.1), TrackingState.NOT_INITIALIZED, _pose(5.0), _pose(5.1)])
 
-    cfg = StereoVoConfig(type="stereo_vo", camera="euroc", sequence="/nonexistent")
+    cfg = StereoVoConfig(type="stereo_vo", camera={"type": "euroc", "sequence": "/nonexistent"})
     w = _Writer()
-    drv = Live(cfg, DriverContext(name="slam", output=w, extras={"predicted_pose": predict}))
+    drv = Live(cfg, DriverContext(name="slam", output=w, predict_camera_pose=predict))
 
     async def go():
         await drv.start()
@@ -208,13 +218,13 @@ def test_a_session_the_backend_re_anchored_itself_is_anchored_from_the_encoders(
         def make_source(self):
             return _ScriptedSource(4, CALIB)
 
-        def make_backend(self, K, baseline_m, width, height):
+        def make_backend(self, setup):
             return Restarting([np.eye(4), _pose(0.1), _pose(0.1), _pose(0.15)])
 
     predictions = iter([_pose(1.0), _pose(7.0)])
-    cfg = StereoVoConfig(type="stereo_vo", camera="euroc", sequence="/nonexistent")
+    cfg = StereoVoConfig(type="stereo_vo", camera={"type": "euroc", "sequence": "/nonexistent"})
     w = _Writer()
-    drv = Live(cfg, DriverContext(name="slam", output=w, extras={"predicted_pose": lambda t: next(predictions)}))
+    drv = Live(cfg, DriverContext(name="slam", output=w, predict_camera_pose=lambda t: next(predictions)))
     drv.live_clock = lambda: True
 
     async def go():
@@ -305,12 +315,25 @@ def _camera_config(driver: dict) -> dict:
 @pytest.mark.parametrize(
     "driver, expected",
     [
-        ({"type": "stereo_vo", "camera": "zed"}, "calibration_file"),
-        ({"type": "stereo_vo", "camera": "euroc"}, "sequence"),
-        ({"type": "stereo_vo", "camera": "zed", "calibration_file": "SN1.conf", "backend": "orbslam3"}, "vocabulary"),
-        ({"type": "stereo_vo", "camera": "webcam", "calibration_file": "x"}, "camera"),
+        ({"type": "stereo_vo", "camera": {"type": "zed"}}, "camera.calibration_file: required key is missing"),
+        ({"type": "stereo_vo", "camera": {"type": "euroc"}}, "camera.sequence: required key is missing"),
         (
-            {"type": "stereo_vo", "camera": "euroc", "sequence": "d", "markers": {"tool_id": 1, "ooi_ids": [1, 2]}},
+            {
+                "type": "stereo_vo",
+                "camera": {"type": "zed", "calibration_file": "SN1.conf"},
+                "backend": {"type": "orbslam3"},
+            },
+            "backend.vocabulary: required key is missing",
+        ),
+        ({"type": "stereo_vo", "camera": {"type": "webcam"}}, "camera.type = 'webcam': unknown camera type"),
+        ({"type": "stereo_vo", "camera": {"type": "euroc", "sequnce": "d"}}, "camera.sequnce: unknown key"),
+        ({"type": "stereo_vo", "camera": "zed"}, "expected a block like {type: zed, ...}"),
+        (
+            {
+                "type": "stereo_vo",
+                "camera": {"type": "euroc", "sequence": "d"},
+                "markers": {"tool_id": 1, "ooi_ids": [1, 2]},
+            },
             "tool_id 1 is also listed",
         ),
     ],

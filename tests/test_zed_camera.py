@@ -10,9 +10,9 @@ import cv2
 import numpy as np
 import pytest
 
-from drivers.stereo_calibration_file import save_stereo_calibration
+from drivers.stereo_calibration_file import load_zed_conf, save_stereo_calibration
 from drivers.stereo_types import StereoCalibration, StereoCalibrationError
-from drivers.zed_camera import ZedCamera, ZedCameraError, ZedWrongImageError, load_zed_conf
+from drivers.zed_camera import ZedCamera, ZedCameraError, ZedWrongImageError
 
 # The right camera's true pose in the left one (what the .conf encodes): 120 mm to the right,
 # a little up and back, rotated by a deliberately large Rodrigues vector so that any

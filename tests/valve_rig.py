@@ -158,7 +158,8 @@ class FakeCore:
             name=name,
             commands=SlotReader(self.slot),
             joint_names=joint_names,
-            extras={"command_timeout_ms": 50.0, "force_safe": lambda: self.force_safe},
+            command_timeout_ms=50.0,
+            core_lost=lambda: self.force_safe,
         )
 
     def _run(self) -> None:

@@ -40,20 +40,23 @@ def _progress(done: int, total: int, ok: int, last: str, width: int = 30) -> Non
 
 
 def _make_backend(args, K: np.ndarray, baseline_m: float, width: int, height: int, fps: float):
-    if args.backend == "opencv":
-        from drivers.vo_opencv import OpenCvStereoVO
-
-        return OpenCvStereoVO(K, baseline_m, width, height)
-    if args.vocabulary is None:
-        raise _UsageError("--backend orbslam3 needs --vocabulary voc.txt (train one with 'vo train-vocabulary')")
-    if not Path(args.vocabulary).is_file():
-        raise _UsageError(f"--vocabulary {args.vocabulary}: no such file")
+    """The ``--backend`` plug-in (drivers.registry.VO_BACKENDS), built as the driver builds it."""
     from drivers.orb_vocabulary import VocabularyError
-    from drivers.vo_orbslam3 import Orbslam3Error, Orbslam3VO
+    from drivers.registry import VO_BACKENDS, validate_plugin_block
+    from drivers.stereo_types import VoSetup
 
+    block: dict[str, object] = {"type": args.backend}
+    if args.vocabulary is not None:
+        if not Path(args.vocabulary).is_file():
+            raise _UsageError(f"--vocabulary {args.vocabulary}: no such file")
+        block["vocabulary"] = args.vocabulary
+    config, problems = validate_plugin_block(VO_BACKENDS, block, "backend")
+    if config is None:
+        hint = " (train one with 'vo train-vocabulary')" if args.backend == "orbslam3" else ""
+        raise _UsageError("; ".join(problems).replace("backend.vocabulary", "--vocabulary") + hint)
     try:
-        return Orbslam3VO(K, baseline_m, width, height, args.vocabulary, fps=fps)
-    except (VocabularyError, Orbslam3Error) as exc:
+        return VO_BACKENDS.load(args.backend).from_config(config, VoSetup(K, baseline_m, width, height, fps))
+    except (VocabularyError, RuntimeError, ValueError, OSError) as exc:
         raise _UsageError(str(exc)) from None
 
 
@@ -196,7 +199,9 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sequence", help="EuRoC-layout folder (root or its mav0)")
     p.add_argument("--calib", help="ZED factory .conf or stereo calibration YAML (default: the sequence's sensor.yaml)")
     p.add_argument("--resolution", help="camera mode of a ZED .conf, e.g. 672x376 (default VGA)")
-    p.add_argument("--backend", choices=("opencv", "orbslam3"), default="opencv")
+    from drivers.registry import VO_BACKENDS
+
+    p.add_argument("--backend", choices=VO_BACKENDS.names(), default="opencv", help="a VO backend plug-in")
     p.add_argument("--vocabulary", help="DBoW2 text vocabulary (orbslam3 backend)")
     p.add_argument("--out", help="TUM trajectory of the left camera")
     p.add_argument("--max-frames", type=int, help="stop after this many frames")

@@ -10,11 +10,12 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
-from drivers.base import Driver, DriverContext, Health, HealthState
+from drivers.base import Backoff, Driver, DriverContext, Health, HealthState
 from drivers.registry import driver_class
 from gateway.config import GatewayConfig, validate_driver_block
 from gateway.ipc.links import KinematicCameraPrediction, SimLink, SlotReader, SlotWriter, TargetWriter
@@ -25,39 +26,40 @@ log = logging.getLogger("hdlr.drivers")
 
 # Which mailbox each configured driver writes (sources) or reads (sinks).
 MAILBOX_OF = {"encoders": "joints", "slam": "slam", "marker": "marker", "valves": "command"}
+DRIVER_BLOCK_PATH = {"encoders": ("encoders", "driver"), "valves": ("valves", "driver")}
 
 
 def make_driver(
-    name: str, block: dict[str, Any], cfg: GatewayConfig, segment: SharedSegment, sim: SimLink | None
+    name: str,
+    block: dict[str, Any],
+    cfg: GatewayConfig,
+    segment: SharedSegment,
+    sim: SimLink | None,
+    core_lost: Callable[[], bool] | None = None,
 ) -> Driver:
-    where = (
-        ("encoders", "driver")
-        if name == "encoders"
-        else ("valves", "driver")
-        if name == "valves"
-        else ("sources", name, "driver")
+    """The driver of config block ``name`` with its context wired: its mailbox, and what
+    its role needs (a valve sink: the command timeout and ``core_lost``; the eye-in-hand
+    camera: the target mailbox and the kinematic camera prediction)."""
+    dcfg, problems = validate_driver_block(
+        DRIVER_BLOCK_PATH[name] if name in DRIVER_BLOCK_PATH else ("sources", name, "driver"), block
     )
-    dcfg, problems = validate_driver_block(where, block)
     if dcfg is None:
         raise ValueError("; ".join(problems))
     cls = driver_class(block["type"])
     slot = segment.slot(MAILBOX_OF[name])
-    extras: dict[str, Any] = {
-        "command_timeout_ms": cfg.valves.command_timeout_ms,
-        "prismatic": np.array([j.type.value == "prismatic" for j in cfg.kinematics.joints]),
-    }
-    if sim is not None:
-        extras["sim"] = sim
-    if name == "slam":  # the eye-in-hand camera also sees the tool and OOI markers
-        extras["target"] = TargetWriter(segment.slot("target"))
-        extras["predicted_pose"] = KinematicCameraPrediction(cfg, segment)
+    is_camera = name == "slam"  # the eye-in-hand camera also sees the tool and OOI markers
     ctx = DriverContext(
         name=name,
         output=SlotWriter(slot) if cls.role == "source" else None,
         commands=SlotReader(slot) if cls.role == "sink" else None,
         logger=logging.getLogger(f"hdlr.driver.{name}"),
         joint_names=cfg.joint_names,
-        extras=extras,
+        prismatic=tuple(j.type.value == "prismatic" for j in cfg.kinematics.joints),
+        command_timeout_ms=cfg.valves.command_timeout_ms if name == "valves" else None,
+        core_lost=core_lost if name == "valves" else None,
+        sim=sim,
+        target=TargetWriter(segment.slot("target")) if is_camera else None,
+        predict_camera_pose=KinematicCameraPrediction(cfg, segment) if is_camera else None,
     )
     return cls(dcfg, ctx)
 
@@ -70,7 +72,7 @@ class DriverHost:
         self.health_slot = health_slot
         self.started: set[str] = set()
         self._retry_at: dict[str, float] = {}
-        self._backoff: dict[str, float] = {}
+        self._backoff = {name: Backoff(min_s=1.0, max_s=10.0) for name in drivers}
 
     async def start_all(self) -> None:
         await asyncio.gather(*(self._start(name) for name in self.drivers))
@@ -80,10 +82,12 @@ class DriverHost:
         try:
             await drv.start()
             self.started.add(name)
-            self._backoff.pop(name, None)
+            self._backoff[name].succeeded()
         except Exception as exc:  # a driver that cannot start is a health state, not a crash
-            delay = min(self._backoff.get(name, 0.5) * 2, 10.0)
-            self._backoff[name] = delay
+            # The contract: a failed start leaves nothing running; stop() releases whatever
+            # it did leave all the same, before the retry opens the device again.
+            await self._stop_one(name)
+            delay = self._backoff[name].failed()
             self._retry_at[name] = time.monotonic() + delay
             drv.set_health(HealthState.FAULT, f"start failed: {type(exc).__name__}: {exc}; retry in {delay:.1f} s")
             drv._health.errors += 1
@@ -131,13 +135,15 @@ class DriverHost:
         except Exception as exc:
             return Health(HealthState.FAULT, f"health() raised {type(exc).__name__}: {exc}")
 
+    async def _stop_one(self, name: str) -> None:
+        try:
+            await asyncio.wait_for(self.drivers[name].stop(), timeout=2.0)
+        except Exception as exc:
+            log.error("driver %s did not stop cleanly: %s", name, exc)
+
     async def stop(self, names: list[str] | None = None) -> None:
         for name in names or list(self.drivers):
-            drv = self.drivers[name]
-            try:
-                await asyncio.wait_for(drv.stop(), timeout=2.0)
-            except Exception as exc:
-                log.error("driver %s did not stop cleanly: %s", name, exc)
+            await self._stop_one(name)
             self.started.discard(name)
 
 

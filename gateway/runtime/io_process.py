@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from core.pipeline import ControlRequestError, Pipeline
-from drivers.base import cancel_and_wait
+from drivers.base import ValveSink, cancel_and_wait
 from gateway.bus.messages import (
     SOURCE_OF_CODE,
     fused_pose_message,
@@ -59,14 +59,19 @@ class IoService:
         self.segment = SharedSegment(layout_for(cfg), segment_name)
         self.sim = SimLink(cfg.sim.shm_name, len(cfg.kinematics.joints)) if cfg.sim is not None else None
         blocks = cfg.driver_blocks()
-        drivers = {name: make_driver(name, blocks[name], cfg, self.segment, self.sim) for name in io_driver_names(cfg)}
-        self.valves = drivers["valves"]
+        self.supervisor_slot = self.segment.slot("supervisor")
+        drivers = {
+            name: make_driver(name, blocks[name], cfg, self.segment, self.sim, core_lost=self._core_dead)
+            for name in io_driver_names(cfg)
+        }
+        valves = drivers["valves"]
+        if not isinstance(valves, ValveSink):  # the config loader refuses this; never drive anything else
+            raise TypeError(f"valves.driver {type(valves).__name__} is not a ValveSink")
+        self.valves: ValveSink = valves
         self.host = DriverHost(drivers, self.segment.slot("io_health"))
-        self.valves.ctx.extras["force_safe"] = self._core_dead
         self.bus = ZenohBus(cfg.zenoh, cfg.key_root)
         self.telemetry = self.segment.ring("telemetry")
         self.status_slot = self.segment.slot("io_status")
-        self.supervisor_slot = self.segment.slot("supervisor")
         self.core_status_slot = self.segment.slot("core_status")
         self.request_slot = self.segment.slot("control_request")
         self.config_slot = self.segment.slot("config_blob")
@@ -283,7 +288,7 @@ class IoService:
             while not self.stop_event.is_set():
                 now_ns = time.monotonic_ns()
                 sup = self.supervisor_slot.read()[0]
-                if sup["core_dead"] and not getattr(self.valves, "outputs_safe", True):
+                if sup["core_dead"] and not self.valves.outputs_safe:
                     await self._valves_safe()
                 if sup["shutdown"]:
                     break
@@ -294,8 +299,8 @@ class IoService:
                     t_ns=now_ns,
                     pid=os.getpid(),
                     ready=ready,
-                    output_path_ok=bool(getattr(self.valves, "output_path_ok", False)),
-                    valves_safe=bool(getattr(self.valves, "outputs_safe", True)),
+                    output_path_ok=bool(self.valves.output_path_ok),
+                    valves_safe=bool(self.valves.outputs_safe),
                 )
                 with self.bus.lock:
                     self.drain_telemetry()
@@ -313,12 +318,10 @@ class IoService:
             await self.shutdown()
 
     async def _valves_safe(self) -> None:
-        safe = getattr(self.valves, "safe_state", None)
-        if safe is not None:
-            try:
-                await safe()
-            except Exception as exc:
-                log.error("valves did not reach their safe state: %s", exc)
+        try:
+            await self.valves.safe_state()
+        except Exception as exc:
+            log.error("valves did not reach their safe state: %s", exc)
 
     async def shutdown(self) -> None:
         # Valves first: outputs to their safe state before anything else stops.
