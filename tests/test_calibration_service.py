@@ -3,6 +3,7 @@ fake telemetry and mailbox slots, one spawned solve, and one run on a real gatew
 
 from __future__ import annotations
 
+import json
 import os
 import time
 
@@ -12,7 +13,13 @@ import yaml
 
 from core.calibration.trajectory import CalibrationResult
 from core.se3 import pose_from_transform, transform_inverse
-from gateway.bus.session import CommandError
+from gateway.bus.commands import (
+    CalibrationStartPayload,
+    CalibrationStopPayload,
+    CommandError,
+    NoPayload,
+    parse_payload,
+)
 from gateway.calibration.files import read_extrinsics
 from gateway.calibration.service import CalibrationService, ProcessSolveJob, solve_recording
 from gateway.config import default_config_path, load_config, parse_config
@@ -51,6 +58,14 @@ class InlineJob:
 
     def cancel(self) -> None:
         self.cancelled = True
+
+
+PAYLOADS = {"start": CalibrationStartPayload, "stop": CalibrationStopPayload, "status": NoPayload, "apply": NoPayload}
+
+
+def cmd(svc, name, payload):
+    """A calibration command as a Zenoh client sends it: through its payload schema."""
+    return getattr(svc, f"cmd_{name}")(parse_payload(PAYLOADS[name], json.dumps(payload)))
 
 
 def _cfg(tmp_path, **calibration):
@@ -118,27 +133,27 @@ def _feed(svc, slot, d, sensor="camera"):
 def test_refusals_name_the_problem(tmp_path):
     svc, _, _ = _service(tmp_path)
     with pytest.raises(CommandError, match="no calibration is recording"):
-        svc.cmd_stop({})
+        cmd(svc, "stop", {})
     with pytest.raises(CommandError, match="no calibration result"):
-        svc.cmd_apply({})
+        cmd(svc, "apply", {})
     with pytest.raises(CommandError, match="source"):
-        svc.cmd_start({"source": "lidar"})
+        cmd(svc, "start", {"source": "lidar"})
     with pytest.raises(CommandError, match="max_duration_s"):
-        svc.cmd_start({"source": "slam", "max_duration_s": -1})
-    assert svc.cmd_start({"source": "slam"})["state"] == "recording"
+        cmd(svc, "start", {"source": "slam", "max_duration_s": -1})
+    assert cmd(svc, "start", {"source": "slam"})["state"] == "recording"
     with pytest.raises(CommandError, match="already recording"):
-        svc.cmd_start({"source": "marker"})
+        cmd(svc, "start", {"source": "marker"})
     with pytest.raises(CommandError, match="method"):
-        svc.cmd_stop({"method": "magic"})
+        cmd(svc, "stop", {"method": "magic"})
     with pytest.raises(CommandError, match="too few poses.*0 kinematic and 0 slam"):
-        svc.cmd_stop({})
-    assert svc.cmd_status({})["state"] == "recording"  # the recording goes on
+        cmd(svc, "stop", {})
+    assert cmd(svc, "status", {})["state"] == "recording"  # the recording goes on
 
 
 def test_recording_subsamples_the_robot_and_takes_each_sensor_sample_once(tmp_path):
     svc, slots, _ = _service(tmp_path, robot_rate_hz=100.0)
     slots["marker"].publish(time.monotonic_ns() - 10_000_000, np.eye(4))  # before the start: ignored
-    svc.cmd_start({"source": "marker"})
+    cmd(svc, "start", {"source": "marker"})
     t0 = svc._start_ns
     t = t0 + np.arange(1000) * 1_000_000  # 1 s at 1 kHz
     valid = np.ones(1000, bool)
@@ -148,7 +163,7 @@ def test_recording_subsamples_the_robot_and_takes_each_sensor_sample_once(tmp_pa
         slots["marker"].publish(int(t0 + k * 8_000_000), np.eye(4), valid=(k != 7))
         svc.poll(int(t0))
         svc.poll(int(t0))  # the same count twice: taken once
-    status = svc.cmd_status({})
+    status = cmd(svc, "status", {})
     assert status["poses"] == {"kinematic": 98, "sensor": 19}
     kept_ms = (np.asarray(svc.robot_t) - t0) // 1_000_000  # 100 Hz, resumed after the invalid gap
     np.testing.assert_array_equal(kept_ms, np.r_[np.arange(0, 500, 10), np.arange(520, 1000, 10)])
@@ -157,7 +172,7 @@ def test_recording_subsamples_the_robot_and_takes_each_sensor_sample_once(tmp_pa
 
 def test_a_recording_ends_at_its_max_duration(tmp_path):
     svc, slots, _ = _service(tmp_path)
-    svc.cmd_start({"source": "slam", "max_duration_s": 0.5})
+    cmd(svc, "start", {"source": "slam", "max_duration_s": 0.5})
     t0 = svc._start_ns
     svc.on_telemetry(_records(t0 + np.arange(200) * 5_000_000, np.tile(np.eye(4), (200, 1, 1))))
     assert svc.state == "recorded"
@@ -168,11 +183,11 @@ def test_a_recording_ends_at_its_max_duration(tmp_path):
 
 def test_stop_solves_and_apply_writes_and_hands_over_the_config(tmp_path, motion):
     svc, slots, applied = _service(tmp_path)
-    svc.cmd_start({"source": "slam"})
+    cmd(svc, "start", {"source": "slam"})
     _feed(svc, slots["slam"], motion)
-    answer = svc.cmd_stop({"method": "robust", "estimate_delay": True})
+    answer = cmd(svc, "stop", {"method": "robust", "estimate_delay": True})
     assert answer["state"] == "solving"
-    status = svc.cmd_status({})
+    status = cmd(svc, "status", {})
     assert status["state"] == "done", status
     res = status["result"]
     assert res["residuals"]["position_rmse_m"] < 0.01
@@ -180,9 +195,9 @@ def test_stop_solves_and_apply_writes_and_hands_over_the_config(tmp_path, motion
     X_true = np.asarray(motion.truth["T_tcp_cam"])
     assert np.linalg.norm(np.asarray(res["T_tcp_sensor"]["position"]) - X_true[:3, 3]) < 0.01
     # a later stop answers with the same result
-    assert svc.cmd_stop({})["result"] == res
+    assert cmd(svc, "stop", {})["result"] == res
 
-    out = svc.cmd_apply({})
+    out = cmd(svc, "apply", {})
     assert out["state"] == "applied" and out["generation"] == 1
     path = tmp_path / "calibration" / out["file"].rsplit("/", 1)[1]
     assert path.exists() and out["file"] == str(path)
@@ -201,7 +216,7 @@ def test_stop_solves_and_apply_writes_and_hands_over_the_config(tmp_path, motion
 
 def test_a_failed_solve_is_reported_and_cannot_be_applied(tmp_path):
     svc, slots, _ = _service(tmp_path)
-    svc.cmd_start({"source": "marker"})
+    cmd(svc, "start", {"source": "marker"})
     t0 = svc._start_ns
     n = 120
     t = t0 + np.arange(n) * 10_000_000
@@ -211,12 +226,12 @@ def test_a_failed_solve_is_reported_and_cannot_be_applied(tmp_path):
     for k in range(n):
         slots["marker"].publish(int(t[k]), T[k])
         svc.poll(int(t[k]))
-    svc.cmd_stop({"method": "lsq", "estimate_delay": False})
-    status = svc.cmd_status({})
+    cmd(svc, "stop", {"method": "lsq", "estimate_delay": False})
+    status = cmd(svc, "status", {})
     assert status["state"] == "failed" and "rotation" in status["error"]
     with pytest.raises(CommandError, match="no calibration result.*rotation"):
-        svc.cmd_apply({})
-    assert svc.cmd_start({"source": "marker"})["state"] == "recording"  # a new try is allowed
+        cmd(svc, "apply", {})
+    assert cmd(svc, "start", {"source": "marker"})["state"] == "recording"  # a new try is allowed
 
 
 def test_the_spawned_worker_answers_and_can_be_cancelled(motion):

@@ -9,7 +9,8 @@ import pytest
 import zenoh
 from harness import free_port
 
-from gateway.bus.session import CommandError, RateGate, ZenohBus, zenoh_config
+from gateway.bus.commands import CommandError, CommandTable, Payload
+from gateway.bus.session import RateGate, ZenohBus, zenoh_config
 from gateway.config import ZenohConfig
 
 
@@ -77,19 +78,25 @@ def _ask(client, key: str, payload: str | None = None):
     )
 
 
+class ThingPayload(Payload):
+    x: int = 0
+
+
 def test_commands_answer_results_and_refusals_with_their_message(bus_and_client):
     bus, client = bus_and_client
     calls = []
 
-    def handler(args):
-        calls.append(args)
-        if args.get("x", 0) < 0:
+    def handler(args: ThingPayload):
+        calls.append(args.x)
+        if args.x < 0:
             raise CommandError("x must be >= 0")
-        if args.get("x") == 13:
+        if args.x == 13:
             raise RuntimeError("handler bug")
-        return {"doubled": 2 * args.get("x", 0)}
+        return {"doubled": 2 * args.x}
 
-    bus.command("thing", handler)
+    table = CommandTable()
+    table.add("thing", ThingPayload, handler, "doubles x")
+    bus.serve(table)
     time.sleep(0.3)
     assert _ask(client, "hdlr/t/b/cmd/thing", json.dumps({"x": 4})) == (True, {"ok": True, "doubled": 8})
     assert _ask(client, "hdlr/t/b/cmd/thing") == (True, {"ok": True, "doubled": 0})
@@ -100,10 +107,13 @@ def test_commands_answer_results_and_refusals_with_their_message(bus_and_client)
     ok, reply = _ask(client, "hdlr/t/b/cmd/thing", "{not json")
     assert not ok and reply["error"].startswith("payload is not JSON")
     ok, reply = _ask(client, "hdlr/t/b/cmd/thing", "[1, 2]")
-    assert not ok and reply["error"] == "payload must be a JSON object"
+    assert not ok and reply["error"] == "payload must be a JSON object, got list"
+    ok, reply = _ask(client, "hdlr/t/b/cmd/thing", json.dumps({"y": 1}))
+    assert not ok and reply["error"] == "invalid payload: y: unknown key"
     ok, reply = _ask(client, "hdlr/t/b/cmd/thing", json.dumps({"x": 13}))
     assert not ok and "internal error: RuntimeError: handler bug" in reply["error"]
-    assert calls == [{"x": 4}, {}, {"x": -1}, {"x": 13}]
+    # refusals by the schema never reach the handler
+    assert calls == [4, 0, -1, 13]
 
 
 def test_published_messages_are_json_under_the_key_root_with_liveliness(bus_and_client):

@@ -9,11 +9,11 @@ from __future__ import annotations
 import json
 import logging
 import threading
-from collections.abc import Callable
 from typing import Any
 
 import zenoh
 
+from gateway.bus.commands import CommandError, CommandTable
 from gateway.config import ZenohConfig
 
 log = logging.getLogger("hdlr.zenoh")
@@ -33,13 +33,6 @@ def zenoh_config(z: ZenohConfig) -> zenoh.Config:
         except Exception as exc:  # zenoh raises its own error type; name the key
             raise ValueError(f"zenoh.settings.{path} = {value!r}: rejected by Zenoh: {exc}") from None
     return conf
-
-
-class CommandError(Exception):
-    """A command was refused; the message is sent back to the client."""
-
-
-Handler = Callable[[dict[str, Any]], dict[str, Any]]
 
 
 class ZenohBus:
@@ -69,22 +62,20 @@ class ZenohBus:
         self.publisher(key).put(json.dumps(message, separators=(",", ":")))
         self.published[key] = self.published.get(key, 0) + 1
 
-    def command(self, name: str, handler: Handler) -> None:
-        """Declare ``<root>/cmd/<name>``; the handler gets the JSON payload (or {})."""
+    def serve(self, table: CommandTable) -> None:
+        """Declare ``<root>/cmd/<name>`` for every command of ``table``."""
+        for name in table.commands:
+            self._declare_command(table, name)
+
+    def _declare_command(self, table: CommandTable, name: str) -> None:
         assert self.session is not None
         key = f"{self.root}/cmd/{name}"
 
         def on_query(query: zenoh.Query) -> None:
             try:
-                raw = query.payload.to_string() if query.payload is not None else ""
-                try:
-                    args = json.loads(raw) if raw.strip() else {}
-                except json.JSONDecodeError as exc:
-                    raise CommandError(f"payload is not JSON: {exc}") from None
-                if not isinstance(args, dict):
-                    raise CommandError("payload must be a JSON object")
+                raw = query.payload.to_bytes() if query.payload is not None else b""
                 with self.lock:
-                    result = handler(args)
+                    result = table.handle(name, raw)
                 query.reply(key, json.dumps({"ok": True, **result}), encoding=zenoh.Encoding.APPLICATION_JSON)
             except CommandError as exc:
                 query.reply_err(json.dumps({"ok": False, "error": str(exc)}))

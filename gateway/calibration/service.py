@@ -30,7 +30,12 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from gateway.bus.session import CommandError
+from gateway.bus.commands import (
+    CalibrationStartPayload,
+    CalibrationStopPayload,
+    CommandError,
+    NoPayload,
+)
 
 KIND_OF_SOURCE = {"slam": "eye-in-hand", "marker": "eye-to-hand"}
 STATES = ("idle", "recording", "recorded", "solving", "done", "failed", "applied")
@@ -267,17 +272,13 @@ class CalibrationService:
             self.result, self.state, self.error = None, "failed", str(value)
 
     # -- commands -----------------------------------------------------------------------
-    def cmd_start(self, args: dict[str, Any]) -> dict[str, Any]:
+    def cmd_start(self, args: CalibrationStartPayload) -> dict[str, Any]:
         if self.state in ("recording", "solving"):
             raise CommandError(f"refused: a calibration is already {self.state} (source {self.source}); stop it first")
-        source = args.get("source")
-        if source not in KIND_OF_SOURCE:
-            raise CommandError(f'start needs {{"source": "slam" | "marker"}}, got {source!r}')
+        source = args.source
         if source not in self.cfg.sources or source not in self.slots:
             raise CommandError(f"source {source!r} is not configured (sources: {', '.join(self.cfg.sources)})")
-        max_s = args.get("max_duration_s", self.cfg.calibration.max_duration_s)
-        if isinstance(max_s, bool) or not isinstance(max_s, (int, float)) or not math.isfinite(max_s) or max_s <= 0:
-            raise CommandError(f"max_duration_s must be a positive number of seconds, got {max_s!r}")
+        max_s = args.max_duration_s if args.max_duration_s is not None else self.cfg.calibration.max_duration_s
         self._reset_recording()
         now = time.monotonic_ns()
         self._start_ns = now
@@ -289,20 +290,14 @@ class CalibrationService:
         self.result, self.error, self.method, self.applied = None, None, None, None
         return self.status()
 
-    def cmd_stop(self, args: dict[str, Any]) -> dict[str, Any]:
+    def cmd_stop(self, args: CalibrationStopPayload) -> dict[str, Any]:
         if self.state in ("solving", "done", "failed", "applied"):
             self._collect()
             return self.status()
         if self.state not in ("recording", "recorded"):
             raise CommandError("refused: no calibration is recording (send cmd/calibration/start first)")
-        method = args.get("method", self.cfg.calibration.method)
-        from core.calibration.dispatch import METHODS
-
-        if method not in METHODS:
-            raise CommandError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
-        estimate_delay = args.get("estimate_delay", method == "robust")
-        if not isinstance(estimate_delay, bool):
-            raise CommandError(f"estimate_delay must be true or false, got {estimate_delay!r}")
+        method = args.method or self.cfg.calibration.method
+        estimate_delay = args.estimate_delay if args.estimate_delay is not None else method == "robust"
         if estimate_delay and method != "robust":
             raise CommandError(f"estimate_delay needs method 'robust', not {method!r}")
         n_min = self.cfg.calibration.min_poses
@@ -327,11 +322,11 @@ class CalibrationService:
         self.state = "solving"
         return self.status()
 
-    def cmd_status(self, args: dict[str, Any]) -> dict[str, Any]:
+    def cmd_status(self, args: NoPayload) -> dict[str, Any]:
         self._collect()
         return self.status()
 
-    def cmd_apply(self, args: dict[str, Any]) -> dict[str, Any]:
+    def cmd_apply(self, args: NoPayload) -> dict[str, Any]:
         self._collect()
         if self.result is None:
             raise CommandError(

@@ -20,6 +20,16 @@ import numpy as np
 
 from core.pipeline import ControlRequestError, Pipeline
 from drivers.base import ValveSink, cancel_and_wait
+from gateway.bus.commands import (
+    CalibrationStartPayload,
+    CalibrationStopPayload,
+    CommandError,
+    CommandTable,
+    GotoPayload,
+    ModePayload,
+    NoPayload,
+    ReloadPayload,
+)
 from gateway.bus.messages import (
     SOURCE_OF_CODE,
     fused_pose_message,
@@ -31,7 +41,7 @@ from gateway.bus.messages import (
     pose_message,
     target_message,
 )
-from gateway.bus.session import CommandError, RateGate, ZenohBus
+from gateway.bus.session import RateGate, ZenohBus
 from gateway.calibration.service import CalibrationService
 from gateway.config import ConfigError, GatewayConfig, load_config, parse_config
 from gateway.ipc.links import SimLink
@@ -185,15 +195,29 @@ class IoService:
         return msg
 
     # -- commands -----------------------------------------------------------------------
-    def cmd_status(self, args: dict[str, Any]) -> dict[str, Any]:
+    def command_table(self) -> CommandTable:
+        table = CommandTable()
+        table.add("status", NoPayload, self.cmd_status, "health plus the config path, key root and publish counts")
+        table.add("config/reload", ReloadPayload, self.cmd_reload, "validate a config file and hand it to the core")
+        table.add("positioning/goto", GotoPayload, self.cmd_goto, "drive the joints to a target")
+        table.add("positioning/abort", NoPayload, self.cmd_abort, "stop: the idle controller, valves zero")
+        table.add("mode", ModePayload, self.cmd_mode, "select the idle or hold controller")
+        cal = self.calibration
+        table.add("calibration/start", CalibrationStartPayload, cal.cmd_start, "start recording a calibration motion")
+        table.add("calibration/stop", CalibrationStopPayload, cal.cmd_stop, "stop recording and solve")
+        table.add("calibration/status", NoPayload, cal.cmd_status, "the calibration's state and result")
+        table.add("calibration/apply", NoPayload, cal.cmd_apply, "write the result and make it the running config")
+        return table
+
+    def cmd_status(self, args: NoPayload) -> dict[str, Any]:
         h = self.health()
         h["config_path"] = self.config_path
         h["key_root"] = self.cfg.key_root
         h["published"] = dict(self.bus.published)
         return h
 
-    def cmd_reload(self, args: dict[str, Any]) -> dict[str, Any]:
-        path = args.get("path", self.config_path)
+    def cmd_reload(self, args: ReloadPayload) -> dict[str, Any]:
+        path = args.path or self.config_path
         if not path:
             raise CommandError('no config path: the gateway was started on the bundled default; pass {"path": ...}')
         try:
@@ -246,37 +270,20 @@ class IoService:
         self.request_slot.commit()
         return {"controller": controller, "request": self.request_counter}
 
-    def cmd_goto(self, args: dict[str, Any]) -> dict[str, Any]:
-        if "joints" not in args:
-            raise CommandError('goto needs {"joints": [one value per joint]}')
-        try:
-            target = np.asarray(args["joints"], dtype=float)
-        except (TypeError, ValueError):
-            raise CommandError(f"joints must be numbers, got {args['joints']!r}") from None
-        return self._request("joint_goto", target)
+    def cmd_goto(self, args: GotoPayload) -> dict[str, Any]:
+        return self._request("joint_goto", np.asarray(args.joints, dtype=float))
 
-    def cmd_abort(self, args: dict[str, Any]) -> dict[str, Any]:
+    def cmd_abort(self, args: NoPayload) -> dict[str, Any]:
         return self._request("idle")
 
-    def cmd_mode(self, args: dict[str, Any]) -> dict[str, Any]:
-        controller = args.get("controller")
-        if controller not in ("idle", "hold"):
-            raise CommandError(f"controller must be 'idle' or 'hold', got {controller!r}")
-        return self._request(controller)
+    def cmd_mode(self, args: ModePayload) -> dict[str, Any]:
+        return self._request(args.controller)
 
     # -- main loop ----------------------------------------------------------------------
     async def run(self) -> None:
         await self.host.start_all()
         self.bus.open()
-        self.bus.command("status", self.cmd_status)
-        self.bus.command("config/reload", self.cmd_reload)
-        self.bus.command("positioning/goto", self.cmd_goto)
-        self.bus.command("positioning/abort", self.cmd_abort)
-        self.bus.command("mode", self.cmd_mode)
-        self.bus.command("calibration/start", self.calibration.cmd_start)
-        self.bus.command("calibration/stop", self.calibration.cmd_stop)
-        self.bus.command("calibration/status", self.calibration.cmd_status)
-        self.bus.command("calibration/apply", self.calibration.cmd_apply)
+        self.bus.serve(self.command_table())
         self.telemetry.start_at_head()
         health_gate_period = 1.0 / self.cfg.rate_hz("health")
         next_health = time.monotonic()
