@@ -61,7 +61,7 @@ class DriverConfig(StrictModel):
 class SampleWriter(Protocol):
     """What a source writes into: a latest-value mailbox slot."""
 
-    def write(self, t_ns: int, valid: bool, **fields: Any) -> None: ...
+    def write(self, t_ns: int, valid: Any, **fields: Any) -> None: ...  # valid: a bool, or one per joint
 
 
 class CommandReader(Protocol):
@@ -180,6 +180,27 @@ class Driver(abc.ABC):
     @property
     def name(self) -> str:
         return self.ctx.name
+
+    @property
+    def output(self) -> SampleWriter:
+        """The mailbox a source writes into (the gateway wires it for every source)."""
+        if self.ctx.output is None:
+            raise RuntimeError(f"driver {self.name!r}: the gateway did not wire output")
+        return self.ctx.output
+
+    @property
+    def commands(self) -> CommandReader:
+        """The core's command mailbox a sink reads (required when a sink is built)."""
+        if self.ctx.commands is None:
+            raise RuntimeError(f"driver {self.name!r}: the gateway did not wire commands")
+        return self.ctx.commands
+
+    @property
+    def sim(self) -> SimulationLink:
+        """The running simulation (simulated drivers only)."""
+        if self.ctx.sim is None:
+            raise RuntimeError(f"driver {self.name!r}: needs the simulation, and none is running")
+        return self.ctx.sim
 
     @abc.abstractmethod
     async def start(self) -> None:

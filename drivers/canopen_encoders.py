@@ -152,7 +152,7 @@ class CanopenEncoders(JointSource):
         self._last_rx_ns = 0
         self._heard_node = False
         self._reconnect_at_ns = 0
-        self._reconnect_backoff = Backoff(config.reconnect_min_s, config.reconnect_max_s)
+        self._reconnect_backoff = Backoff(self.config.reconnect_min_s, self.config.reconnect_max_s)
         self._connect_job: concurrent.futures.Future | None = None
         self.counters = dict.fromkeys(
             ("writes", "reconnects", "connect_failures", "bus_off", "bus_errors", "restarted", "internal_errors"), 0
@@ -269,9 +269,11 @@ class CanopenEncoders(JointSource):
         speed_ok = speed is not None and speed.pdo_mappable and speed.data_type in ODVariable.STRUCT_TYPES
         if t.speed == "on" and not speed_ok:
             raise ValueError(f"{where}: tpdo.speed is 'on' but the dictionary has no mappable speed value 0x6030 sub 1")
-        if t.speed != "off" and speed_ok:
+        if t.speed != "off" and speed_ok and speed is not None:
             mapped.append(speed)
-        fmt = "<" + "".join(ODVariable.STRUCT_TYPES[v.data_type].format.lstrip("<") for v in mapped)
+        if any(v.data_type not in ODVariable.STRUCT_TYPES for v in mapped):
+            raise ValueError(f"{where}: a mapped value has a data type that is not a number")
+        fmt = "<" + "".join(ODVariable.STRUCT_TYPES[int(v.data_type or 0)].format.lstrip("<") for v in mapped)
         if t.mode == "event_timer" and od406.od_variable(od, od406.TPDO_COMM + t.number - 1, 5) is None:
             raise ValueError(
                 f"{where}: event_timer mode but the dictionary has no event timer "
@@ -313,7 +315,7 @@ class CanopenEncoders(JointSource):
         net = canopen.Network(bus)
         net.NOTIFIER_CYCLE = 0.1
         net.NOTIFIER_SHUTDOWN_TIMEOUT = 2.0
-        net.listeners.append(self._listener)
+        net.listeners.append(self._listener)  # type: ignore[arg-type]  # a can.Listener, as canopen's own
         for ch in self._channels:
             node = canopen.RemoteNode(ch.cfg.node_id, ch.od)
             node.sdo.RESPONSE_TIMEOUT = self.config.sdo_timeout_ms / 1000
@@ -363,7 +365,7 @@ class CanopenEncoders(JointSource):
         net = self._network
         if net is None:
             return
-        node = net[ch.cfg.node_id]
+        node: Any = net[ch.cfg.node_id]  # the RemoteNode added in _open_network
         cfg, t, now = self.config, ch.tpdo, self.ctx.clock_ns
         try:
             node.nmt.send_command(od406.NMT_ENTER_PREOP)
@@ -586,7 +588,7 @@ class CanopenEncoders(JointSource):
                 oldest = t
         self.counters["writes"] += 1
         if self.ctx.output is not None:
-            self.ctx.output.write(
+            self.output.write(
                 oldest or latest or now,
                 self._valid,
                 positions=self._positions,

@@ -105,7 +105,7 @@ def emcy_text(code: int) -> str:
     return "unknown"
 
 
-def decode_emcy(data: bytes) -> tuple[int, int, bytes]:
+def decode_emcy(data: bytes | bytearray) -> tuple[int, int, bytes]:
     """(error code, error register, vendor bytes) of an EMCY frame; ValueError if it is not 8 bytes."""
     if len(data) != 8:
         raise ValueError(f"EMCY frame of {len(data)} bytes, expected 8")

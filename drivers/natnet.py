@@ -397,7 +397,10 @@ class NatNetMarker(PoseSource):
         self.set_health(HealthState.FAULT, f"Motive has no rigid body named {wanted!r}; it streams: {known}")
 
     def _rb_label(self) -> str:
-        name = self.rb_names.get(self.rb_id, self.cfg.rigid_body if isinstance(self.cfg.rigid_body, str) else "")
+        name = self.rb_names.get(
+            -1 if self.rb_id is None else self.rb_id,
+            self.cfg.rigid_body if isinstance(self.cfg.rigid_body, str) else "",
+        )
         if len(name) > 24:
             name = name[:23] + "…"
         return f"{name!r} (id {self.rb_id})" if name else f"id {self.rb_id}"
@@ -444,7 +447,7 @@ class NatNetMarker(PoseSource):
         position = rb.position if finite else (0.0, 0.0, 0.0)
         latency = self._latency_ns(frame)
         self.samples += 1
-        self.ctx.output.write(
+        self.output.write(
             now - latency,
             valid,
             position=position,

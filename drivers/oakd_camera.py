@@ -293,7 +293,7 @@ class OakdCamera(StereoCamera):
         self.imu_rate_hz = int(imu_rate_hz)
         self.frame_timeout_s = float(frame_timeout_s)
         self.search_timeout_s = float(search_timeout_s)
-        self.calibration: StereoCalibration | None = None
+        self.calibration = None  # type: ignore[assignment]  # read from the device by open()
         self._device: Any = None
         self._pipeline: Any = None
         self._queues: dict = {}

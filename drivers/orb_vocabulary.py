@@ -120,7 +120,8 @@ def extract_orb_descriptors(images: Iterable[np.ndarray], n_features: int = 1000
 
     if n_features < 10:
         raise VocabularyError(f"n_features must be at least 10, got {n_features}")
-    orb = cv2.ORB_create(nfeatures=int(n_features), scaleFactor=1.2, nlevels=8, fastThreshold=20)
+    # OpenCV's stubs omit the ORB factory
+    orb = cv2.ORB_create(nfeatures=int(n_features), scaleFactor=1.2, nlevels=8, fastThreshold=20)  # type: ignore[attr-defined]
     all_desc, all_img = [], []
     for index, image in enumerate(images):
         img = np.asarray(image)
@@ -166,7 +167,7 @@ def _k_majority(desc: np.ndarray, k: int, rng: np.random.Generator, max_iteratio
             members = assignment == c
             if members.any():
                 centres[c] = np.packbits(bits[members].mean(axis=0) >= 0.5)
-    return [np.nonzero(assignment == c)[0] for c in range(len(centres)) if np.any(assignment == c)]
+    return [np.flatnonzero(np.asarray(assignment == c)) for c in range(len(centres)) if np.any(assignment == c)]
 
 
 def train_vocabulary(

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import importlib
 from importlib.metadata import entry_points
-from typing import Any
+from typing import Any, Generic, TypeVar, cast
 
 from pydantic import BaseModel, ValidationError
 
@@ -29,13 +29,17 @@ class UnknownPluginError(LookupError):
 UnknownDriverError = UnknownPluginError  # the name drivers and tests have used
 
 
-class PluginRegistry:
+PluginT = TypeVar("PluginT")
+
+
+class PluginRegistry(Generic[PluginT]):
     """``type`` string -> class, from built-ins and one entry-point group.
 
     ``base`` is the class every plug-in must derive from; ``what`` names the kind in
     messages ("driver type", "camera type", ...)."""
 
     def __init__(self, what: str, group: str, builtins: dict[str, str], base: type) -> None:
+        # base is the abstract PluginT itself, which mypy will not take as a type[PluginT]
         self.what = what
         self.group = group
         self.builtins = dict(builtins)
@@ -46,7 +50,7 @@ class PluginRegistry:
         names.update(ep.name for ep in entry_points(group=self.group))
         return sorted(names)
 
-    def load(self, type_name: str) -> type:
+    def load(self, type_name: str) -> type[PluginT]:
         target = self.builtins.get(type_name)
         if target is not None:
             module_name, _, class_name = target.partition(":")
@@ -62,10 +66,10 @@ class PluginRegistry:
             raise UnknownPluginError(
                 f"{self.what} {type_name!r} resolves to {cls!r}, which is not a {self.base.__name__}"
             )
-        return cls
+        return cast(type[PluginT], cls)
 
 
-DRIVERS = PluginRegistry(
+DRIVERS: PluginRegistry[Driver] = PluginRegistry(
     "driver type",
     "hdlr_gateway.drivers",
     {
@@ -88,11 +92,10 @@ def available_types() -> list[str]:
 
 
 def driver_class(type_name: str) -> type[Driver]:
-    cls: type[Driver] = DRIVERS.load(type_name)
-    return cls
+    return DRIVERS.load(type_name)
 
 
-CAMERAS = PluginRegistry(
+CAMERAS: PluginRegistry[StereoCamera] = PluginRegistry(
     "camera type",
     "hdlr_gateway.cameras",
     {
@@ -104,7 +107,7 @@ CAMERAS = PluginRegistry(
     StereoCamera,
 )
 
-VO_BACKENDS = PluginRegistry(
+VO_BACKENDS: PluginRegistry[VoBackend] = PluginRegistry(
     "VO backend",
     "hdlr_gateway.vo_backends",
     {"opencv": "drivers.vo_opencv:OpenCvStereoVO", "orbslam3": "drivers.vo_orbslam3:Orbslam3VO"},
@@ -112,7 +115,7 @@ VO_BACKENDS = PluginRegistry(
 )
 
 
-def validate_plugin_block(registry: PluginRegistry, block: Any, where: str) -> tuple[BaseModel | None, list[str]]:
+def validate_plugin_block(registry: PluginRegistry[Any], block: Any, where: str) -> tuple[BaseModel | None, list[str]]:
     """The ``Config`` of the plug-in that ``block['type']`` names, validated, or the problems
     (each naming ``where`` and the key)."""
     if not isinstance(block, dict) or not isinstance(block.get("type"), str):

@@ -329,7 +329,7 @@ class StereoVo(PoseSource):
             T = self.last_good if self.last_good is not None else np.eye(4)
             p, q = pose_from_transform(T)
         self.samples += 1
-        self.ctx.output.write(
+        self.output.write(
             t_ns,
             ok,
             position=p,

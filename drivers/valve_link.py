@@ -374,7 +374,7 @@ class CyclicValveSink(ValveSink):
         """
         now_ns = self.ctx.clock_ns()
         try:
-            cmd = self.ctx.commands.read()
+            cmd = self.commands.read()
             now_ns = self.ctx.clock_ns()
             why = self.must_be_safe(cmd, now_ns)
             values = np.asarray(cmd["valves"], dtype=float)

@@ -27,6 +27,8 @@ from sim_drivers.can_config import SimCanConfig
 from sim_drivers.modbus_valve_server import ModbusValveDeviceConfig
 from sim_drivers.natnet_server import NatNetServerConfig
 
+SourceName = Literal["slam", "marker"]  # the visual sources the pipeline knows
+
 
 class ConfigError(ValueError):
     """A configuration file is wrong; the message lists every problem found."""
@@ -256,7 +258,7 @@ class FusionConfig(StrictModel):
     t2: FiniteFloat = 0.5
     smoothing: bool = True
     epsilon_calib_orientation_deg: FiniteFloat = Field(default=2.0, ge=0)
-    prefilter: dict[Literal["slam", "marker"], PrefilterConfig] = {}
+    prefilter: dict[SourceName, PrefilterConfig] = {}
     gate: GateConfig = GateConfig()
     noise_min_samples: int = Field(default=30, ge=5)
 
@@ -317,7 +319,7 @@ class GatewayConfig(StrictModel):
     zenoh: ZenohConfig = ZenohConfig()
     kinematics: KinematicsConfig
     encoders: EncodersConfig
-    sources: dict[Literal["slam", "marker"], SourceConfig]
+    sources: dict[SourceName, SourceConfig]
     valves: ValvesConfig
     pipeline: PipelineConfig = PipelineConfig()
     sim: SimConfig | None = None
@@ -486,7 +488,7 @@ def validate_driver_block(where: tuple[Any, ...], block: Any) -> tuple[DriverCon
 def _raw_driver_blocks(data: dict[str, Any]) -> list[tuple[tuple[str, ...], Any]]:
     """(key path, block) of every driver mapping in the unvalidated YAML data (a driver
     block that is not a mapping is reported by the schema)."""
-    found = []
+    found: list[tuple[tuple[str, ...], Any]] = []
     for section in ("encoders", "valves"):
         if isinstance(data.get(section), dict) and isinstance(data[section].get("driver"), dict):
             found.append(((section, "driver"), data[section]["driver"]))

@@ -3,15 +3,16 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 from core.fusion import FusionParams, Prefilter
 from core.pipeline import ControllerParams, PipelineParams, SourceParams
-from gateway.config import FusionConfig, GatewayConfig
+from gateway.config import FusionConfig, GatewayConfig, SourceName
 
-SOURCE_ORDER = ("slam", "marker")
+SOURCE_ORDER: tuple[SourceName, ...] = ("slam", "marker")
 
 
-def source_names(cfg: GatewayConfig) -> tuple[str, ...]:
+def source_names(cfg: GatewayConfig) -> tuple[SourceName, ...]:
     return tuple(name for name in SOURCE_ORDER if name in cfg.sources)
 
 
@@ -98,7 +99,8 @@ def restart_only_changes(old: GatewayConfig, new: GatewayConfig) -> list[str]:
     changed = []
     a, b = old.model_dump(mode="json"), new.model_dump(mode="json")
     for key in RESTART_ONLY_KEYS:
-        va, vb = a, b
+        va: Any = a
+        vb: Any = b
         for part in key.split("."):
             va = va.get(part) if isinstance(va, dict) else None
             vb = vb.get(part) if isinstance(vb, dict) else None

@@ -423,7 +423,13 @@ class CanHub:
 
     def drop_connections(self) -> None:
         """Close every TCP connection (the daemon restarted, a cable pulled)."""
-        self._call(lambda: [c.transport.abort() for c in list(self._clients) if c.transport is not None])
+
+        def abort_all() -> None:
+            for c in list(self._clients):
+                if c.transport is not None:
+                    c.transport.abort()
+
+        self._call(abort_all)
 
     @property
     def n_clients(self) -> int:

@@ -137,8 +137,8 @@ class Cia406Node:
         if var is None:
             raise KeyError(f"0x{index:04X}:{sub}")
         if pending is not None and pending[:2] == (index, sub):
-            return var.decode_raw(pending[2])
-        return var.decode_raw(self.node.get_data(index, sub))
+            return int(var.decode_raw(pending[2]))
+        return int(var.decode_raw(self.node.get_data(index, sub)))
 
     def _read_tpdo(self, pending: tuple[int, int, bytes] | None = None) -> _Tpdo:
         if od406.od_variable(self.od, od406.TPDO_COMM, 1) is None:

@@ -24,7 +24,7 @@ from drivers.base import Driver, DriverConfig, HealthState, JointSource, PoseSou
 class _PeriodicSource(Driver):
     """A source that samples the plant's truth at a fixed rate."""
 
-    rate_hz: float
+    config: Any  # each subclass's own Config, all with rate_hz
 
     def __init__(self, config: DriverConfig, ctx) -> None:
         super().__init__(config, ctx)
@@ -32,12 +32,8 @@ class _PeriodicSource(Driver):
         self._rng = np.random.default_rng(getattr(config, "seed", 0))
         self.samples = 0
 
-    @property
-    def sim(self) -> Any:
-        return self.ctx.sim
-
     async def start(self) -> None:
-        if self.sim is None:
+        if self.ctx.sim is None:
             raise RuntimeError(
                 f"{self.name}: simulated driver {self.config.type!r} needs the simulation "
                 "(sim: section in the config, or `hdlr-gateway sim` running)"
@@ -90,6 +86,7 @@ class SimEncoders(_PeriodicSource, JointSource):
     """Absolute joint encoders: the plant's link positions, quantised to counts."""
 
     Config = SimEncodersConfig
+    config: SimEncodersConfig
 
     def _emit(self, truth: Any, faults: Any) -> None:
         now = self.ctx.clock_ns()
@@ -104,9 +101,7 @@ class SimEncoders(_PeriodicSource, JointSource):
         step = np.where(prismatic, self.config.linear_resolution_m, res)
         measured = np.round(q / step) * step
         self.samples += 1
-        self.ctx.output.write(
-            now, np.ones(len(q), bool), positions=measured, velocities=truth["qd"], count=self.samples
-        )
+        self.output.write(now, np.ones(len(q), bool), positions=measured, velocities=truth["qd"], count=self.samples)
         self.set_health(HealthState.OK, f"{len(q)} joints", last_sample_ns=now)
 
 
@@ -140,6 +135,7 @@ def _noisy_pose(
 
 
 class _SimPoseSource(_PeriodicSource, PoseSource):
+    config: SimPoseConfig
     truth_field: str
     stop_flag: str
     invalid_flag: str
@@ -164,7 +160,7 @@ class _SimPoseSource(_PeriodicSource, PoseSource):
         latency_ns = int(self.config.latency_ms * 1e6)
         self.samples += 1
         # The acquisition time is when the sensor saw the pose, i.e. before its latency.
-        self.ctx.output.write(
+        self.output.write(
             now - latency_ns,
             valid,
             position=p,
@@ -213,6 +209,7 @@ class SimValves(ValveSink):
     """Valve controller of the simulated plant: a sink of the core's commands."""
 
     Config = SimValvesConfig
+    config: SimValvesConfig
 
     def __init__(self, config: DriverConfig, ctx) -> None:
         super().__init__(config, ctx)
@@ -236,7 +233,7 @@ class SimValves(ValveSink):
             await asyncio.sleep(period)
 
     def _write_once(self) -> None:
-        sim = self.ctx.sim
+        sim = self.sim
         now = self.ctx.clock_ns()
         if sim.truth() is None:
             self.output_path_ok = False
@@ -246,7 +243,7 @@ class SimValves(ValveSink):
             self.output_path_ok = False
             self.set_health(HealthState.FAULT, "valve controller rejects writes (injected fault)")
             return
-        cmd = self.ctx.commands.read()
+        cmd = self.commands.read()
         why = self.must_be_safe(cmd, now)
         if why is not None:
             sim.write_valves(now, np.zeros(len(cmd["valves"])), False)

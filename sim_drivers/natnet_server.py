@@ -242,6 +242,7 @@ class NatNetServer:
             self.open()
         period = int(1e9 / self.cfg.rate_hz)
         end = None if duration_s is None else self.clock_ns() + int(duration_s * 1e9)
+        assert self._cmd is not None  # opened above
         sel = selectors.DefaultSelector()
         sel.register(self._cmd, selectors.EVENT_READ)
         next_ns = self.clock_ns()
@@ -267,6 +268,8 @@ class NatNetServer:
 
     # -- command channel --------------------------------------------------------------------
     def _reply(self, msg, addr: tuple[str, int]) -> None:
+        if self._cmd is None:  # closed meanwhile
+            return
         try:
             self._cmd.sendto(encode_packet(msg, self.version), addr)
         except OSError as exc:
@@ -274,6 +277,8 @@ class NatNetServer:
 
     def _drain_commands(self) -> None:
         for _ in range(256):  # bounded: frames go out even under a flood of commands
+            if self._cmd is None:  # closed meanwhile
+                return
             try:
                 data, addr = self._cmd.recvfrom(65536)
             except (BlockingIOError, InterruptedError):
@@ -328,7 +333,10 @@ class NatNetServer:
     def model_def(self) -> ModelDef:
         cfg = self.cfg
         names = tuple(f"Marker{i + 1}" for i in range(len(MARKER_OFFSETS)))
-        markers = tuple(RigidBodyMarkerDescription(tuple(map(float, o)), 0, n) for o, n in zip(MARKER_OFFSETS, names))
+        markers = tuple(
+            RigidBodyMarkerDescription((float(o[0]), float(o[1]), float(o[2])), 0, n)
+            for o, n in zip(MARKER_OFFSETS, names)
+        )
         return ModelDef(
             (
                 RigidBodyDescription(cfg.rigid_body_name, cfg.rigid_body_id, -1, (0.0, 0.0, 0.0), markers),
@@ -377,9 +385,12 @@ class NatNetServer:
         else:
             packet = encode_packet(self.frame(now, sample, invalid), self.version)
             self.stats["frames_sent"] += 1
+        data_socket = self._data
+        if data_socket is None:  # closed meanwhile
+            return
         for addr in list(self.clients):
             try:
-                self._data.sendto(packet, addr)
+                data_socket.sendto(packet, addr)
             except OSError as exc:
                 log.debug("simulated Motive: frame to %s failed: %s", addr, exc)
 

@@ -242,7 +242,8 @@ class Plant:
         self._any_noise = bool(np.any(self._noise > 0))
         self._kp = self._tau * self.SERVO_OMEGA**2
         self._kd = 2.0 * self.SERVO_OMEGA * self._tau - 1.0
-        self._lag_dt, self._lag_decay = None, None
+        self._lag_dt: float | None = None
+        self._lag_decay: Any = None
 
         b = params.bending
         self._bend = []  # (joint index, compliance, slot in bending_deflection()), chain order

@@ -39,6 +39,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import Any
 
 import cv2
 import numpy as np
@@ -358,8 +359,8 @@ class StereoRenderer:
         sx, sy = self.scene.relief_scale
         # the same in relief texels: relief texel j's centre is albedo (j + 1/2)·s - 1/2
         C0r, R0r = f32((C0 + 0.5) / sx - 0.5), f32((R0 + 0.5) / sy - 0.5)
-        q = f32(q0)
-        h_half = None
+        q: Any = f32(q0)  # the ray's depth in texels: a scalar, then one per pixel
+        h_half: Any = None
         for _ in range(2):
             h_half = cv2.remap(
                 self._relief,
@@ -450,8 +451,9 @@ class StereoRenderer:
                 tool.margin,
                 self.supersample,
             )
-        if self._tool_patches[view] is not None:
-            self._tool_patches[view].apply(img)
+        patch = self._tool_patches[view]
+        if patch is not None:
+            patch.apply(img)
 
     def _render_pair_linear(self, T_base_cam: np.ndarray, n_views: int = 2):
         """The left and right views (``n_views`` 1: the left only), float32 grey at gain 1
@@ -531,15 +533,16 @@ class StereoRenderer:
         if fx_.noise_sigma > 0:
             cv2.setRNGSeed(int((self.seed * 1_000_003 + round(t_s * 1e6)) % 2_147_483_647))
             noise = (np.empty_like(left), np.empty_like(right))
-            cv2.randn(noise[0], 0.0, fx_.noise_sigma)
-            cv2.randn(noise[1], 0.0, fx_.noise_sigma)
+            # OpenCV's stubs want arrays for mean and sigma; scalars are what its docs show
+            cv2.randn(noise[0], 0.0, fx_.noise_sigma)  # type: ignore[call-overload]
+            cv2.randn(noise[1], 0.0, fx_.noise_sigma)  # type: ignore[call-overload]
         return (
             _to_uint8(left, g, None if noise is None else noise[0]),
             _to_uint8(right, g * np.float32(fx_.right_gain), None if noise is None else noise[1]),
         )
 
 
-def _to_uint8(img: np.ndarray, gain: float = 1.0, noise: np.ndarray | None = None) -> np.ndarray:
+def _to_uint8(img: np.ndarray, gain: float | np.floating = 1.0, noise: np.ndarray | None = None) -> np.ndarray:
     """``gain · img + noise`` rounded and saturated to uint8 (convertScaleAbs takes |x|, so
     negative values, which only noise can make, are clipped to 0 first)."""
     if noise is not None:
@@ -660,5 +663,5 @@ def render_marker_view(
     if noise_sigma > 0:
         cv2.setRNGSeed(int(seed) % 2_147_483_647)
         noise = np.empty_like(img)
-        cv2.randn(noise, 0.0, float(noise_sigma))
+        cv2.randn(noise, 0.0, float(noise_sigma))  # type: ignore[call-overload]  # scalars, as OpenCV's docs show
     return _to_uint8(img, 1.0, noise)

@@ -236,7 +236,7 @@ class Scene:
         tool = None
         if (T_tcp_cam is None) != (T_tcp_tool is None):
             raise ValueError("give both T_tcp_cam and T_tcp_tool for a tool marker, or neither")
-        if T_tcp_cam is not None:
+        if T_tcp_cam is not None and T_tcp_tool is not None:
             tool = MarkerSpec(
                 tool_marker_id, tool_marker_size_m, tool_marker_pose_in_cam(T_tcp_cam, T_tcp_tool), margin=0.2
             )
@@ -256,7 +256,7 @@ class Scene:
 
     def _albedo(self, rng: np.random.Generator, relief: np.ndarray) -> np.ndarray:
         h_px, w_px = self.texture_shape
-        tex = np.zeros((h_px, w_px), np.float32)
+        tex: np.ndarray = np.zeros((h_px, w_px), np.float32)
         # Octaves from 0.8 m to 2 texels.  Fine octaves use linear interpolation: the kinks
         # between grid cells are blob corners FAST fires on; flat spectrum at the fine end so
         # every ORB pyramid level has detail.

@@ -149,12 +149,12 @@ def write_sequence(
     if scene is None:
         params = getattr(motion, "params", None)
         texel = texel_m if texel_m is not None else min(0.02, max(0.002, WALL_DISTANCE_M / fx / 2.0))
-        tool = (
+        tool_kw = (
             {}
             if params is None or not tool_marker
             else {"T_tcp_cam": params.T_tcp_cam, "T_tcp_tool": params.T_tcp_tool}
         )
-        scene = Scene.facing_camera(T_base_cam0, distance_m=WALL_DISTANCE_M, texel_m=texel, seed=seed, **tool)
+        scene = Scene.facing_camera(T_base_cam0, distance_m=WALL_DISTANCE_M, texel_m=texel, seed=seed, **tool_kw)
     renderer = StereoRenderer(scene, calibration, seed=seed, effects=effects)
 
     out = Path(out_dir)
@@ -173,8 +173,8 @@ def write_sequence(
             left, right = renderer.render(T_base_cam, t_s)
             writer.write(StereoFrame(t_ns=t_ns, left=left, right=right, index=i, rectified=True))
             coverage.append(renderer.wall_coverage(T_base_cam))
-            p, q = pose_from_transform(T_vo_base @ T_base_cam)
-            p, q = [_clean(x) for x in p], [_clean(x) for x in q]
+            p_vo, q_vo = pose_from_transform(T_vo_base @ T_base_cam)
+            p, q = [_clean(x) for x in p_vo], [_clean(x) for x in q_vo]
             tum_lines.append(
                 f"{t_ns * 1e-9:.9f} {p[0]:.9f} {p[1]:.9f} {p[2]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f} {q[0]:.9f}"
             )

@@ -42,7 +42,7 @@ class ZenohBus:
         self.session: zenoh.Session | None = None
         self._publishers: dict[str, Any] = {}
         self._queryables: list[Any] = []
-        self._token = None
+        self._token: Any = None
         self.lock = threading.Lock()
         self.published: dict[str, int] = {}
 

@@ -174,7 +174,7 @@ def read_joints_csv(path: str | Path, n_joints: int | None = None) -> tuple[np.n
     names = names[1:]
     if n_joints is not None and len(names) != n_joints:
         raise CalibrationFileError(f"{path}:{header_line}: {len(names)} joint columns, the chain has {n_joints} joints")
-    rows = []
+    rows: list[list[float]] = []
     for number, line in lines[1:]:
         fields = line.split(",")
         if len(fields) != len(names) + 1:

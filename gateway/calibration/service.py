@@ -228,7 +228,7 @@ class CalibrationService:
 
     def poll(self, now_ns: int) -> None:
         """Take the source's new sample, if any; end a recording at its deadline."""
-        if self.state == "recording":
+        if self.state == "recording" and self.source is not None:
             from core.se3 import transform_from_pose
 
             rec = self.slots[self.source].read()[0]

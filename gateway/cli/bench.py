@@ -44,7 +44,7 @@ def _stats(hist: np.ndarray) -> dict[str, float | None]:
     if total == 0:
         return {"p50": None, "p99": None, "p99.9": None, "max": None, "samples": 0}
     p50, p99, p999 = percentiles_from_histogram(
-        counts, overflow, [50, 99, 99.9], overflow_value=float(LATENCY_HIST_BINS - 1)
+        counts.tolist(), overflow, [50, 99, 99.9], overflow_value=float(LATENCY_HIST_BINS - 1)
     )
     nonzero = np.nonzero(hist)[0]
     return {"p50": p50, "p99": p99, "p99.9": p999, "max": float(nonzero[-1]), "samples": total, "overflow": overflow}

@@ -81,7 +81,7 @@ class LocalRecord:
     def __init__(self, dtype: np.dtype) -> None:
         self.dtype = np.dtype(dtype)
         self.array = np.zeros(1, self.dtype)
-        self.bytes = memoryview(self.array.view(np.uint8).reshape(-1))
+        self.bytes = memoryview(self.array.view(np.uint8).reshape(-1))  # type: ignore[arg-type]  # numpy is a buffer
         self.fields: dict[str, np.ndarray] = {}
         for name in self.dtype.names or ():
             self.fields[name] = self._view(self.array, name)
@@ -97,7 +97,7 @@ class LocalRecord:
     def sub(self, name: str) -> dict[str, np.ndarray]:
         """Views on the fields of a nested record field."""
         nested = self.array[name]
-        return {k: (nested[k][0] if nested.dtype[k].shape else nested[k]) for k in nested.dtype.names}
+        return {k: (nested[k][0] if nested.dtype[k].shape else nested[k]) for k in nested.dtype.names or ()}
 
 
 class Slot:
@@ -112,7 +112,7 @@ class Slot:
         self._scratch = np.zeros(1, entry.dtype)
         start = base + _aligned(SEQ.itemsize)
         self._shared_bytes = buf[start : start + entry.dtype.itemsize]
-        self._scratch_bytes = memoryview(self._scratch.view(np.uint8).reshape(-1))
+        self._scratch_bytes = memoryview(self._scratch.view(np.uint8).reshape(-1))  # type: ignore[arg-type]
 
     def local(self) -> LocalRecord:
         return LocalRecord(self.dtype)
@@ -303,7 +303,7 @@ class SharedSegment:
         if create:
             name = name or f"hdlr-{os.getpid()}-{secrets.token_hex(4)}"
             self.shm = shared_memory.SharedMemory(name=name, create=True, size=max(layout.size, 1))
-            self.shm.buf[: layout.size] = bytes(layout.size)
+            self.buf[: layout.size] = bytes(layout.size)
         else:
             if name is None:
                 raise ValueError("attaching to a segment needs its name")
@@ -318,17 +318,24 @@ class SharedSegment:
         self.name = self.shm.name
         self._views: dict[str, Slot | Ring] = {}
 
+    @property
+    def buf(self) -> memoryview:
+        """The segment's bytes (an error once it is closed)."""
+        if self.shm.buf is None:
+            raise ValueError(f"shared memory segment {self.name!r} is closed")
+        return self.shm.buf
+
     def slot(self, name: str) -> Slot:
         view = self._views.get(name)
         if view is None:
             entry = self._entry(name, "slot")
-            view = self._views[name] = Slot(self.shm.buf, entry)
+            view = self._views[name] = Slot(self.buf, entry)
         assert isinstance(view, Slot)
         return view
 
     def ring(self, name: str) -> Ring:
         """A new reader/writer view of a ring (each reader keeps its own read index)."""
-        return Ring(self.shm.buf, self._entry(name, "ring"))
+        return Ring(self.buf, self._entry(name, "ring"))
 
     def _entry(self, name: str, kind: str) -> _Entry:
         try:

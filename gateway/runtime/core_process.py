@@ -15,6 +15,7 @@ import os
 import signal
 import sys
 import time
+from typing import Any
 
 import numpy as np
 
@@ -87,7 +88,7 @@ class CoreLoop:
         self.stop_requested = False
         self.io_heartbeat_seen = (0, 0)
         self.heartbeat_timeout_ns = int(cfg.processes.heartbeat_timeout_ms * 1e6)
-        self.rt_report = None
+        self.rt_report: Any = None  # the RealtimeReport once the loop runs
         self.rejected_generation = 0
 
     def _bind_inputs(self) -> None:

@@ -102,8 +102,8 @@ class Simulation:
         # The server thread reads through Slot views of its own (a Slot's scratch buffer is
         # not shared between threads); the plant loop stays the only writer.
         entries = self.segment.layout.entries
-        truth = Slot(self.segment.shm.buf, entries["truth"])
-        faults = Slot(self.segment.shm.buf, entries["faults"])
+        truth = Slot(self.segment.buf, entries["truth"])
+        faults = Slot(self.segment.buf, entries["faults"])
         truth_out, faults_out = np.zeros(1, truth.dtype), np.zeros(1, faults.dtype)
 
         def pose():
@@ -144,7 +144,7 @@ class Simulation:
         if self.sim.can is None:
             log.error("encoders use canopen_encoders but the config has no sim.can section: no simulated bus")
             return
-        truth = Slot(self.segment.shm.buf, self.segment.layout.entries["truth"])
+        truth = Slot(self.segment.buf, self.segment.layout.entries["truth"])
         truth_out = np.zeros(1, truth.dtype)
 
         def q_link():
@@ -167,7 +167,7 @@ class Simulation:
         if self.cfg.valves.driver.get("type") != "modbus_valves" or self.valve_device is not None:
             return
         # The device thread is the only writer of the plant's valve input slot.
-        valves = Slot(self.segment.shm.buf, self.segment.layout.entries["valves"])
+        valves = Slot(self.segment.buf, self.segment.layout.entries["valves"])
 
         def apply(t_ns: int, fractions: np.ndarray, enabled: bool) -> None:
             valves.write(t_ns=t_ns, valves=fractions, enabled=enabled)

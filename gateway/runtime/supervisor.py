@@ -23,6 +23,7 @@ import signal
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 from gateway.config import GatewayConfig
 from gateway.ipc.mailbox import SharedSegment, unlink_segment
@@ -47,7 +48,7 @@ class Child:
     name: str
     target: Callable
     args: tuple
-    process: mp.Process | None = None
+    process: Any = None  # a spawn-context Process once started
     restarts: int = 0
     started_at: float = 0.0
     last_beat: int = -1
@@ -160,7 +161,7 @@ class Gateway:
         return self.exit_code
 
     def poll(self, timeout_s: float = 0.02) -> None:
-        sentinels = {c.process.sentinel: c for c in self.children.values() if c.process is not None}
+        sentinels: dict[Any, Child] = {c.process.sentinel: c for c in self.children.values() if c.process is not None}
         ready = mp.connection.wait(list(sentinels), timeout=timeout_s)
         for sentinel in ready:
             self._child_died(sentinels[sentinel], "exited")

@@ -201,9 +201,9 @@ def _pose_axes(axes, run: FusedRun, src, extra: FusedRun | None = None, extra_la
             t, y = sig[name]
             ax.plot(t, y[:, k], color=color, lw=0.6, label=name if k == 0 else None)
         if ex is not None:
-            t, y = _decimate(*ex, EVERY[0])
+            t, y = _decimate(ex[0], ex[1], EVERY[0])
             ax.plot(t, y[:, k], color=MAGENTA, lw=0.9, label=extra_label if k == 0 else None)
-        t, y = _decimate(*sig["fused"], EVERY[0])
+        t, y = _decimate(sig["fused"][0], sig["fused"][1], EVERY[0])
         ax.plot(t, y[:, k], color=BLACK, lw=0.9, label="fused" if k == 0 else None)
         ax.set_ylabel(LABELS[k])
         ax.grid(alpha=0.3)
