@@ -24,3 +24,11 @@ def test_the_camera_example_is_a_valid_stereo_vo_block():
     assert cfg.camera["type"] == "oakd" and cfg.camera_config.fps == 30
     assert cfg.backend["type"] == "orbslam3" and cfg.backend_config.vocabulary
     assert cfg.static_mask is not None and cfg.markers is not None
+
+
+def test_ci_runs_exactly_the_readme_test_command():
+    ci = (README.parent / ".ci" / "run").read_text().strip().splitlines()[-1]
+    commands = re.findall(r"```sh\n(.*?)\n```", README.read_text(), re.S)
+    test_command = next(c for c in commands if "pytest" in c)
+    assert ci == test_command
+    assert "ruff check" in ci and "ruff format --check" in ci and "mypy" in ci
