@@ -14,7 +14,7 @@ p1, p2]``.  The stereo extrinsics are not stored directly: they follow from the 
 ``T_BS`` (``T_cam1_cam0 = inv(T_BS1) · T_BS0``, i.e. OpenCV's ``R``, ``T``).
 
 :class:`EurocWriter` records :class:`StereoFrame` s (the VO tools replay them);
-:class:`EurocSequence` is a :class:`FrameSource` over such a folder, ours or a real EuRoC
+:class:`EurocSequence` is a :class:`~drivers.stereo_types.StereoCamera` over such a folder, ours or a real EuRoC
 sequence.
 """
 

@@ -190,9 +190,6 @@ class StereoCamera(abc.ABC):
         return None
 
 
-FrameSource = StereoCamera  # what the offline tools call a camera or recording
-
-
 class TrackingState(enum.IntEnum):
     NOT_INITIALIZED = 0
     OK = 1
@@ -259,10 +256,7 @@ class VoBackend(abc.ABC):
     def close(self) -> None: ...
 
 
-VisualOdometry = VoBackend
-
-
-def iterate(source: FrameSource) -> Iterator[StereoFrame]:
+def iterate(source: StereoCamera) -> Iterator[StereoFrame]:
     """Frames until the source ends (a recording) — for offline tools."""
     while True:
         frame = source.read()

@@ -429,7 +429,7 @@ class OpenCvStereoVO(VoBackend):
                 return T_cam_vo, kf.points_vo[t][inl], px_all[q][inl]
         return None
 
-    # -- VisualOdometry -----------------------------------------------------------------------
+    # -- VoBackend ---------------------------------------------------------------------------
 
     def track(self, left, right, t_s: float) -> VoResult:
         left = self._check_image("left", left)

@@ -373,7 +373,7 @@ class Orbslam3VO(VoBackend):
             f"ORB-SLAM3 worker pid {pid} {reason}; restarting it (poses re-anchored on the last good one)",
         )
 
-    # -- VisualOdometry -----------------------------------------------------------------------
+    # -- VoBackend ---------------------------------------------------------------------------
 
     def _check_image(self, name: str, image) -> np.ndarray:
         a = np.asarray(image)

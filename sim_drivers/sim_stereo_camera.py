@@ -1,4 +1,4 @@
-"""The simulated eye-in-hand stereo camera as a :class:`FrameSource` (docs/architecture.md "Simulation";
+"""The simulated eye-in-hand stereo camera as a StereoCamera (docs/architecture.md "Simulation";
 the thesis's ZED on the boom tip, thesis ch. 3 on P-I, Fig. 3.1).
 
 :class:`SimStereoCamera` paces itself to ``rate_hz`` on the monotonic clock, asks its pose
@@ -31,7 +31,7 @@ PoseSource = Callable[[], "tuple[int, np.ndarray] | None"]
 
 
 class SimStereoCamera:
-    """FrameSource: ``read()`` waits for the next frame slot (absolute deadlines every
+    """A StereoCamera: ``read()`` waits for the next frame slot (absolute deadlines every
     ``1/rate_hz``; a read that comes more than a period late restarts the schedule rather
     than bursting), renders the current true pose and returns a rectified
     :class:`StereoFrame` stamped with the pose's ``t_ns``.  ``read()`` returns None while

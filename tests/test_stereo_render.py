@@ -1,4 +1,4 @@
-"""The synthetic stereo camera: scene, renderer, FrameSource and EuRoC sequence writer."""
+"""The synthetic stereo camera: scene, renderer, StereoCamera and EuRoC sequence writer."""
 
 from __future__ import annotations
 
@@ -393,7 +393,7 @@ def test_bad_input_is_named(small_scene):
         small_scene.marker(9)
 
 
-# --------------------------------------------------------------------------- FrameSource
+# --------------------------------------------------------------------------- StereoCamera
 class _FakeClock:
     def __init__(self):
         self.now = 10_000_000_000
