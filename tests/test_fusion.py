@@ -136,11 +136,13 @@ def test_gma_filter_is_the_geometric_moving_average():
 
 
 def test_smoothing_step_follows_the_line_through_t1_and_t2():
-    # below ε: the fused value itself
-    assert smoothing_step(1.0, 1.004, 0.005, 0.001, 0.0, 0.5) == 1.004
-    # at or above ε: x̂ + (x_F − x̂)·Ts/(t2 − t1)
-    assert smoothing_step(1.0, 1.1, 0.005, 0.001, 0.0, 0.5) == pytest.approx(1.0 + 0.1 * 0.002)
-    assert smoothing_step(1.0, 0.9, 0.005, 0.002, 0.2, 0.7) == pytest.approx(1.0 - 0.1 * 0.004)
+    # a jump below ε: the fused value itself
+    assert smoothing_step(1.0, 1.004, 1.006, 0.001, 0.005, 0.0, 0.5) == 1.006
+    # at or above ε: the fused value plus the transition's offset, decaying linearly to 0 at t2
+    assert smoothing_step(1.0, 1.1, 1.1, 0.0, 0.005, 0.0, 0.5) == pytest.approx(1.0)
+    assert smoothing_step(1.0, 1.1, 1.12, 0.1, 0.005, 0.0, 0.5) == pytest.approx(1.12 - 0.1 * 0.8)
+    assert smoothing_step(1.0, 0.9, 0.9, 0.25, 0.005, 0.2, 0.7) == pytest.approx(0.9 + 0.1 * 0.5)
+    assert smoothing_step(1.0, 0.9, 0.95, 0.5, 0.005, 0.2, 0.7) == 0.95  # over after t2 − t1
 
 
 def test_chi2_quantile_matches_scipy():
@@ -315,21 +317,22 @@ def test_window_length_after_the_first_window_follows_eq7(mode):
 
 
 @pytest.mark.parametrize("mode", ["so3", "paper"])
-def test_output_never_jumps_more_than_epsilon_on_a_source_loss_with_smoothing(mode):
-    """Sources 8 cm / 3° apart; at 3 s the better one is lost.  Smoothing: every tick's step is
-    below ε (here ε = k_ε · 0.01 m, and 2° for angles); without it the output jumps."""
-    dur = 6.0
-    a = source(200, dur, 0.0005, 0.02, seed=1, speed=0.0)
-    b = source(200, dur, 0.002, 0.05, seed=2, bias=(0.08, 0.0, 0.0), speed=0.0)
+def test_output_never_jumps_more_than_epsilon_on_a_source_loss_and_return_with_smoothing(mode):
+    """Sources 8 cm / 3° apart; at 3 s the better one is lost, at 4.5 s it returns.  With
+    smoothing every tick's step is below ε (here ε = k_ε · 0.01 m, and 2° for angles) and the
+    approach ends t2 − t1 after each transition; without smoothing the output jumps."""
+    dur = 7.0
+    a = source(200, dur, 0.0002, 0.02, seed=1, speed=0.0)
+    b = source(200, dur, 0.0008, 0.05, seed=2, bias=(0.08, 0.0, 0.0), speed=0.0)
     b.quaternion = (
         Rotation.from_quat(np.roll(b.quaternion, -1, axis=1)) * Rotation.from_euler("z", 3, degrees=True)
     ).as_quat()[:, [3, 0, 1, 2]]
-    cut = a.t_ns < 3.0 * S
-    a = Trajectory(a.t_ns[cut], a.position[cut], a.quaternion[cut])
+    gap = (a.t_ns >= 3.0 * S) & (a.t_ns < 4.5 * S)
+    a = Trajectory(a.t_ns[~gap], a.position[~gap], a.quaternion[~gap])
     eps = {"a": 0.01, "b": 0.005}
-    steps = {}
+    steps, runs = {}, {}
     for smoothing in (True, False):
-        r = run(
+        r = runs[smoothing] = run(
             {"a": a, "b": b},
             params(orientation=mode, N_min=100, N_max=500, smoothing=smoothing),
             epsilon_calib=eps,
@@ -343,9 +346,14 @@ def test_output_never_jumps_more_than_epsilon_on_a_source_loss_with_smoothing(mo
         da = 2 * np.arccos(np.clip(dq, -1, 1))
         steps[smoothing] = (dp.max(), da.max())
         if smoothing:
-            assert r.smoothing[after].any(axis=0)[0]
-            # it converges: at the end the output is the remaining source
-            assert np.linalg.norm(r.position[-1] - b.position[-1]) < 1e-9
+            t = r.t_ns / S
+            on = r.smoothing[:, 0]
+            # lost at 3.02 s (timeout), back at 4.5 s, taking part again N_min ticks later
+            assert on[(t > 3.05) & (t < 3.4)].all() and on[(t > 4.7) & (t < 5.0)].all()
+            # each approach ends t2 − t1 = 0.5 s after its transition; in between, the fused value
+            assert not on[(t > 3.6) & (t < 4.5)].any() and not on[t > 5.2].any()
+    end = runs[True].t_ns > 5.2 * S
+    np.testing.assert_array_equal(runs[True].position[end], runs[False].position[end])
     eps_p, eps_q = 0.01, math.radians(2.0)
     assert steps[True][0] <= eps_p and steps[True][1] <= eps_q + 1e-9, steps
     assert steps[False][0] > 2 * eps_p, steps  # the test can fail: without smoothing it jumps
@@ -415,19 +423,31 @@ def test_four_sources_fuse_to_the_inverse_variance_optimum():
 
 
 def test_paper_mode_equals_a_direct_computation_of_eq_1_to_6():
-    """At a tick, the paper mode's weights and fused x equal those computed directly from the
-    held signals' sample variances over the window (eq. 5–6) and eq. 1, 4."""
+    """On a tick with a new sample, the paper mode's weights and fused x equal those computed
+    directly from each source's sample variance over its *samples* acquired in the last N
+    ticks of time, at least ``noise_min_samples`` of them (eq. 5–6, not the held ticks), and
+    eq. 1, 4."""
     a = source(100, 3.0, 0.003, seed=1)
     b = source(40, 3.0, 0.006, seed=2, phase_s=0.003)
     N = 300
-    r = run({"a": a, "b": b}, params(orientation="paper", N_min=N, N_max=N, smoothing=False))
-    k = len(r.t_ns) - 17
-    ticks = r.t_ns[k - N + 1 : k + 1]
-    held = [tr.position[np.searchsorted(tr.t_ns, ticks, side="right") - 1, 0] for tr in (a, b)]
-    var = np.array([h.var(ddof=1) for h in held])
+    prm = params(orientation="paper", N_min=N, N_max=N, smoothing=False)
+    r = run({"a": a, "b": b}, prm)
+    k = int(np.searchsorted(r.t_ns, a.t_ns[-7]))  # a tick on which a new sample of a arrives
+    assert r.t_ns[k] == a.t_ns[-7]
+    now = r.t_ns[k]
+    var, latest = [], []
+    for tr in (a, b):
+        seen = tr.t_ns <= now
+        inside = seen & (tr.t_ns > now - N * 1_000_000)
+        n_min = prm.noise_min_samples
+        x = tr.position[inside, 0] if inside.sum() >= n_min else tr.position[seen, 0][-n_min:]
+        var.append(x.var(ddof=1))
+        latest.append(tr.position[seen, 0][-1])
+    assert ((b.t_ns <= now) & (b.t_ns > now - N * 1_000_000)).sum() < 30  # b: stretched to the minimum
+    var = np.array(var)
     w = (1 / var) / np.sum(1 / var)
     np.testing.assert_allclose(r.weights[k, :, 0], w, rtol=1e-7)
-    assert r.position[k, 0] == pytest.approx(w[0] * held[0][-1] + w[1] * held[1][-1], abs=1e-12)
+    assert r.position[k, 0] == pytest.approx(w[0] * latest[0] + w[1] * latest[1], abs=1e-12)
     assert r.fused_variance[k, 0] == pytest.approx(np.sum(w**2 * var), rel=1e-7)
 
 

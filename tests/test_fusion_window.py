@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core.fusion.window import HeldMean, SlidingSums, StampedWindow, sample_variance
+from core.fusion.window import SlidingSums, StampedWindow, sample_variance
 
 
 def direct(x: np.ndarray, n: int) -> tuple[float, float]:
@@ -113,13 +113,26 @@ def test_stamped_window_covers_the_samples_of_the_last_span_ticks():
     assert w.m - w.start(0, tick + 10_000, 200, min_samples=5) == 5
 
 
-def test_held_mean_weights_each_value_by_the_ticks_it_was_held():
-    h = HeldMean(1, 100)
-    h.update(10, (1.0,))
-    h.update(13, (4.0,))  # 1.0 held for ticks 10, 11, 12
-    assert h.mean(14, 5) == pytest.approx([(1 + 1 + 1 + 4 + 4) / 5])
-    assert h.mean(14, 100) == pytest.approx([(3 * 1 + 2 * 4) / 5])  # clipped to the start
-    h.update(14, (4.0,))  # a repeat is not a change
-    assert h.mean(20, 3) == pytest.approx([4.0])
-    h.reset()
-    assert h.empty
+def test_stamped_window_mean_and_variance_are_those_of_the_samples_in_the_span():
+    """Stamps in ns (acquisition times): means and sample variances over the samples of the
+    last span, with a minimum count, against a direct computation."""
+    rng = np.random.default_rng(6)
+    w = StampedWindow(2, 500, 2)
+    t, stamps, values = 0, [], []
+    for _ in range(800):
+        t += int(rng.integers(5, 50)) * 1_000_000
+        v = rng.normal(size=2) * (1.0, 3.0) + (10.0, -4.0)
+        w.push(t, v)
+        stamps.append(t)
+        values.append(v)
+    st, vals = np.array(stamps), np.array(values)
+    for span, mins in ((200_000_000, 2), (1_500_000_000, 2), (50_000_000, 30)):
+        means, var = [0.0, 0.0], [0.0, 0.0]
+        w.respan(0)
+        w.respan(1)
+        w.mean_var_into(t, (span, span), ((0,), (1,)), mins, means, var)
+        inside = vals[st > t - span]
+        if len(inside) < mins:
+            inside = vals[-mins:]
+        np.testing.assert_allclose(means, inside.mean(axis=0), rtol=1e-9)
+        np.testing.assert_allclose(var, inside.var(axis=0, ddof=1), rtol=1e-7)

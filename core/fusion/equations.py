@@ -58,15 +58,21 @@ def gma_filter(x: npt.ArrayLike, alpha: float, axis: int = 0) -> npt.NDArray[np.
     x = np.moveaxis(x, axis, 0)
     zi = ((1.0 - alpha) * x[0])[None]
     y, _ = lfilter([alpha], [1.0, -(1.0 - alpha)], x, axis=0, zi=zi)
-    return np.moveaxis(y, 0, axis)
+    out: npt.NDArray[np.float64] = np.moveaxis(y, 0, axis)
+    return out
 
 
-def smoothing_step(x_hat: float, x_F: float, epsilon: float, Ts: float, t1: float, t2: float) -> float:
-    """One tick of transition smoothing (P-IV eq. 8–11, reading of docs/methods.md §5): ``x_F``
-    when ``|x̂ − x_F| < ε``, else the line through ``(t1, x̂)`` and ``(t2, x_F)`` at
-    ``t1 + Ts``, i.e. ``x̂ + (x_F − x̂)·Ts/(t2 − t1)``."""
-    if abs(x_hat - x_F) < epsilon:
+def smoothing_step(
+    x_hat: float, x_F0: float, x_F: float, elapsed: float, epsilon: float, t1: float, t2: float
+) -> float:
+    """Transition smoothing (P-IV eq. 8–11, reading of docs/methods.md §5), ``elapsed`` seconds
+    after a transition at which the last output was ``x_hat`` and the new fused value ``x_F0``;
+    ``x_F`` is the fused value now.  If the jump was below ε (eq. 8), or the approach is over,
+    the output is ``x_F``; otherwise the offset ``x_hat − x_F0`` decays along the line of
+    eq. 10 through ``(t1, x_hat − x_F0)`` and ``(t2, 0)``, evaluated at ``t1 + elapsed`` (eq. 11)
+    and added to ``x_F``."""
+    if abs(x_hat - x_F0) < epsilon or elapsed >= t2 - t1:
         return x_F
-    p1 = (x_F - x_hat) / (t2 - t1)  # eq. 10: slope …
-    p2 = x_hat - p1 * t1  # … and offset of the line
-    return p1 * (t1 + Ts) + p2  # eq. 11
+    p1 = (0.0 - (x_hat - x_F0)) / (t2 - t1)  # eq. 10: slope …
+    p2 = (x_hat - x_F0) - p1 * t1  # … and offset of the line
+    return x_F + p1 * (t1 + elapsed) + p2  # eq. 11

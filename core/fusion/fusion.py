@@ -59,10 +59,25 @@ from core.fusion.rotations import (
     rows_from_euler_xyz,
     unwrap_to,
 )
-from core.fusion.track import PoseLike, Quat, Track, pair_diff
+from core.fusion.track import PAIR_GROUPS, PAPER_GROUPS, PoseLike, Quat, Track
 from core.se3 import _quat_from_rows, _rows_from_quat
 
 __all__ = ["PoseFusion", "FusionOutput", "STATES"]
+
+_IDENTITY = (1.0, 0.0, 0.0, 0.0)
+
+
+def _qmul(a: Sequence[float], b: Sequence[float]) -> Quat:
+    """Hamilton product a ⊗ b of quaternions ``(w, x, y, z)``."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return (
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    )
+
 
 STATE_NONE, STATE_WARMUP, STATE_SINGLE, STATE_FUSED = "none", "warmup", "single", "fused"
 STATES = (STATE_NONE, STATE_WARMUP, STATE_SINGLE, STATE_FUSED)
@@ -125,8 +140,6 @@ class PoseFusion:
         self._nans = [NAN] * V
         self._zeros = [0.0] * V
         self._ones = [1.0] * V
-        self._zeros6 = [0.0] * 6
-        self._falses = [False] * V
         self.reset()
 
     def reset(self) -> None:
@@ -136,6 +149,7 @@ class PoseFusion:
             tr.joined_before = False
             tr.rejections = tr.reseeds = 0
         self.N = [p.N_max] * self.V  # P-IV Fig. 6: start at N_max
+        self._spans = [self._span(n) for n in self.N]
         self.tick = 0
         self._last_t: int | None = None
         self._has_output = False
@@ -144,27 +158,55 @@ class PoseFusion:
         self._qhat = (1.0, 0.0, 0.0, 0.0)  # … and orientation
         self._target: _Target | None = None
         self._mask = 0
-        self._smoothing_active = False
+        self._passthrough: int | None = None
+        self._transition = False  # continue_from: the next output is a transition
+        # Transition smoothing (eq. 8–11): the offset of the output from the fused value at
+        # the transition, decaying linearly to zero over t2 − t1 (``_left``: 1 → 0).
+        self._left = 0.0
+        self._off = [0.0] * 6  # paper: per variable; so3: the position offset in [0:3]
+        self._off_q = (1.0, 0.0, 0.0, 0.0)  # so3: q_F⁻¹ ⊗ q̂ at the transition
+        self._smooth = [False] * self.V  # which variables are being smoothed
         self._window_end = [self.N[v] for v in range(self.V)]
         self._next_window_end = min(self._window_end)
         self.out.contributing = []
         self.out.window[:] = self.N
+
+    def _span(self, n_ticks: int) -> int:
+        """N ticks of the loop as a span of time [ns]: windows hold the samples of that span."""
+        return int(round(n_ticks * self.params.Ts * 1e9))
+
+    def continue_from(self, previous: PoseFusion) -> None:
+        """Start from ``previous``'s last output (a configuration reload: new extrinsics or
+        fusion parameters): the first output of this fusion is then a transition, smoothed
+        from where the old one left off, instead of a jump."""
+        o = previous.out
+        if not (previous._has_output and o.valid):
+            return
+        self._phat = list(o.position)
+        self._qhat = o.quaternion
+        e = previous.euler()
+        self._xhat = [o.position[0], o.position[1], o.position[2], e[0], e[1], e[2]]
+        self._has_output = True
+        self._transition = True
 
     # -- one tick -------------------------------------------------------------------------
     def step(
         self, t_ns: int, available: Sequence[bool], sample_t_ns: Sequence[int], poses: Sequence[PoseLike]
     ) -> FusionOutput:
         """Fuse one tick.  ``poses[i]``: source i's pose in the common frame, a 4x4 transform
-        or ``(px, py, pz, qw, qx, qy, qz)``; read only when ``sample_t_ns[i]`` is new."""
+        or ``(px, py, pz, qw, qx, qy, qz)``; read only when ``sample_t_ns[i]`` (its acquisition
+        time) is new."""
         prm = self.params
         last = self._last_t
         dt = prm.Ts if last is None or t_ns <= last else (t_ns - last) * 1e-9
         self._last_t = t_ns
         self.tick += 1
         tick = self.tick
-        N = self.N
+        spans = self._spans
         paper = self.paper
-        dirty = paper  # paper: the windows slide every tick, so the weights change every tick
+        dirty = False
+        transition = self._transition
+        self._transition = False
         contributing: list[Track] = []
         mask = 0
         first: Track | None = None
@@ -177,73 +219,71 @@ class PoseFusion:
                     dirty = True
                 continue
             tr.active = True
+            if not paper and tr.pending is not None:
+                # the residual of last tick's sample: new noise variances, which weight the next
+                # new value rather than recomputing the output for them alone
+                tr.flush_noise(t_ns, spans)
             st = sample_t_ns[i]
-            if paper:
-                if st != tr.last_sample_t:
-                    tr.last_sample_t = tr.value_t = st
-                    tr.changed = dirty = True
-                    tr.sample_paper(poses[i], self._xhat[3:] if self._has_output else None)
+            if st != tr.last_sample_t:
+                tr.last_sample_t = st
+                if paper:
+                    tr.sample_paper(st, poses[i], self._xhat[3:] if self._has_output else None)
+                    tr.value_t = st
                 else:
-                    tr.changed = False
-            else:
-                if tr.pending is not None:
-                    # new noise variances; they weight the next new value (a sample, a loss, a
-                    # window change) rather than recomputing the output for them alone
-                    tr.flush_noise(tick, N)
-                if st != tr.last_sample_t:
-                    tr.last_sample_t = st
-                    if tr.sample_so3(st, poses[i], tick):
+                    reseeds = tr.reseeds
+                    if tr.sample_so3(st, poses[i]):
                         tr.value_t = st
-                    tr.changed = dirty = True  # a new value, or a rejection (the count changed)
-                else:
-                    tr.changed = False
+                    if tr.reseeds != reseeds and (tr.joined or tr.index == self._passthrough):
+                        transition = True  # after a rejection burst the source's value jumps
+                tr.changed = dirty = True  # a new value, or a rejection (the count changed)
+            else:
+                tr.changed = False
             tr.count += 1
-            if paper:
-                tr.stats.push(tr.value)
             if not tr.have_value:
                 continue
             if first is None:
                 first = tr
-            if not tr.joined and tr.count >= (N_min if tr.joined_before else N_max) and (paper or tr.noise_ready):
-                tr.joined = tr.joined_before = dirty = True
+            if not tr.joined and tr.count >= (N_min if tr.joined_before else N_max):
+                if tr.noise_ready if not paper else tr.stats.m >= 2:
+                    tr.joined = tr.joined_before = dirty = True
             if tr.joined:
                 contributing.append(tr)
                 mask |= 1 << i
 
         if not paper and first is not None:
-            # eq. 7 in so3: each available source's difference from the first one, held on the
-            # loop clock (the window means μ_1 − μ_j are the means of these differences).
-            # A change is booked on the next tick, stamped with its own (the values are kept
-            # as they were), to keep the tick of a new sample short.
+            # eq. 7 in so3: each source's difference from the first one, compared at their
+            # acquisition times (Track.book_pair), on each new value of either.
             first.pair_ref = None  # the reference's own difference is zero
             for tr in self.tracks:
                 if tr is first or not tr.active or not tr.have_value:
                     continue
-                due = tr.pair_due
-                if due is not None and due[0] < tick:
-                    tr.pair.update(due[0], pair_diff(due[1], due[2], due[3], due[4]))
-                    tr.pair_due = None
                 if tr.pair_ref is not first:
                     tr.pair.reset()
                     tr.pair_ref = first
-                    tr.pair_due = (tick, first.p, first.q, tr.p, tr.q)
+                    tr.pair_t = -1
+                    tr.book_pair(first)
                 elif first.changed or tr.changed:
-                    tr.pair_due = (tick, first.p, first.q, tr.p, tr.q)
+                    tr.book_pair(first)
         if tick >= self._next_window_end:
-            dirty = self._update_windows(contributing, tick) or dirty
+            dirty = self._update_windows(contributing, tick, t_ns) or dirty
         out = self.out
         if not contributing and first is None:
             return self._invalid(out)
         assert first is not None  # a contributing source is also the first one
-        if mask != self._mask:
+        passthrough = None if contributing else first.index
+        if mask != self._mask or passthrough != self._passthrough:
+            # The set of sources behind the output changed (a loss, a return, a source
+            # joining after its warm-up): a transition.
             dirty = True
+            transition = transition or self._has_output
             self._mask = mask
+            self._passthrough = passthrough
             out.contributing = [tr.index for tr in contributing]
         if dirty or self._target is None:
             out.seq += 1
             if paper:
                 for tr in contributing:
-                    tr.stats.mean_var_all(N, tr.mean, tr.var, self._floors)
+                    tr.paper_stats(t_ns, spans, self._floors)
             if contributing:
                 self._target = self._weighted(contributing, out)
                 out.state = STATE_FUSED if len(contributing) > 1 else STATE_SINGLE
@@ -254,7 +294,7 @@ class PoseFusion:
                 out.state = STATE_WARMUP
                 out.passthrough = first.index
             for tr in self.tracks:
-                if paper or tr.var_seq != tr.var_seq_out:  # new variances, or the source lost
+                if tr.var_seq != tr.var_seq_out:  # new variances, or the source lost
                     tr.var_seq_out = tr.var_seq
                     out.variances[tr.index][:] = tr.var if tr.active else self._nans
                 out.rejections[tr.index] = tr.rejections
@@ -263,9 +303,9 @@ class PoseFusion:
                 if tr.value_t > t_src:
                     t_src = tr.value_t
             out.t_ns = t_src
-            self._emit(out, self._target, dt)
-        elif self._smoothing_active:
-            self._emit(out, self._target, dt)
+            self._emit(out, self._target, dt, transition)
+        elif self._left > 0.0:
+            self._emit(out, self._target, dt, False)
         out.valid = True
         return out
 
@@ -279,11 +319,12 @@ class PoseFusion:
         out.contributing = []
         self._zero_weights(out)
         self._has_output = False
-        self._smoothing_active = False
+        self._left = 0.0
         self._target = None
         self._mask = 0
+        self._passthrough = None
         for v in range(self.V):
-            out.smoothing[v] = False
+            out.smoothing[v] = self._smooth[v] = False
         for tr in self.tracks:
             out.rejections[tr.index] = tr.rejections
             out.variances[tr.index][:] = self._nans
@@ -383,61 +424,82 @@ class PoseFusion:
         p = [w0 * pa[0] + u0 * pb[0], w1 * pa[1] + u1 * pb[1], w2 * pa[2] + u2 * pb[2]]
         return (p, quat_average2(a.q, b.q, w3, u3))
 
-    def _update_windows(self, contributing: list[Track], tick: int) -> bool:
-        """After each window, N = round(k_N · max_j |μ_1 − μ_j|) clamped (P-IV eq. 7).
-        Returns whether a window length changed."""
+    def _update_windows(self, contributing: list[Track], tick: int, now_ns: int) -> bool:
+        """After each window, N = round(k_N · max_j |μ_1 − μ_j|) clamped (P-IV eq. 7), the
+        means over the samples of the last N·Ts.  Returns whether a window length changed."""
         prm = self.params
         N = self.N
         changed = False
         if len(contributing) < 2:
             return False  # eq. 7 needs two sources: the window ends once they are there
+        spans = self._spans
+        mins = prm.noise_min_samples
+        means: list[list[float]] = []
+        for tr in contributing:
+            mu = [0.0] * 6
+            if self.paper:
+                tr.stats.mean_var_into(now_ns, spans, PAPER_GROUPS, mins, mu)
+            elif tr.pair_ref is not None:  # (the reference's own difference is zero)
+                tr.pair.mean_var_into(now_ns, spans, PAIR_GROUPS, mins, mu)
+            means.append(mu)
+        m1 = means[0]
         for v in range(self.V):
             if tick < self._window_end[v]:
                 continue
-            if self.paper:
-                # the means of this tick's windows (mean_var_all below uses the same N)
-                mus = [tr.stats.mean(v, N[v]) for tr in contributing]
-                d = max(abs(mus[0] - mu) for mu in mus[1:])
-            else:
-                # μ_1 − μ_j from the differences to the reference source (its own is zero)
-                means = [tr.pair.mean(tick, N[v]) if tr.pair_ref is not None else self._zeros6 for tr in contributing]
-                m1 = means[0]
-                d = 0.0
-                for mu in means[1:]:
-                    if v < 3:
-                        dj = abs(mu[v] - m1[v])
-                    else:
-                        dx, dy, dz = mu[3] - m1[3], mu[4] - m1[4], mu[5] - m1[5]
-                        dj = math.sqrt(dx * dx + dy * dy + dz * dz)
-                    d = dj if dj > d else d
+            d = 0.0
+            for mu in means[1:]:
+                if v < 3 or self.paper:
+                    dj = abs(mu[v] - m1[v])
+                else:  # so3 orientation: the norm of the mean rotation-vector difference
+                    dx, dy, dz = mu[3] - m1[3], mu[4] - m1[4], mu[5] - m1[5]
+                    dj = math.sqrt(dx * dx + dy * dy + dz * dz)
+                d = dj if dj > d else d
             new = int(round(prm.k_N * d))
             new = prm.N_min if new < prm.N_min else prm.N_max if new > prm.N_max else new
             if new != N[v]:
                 N[v] = new
+                spans[v] = self._span(new)
                 changed = True
-                if not self.paper:
-                    for tr in self.tracks:
-                        if tr.active:
+                for tr in self.tracks:
+                    if tr.active:
+                        if self.paper:
+                            tr.stats.respan(v)
+                        else:
                             tr.noise.respan(v)
+                            tr.pair.respan(v)
             self._window_end[v] = tick + N[v]
         if changed and not self.paper:
             for tr in self.tracks:
                 if tr.active:
-                    tr.update_noise(tick, N)
+                    tr.update_noise(now_ns, spans)
         self._next_window_end = min(self._window_end)
         if changed:
             self.out.window[:] = N
         return changed
 
-    def _emit(self, out: FusionOutput, target: _Target, dt: float) -> None:
-        """Transition smoothing (eq. 8–11) and the output pose."""
+    def _emit(self, out: FusionOutput, target: _Target, dt: float, transition: bool) -> None:
+        """Transition smoothing (eq. 8–11, docs/methods.md §5) and the output pose.
+
+        Only a transition starts it: then, where the output would jump by ε or more
+        (eq. 8), the offset of the last output from the new fused value is kept and decays
+        linearly to zero over t2 − t1 (eq. 10–11: the line from the previous output at t1 to
+        the fused value at t2), on top of the fused value, which the output keeps following.
+        Otherwise -- in steady state, whatever the sensor noise -- the output is the fused
+        value."""
         prm = self.params
-        frac = dt / (prm.t2 - prm.t1)
-        if frac > 1.0:
-            frac = 1.0
-        smooth = prm.smoothing and self._has_output
-        eps = self.epsilon
-        active = False
+        smooth = self._smooth
+        if transition and prm.smoothing and self._has_output:
+            self._start_transition(target)
+        elif self._left > 0.0:
+            left = self._left - dt / (prm.t2 - prm.t1)
+            if left > 0.0:
+                self._left = left
+            else:
+                self._left = 0.0
+                for v in range(self.V):
+                    smooth[v] = False
+        left = self._left
+        off = self._off
         if self.paper:
             (values,) = cast("tuple[Sequence[float]]", target)  # paper
             xh = self._xhat
@@ -445,12 +507,7 @@ class PoseFusion:
                 x = values[v]
                 if v >= 3 and self._has_output:
                     x = unwrap_to(x, xh[v])
-                if smooth and abs(xh[v] - x) >= eps[v]:
-                    xh[v] = xh[v] + (x - xh[v]) * frac
-                    out.smoothing[v] = active = True
-                else:
-                    xh[v] = x
-                    out.smoothing[v] = False
+                xh[v] = x + off[v] * left if smooth[v] else x
             r = rows_from_euler_xyz(xh[3], xh[4], xh[5])
             q = _quat_from_rows(*r)
             if self._has_output:
@@ -460,38 +517,47 @@ class PoseFusion:
             p = xh[:3]
         else:
             p_t, q_t = cast("tuple[list[float], Quat]", target)  # so3
-            if smooth:
-                ph = self._phat
-                qh = self._qhat
-                dx, dy, dz = p_t[0] - ph[0], p_t[1] - ph[1], p_t[2] - ph[2]
-                if dx * dx + dy * dy + dz * dz >= self._eps_p2:
-                    p = [ph[0] + dx * frac, ph[1] + dy * frac, ph[2] + dz * frac]
-                    sp = active = True
-                else:
-                    p, sp = p_t, False
-                dot = qh[0] * q_t[0] + qh[1] * q_t[1] + qh[2] * q_t[2] + qh[3] * q_t[3]
-                if -self._cos_half_eps_q <= dot <= self._cos_half_eps_q:  # angle >= ε
-                    q = nlerp(qh, q_t, frac)
-                    sq = active = True
-                else:
-                    q, sq = q_t, False
-                sm = out.smoothing
-                if sm[0] != sp or sm[3] != sq:
-                    sm[:] = (sp, sp, sp, sq)
-            else:
-                p, q = p_t, q_t
-                qh = self._qhat if self._has_output else (1.0, 0.0, 0.0, 0.0)
-                if out.smoothing[0] or out.smoothing[3]:
-                    out.smoothing[:] = self._falses
+            p, q = p_t, q_t
+            if smooth[0]:
+                p = [p_t[0] + off[0] * left, p_t[1] + off[1] * left, p_t[2] + off[2] * left]
+            if smooth[3]:
+                q = _qmul(q_t, nlerp(_IDENTITY, self._off_q, left))
+            qh = self._qhat if self._has_output else _IDENTITY
             if qh[0] * q[0] + qh[1] * q[1] + qh[2] * q[2] + qh[3] * q[3] < 0.0:
                 q = (-q[0], -q[1], -q[2], -q[3])
             self._phat, self._qhat = p, q
             r = _rows_from_quat(*q)
+        sm = out.smoothing
+        if sm != smooth:
+            sm[:] = smooth
         self._has_output = True
-        self._smoothing_active = active
         out.position = p  # a new list each time (never changed in place)
         out.quaternion = q
         self._T12[:] = (r[0], r[1], r[2], p[0], r[3], r[4], r[5], p[1], r[6], r[7], r[8], p[2])
+
+    def _start_transition(self, target: _Target) -> None:
+        """eq. 8 at a transition: smooth each variable (so3: the position vector and the
+        orientation) whose jump from the last output to the new fused value is ≥ ε."""
+        smooth, off, eps = self._smooth, self._off, self.epsilon
+        if self.paper:
+            (values,) = cast("tuple[Sequence[float]]", target)
+            xh = self._xhat
+            for v in range(6):
+                x = unwrap_to(values[v], xh[v]) if v >= 3 else values[v]
+                off[v] = xh[v] - x
+                smooth[v] = abs(off[v]) >= eps[v]
+        else:
+            p_t, q_t = cast("tuple[list[float], Quat]", target)
+            ph, qh = self._phat, self._qhat
+            dx, dy, dz = ph[0] - p_t[0], ph[1] - p_t[1], ph[2] - p_t[2]
+            off[0], off[1], off[2] = dx, dy, dz
+            smooth[0] = smooth[1] = smooth[2] = dx * dx + dy * dy + dz * dz >= self._eps_p2
+            d = _qmul((q_t[0], -q_t[1], -q_t[2], -q_t[3]), qh)  # q_F⁻¹ ⊗ q̂
+            if d[0] < 0.0:
+                d = (-d[0], -d[1], -d[2], -d[3])
+            self._off_q = d
+            smooth[3] = d[0] <= self._cos_half_eps_q  # rotation angle ≥ ε
+        self._left = 1.0 if any(smooth) else 0.0
 
     # -- introspection --------------------------------------------------------------------
     def euler(self) -> list[float]:

@@ -1,9 +1,11 @@
 """Recorded or simulated pose trajectories through :class:`PoseFusion`, on a loop clock.
 
 The same code as the live gateway: each source is sampled onto the loop clock with its
-latest sample held (the sample whose time is at or before the tick), it is available while
-that sample is at most ``timeout`` old -- so a source whose samples stop is lost, and the
-transition smoothing applies -- and each tick goes through ``PoseFusion.step``.
+latest sample held (the latest sample that has *arrived* by the tick: acquired at ``t_ns``
+and delivered ``latency`` later), it is available while that sample's acquisition time is at
+most ``timeout`` old -- so a source whose samples stop is lost, and the transition smoothing
+applies -- and each tick goes through ``PoseFusion.step`` with the samples' acquisition
+times, as the mailboxes give them to the loop.
 """
 
 from __future__ import annotations
@@ -83,9 +85,11 @@ def fuse_trajectories(
     prefilter: Mapping[str, Prefilter] | None = None,
     t_start_ns: int | None = None,
     t_end_ns: int | None = None,
+    latency_s: Mapping[str, float] | None = None,
 ) -> FusedRun:
     """Fuse ``sources`` (in preference order) on a loop clock of ``rate_hz``, from the first to
-    the last sample of any source unless ``t_start_ns`` / ``t_end_ns`` are given."""
+    the last sample of any source unless ``t_start_ns`` / ``t_end_ns`` are given.
+    ``latency_s``: per source, the delay from acquisition to arrival (default 0)."""
     if not sources:
         raise ValueError("fuse_trajectories needs at least one source")
     names = tuple(sources)
@@ -104,8 +108,10 @@ def fuse_trajectories(
     timeout_ns = int(round(timeout_s * 1e9))
     idx = np.empty((K, n), dtype=np.int64)
     avail = np.zeros((K, n), dtype=bool)
+    lat = latency_s or {}
     for i, tr in enumerate(trajs):
-        idx[:, i] = np.searchsorted(tr.t_ns, ticks, side="right") - 1
+        arrival = tr.t_ns + int(round(lat.get(names[i], 0.0) * 1e9))
+        idx[:, i] = np.searchsorted(arrival, ticks, side="right") - 1
         ok = idx[:, i] >= 0
         last_t = np.where(ok, tr.t_ns[np.maximum(idx[:, i], 0)] if len(tr.t_ns) else 0, 0)
         avail[:, i] = ok & (ticks - last_t <= timeout_ns)

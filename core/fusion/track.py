@@ -11,7 +11,7 @@ import numpy.typing as npt
 
 from core.fusion.params import NOISE_READY_SAMPLES, PAPER, FusionParams, FusionSource
 from core.fusion.rotations import euler_xyz_rows, nlerp, rotvec_between, unwrap_to
-from core.fusion.window import HeldMean, SlidingSums, StampedWindow
+from core.fusion.window import StampedWindow
 from core.se3 import _quat_from_rows, _rows_from_quat
 
 NAN = math.nan
@@ -21,6 +21,12 @@ NOISE_GROUPS = ((0,), (1,), (2,), (3, 4, 5))
 #: F rather than a χ² statistic), which would reject good samples.
 GATE_GROUPS = ((0, 1, 2), (3, 4, 5))
 GATE_EVERY = 8  # the gate's long windows change slowly: refreshed every 8th residual
+#: paper: one window per fused variable (x y z a b c); so3 eq. 7: x, y, z and the rotation vector.
+PAPER_GROUPS = ((0,), (1,), (2,), (3,), (4,), (5,))
+PAIR_GROUPS = NOISE_GROUPS
+#: Accepted samples kept per source to interpolate it at another source's acquisition time
+#: (eq. 7 in so3): at 1 kHz, 256 samples reach back past any latency or sample period we meet.
+HISTORY = 256
 
 #: A unit quaternion ``(w, x, y, z)`` as Python floats.
 Quat = tuple[float, float, float, float]
@@ -58,12 +64,17 @@ class Track:
         self.rejections = 0
         self.reseeds = 0
         self.joined_before = False
+        # Every window holds the source's *new* samples, stamped with their acquisition times,
+        # over a span of N ticks of time (N·Ts): a held value is not a new measurement.
+        cap = max(params.N_max, params.noise_min_samples) + 1
         if self.paper:
-            self.stats = SlidingSums(6, params.N_max)
+            self.stats = StampedWindow(6, cap, 6)  # the filtered values x y z a b c
         else:
-            self.noise = StampedWindow(6, params.N_max, 6)
-            self._gate_spans = (params.N_max, params.N_max)
-            self.pair = HeldMean(6, params.N_max)
+            self.noise = StampedWindow(6, cap, 6)  # residuals: x, y, z, rotation; gate: 2 more
+            span = int(round(params.N_max * params.Ts * 1e9))
+            self._gate_spans = (span, span)
+            self.pair = StampedWindow(6, cap, 4)  # eq. 7: differences from the reference source
+        self._hist: list[tuple[int, list[float], Quat]] = []  # so3: accepted values, oldest first
         self.deactivate()
 
     # -- availability ---------------------------------------------------------------------
@@ -83,8 +94,7 @@ class Track:
         self.mean = [NAN] * V
         self.have_value = False
         self.pair_ref: Track | None = None
-        # so3: a change of the difference to book (eq. 7): (tick, reference p, q, own p, q)
-        self.pair_due: tuple[int, list[float], Quat, list[float], Quat] | None = None
+        self.pair_t = -1  # so3: acquisition time of the last difference booked (eq. 7)
         self.var_seq = getattr(self, "var_seq", 0) + 1  # counts changes of ``var``
         self.var_seq_out = -1
         self.consecutive = 0
@@ -99,9 +109,11 @@ class Track:
         else:
             self.noise.reset()
             self.pair.reset()
+            self._hist.clear()
 
     # -- samples ----------------------------------------------------------------------------
-    def sample_paper(self, pose: PoseLike, output_euler: list[float] | None) -> None:
+    def sample_paper(self, t_ns: int, pose: PoseLike, output_euler: list[float] | None) -> None:
+        """A new sample: the value (after the prefilter), and into the window statistics."""
         p, q = read_pose(pose)
         r = _rows_from_quat(*q)
         a, b, c = euler_xyz_rows(*r)
@@ -117,13 +129,14 @@ class Track:
         if not self.have_value:
             v[:] = new
             self.have_value = True
-            return
-        ap, aq = self.alpha_p, self.alpha_q
-        for k in range(6):
-            alpha = ap if k < 3 else aq
-            v[k] = new[k] if alpha == 0.0 else v[k] + alpha * (new[k] - v[k])
+        else:
+            ap, aq = self.alpha_p, self.alpha_q
+            for k in range(6):
+                alpha = ap if k < 3 else aq
+                v[k] = new[k] if alpha == 0.0 else v[k] + alpha * (new[k] - v[k])
+        self.stats.push(t_ns, v)
 
-    def sample_so3(self, t_ns: int, pose: PoseLike, tick: int) -> bool:
+    def sample_so3(self, t_ns: int, pose: PoseLike) -> bool:
         """A new sample: χ² gate against the source's own constant-velocity prediction, then
         the value (after the prefilter); its residual goes into the noise window on the
         next tick.  Returns False when the gate rejected it (the last value is held)."""
@@ -164,8 +177,9 @@ class Track:
             self._h1, self._h2 = (t_ns, p, q), h1
         if residual is not None:
             # Into the noise window on the next tick (flush_noise): this tick has the gate and
-            # the new value to fuse; splitting the work keeps the worst tick short.
-            self.pending = (tick, residual)
+            # the new value to fuse; splitting the work keeps the worst tick short.  Stamped
+            # with the acquisition time: the window is the samples of the last N·Ts.
+            self.pending = (t_ns, residual)
         # value (GMA prefilter, P-IV eq. 12)
         if not self.have_value:
             self.p, self.q, self.have_value = p, q, True
@@ -177,15 +191,56 @@ class Track:
             else:
                 self.p = p
             self.q = nlerp(self.q, q, self.alpha_q) if self.alpha_q else q
+        hist = self._hist
+        if hist and t_ns <= hist[-1][0]:
+            hist.clear()  # a clock that went back: no interpolation across it
+        hist.append((t_ns, self.p, self.q))
+        if len(hist) > HISTORY:
+            del hist[0]
         return True
 
-    def flush_noise(self, tick: int, N: list[int]) -> None:
+    def value_at(self, t_ns: int) -> tuple[list[float], Quat] | None:
+        """so3: the source's value at acquisition time ``t_ns``, interpolated linearly (nlerp
+        for the orientation) between the accepted samples around it; None outside them."""
+        hist = self._hist
+        k = len(hist) - 1
+        if k < 0 or t_ns > hist[k][0]:
+            return None
+        # Written out (no bisect with a key): the time sought is nearly always among the last few.
+        while k > 0 and hist[k - 1][0] > t_ns:
+            k -= 1
+        t1, p1, q1 = hist[k]
+        if t1 == t_ns:
+            return p1, q1
+        if k == 0:
+            return None
+        t0, p0, q0 = hist[k - 1]
+        f = (t_ns - t0) / (t1 - t0)
+        g = 1.0 - f
+        return [g * p0[0] + f * p1[0], g * p0[1] + f * p1[1], g * p0[2] + f * p1[2]], nlerp(q0, q1, f)
+
+    def book_pair(self, ref: Track) -> None:
+        """so3, eq. 7: this source's difference from the reference, at the later of the two
+        sources' common acquisition times -- the older of their latest samples, the other
+        source interpolated there -- so that unequal latencies and sample rates do not enter
+        the difference (the tick at which a held value is seen does not matter)."""
+        t_c = ref.value_t if ref.value_t < self.value_t else self.value_t
+        if t_c <= self.pair_t:
+            return
+        self.pair_t = t_c
+        a = ref.value_at(t_c) if ref.value_t != t_c else (ref.p, ref.q)
+        b = self.value_at(t_c) if self.value_t != t_c else (self.p, self.q)
+        if a is None or b is None:
+            return  # one of them has no samples around t_c yet (it just started)
+        self.pair.push(t_c, pair_diff(a[0], a[1], b[0], b[1]))
+
+    def flush_noise(self, now_ns: int, spans: list[int]) -> None:
         """so3: the residual of the last sample into the noise window, and new variances."""
         assert self.pending is not None  # PoseFusion.step calls this only when a residual is pending
         stamp, residual = self.pending
         self.pending = None
         self.noise.push(stamp, residual)
-        self.update_noise(tick, N)
+        self.update_noise(now_ns, spans)
 
     def _rejected(self, r: Sequence[float]) -> bool:
         prm = self.params
@@ -195,15 +250,16 @@ class Track:
         chi_q = r[3] * r[3] / (v[3] + fr) + r[4] * r[4] / (v[4] + fr) + r[5] * r[5] / (v[5] + fr)
         return not (chi_p <= prm.gate_threshold and chi_q <= prm.gate_threshold)
 
-    def update_noise(self, tick: int, N: list[int]) -> None:
-        """so3: each channel's noise variance over the residuals of the last N ticks
-        (N of its fused variable), and the variances that weight this source."""
+    def update_noise(self, now_ns: int, spans: list[int]) -> None:
+        """so3: each channel's noise variance over the residuals of the samples acquired in
+        the last N·Ts (N of its fused variable; ``spans`` in ns), at least
+        ``noise_min_samples`` of them, and the variances that weight this source."""
         prm = self.params
         rv = self.raw_var
         nw = self.noise
-        nw.variances_into(tick, N, NOISE_GROUPS, prm.noise_min_samples, rv)
+        nw.variances_into(now_ns, spans, NOISE_GROUPS, prm.noise_min_samples, rv)
         if nw.m < 64 or nw.m % GATE_EVERY == 0:
-            nw.variances_into(tick, self._gate_spans, GATE_GROUPS, prm.noise_min_samples, self.gate_var, 4)
+            nw.variances_into(now_ns, self._gate_spans, GATE_GROUPS, prm.noise_min_samples, self.gate_var, 4)
         fp, fq = prm.variance_floor_position, prm.variance_floor_orientation
         var = self.var
         sp = self.scale_p
@@ -217,12 +273,19 @@ class Track:
         var[3] = x if x > fq else fq
         self.var_seq += 1
 
+    def paper_stats(self, now_ns: int, spans: list[int], floors: Sequence[float]) -> None:
+        """paper: mean and sample variance (P-IV eq. 5–6) of each variable over the samples
+        acquired in the last N·Ts (at least ``noise_min_samples``), the variance floored."""
+        self.stats.mean_var_into(now_ns, spans, PAPER_GROUPS, self.params.noise_min_samples, self.mean, self.var)
+        var = self.var
+        for k in range(6):
+            if not var[k] > floors[k]:
+                var[k] = floors[k]
+        self.var_seq += 1
+
     @property
     def noise_ready(self) -> bool:
         return self.noise.m >= NOISE_READY_SAMPLES
-
-    def pair_diff(self, ref: Track) -> tuple[float, ...]:
-        return pair_diff(ref.p, ref.q, self.p, self.q)
 
 
 def pair_diff(rp: Sequence[float], rq: Sequence[float], p: Sequence[float], q: Sequence[float]) -> tuple[float, ...]:

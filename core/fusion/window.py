@@ -22,7 +22,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-__all__ = ["SlidingSums", "sample_variance"]
+__all__ = ["SlidingSums", "StampedWindow", "sample_variance"]
 
 
 def sample_variance(s1: float, s2: float, n: int) -> float:
@@ -205,13 +205,15 @@ class SlidingSums:
 
 
 class StampedWindow:
-    """:class:`SlidingSums` over an irregular sample stream, windowed in *ticks*: the sums
-    over the samples stamped within the last ``span`` ticks (``stamp > now − span``).
+    """:class:`SlidingSums` over an irregular sample stream, windowed in *time*: the sums
+    over the samples stamped within the last ``span`` (``stamp > now − span``; the fusion
+    stamps each sample with its acquisition time in ns and spans N ticks as N·Ts).
 
-    Samples arrive at most once per tick, so a span of ``capacity`` ticks holds at most
-    ``capacity`` samples.  Each of ``n_windows`` windows keeps its own start, which only moves
-    forward as time passes (amortised O(1)); after its span changes (:meth:`respan`) it is
-    found again by bisection (O(log capacity), once per window).
+    The fusion sees at most one new sample per tick, so a span of N_max ticks holds at most
+    N_max samples; ``capacity`` also bounds the ``min_samples`` a window may be stretched to.
+    Each of ``n_windows`` windows keeps its own start, which only moves forward as time passes
+    (amortised O(1)); after its span changes (:meth:`respan`) it is found again by bisection
+    (O(log capacity), once per window).
     """
 
     __slots__ = ("sums", "_stamps", "_start", "_rewind")
@@ -328,90 +330,30 @@ class StampedWindow:
                 v = (s2 - s1 * s1 / n) / (n - 1)
                 out[k] = v if v > 0.0 else 0.0
 
-
-class HeldMean:
-    """Mean over the last N ticks of a signal held between its changes (a sample-and-hold
-    signal on the loop clock), with work only when it changes.
-
-    Each change starts a segment; the running integral up to each segment start is kept in
-    a ring of ``capacity`` segments (at most one change per tick, so a window of up to
-    ``capacity`` ticks is covered).  :meth:`mean` finds the segment holding the window's start
-    by bisection: O(log capacity), and it is asked once per window (P-IV eq. 7).
-    """
-
-    __slots__ = ("n_channels", "capacity", "_start", "_integral", "_value", "_count", "_last")
-
-    def __init__(self, n_channels: int, capacity: int) -> None:
-        self.n_channels = n_channels
-        self.capacity = capacity
-        self._start = [0] * capacity  # tick segment k began
-        self._integral = [[0.0] * capacity for _ in range(n_channels)]  # ∫ before segment k
-        self._value = [[0.0] * capacity for _ in range(n_channels)]
-        self.reset()
-
-    def reset(self) -> None:
-        self._count = 0  # segments since the reset
-        self._last: tuple[float, ...] | None = None
-
-    @property
-    def empty(self) -> bool:
-        return self._count == 0
-
-    def update(self, tick: int, values: Sequence[float]) -> None:
-        """The signal is ``values`` from ``tick`` on (call on change; repeats are ignored)."""
-        values = tuple(values)
-        if values == self._last:
-            return
-        self._last = values
-        cap = self.capacity
-        k = self._count
-        slot = k % cap
-        if k == 0:
-            for integ in self._integral:
-                integ[slot] = 0.0
-        else:
-            prev = (k - 1) % cap
-            dt = tick - self._start[prev]
-            if dt <= 0:  # a second change in the same tick replaces the first
-                for val, x in zip(self._value, values):
-                    val[prev] = x
-                return
-            for integ, val in zip(self._integral, self._value):
-                integ[slot] = integ[prev] + val[prev] * dt
-        self._start[slot] = tick
-        for val, x in zip(self._value, values):
-            val[slot] = x
-        self._count = k + 1
-
-    def mean(self, tick: int, N: int) -> list[float]:
-        """Mean of each channel over the ticks ``tick − N + 1 … tick`` (clipped to the signal's
-        start and to ``capacity`` segments back); a held value counts once per tick held."""
-        k = self._count
-        if k == 0:
-            return [0.0] * self.n_channels
-        cap = self.capacity
-        starts = self._start
-        cur = (k - 1) % cap
-        lo_seg = k - cap if k > cap else 0
-        t_hi = tick + 1
-        t_from = t_hi - N
-        first_start = starts[lo_seg % cap]
-        if t_from < first_start:
-            t_from = first_start
-        span = t_hi - t_from
-        if span <= 0:
-            return [val[cur] for val in self._value]
-        # the last segment that starts at or before t_from
-        a, b = lo_seg, k - 1
-        while a < b:
-            mid = (a + b + 1) // 2
-            if starts[mid % cap] <= t_from:
-                a = mid
-            else:
-                b = mid - 1
-        s = a % cap
-        cs, ss = starts[cur], starts[s]
-        return [
-            ((integ[cur] + val[cur] * (t_hi - cs)) - (integ[s] + val[s] * (t_from - ss))) / span
-            for integ, val in zip(self._integral, self._value)
-        ]
+    def mean_var_into(
+        self,
+        now: int,
+        spans: Sequence[int],
+        groups: Sequence[Sequence[int]],
+        min_samples: int,
+        means: list[float],
+        variances: list[float] | None = None,
+        first_window: int = 0,
+    ) -> None:
+        """Mean (and sample variance, when ``variances`` is given) of every channel over its
+        window, as :meth:`variances_into`; an empty window gives mean 0 and variance 0."""
+        s = self.sums
+        m = s.m
+        for w, chans in enumerate(groups, start=first_window):
+            a = self.start(w, now, spans[w - first_window], min_samples) if m else 0
+            n = m - a
+            for k in chans:
+                if n == 0:
+                    means[k] = 0.0
+                    if variances is not None:
+                        variances[k] = 0.0
+                    continue
+                s1, s2 = s.sums_since(k, a)
+                means[k] = s._centre[k] + s1 / n
+                if variances is not None:
+                    variances[k] = sample_variance(s1, s2, n)
