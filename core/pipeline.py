@@ -162,6 +162,13 @@ class Pipeline:
         self._target = np.zeros(self.n)
         self._last_t_ns: int | None = None
 
+    def continue_from(self, previous: Pipeline) -> None:
+        """This pipeline replaces ``previous`` (a configuration reload): the fused output goes
+        on from where the old one left off, through the transition smoothing, rather than
+        jumping by the change of the extrinsics or the fusion parameters."""
+        if self.fusion is not None and previous.fusion is not None:
+            self.fusion.continue_from(previous.fusion)
+
     # -- commands from outside (applied between ticks) ----------------------------------
     def request_controller(self, controller: str, target: np.ndarray | None = None) -> None:
         """Switch controller.  ``hold`` holds the joints where they are on the next tick."""

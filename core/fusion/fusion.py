@@ -233,7 +233,7 @@ class PoseFusion:
                     reseeds = tr.reseeds
                     if tr.sample_so3(st, poses[i]):
                         tr.value_t = st
-                    if tr.reseeds != reseeds and (tr.joined or tr.index == self._passthrough):
+                    if tr.reseeds != reseeds and tr.jumped and (tr.joined or tr.index == self._passthrough):
                         transition = True  # after a rejection burst the source's value jumps
                 tr.changed = dirty = True  # a new value, or a rejection (the count changed)
             else:
@@ -283,7 +283,10 @@ class PoseFusion:
             out.seq += 1
             if paper:
                 for tr in contributing:
-                    tr.paper_stats(t_ns, spans, self._floors)
+                    # a source's statistics move with its own new samples only (and when it
+                    # joins, or a window length changed), never on a tick it is merely held
+                    if tr.changed or tr.stats_due:
+                        tr.paper_stats(t_ns, spans, self._floors)
             if contributing:
                 self._target = self._weighted(contributing, out)
                 out.state = STATE_FUSED if len(contributing) > 1 else STATE_SINGLE
@@ -464,6 +467,7 @@ class PoseFusion:
                     if tr.active:
                         if self.paper:
                             tr.stats.respan(v)
+                            tr.stats_due = True
                         else:
                             tr.noise.respan(v)
                             tr.pair.respan(v)

@@ -96,8 +96,10 @@ class Track:
         self.pair_ref: Track | None = None
         self.pair_t = -1  # so3: acquisition time of the last difference booked (eq. 7)
         self.var_seq = getattr(self, "var_seq", 0) + 1  # counts changes of ``var``
+        self.stats_due = True  # paper: the window statistics are to be (re)computed
         self.var_seq_out = -1
         self.consecutive = 0
+        self.jumped = False  # so3: the last re-seed jumped beyond the noise (a transition)
         self._h1: tuple[int, list[float], Quat] | None = None  # so3: last accepted sample (t, p, q)
         self._h2: tuple[int, list[float], Quat] | None = None  # … and the one before
         self._omega = (0.0, 0.0, 0.0)  # body-frame rotation increment h2 → h1
@@ -167,6 +169,7 @@ class Track:
                         return False
                     # A persistent change, not an outlier: start the prediction afresh here.
                     self.reseeds += 1
+                    self.jumped = self._jump(p, q)
                     residual = None
                     h1 = None
             self._omega = omega
@@ -242,6 +245,21 @@ class Track:
         self.noise.push(stamp, residual)
         self.update_noise(now_ns, spans)
 
+    def _jump(self, p: Sequence[float], q: Quat) -> bool:
+        """After a rejection burst: is the accepted sample a jump from the held value beyond
+        what the noise explains (χ² of the difference of two noisy samples, 2σ² per channel)?
+        Only then is the re-seed a transition; a burst that followed one unlucky accepted
+        sample (which skews the prediction for the next few) is not."""
+        prm = self.params
+        v = self.gate_var
+        fm, fr = prm.gate_floor_m**2, prm.gate_floor_rad**2
+        cp = self.p
+        r = rotvec_between(self.q, q)
+        d0, d1, d2 = p[0] - cp[0], p[1] - cp[1], p[2] - cp[2]
+        chi_p = (d0 * d0 / (v[0] + fm) + d1 * d1 / (v[1] + fm) + d2 * d2 / (v[2] + fm)) / 2.0
+        chi_q = (r[0] * r[0] / (v[3] + fr) + r[1] * r[1] / (v[4] + fr) + r[2] * r[2] / (v[5] + fr)) / 2.0
+        return not (chi_p <= prm.gate_threshold and chi_q <= prm.gate_threshold)
+
     def _rejected(self, r: Sequence[float]) -> bool:
         prm = self.params
         v = self.gate_var
@@ -282,6 +300,7 @@ class Track:
             if not var[k] > floors[k]:
                 var[k] = floors[k]
         self.var_seq += 1
+        self.stats_due = False
 
     @property
     def noise_ready(self) -> bool:

@@ -169,6 +169,7 @@ class CoreLoop:
             data = json.loads(bytes(blob[0]["data"][: int(blob[0]["length"])]).decode())
             cfg = parse_config(data, "<reload>")
             pipeline = Pipeline(pipeline_params(cfg))
+            pipeline.continue_from(self.pipeline)  # a transition: smoothed, not a jump
         except (ValueError, UnicodeDecodeError):
             # io validated this config before handing it over; if it still does not build,
             # the running one stays (the generation is not acknowledged in core_status).
