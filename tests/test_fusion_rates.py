@@ -169,3 +169,24 @@ def test_a_gate_rejection_burst_is_a_transition():
         if smoothing:
             assert r.smoothing[(r.t_ns > 3.1 * S) & (r.t_ns < 3.4 * S), 0].all()
     assert steps[True] < 0.01 < steps[False], steps
+
+
+def test_the_fusion_rates_sweep_quick_subset_meets_its_criteria(tmp_path):
+    """``sim scenario fusion-rates --quick``: unequal rates (20/200, 50/1000 Hz), a 1:2 noise
+    ratio, ε_calib 2 mm (below the noise), with and without 30 ms latency, both modes."""
+    from gateway.scenarios.fusion_rates import main
+
+    assert main(["--out", str(tmp_path), "--quick", "--duration", "10", "--jobs", "1"]) == 0
+    for name in ("fusion_rates.md", "fusion_rates.csv", "fusion_rates_so3.png", "fusion_rates_paper.png"):
+        assert (tmp_path / name).stat().st_size > 0
+    import csv
+
+    rows = list(csv.DictReader(open(tmp_path / "fusion_rates.csv")))
+    assert len(rows) == 8
+    for r in rows:
+        fb, fo = float(r["fused_vs_better"]), float(r["fused_vs_optimum"])
+        assert float(r["smoothing_share"]) < 0.01, r
+        if r["mode"] == "so3":
+            assert fb <= 0.97 and fo <= 1.03, r
+        else:
+            assert fb <= 1.0, r
