@@ -15,7 +15,9 @@ Samples: every received position PDO is decoded (``drivers.cia406``), timestampe
 receipt (``ctx.clock_ns``) less its age by the frame's bus timestamp (``timestamps: bus``,
 the default: the kernel's receive time on socketcan, the daemon's on socketcand, both wall
 clock of this host; a PDO older than the PDO timeout on arrival -- a backlog in a socket
-buffer -- is counted as late and not used; a timestamp more than 5 s off is taken for
+buffer, or this process waiting for a CPU -- is counted as late, used with its bus time
+while it is the newest sample (the core's freshness test then sees its true age) and
+dropped when a newer sample was used already; a timestamp more than 5 s off is taken for
 another clock and the receipt time is used) and written at once into the joints mailbox -- **one write per
 received PDO**, the whole record: the latest position of every joint, ``valid`` per joint,
 and ``t_ns`` = the receipt time of the *oldest* valid joint in it (so the core's freshness
@@ -463,11 +465,19 @@ class CanopenEncoders(JointSource):
                         # not pass for a fresh sample.
                         age_ns = int((time.time() - timestamp) * 1e9)
                         if -1_000_000_000 < age_ns < MAX_BUS_AGE_NS:
+                            sampled = now - max(age_ns, 0)
                             if age_ns > ch.pdo_timeout_ns:
+                                # Delivered late (this process waited for a CPU, or a socket
+                                # buffer backed up): counted; used with its bus time if it is
+                                # still the newest sample -- the core judges freshness by that
+                                # time, so it is never taken for a fresh one, and the newest
+                                # sample after a stall is not thrown away -- and dropped if
+                                # a newer one was used already (a backlog out of order).
                                 ch.counters["late_frames"] += 1
                                 ch.last_late_ns = now
-                                return
-                            now = max(now - max(age_ns, 0), ch.last_pdo_ns)  # never before the last one
+                                if sampled < ch.last_pdo_ns:
+                                    return
+                            now = max(sampled, ch.last_pdo_ns)  # never before the last one
                         else:  # not this host's wall clock: receipt time it is
                             ch.counters["bad_timestamps"] += 1
                     values = frame.unpack_from(data)

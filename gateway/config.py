@@ -116,6 +116,12 @@ class ProcessesConfig(StrictModel):
     # by its own freshness (sources.slam.timeout_ms), so killing it early buys nothing.
     camera_heartbeat_timeout_ms: float = Field(default=3000.0, gt=0)
     camera_process: bool = True
+    # The io process carries the encoder samples to the core and the commands to the valves:
+    # on a loaded machine an ordinary process waits tens of milliseconds for a CPU, which
+    # the core took for a dead encoder bus (spurious HALTs).  It asks for SCHED_FIFO at this
+    # priority, below the core's (null: do not ask; without the privilege it runs on as is
+    # and says so once).
+    io_sched_fifo_priority: int | None = Field(default=50, ge=1, le=99)
 
 
 PUBLISHED_KEYS = ("joints", "tcp/kinematic", "tcp/slam", "tcp/marker", "tcp/fused", "fusion", "health", "target")
@@ -279,6 +285,9 @@ class SimConfig(StrictModel):
     """The embedded simulation: the plant and its devices, started by ``run``."""
 
     embedded: bool = True
+    # The simulated devices stand for hardware, which the host's load does not delay: the
+    # sim process asks for SCHED_FIFO at this priority (below io's; null: do not ask).
+    sched_fifo_priority: int | None = Field(default=40, ge=1, le=99)
     shm_name: str = Field(default="hdlr-sim", pattern=r"^[A-Za-z0-9_.-]{1,64}$")
     rate_hz: float = Field(default=500.0, gt=0, le=2000)
     truth_rate_hz: float = Field(default=50.0, gt=0, le=1000)

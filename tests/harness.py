@@ -203,8 +203,11 @@ class GatewayProcess:
         log_dir = log_dir or config.parent
         self.log_path = log_dir / f"{config.stem}.log"
         self._log = open(self.log_path, "wb")
+        # The instance locks (one gateway per key root) of a test live beside its config:
+        # tests of other runs that share the key root "hdlr/test/..." do not see each other.
+        lock_env = {"HDLR_GATEWAY_LOCK_DIR": str(config.parent / "locks")}
         self.proc = subprocess.Popen(
-            args, stdout=self._log, stderr=subprocess.STDOUT, cwd=REPO, env={**os.environ, **(env or {})}
+            args, stdout=self._log, stderr=subprocess.STDOUT, cwd=REPO, env={**os.environ, **lock_env, **(env or {})}
         )
 
     @property

@@ -458,7 +458,8 @@ def test_literal_frames_on_a_python_can_virtual_bus_decode_to_joint_values():
         assert "tilt#3 EMCY 0x8110" in runner.driver.health().detail
         net.send_message(0x83, bytes(8))  # error reset
         assert wait_for(lambda: st()["emcy_active"] == 0, 1.0) is not None
-        # bus timestamps: a PDO that waited in a buffer longer than the PDO timeout is not used;
+        # bus timestamps: a PDO that waited in a buffer longer than the PDO timeout, older than
+        # the sample already used, is not used (a late one that is the newest is, dated back);
         # one stamped by another clock (more than 5 s off) is taken at its receipt time
         raw_bus = can.Bus(interface="virtual", channel="hdlr-test-vbus", preserve_timestamps=True)
         try:
@@ -494,6 +495,20 @@ def test_literal_frames_on_a_python_can_virtual_bus_decode_to_joint_values():
             assert wait_for(lambda: st()["counters"]["late_frames"] == 1, 1.0) is not None, st()
             assert runner.record()["positions"][0] == pytest.approx(-math.pi)
             assert "tilt#3 late frames" in runner.driver.health().detail
+            t_before = int(runner.record()["t_ns"])
+            time.sleep(0.2)
+            raw_bus.send(
+                can.Message(
+                    arbitration_id=0x183,
+                    is_extended_id=False,
+                    data=bytes.fromhex("002000010000"),
+                    timestamp=time.time() - 0.1,
+                )
+            )  # 100 ms late (a stalled receiver) but newer than the last sample: used, at its bus time
+            assert wait_for(lambda: st()["counters"]["late_frames"] == 2, 1.0) is not None, st()
+            assert wait_for(lambda: runner.record()["positions"][0] == pytest.approx(2 * math.pi), 1.0) is not None
+            age_ns = time.monotonic_ns() - int(runner.record()["t_ns"])
+            assert int(runner.record()["t_ns"]) > t_before and age_ns >= 100_000_000
         finally:
             raw_bus.shutdown()
     finally:

@@ -19,6 +19,9 @@ from gateway.config import ZenohConfig
 log = logging.getLogger("hdlr.zenoh")
 
 
+SHM_KEY = "transport/shared_memory"
+
+
 def zenoh_config(z: ZenohConfig) -> zenoh.Config:
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(z.mode))
@@ -27,6 +30,11 @@ def zenoh_config(z: ZenohConfig) -> zenoh.Config:
         conf.insert_json5("listen/endpoints", json.dumps(z.listen))
     if z.connect:
         conf.insert_json5("connect/endpoints", json.dumps(z.connect))
+    if not any(k == SHM_KEY or k.startswith(SHM_KEY + "/") for k in z.settings):
+        # Zenoh's shared-memory transport leaves a "<n>.zenoh" file in /dev/shm for every
+        # session that ends abnormally; the gateway's messages are small, so it stays off
+        # unless a site turns it on in zenoh.settings.
+        conf.insert_json5(SHM_KEY + "/enabled", "false")
     for path, value in z.settings.items():
         try:
             conf.insert_json5(path, json.dumps(value))

@@ -21,7 +21,14 @@ def cmd_run(args: argparse.Namespace) -> int:
         file=sys.stderr,
         flush=True,
     )
-    gw.start()
+    from gateway.runtime.lifeline import AlreadyRunning
+    from gateway.runtime.supervisor import EXIT_START_FAILED
+
+    try:
+        gw.start()
+    except AlreadyRunning as exc:
+        print(f"hdlr-gateway: {exc}", file=sys.stderr, flush=True)
+        return EXIT_START_FAILED
     return gw.run(args.duration)  # events were logged as they happened
 
 

@@ -22,6 +22,16 @@ def cmd_sim(args: argparse.Namespace) -> int:
     if cfg.sim is None:
         print(f"{path}: has no sim: section; nothing to simulate", file=sys.stderr)
         return 2
+    from gateway.runtime.lifeline import AlreadyRunning, InstanceLock
+
+    try:
+        # the same lock as an embedded simulation's: one simulator per segment name
+        lock = InstanceLock(f"shm-{cfg.sim.shm_name}", f"simulator segment {cfg.sim.shm_name}").acquire(
+            [cfg.sim.shm_name]
+        )
+    except AlreadyRunning as exc:
+        print(f"hdlr-gateway sim: {exc}", file=sys.stderr)
+        return 4
     simulation = Simulation(cfg)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: setattr(simulation, "stop_requested", True))
@@ -36,6 +46,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
         simulation.run(args.duration)
     finally:
         simulation.close()
+        lock.release()
     return 0
 
 

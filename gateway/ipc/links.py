@@ -19,14 +19,9 @@ class SlotWriter:
 
     def write(self, t_ns: int, valid: Any, **fields: Any) -> None:
         """``valid``: a bool, or one per element for per-joint records."""
-        rec = self.slot.begin()
-        try:
-            rec["t_ns"] = t_ns
-            rec["valid"] = valid
-            for key, value in fields.items():
-                rec[key] = value
-        finally:
-            self.slot.commit()
+        # Slot.write assembles the record privately and publishes it only if every field
+        # was assigned: a failed assignment raises and publishes nothing.
+        self.slot.write(t_ns=t_ns, valid=valid, **fields)
 
 
 class SlotReader:
@@ -128,20 +123,18 @@ class TargetWriter:
     def __call__(self, msg: dict[str, Any], count: int) -> None:
         oois = list(msg.get("ooi", []))[:MAX_OOI_MARKERS]
         offset = msg.get("offset") or {}
-        rec = self.slot.begin()
-        try:
-            rec["t_ns"] = int(msg["t_ns"])
-            rec["valid"] = bool(msg.get("valid", False))
-            rec["count"] = count
-            self._marker(rec["tool"], msg.get("tool"))
-            rec["n_ooi"] = len(oois)
-            for i in range(MAX_OOI_MARKERS):
-                self._marker(rec["ooi"][i], oois[i] if i < len(oois) else None)
-            known = offset.get("position") is not None
-            rec["offset"] = offset["position"] if known else (0.0, 0.0, 0.0)
-            rec["distance_m"] = float(offset["distance_m"]) if known else float("nan")
-        finally:
-            self.slot.commit()
+        rec = self.slot.stage()  # published only once every field is filled in
+        rec["t_ns"] = int(msg["t_ns"])
+        rec["valid"] = bool(msg.get("valid", False))
+        rec["count"] = count
+        self._marker(rec["tool"], msg.get("tool"))
+        rec["n_ooi"] = len(oois)
+        for i in range(MAX_OOI_MARKERS):
+            self._marker(rec["ooi"][i], oois[i] if i < len(oois) else None)
+        known = offset.get("position") is not None
+        rec["offset"] = offset["position"] if known else (0.0, 0.0, 0.0)
+        rec["distance_m"] = float(offset["distance_m"]) if known else float("nan")
+        self.slot.publish()
 
 
 class KinematicCameraPrediction:

@@ -110,6 +110,8 @@ class Slot:
         self._rec = np.ndarray((1,), entry.dtype, buf, base + _aligned(SEQ.itemsize))
         self.record = self._rec[0]  # the writer fills fields here between begin/commit
         self._scratch = np.zeros(1, entry.dtype)
+        self._staged = np.zeros(1, entry.dtype)  # write()/write_record() assemble a record here
+        self._staged_bytes = memoryview(self._staged.view(np.uint8).reshape(-1))
         start = base + _aligned(SEQ.itemsize)
         self._shared_bytes = buf[start : start + entry.dtype.itemsize]
         self._scratch_bytes = memoryview(self._scratch.view(np.uint8).reshape(-1))
@@ -151,19 +153,39 @@ class Slot:
         self._seq[0] += 1  # even again: the record is whole
 
     def write(self, **fields: Any) -> None:
-        rec = self.begin()
-        try:
-            for key, value in fields.items():
-                rec[key] = value
-        finally:
-            self.commit()
+        """Publish the current record with ``fields`` changed, or nothing at all.
+
+        The record is assembled in a private copy first: a field that cannot be assigned
+        (a wrong shape, a value out of range) raises before the shared record is touched,
+        so a reader never sees a fresh timestamp over stale fields.  Publishing is one
+        byte copy between the odd and the even sequence, which cannot fail half-way.
+        """
+        rec = self.stage()
+        for key, value in fields.items():
+            rec[key] = value
+        self.publish()
+
+    def stage(self) -> np.void:
+        """A private copy of the current record to fill in; ``publish()`` makes it the record.
+
+        Unlike ``begin``/``commit`` nothing is visible until ``publish``: an exception while
+        filling it publishes nothing (and leaves no odd sequence behind).
+        """
+        self._staged[0] = self._rec[0]  # the single writer: reading its own record needs no lock
+        return self._staged[0]
+
+    def publish(self) -> None:
+        self._publish_staged()
 
     def write_record(self, record: np.ndarray) -> None:
+        """Publish ``record`` whole (checked by assigning it to a private copy first)."""
+        self._staged[0] = record
+        self._publish_staged()
+
+    def _publish_staged(self) -> None:
         self._enter_write()
-        try:
-            self._rec[0] = record
-        finally:
-            self._seq[0] += 1  # as in write(): a failed assignment must not leave it odd
+        self._shared_bytes[:] = self._staged_bytes
+        self._seq[0] += 1
 
     # -- reader side --------------------------------------------------------------
     @property

@@ -23,6 +23,10 @@ from gateway.runtime.driver_host import DriverHost, make_driver
 
 def camera_main(config_json: str, segment_name: str) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    from gateway.runtime.lifeline import ParentWatch, die_with_parent
+
+    die_with_parent(signal.SIGTERM)
+    parent = ParentWatch()
     cfg = parse_config(json.loads(config_json), "<camera>")
     logging.basicConfig(level=cfg.log_level, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
     segment = SharedSegment(layout_for(cfg), segment_name)
@@ -51,7 +55,7 @@ def camera_main(config_json: str, segment_name: str) -> None:
                 valves_safe=True,
             )
             host.write_health(now)
-            if supervisor.read()[0]["shutdown"]:
+            if supervisor.read()[0]["shutdown"] or parent.orphaned():
                 stop.set()
             await asyncio.sleep(0.01)
 

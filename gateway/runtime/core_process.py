@@ -89,6 +89,9 @@ class CoreLoop:
         self.heartbeat_timeout_ns = int(cfg.processes.heartbeat_timeout_ms * 1e6)
         self.rt_report = None
         self.rejected_generation = 0
+        from gateway.runtime.lifeline import ParentWatch
+
+        self.parent = ParentWatch()
 
     def _bind_inputs(self) -> None:
         """Pipeline inputs whose arrays are views on the local records: no copies per tick."""
@@ -139,7 +142,7 @@ class CoreLoop:
         self.supervisor_slot.read_local(self.supervisor)
         sup = self.supervisor
         self.inputs.external_halt = bool(sup["halt_mask"][0])
-        if sup["shutdown"][0]:
+        if sup["shutdown"][0] or self.parent.orphaned():
             self.stop_requested = True
         self.io_status_slot.read_local(self.io_status)
         hb = int(self.io_status["heartbeat"][0])
@@ -305,6 +308,11 @@ class CoreLoop:
 def core_main(config_json: str, segment_name: str) -> None:
     """Entry point of the spawned core process."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the supervisor orchestrates shutdown
+    from gateway.runtime.lifeline import die_with_parent
+
+    # SIGTERM: the loop writes its zero command and returns (the handler is set below;
+    # until then the default action ends the process, which zeroes nothing but commands nothing)
+    die_with_parent(signal.SIGTERM)
     cfg = parse_config(json.loads(config_json), "<core>")
     segment = SharedSegment(layout_for(cfg), segment_name)
     loop = CoreLoop(cfg, segment)

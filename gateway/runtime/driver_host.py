@@ -23,6 +23,7 @@ from gateway.ipc.mailbox import SharedSegment, Slot
 from gateway.ipc.records import MAX_COUNTERS, MAX_DRIVERS_PER_PROCESS
 
 log = logging.getLogger("hdlr.drivers")
+STARTUP_PATIENCE_S = 30.0  # a driver not up this long after start is an ERROR, not a start-up race
 
 # Which mailbox each configured driver writes (sources) or reads (sinks).
 MAILBOX_OF = {"encoders": "joints", "slam": "slam", "marker": "marker", "valves": "command"}
@@ -73,6 +74,9 @@ class DriverHost:
         self.started: set[str] = set()
         self._retry_at: dict[str, float] = {}
         self._backoff = {name: Backoff(min_s=1.0, max_s=10.0) for name in drivers}
+        self._failures: dict[str, int] = {}
+        self._error_said: set[str] = set()
+        self._created = time.monotonic()
 
     async def start_all(self) -> None:
         await asyncio.gather(*(self._start(name) for name in self.drivers))
@@ -83,6 +87,8 @@ class DriverHost:
             await drv.start()
             self.started.add(name)
             self._backoff[name].succeeded()
+            if self._failures.pop(name, 0):
+                log.info("driver %s started", name)
         except Exception as exc:  # a driver that cannot start is a health state, not a crash
             # The contract: a failed start leaves nothing running; stop() releases whatever
             # it did leave all the same, before the retry opens the device again.
@@ -91,7 +97,20 @@ class DriverHost:
             self._retry_at[name] = time.monotonic() + delay
             drv.set_health(HealthState.FAULT, f"start failed: {type(exc).__name__}: {exc}; retry in {delay:.1f} s")
             drv._health.errors += 1
-            log.error("driver %s failed to start: %s", name, exc)
+            # Levels mean what they say: a device that is not up yet at start-up (the
+            # simulator still starting, a camera warming up) is retried, and said at INFO;
+            # one still failing after its first retries is a WARNING; only a driver down
+            # for STARTUP_PATIENCE_S is an ERROR, said once.
+            failures = self._failures[name] = self._failures.get(name, 0) + 1
+            waited = time.monotonic() - self._created
+            if failures == 1 and waited < STARTUP_PATIENCE_S:
+                level = logging.INFO
+            elif waited < STARTUP_PATIENCE_S or name in self._error_said:
+                level = logging.WARNING
+            else:
+                level = logging.ERROR
+                self._error_said.add(name)
+            log.log(level, "driver %s failed to start (attempt %d, retry in %.1f s): %s", name, failures, delay, exc)
 
     async def retry_failed(self) -> None:
         now = time.monotonic()
@@ -110,7 +129,7 @@ class DriverHost:
         return all(self.drivers[n].health().state in (HealthState.OK, HealthState.DEGRADED) for n in self.drivers)
 
     def write_health(self, now_ns: int) -> None:
-        rec = self.health_slot.begin()
+        rec = self.health_slot.stage()
         rec["t_ns"] = now_ns
         rec["count"] = len(self.drivers)
         for i, (name, drv) in enumerate(self.drivers.items()):
@@ -126,7 +145,7 @@ class DriverHost:
             for k, (key, value) in enumerate(counters):
                 d["counters"][k]["name"] = str(key).encode()[:24]
                 d["counters"][k]["value"] = int(value)
-        self.health_slot.commit()
+        self.health_slot.publish()
 
     @staticmethod
     def _safe_health(drv: Driver) -> Health:

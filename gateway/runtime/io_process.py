@@ -48,6 +48,7 @@ from gateway.ipc.links import SimLink
 from gateway.ipc.mailbox import SharedSegment
 from gateway.ipc.records import CONFIG_BLOB_BYTES, CONTROLLERS, PROCESS_NAMES, layout_for
 from gateway.runtime.driver_host import DriverHost, make_driver, read_health_table
+from gateway.runtime.lifeline import ParentWatch, die_with_parent
 from gateway.wiring import pipeline_params, restart_only_changes
 
 log = logging.getLogger("hdlr.io")
@@ -96,6 +97,7 @@ class IoService:
         self.stats_pos = 0
         self.last_rec: np.ndarray | None = None
         self.stop_event = asyncio.Event()
+        self.parent = ParentWatch()
         self.config_generation = 0
         self.request_counter = 0
         self._validator = Pipeline(pipeline_params(cfg))
@@ -242,11 +244,11 @@ class IoService:
             raise CommandError(f"config too large to hand to the core ({len(blob)} bytes > {CONFIG_BLOB_BYTES})")
         validator = Pipeline(pipeline_params(new))
         self.config_generation += 1
-        rec = self.config_slot.begin()
+        rec = self.config_slot.stage()
         rec["generation"] = self.config_generation
         rec["length"] = len(blob)
         rec["data"][: len(blob)] = np.frombuffer(blob, np.uint8)
-        self.config_slot.commit()
+        self.config_slot.publish()
         self.cfg = new
         self.gates = self._make_gates(new)
         self._validator = validator
@@ -262,12 +264,12 @@ class IoService:
         if controller != "idle" and mode == "HALT":
             raise CommandError(f"refused: the gateway is in HALT ({', '.join(self.health()['halt_reasons'])})")
         self.request_counter += 1
-        rec = self.request_slot.begin()
+        rec = self.request_slot.stage()
         rec["request"] = self.request_counter
         rec["controller"] = CONTROLLERS.index(controller)
         if target is not None:
             rec["target"] = target
-        self.request_slot.commit()
+        self.request_slot.publish()
         return {"controller": controller, "request": self.request_counter}
 
     def cmd_goto(self, args: GotoPayload) -> dict[str, Any]:
@@ -297,7 +299,7 @@ class IoService:
                 sup = self.supervisor_slot.read()[0]
                 if sup["core_dead"] and not self.valves.outputs_safe:
                     await self._valves_safe()
-                if sup["shutdown"]:
+                if sup["shutdown"] or self.parent.orphaned():
                     break
                 self.heartbeat += 1
                 ready = ready or self.host.all_up()
@@ -351,10 +353,19 @@ class IoService:
 
 def io_main(config_json: str, config_path: str | None, segment_name: str) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # the supervisor gone (SIGKILL): SIGTERM, and io puts the valves in their safe state and exits
+    die_with_parent(signal.SIGTERM)
     cfg = parse_config(json.loads(config_json), config_path or "<io>")
     logging.basicConfig(level=cfg.log_level, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
     # canopen narrates every PDO mapping and NMT command at INFO; the driver says what matters
     logging.getLogger("canopen").setLevel(max(logging.getLevelName(cfg.log_level), logging.WARNING))
+    from gateway.runtime.realtime import apply_realtime
+
+    if cfg.processes.io_sched_fifo_priority is not None:
+        # Before Zenoh and python-can start their threads: they inherit the policy.
+        report = apply_realtime(cfg.processes.io_sched_fifo_priority, lock_memory=False)
+        for msg in report.messages:
+            log.warning("io process: %s", msg)
     service = IoService(cfg, config_path, segment_name)
 
     async def main() -> None:

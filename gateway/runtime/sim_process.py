@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import json
 import logging
+import multiprocessing as mp
 import os
 import signal
+import sys
 import threading
 import time
 from typing import Any
@@ -230,10 +232,10 @@ class Simulation:
     def set_faults(self, **flags: bool) -> dict[str, bool]:
         with self._fault_lock:
             current = self.faults.read()[0]
-            rec = self.faults.begin()
+            rec = self.faults.stage()
             for name in SIM_FAULT_FLAGS:
                 rec[name] = flags.get(name, bool(current[name]))
-            self.faults.commit()
+            self.faults.publish()
             return {name: bool(rec[name]) for name in SIM_FAULT_FLAGS}
 
     # -- stepping -----------------------------------------------------------------------
@@ -245,7 +247,7 @@ class Simulation:
         self.steps += 1
         T_tcp = self.plant.T_base_tcp()
         T_cam, T_rb, T_tool = self.plant.T_base_cam(), self.plant.T_base_rb(), self.plant.T_base_tool()
-        rec = self.truth.begin()
+        rec = self.truth.stage()
         rec["t_ns"] = now_ns
         rec["t_sim_s"] = self.plant.t_s
         rec["q_link"] = self.plant.q_link
@@ -257,7 +259,7 @@ class Simulation:
         _pose_fields(rec["camera_in_vo"], self.T_vo_base @ T_cam)
         _pose_fields(rec["rb_in_mocap"], self.T_mocap_base @ T_rb)
         rec["valves_enabled"] = enabled
-        self.truth.commit()
+        self.truth.publish()
         self.status.write(heartbeat=self.steps, t_ns=now_ns, pid=os.getpid(), ready=True)
 
     def publish_truth(self, now_ns: int) -> None:
@@ -287,8 +289,13 @@ class Simulation:
         self.start_devices()
         start = time.monotonic_ns()
         deadline = start
+        from gateway.runtime.lifeline import ParentWatch
+
+        parent = ParentWatch() if mp.parent_process() is not None else None
         while not self.stop_requested:
             now = time.monotonic_ns()
+            if parent is not None and self.steps % 256 == 0 and parent.orphaned():
+                break  # the supervisor is gone and the kernel's death signal did not come
             if duration_s is not None and now - start >= duration_s * 1e9:
                 break
             self.step(period_ns * 1e-9, now)
@@ -331,7 +338,15 @@ def sim_zenoh_config(cfg: GatewayConfig) -> ZenohConfig:
 
 def sim_main(config_json: str, duration_s: float | None = None, with_zenoh: bool = True) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    from gateway.runtime.lifeline import die_with_parent
+
+    die_with_parent(signal.SIGTERM)  # a child of the supervisor goes with it (no-op standalone)
     cfg = parse_config(json.loads(config_json), "<sim>")
+    if cfg.sim is not None and cfg.sim.sched_fifo_priority is not None:
+        from gateway.runtime.realtime import apply_realtime
+
+        for msg in apply_realtime(cfg.sim.sched_fifo_priority, lock_memory=False).messages:
+            print(f"hdlr-gateway sim: {msg}", file=sys.stderr, flush=True)
     simulation = Simulation(cfg)
     signal.signal(signal.SIGTERM, lambda *_: setattr(simulation, "stop_requested", True))
     try:

@@ -30,6 +30,7 @@ from gateway.ipc.records import MODES, PROCESS_NAMES, layout_for
 from gateway.runtime.camera_process import camera_main
 from gateway.runtime.core_process import core_main
 from gateway.runtime.io_process import io_main
+from gateway.runtime.lifeline import InstanceLock
 from gateway.runtime.sim_process import sim_main
 from gateway.runtime.systemd_notify import SystemdNotifier, WatchdogFeeder
 
@@ -40,6 +41,14 @@ EXIT_CORE_DIED = 3
 EXIT_START_FAILED = 4
 SPAWN = mp.get_context("spawn")  # fork after zenoh.open hangs (docs/architecture.md)
 STARTUP_GRACE_S = 15.0  # first heartbeat of a freshly spawned child (imports take seconds)
+# What a child's death means (docs/architecture.md "What a process's death means"): the io
+# process writes the valves and the simulator is the machine, so while either is down the
+# core HALTs; the core's death stops the gateway (valves zeroed by io, exit 3); the camera
+# is one visual source, and its loss is a source loss (its slot goes stale: MARKER_ONLY),
+# never a HALT of its own.
+HALTING_PROCESSES = frozenset(
+    {"io", "sim", "core"}
+)  # first heartbeat of a freshly spawned child (imports take seconds)
 
 
 @dataclass
@@ -80,13 +89,34 @@ class Gateway:
         self.ready_sent = False
         self._last_status = 0.0
         self._halt_children: set[str] = set()
+        self.locks: list[InstanceLock] = []
 
     # -- start --------------------------------------------------------------------------
     def start(self) -> None:
         cfg = self.cfg
         config_json = json.dumps(cfg.model_dump(mode="json"))
+        # One gateway per key root and simulator segment: a second one refuses before it
+        # touches a device (AlreadyRunning); a holder that died left its segments named in
+        # the lock file, and they are reclaimed here.
+        self.locks = [InstanceLock(f"root-{cfg.key_root}", f"key root {cfg.key_root}").acquire()]
+        embedded = cfg.sim is not None and cfg.sim.embedded
+        if embedded:
+            assert cfg.sim is not None
+            try:
+                self.locks.append(
+                    InstanceLock(f"shm-{cfg.sim.shm_name}", f"simulator segment {cfg.sim.shm_name}").acquire(
+                        [cfg.sim.shm_name]
+                    )
+                )
+            except Exception:
+                self._release_locks()
+                raise
+            # a simulator killed with its supervisor (SIGKILL of the whole group) leaves it
+            if unlink_segment(cfg.sim.shm_name):
+                self._event(f"removed stale simulator segment {cfg.sim.shm_name}", logging.INFO)
         self.segment = SharedSegment(layout_for(cfg), create=True)
         name = self.segment.name
+        self.locks[0].record([name])
         core_cpus = set(cfg.loop.cpu_affinity or ())
         if core_cpus and set(os.sched_getaffinity(0)) - core_cpus:
             # The supervisor, and the Zenoh/resource-tracker helpers it starts, stay off them too.
@@ -137,7 +167,7 @@ class Gateway:
         self.segment.slot("supervisor").write(
             t_ns=time.monotonic_ns(),
             shutdown=shutdown,
-            halt_mask=1 if self._halt_children else 0,
+            halt_mask=1 if self._halt_children & HALTING_PROCESSES else 0,
             core_dead=core_dead,
             restarts=restarts,
             alive=alive,
@@ -239,9 +269,9 @@ class Gateway:
         self.exit_code = EXIT_CORE_DIED
         self.stop_requested = True
 
-    def _event(self, text: str) -> None:
+    def _event(self, text: str, level: int = logging.WARNING) -> None:
         self.events.append(Event(time.monotonic(), text))
-        log.warning(text)
+        log.log(level, text)
 
     # -- systemd ------------------------------------------------------------------------
     def all_ready(self) -> bool:
@@ -265,7 +295,7 @@ class Gateway:
         if not self.ready_sent and self.all_ready():
             self.ready_sent = True
             self.notifier.ready(self.status_text())
-            self._event("all drivers up: READY")
+            self._event("all drivers up: READY", logging.INFO)
         if self.feeder is not None:
             self.feeder.poll(now)
         if self.notifier.enabled and now - self._last_status >= 1.0:
@@ -311,4 +341,10 @@ class Gateway:
         self.segment.close()
         self.segment.unlink()
         self.segment = None
+        self._release_locks()
         self.notifier.close()
+
+    def _release_locks(self) -> None:
+        for lock in self.locks:
+            lock.release()
+        self.locks = []
