@@ -55,6 +55,11 @@ class SourceParams:
     max_quality: float | None = None  # e.g. the marker's mean error [m]; None = not checked
     epsilon_calib: float = 0.01  # largest residual of its extrinsic calibration [m] (P-IV §3.4)
     prefilter: Prefilter | None = None  # geometric moving average before fusion (P-IV eq. 12)
+    # Hysteresis: a source that drops out for a holdable reason (stale, invalid, quality)
+    # stands in for at most hold_ns with its last pose carried by the kinematic motion
+    # since; a source that was lost must be available for recover_ns before it counts again.
+    hold_ns: int = 0
+    recover_ns: int = 0
 
 
 @dataclass(frozen=True)
@@ -107,6 +112,21 @@ class SourceEstimate:
     available: bool = False
     t_ns: int = 0
     why: str = "no sample yet"
+    held: bool = False  # available as a stand-in: the last pose carried by the encoders
+
+
+class _Hold:
+    """Per-source hysteresis state (Pipeline.step)."""
+
+    __slots__ = ("last_good_ns", "offset", "have_offset", "lost", "ok_since_ns", "offset_t_ns")
+
+    def __init__(self) -> None:
+        self.last_good_ns = 0  # tick of the last truly available sample
+        self.offset = np.eye(4)  # T_tcpkin_tcpsrc at that sample: the source's pose relative to kinematics
+        self.have_offset = False
+        self.offset_t_ns = -1  # the sample time the offset was taken at
+        self.lost = True  # lost (never seen, or beyond its hold): needs recover_ns to count again
+        self.ok_since_ns = -1
 
 
 @dataclass
@@ -139,6 +159,8 @@ class Pipeline:
         self._T_sensor_tcp = {s.name: transform_inverse(s.T_tcp_sensor) for s in params.sources}
         self._T_world_sensor = np.eye(4)
         self._tmp = np.eye(4)
+        self._K_inv = np.eye(4)
+        self._hold = {s.name: _Hold() for s in params.sources}
         self.outputs = PipelineOutputs(valves=np.zeros(self.n))
         self.outputs.sources = {s.name: SourceEstimate() for s in params.sources}
         by_name = {s.name: s for s in params.sources}
@@ -206,14 +228,18 @@ class Pipeline:
             sample = inputs.sources[s.name]
             est.t_ns = sample.t_ns
             est.available = False
+            est.held = False
             if not sample.valid:
                 est.why = "sensor reports invalid"
+                self._drop_out(s, est, kin, t_ns)
                 continue
             if not (0 <= t_ns - sample.t_ns <= s.timeout_ns):
                 est.why = "stale"
+                self._drop_out(s, est, kin, t_ns)
                 continue
             if s.max_quality is not None and not (sample.quality <= s.max_quality):
                 est.why = f"quality {sample.quality:.4g} above {s.max_quality:.4g}"
+                self._drop_out(s, est, kin, t_ns)
                 continue
             # Plain floats: this runs every tick, and per-element numpy access costs more.
             px, py, pz = sample.position.tolist()
@@ -244,8 +270,9 @@ class Pipeline:
                 dist = math.sqrt(dx * dx + dy * dy + dz * dz)
                 if dist > s.max_deviation_m:
                     est.why = f"implausible: {dist:.3f} m from the kinematic TCP"
+                    self._lose(s.name)  # a disagreement is never bridged
                     continue
-            est.available, est.why = True, ""
+            self._available(s, est, kin, sample.t_ns, t_ns)
 
         # Fusion (P-IV) and mode (docs/methods.md §2): FUSED with two or more sources taking part,
         # the single-source mode with one (or, while none takes part yet, the best available),
@@ -256,7 +283,8 @@ class Pipeline:
             avail, ts = self._f_available, self._f_t_ns
             for k, est in enumerate(self._f_est):
                 avail[k] = est.available
-                ts[k] = est.t_ns
+                # a held stand-in moves with the encoders: a new value every tick
+                ts[k] = t_ns if est.held else est.t_ns
             fo = self.fusion.step(t_ns, avail, ts, self._f_T)
             fused.available = fo.valid
             fused.t_ns = fo.t_ns
@@ -280,6 +308,48 @@ class Pipeline:
 
         self._control(out, q)
         return out
+
+    # -- hysteresis (docs/methods.md §2) -----------------------------------------------
+    def _lose(self, name: str) -> None:
+        h = self._hold[name]
+        h.lost, h.ok_since_ns = True, -1
+
+    def _available(
+        self, s: SourceParams, est: SourceEstimate, kin: SourceEstimate, sample_t_ns: int, t_ns: int
+    ) -> None:
+        """The source passed every check this tick; after a loss it counts once it has for recover_ns."""
+        h = self._hold[s.name]
+        if h.lost and s.recover_ns > 0:
+            if h.ok_since_ns < 0:
+                h.ok_since_ns = t_ns
+            waited = t_ns - h.ok_since_ns
+            if waited < s.recover_ns:
+                est.why = f"recovering: available for {waited / 1e6:.0f} of {s.recover_ns / 1e6:.0f} ms"
+                return
+        h.lost, h.ok_since_ns = False, -1
+        h.last_good_ns = t_ns
+        if kin.available and sample_t_ns != h.offset_t_ns:
+            # the source's pose relative to the kinematic TCP: what a stand-in carries along
+            _inverse_into(kin.T_base_tcp, self._K_inv)
+            np.matmul(self._K_inv, est.T_base_tcp, out=h.offset)
+            h.have_offset, h.offset_t_ns = True, sample_t_ns
+        elif not kin.available:
+            h.have_offset = False
+        est.available, est.why = True, ""
+
+    def _drop_out(self, s: SourceParams, est: SourceEstimate, kin: SourceEstimate, t_ns: int) -> None:
+        """A holdable dropout: within hold_ns of the last good tick the source stands in
+        with its last pose moved by the kinematic TCP's motion since; after that it is lost."""
+        h = self._hold[s.name]
+        h.ok_since_ns = -1
+        if h.lost:
+            return
+        if s.hold_ns > 0 and kin.available and h.have_offset and 0 <= t_ns - h.last_good_ns <= s.hold_ns:
+            np.matmul(kin.T_base_tcp, h.offset, out=est.T_base_tcp)
+            est.why = f"held ({est.why}) for {(t_ns - h.last_good_ns) / 1e6:.0f} of {s.hold_ns / 1e6:.0f} ms"
+            est.available = est.held = True
+            return
+        h.lost = True
 
     def _control(self, out: PipelineOutputs, q: np.ndarray) -> None:
         valves = out.valves
@@ -308,6 +378,15 @@ class Pipeline:
     @property
     def controller_target(self) -> np.ndarray:
         return self._target.copy()
+
+
+def _inverse_into(T: np.ndarray, out: np.ndarray) -> None:
+    """The inverse of a rigid transform, written into ``out`` (no allocation of a 4x4)."""
+    R = T[:3, :3]
+    out[:3, :3] = R.T
+    out[:3, 3] = -(R.T @ T[:3, 3])
+    out[3, :3] = 0.0
+    out[3, 3] = 1.0
 
 
 def pose_of(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -211,6 +211,12 @@ class SourceConfig(StrictModel):
     timeout_ms: float = Field(default=100.0, gt=0)
     max_deviation_m: float = Field(default=0.5, gt=0)
     max_quality: float | None = Field(default=None, gt=0)
+    # Hysteresis against a flickering source (docs/methods.md §2): a source that drops out
+    # (stale, invalid, quality) stays in for at most hold_ms, its last pose carried along
+    # by the encoders' motion since; one that was lost must then be available for
+    # recover_ms without a break before it counts again.  0 turns either off.
+    hold_ms: float = Field(default=250.0, ge=0, le=2000)
+    recover_ms: float = Field(default=200.0, ge=0, le=10000)
     extrinsics: ExtrinsicsConfig = ExtrinsicsConfig()
 
 

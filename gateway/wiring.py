@@ -29,6 +29,8 @@ def pipeline_params(cfg: GatewayConfig) -> PipelineParams:
                 max_quality=src.max_quality,
                 epsilon_calib=src.extrinsics.epsilon_calib,
                 prefilter=prefilter(cfg.pipeline.fusion, name),
+                hold_ns=int(src.hold_ms * 1e6),
+                recover_ns=int(src.recover_ms * 1e6),
             )
         )
     preferred = (cfg.pipeline.preferred_source,) + tuple(
