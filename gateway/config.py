@@ -324,6 +324,17 @@ class CalibrationConfig(StrictModel):
     method: Literal["robust", "hmm", "cpd", "lsq", "icp"] = "robust"  # stop's default method
 
 
+class CommandsConfig(StrictModel):
+    """Limits on the ``cmd/`` queryables (restart-only: a reload cannot widen them)."""
+
+    # cmd/config/reload reads only from the running config's own directory and these
+    # (symbolic links resolved first), regular files only, at most max_config_bytes.
+    reload_dirs: list[str] = []
+    max_config_bytes: int = Field(default=256 * 1024, ge=1024, le=16 * 1024 * 1024)
+    rate_per_s: FiniteFloat = Field(default=20.0, gt=0, le=1000)  # per command (abort: unlimited)
+    burst: int = Field(default=20, ge=1, le=1000)
+
+
 class GatewayConfig(StrictModel):
     machine: str = Field(pattern=r"^[A-Za-z0-9_-]+$")
     boom: str = Field(pattern=r"^[A-Za-z0-9_-]+$")
@@ -337,6 +348,7 @@ class GatewayConfig(StrictModel):
     pipeline: PipelineConfig = PipelineConfig()
     sim: SimConfig | None = None
     calibration: CalibrationConfig = CalibrationConfig()
+    commands: CommandsConfig = CommandsConfig()
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
 
     @property
@@ -544,9 +556,133 @@ def parse_config(data: Any, path: str = "<config>") -> GatewayConfig:
             plant_params_from_dict(cfg.sim.plant, cfg.kinematics.chain())
         except ValueError as exc:
             problems.append(f"sim.plant: {exc}")
+    problems += cross_checks(cfg)
     if problems:
         raise ConfigError(path, problems)
     return cfg
+
+
+def _endpoint_port(endpoint: str) -> tuple[str, int] | None:
+    """(protocol, port) of a Zenoh endpoint such as ``tcp/127.0.0.1:7447``."""
+    proto, _, rest = endpoint.partition("/")
+    rest = rest.split("#", 1)[0].split("?", 1)[0]
+    host_port = rest.rsplit(":", 1)
+    if len(host_port) != 2 or not host_port[1].isdigit():
+        return None
+    return ("udp" if proto == "udp" else "tcp"), int(host_port[1])
+
+
+def cross_checks(cfg: GatewayConfig) -> list[str]:
+    """What each block's schema cannot see: a config that validates block by block and
+    then HALTs forever at run time (issue 17).  Joint names of encoder nodes and valve
+    channels, one valve channel per joint, ports that collide, and drivers pointed at
+    other ports than the embedded simulator serves."""
+    problems: list[str] = []
+    names = cfg.joint_names
+    enc, _ = validate_driver_block(("encoders", "driver"), cfg.encoders.driver)
+    nodes = getattr(enc, "nodes", None)
+    if nodes is not None:
+        seen = [n.joint for n in nodes]
+        for i, joint in enumerate(seen):
+            if joint not in names:
+                problems.append(
+                    f"encoders.driver.nodes[{i}].joint = {joint!r}: no such joint; the joints are {', '.join(names)}"
+                )
+        missing = [n for n in names if n not in seen]
+        if missing:
+            problems.append(f"encoders.driver.nodes: no encoder node for joint(s) {', '.join(missing)}")
+    valves, _ = validate_driver_block(("valves", "driver"), cfg.valves.driver)
+    channels = getattr(valves, "channels", None)
+    if channels is not None:
+        if len(channels) != len(names):
+            problems.append(
+                f"valves.driver.channels: {len(channels)} channel(s) for {len(names)} joints "
+                f"({', '.join(names)}); list one channel per joint, in joint order"
+            )
+        for i, ch in enumerate(channels):
+            joint = getattr(ch, "joint", None)
+            if joint is None:
+                continue
+            if joint not in names:
+                problems.append(
+                    f"valves.driver.channels[{i}].joint = {joint!r}: no such joint; the joints are {', '.join(names)}"
+                )
+            elif i < len(names) and joint != names[i]:
+                problems.append(
+                    f"valves.driver.channels[{i}].joint = {joint!r}, but joint {i} is {names[i]!r}; "
+                    "channels follow the joint order of kinematics.joints"
+                )
+    # Ports this host listens on (the Zenoh listeners and, with the embedded simulation,
+    # the simulated devices): two on one port means one of them cannot start.
+    listeners: dict[tuple[str, int], list[str]] = {}
+    for i, ep in enumerate(cfg.zenoh.listen):
+        pp = _endpoint_port(ep)
+        if pp is not None and pp[1] != 0:
+            listeners.setdefault(pp, []).append(f"zenoh.listen[{i}]")
+    sim = cfg.sim if cfg.sim is not None and cfg.sim.embedded else None
+    marker, _ = (
+        validate_driver_block(("sources", "marker", "driver"), cfg.sources["marker"].driver)
+        if "marker" in cfg.sources
+        else (None, [])
+    )
+    if sim is not None:
+        if getattr(marker, "type", None) == "natnet":
+            listeners.setdefault(("udp", sim.natnet.command_port), []).append("sim.natnet.command_port")
+            listeners.setdefault(("udp", sim.natnet.data_port), []).append("sim.natnet.data_port")
+            for key in ("command_port", "data_port"):
+                mine, theirs = getattr(marker, key), getattr(sim.natnet, key)
+                if mine != theirs:
+                    problems.append(
+                        f"sources.marker.driver.{key} = {mine}, but the embedded simulator's "
+                        f"sim.natnet.{key} is {theirs}: the driver would talk to nobody"
+                    )
+        if getattr(enc, "type", None) == "canopen_encoders" and sim.can is not None:
+            assert enc is not None
+            listeners.setdefault(("tcp", sim.can.port), []).append("sim.can.port")
+            port = enc.bus.port if enc.bus.port is not None else 29536
+            if enc.bus.interface == "socketcand" and port != sim.can.port:
+                problems.append(
+                    f"encoders.driver.bus.port = {port}, but the embedded simulator's CAN hub "
+                    f"listens on sim.can.port = {sim.can.port}"
+                )
+        if getattr(valves, "type", None) == "modbus_valves":
+            listeners.setdefault(("tcp", valves.port), []).append("valves.driver.port (the simulated controller)")
+    for (proto, port), who in sorted(listeners.items()):
+        if len(who) > 1:
+            problems.append(f"{proto} port {port} is used by {' and '.join(who)}: only one of them can listen on it")
+    return problems
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """A YAML loader that refuses a key given twice in one mapping (the last would silently win)."""
+
+
+def _construct_unique_mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode, deep: bool = False) -> Any:
+    loader.flatten_mapping(node)
+    seen: dict[Any, Any] = {}
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=deep)  # type: ignore[no-untyped-call]
+        try:
+            first = seen.get(key)
+        except TypeError:
+            continue  # an unhashable key: the constructor reports it
+        if key in seen:
+            raise yaml.constructor.ConstructorError(
+                "while constructing a mapping",
+                node.start_mark,
+                f"duplicate key {key!r} (first at line {first.line + 1}): the last one would silently win",
+                key_node.start_mark,
+            )
+        seen[key] = key_node.start_mark
+    return loader.construct_mapping(node, deep=deep)
+
+
+_UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_unique_mapping)
+
+
+def load_yaml(text: str) -> Any:
+    """``yaml.safe_load`` that refuses duplicate keys."""
+    return yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 -- a SafeLoader subclass
 
 
 def _load_extrinsics_files(cfg: GatewayConfig, base_dir: Path, path: str) -> None:
@@ -558,7 +694,7 @@ def _load_extrinsics_files(cfg: GatewayConfig, base_dir: Path, path: str) -> Non
         file = (base_dir / ext.file) if not Path(ext.file).is_absolute() else Path(ext.file)
         where = f"sources.{name}.extrinsics.file"
         try:
-            doc = yaml.safe_load(file.read_text())
+            doc = load_yaml(file.read_text())
         except OSError as exc:
             problems.append(f"{where} = {ext.file!r}: cannot read {file}: {exc.strerror}")
             continue
@@ -608,8 +744,14 @@ def load_config(path: str | Path) -> GatewayConfig:
         raise ConfigError(str(path), [f"cannot read the file: {exc.strerror}"]) from None
     except UnicodeDecodeError as exc:
         raise ConfigError(str(path), [f"not UTF-8 text: {exc.reason} at byte {exc.start}"]) from None
+    return load_config_text(text, path)
+
+
+def load_config_text(text: str, path: str | Path) -> GatewayConfig:
+    """A config from its text; ``path`` names it and anchors relative extrinsics files."""
+    path = Path(path)
     try:
-        data = yaml.safe_load(text)
+        data = load_yaml(text)
     except yaml.YAMLError as exc:
         raise ConfigError(str(path), [f"not valid YAML: {exc}"]) from None
     cfg = parse_config(data, str(path))

@@ -90,6 +90,10 @@ RESTART_ONLY_KEYS = (
     "zenoh.listen",
     "zenoh.connect",
     "zenoh.multicast_scouting",
+    "zenoh.settings",  # the session is opened once: auth, TLS, access control
+    "commands",  # the command limits: a reload must not widen them
+    "calibration.output_dir",  # where a command may write
+    "log_level",  # set once per process at start
     "encoders.driver",
     "valves.driver",
 )

@@ -359,9 +359,11 @@ class NatNetServer:
             del self.clients[addr]
             self.stats["clients_timed_out"] += 1
         stop, invalid = not self.streaming, self.tracking_invalid
+        flood = False
         if self.faults is not None:
             f = self.faults()
             stop, invalid = stop or bool(f.get("stop")), invalid or bool(f.get("invalid"))
+            flood = bool(f.get("malformed"))  # a flood: every frame malformed, 4 packets each
         if stop or not self.clients or sample is None:
             return
         if self.rng.random() < self.cfg.drop_probability:
@@ -371,17 +373,20 @@ class NatNetServer:
             malformed = self._malformed_pending > 0
             if malformed:
                 self._malformed_pending -= 1
-        if malformed or self.rng.random() < self.cfg.malformed_probability:
-            packet = self.malformed_packet(self.frame(now, sample, invalid))
-            self.stats["malformed_sent"] += 1
+        packets = []
+        if flood or malformed or self.rng.random() < self.cfg.malformed_probability:
+            for _ in range(4 if flood else 1):
+                packets.append(self.malformed_packet(self.frame(now, sample, invalid)))
+                self.stats["malformed_sent"] += 1
         else:
-            packet = encode_packet(self.frame(now, sample, invalid), self.version)
+            packets.append(encode_packet(self.frame(now, sample, invalid), self.version))
             self.stats["frames_sent"] += 1
         for addr in list(self.clients):
-            try:
-                self._data.sendto(packet, addr)
-            except OSError as exc:
-                log.debug("simulated Motive: frame to %s failed: %s", addr, exc)
+            for packet in packets:
+                try:
+                    self._data.sendto(packet, addr)
+                except OSError as exc:
+                    log.debug("simulated Motive: frame to %s failed: %s", addr, exc)
 
     def frame(self, now: int, sample: PoseSample, invalid: bool = False) -> FrameOfData:
         cfg, rng = self.cfg, self.rng

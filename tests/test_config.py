@@ -155,6 +155,11 @@ def test_limits_of_the_joint_count_are_accepted(tmp_path):
         data = default_data()
         del data["sim"]  # the plant's defaults exist for 6 joints only
         data["kinematics"]["joints"] = [{"name": f"j{i}", "a": 0.5} for i in range(n)]
+        # one encoder node and one valve channel per joint, by name (the cross checks)
+        node = data["encoders"]["driver"]["nodes"][0]
+        data["encoders"]["driver"]["nodes"] = [{**node, "joint": f"j{i}", "node_id": i + 1} for i in range(n)]
+        channel = data["valves"]["driver"]["channels"][0]
+        data["valves"]["driver"]["channels"] = [{**channel, "joint": f"j{i}", "address": 2 + i} for i in range(n)]
         cfg = load_config(write(tmp_path, data))
         assert cfg.joint_names == tuple(f"j{i}" for i in range(n))
 
@@ -720,7 +725,15 @@ def _both(*changes: Callable[[dict], None]) -> Callable[[dict], None]:
         pytest.param(_set("valves", "command_timeout_ms", 30), [], id="valves.command_timeout_ms"),
         pytest.param(_set("zenoh", "rates_hz", "joints", 100), [], id="zenoh.rates_hz"),
         pytest.param(_set("pipeline", "controller", "kp", 1.5), [], id="pipeline"),
-        pytest.param(_set("log_level", "DEBUG"), [], id="log_level"),
+        pytest.param(_set("log_level", "DEBUG"), ["log_level"], id="log_level"),
+        pytest.param(
+            _set("zenoh", "settings", {"transport/shared_memory/enabled": True}),
+            ["zenoh.settings"],
+            id="zenoh.settings",
+        ),
+        pytest.param(_set("commands", {"reload_dirs": ["/"]}), ["commands"], id="commands"),
+        pytest.param(_set("calibration", {"output_dir": "/tmp/elsewhere"}), ["calibration.output_dir"], id="output_dir"),
+        pytest.param(_set("zenoh", "rates_hz", "health", 5), [], id="health rate (live)"),
         pytest.param(
             _both(
                 _set("loop", "rate_hz", 500),

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import json
 import math
+import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -150,24 +152,83 @@ def parse_payload(model: type[Payload], raw: bytes | str | None) -> Payload:
         raise CommandError(f"invalid payload: {_field_errors(exc)}") from None
 
 
-class CommandTable:
-    """The commands a gateway answers, by name (``status``, ``positioning/goto``, ...)."""
+class SimFaultPayload(Payload):
+    """``sim/fault``: each flag a JSON boolean (``"false"`` is refused, not read as true)."""
 
-    def __init__(self) -> None:
+    stop_encoders: bool | None = None
+    stop_marker: bool | None = None
+    stop_camera: bool | None = None
+    invalid_marker: bool | None = None
+    invalid_camera: bool | None = None
+    reject_valves: bool | None = None
+    freeze_encoder: bool | None = None
+    encoder_heartbeat_lost: bool | None = None
+    can_garbage: bool | None = None
+    can_hub_down: bool | None = None
+    modbus_gone: bool | None = None
+    valve_watchdog: bool | None = None
+    malformed_marker: bool | None = None
+
+
+# Never rate-limited: stopping the machine must always get through.
+UNLIMITED = frozenset({"positioning/abort"})
+
+
+class TokenBucket:
+    """``rate_per_s`` commands a second on average, ``burst`` at once."""
+
+    def __init__(self, rate_per_s: float, burst: int, clock: Callable[[], float] = time.monotonic) -> None:
+        self.rate, self.burst, self.clock = rate_per_s, float(burst), clock
+        self.tokens, self.t = float(burst), clock()
+
+    def take(self) -> bool:
+        now = self.clock()
+        self.tokens = min(self.burst, self.tokens + (now - self.t) * self.rate)
+        self.t = now
+        if self.tokens >= 1.0:
+            self.tokens -= 1.0
+            return True
+        return False
+
+
+class CommandTable:
+    """The commands a gateway answers, by name (``status``, ``positioning/goto``, ...).
+
+    Commands are answered one at a time (Zenoh may call from several threads): the command
+    lock serialises them, and it is never taken by the io loop -- a handler that reads a
+    file or spawns a process delays other commands, never the loop.  Each command has its
+    own rate limit (``rate_per_s``, ``burst``), except ``positioning/abort``.
+    """
+
+    def __init__(self, rate_per_s: float = 20.0, burst: int = 20, clock: Callable[[], float] = time.monotonic) -> None:
         self.commands: dict[str, Command] = {}
+        self.rate_per_s, self.burst, self.clock = rate_per_s, burst, clock
+        self._buckets: dict[str, TokenBucket] = {}
+        self.lock = threading.Lock()
+        self.refused_rate = 0
 
     def add(self, name: str, payload: type[Payload], handler: Handler, summary: str) -> None:
         if name in self.commands:
             raise ValueError(f"command {name!r} declared twice")
         self.commands[name] = Command(name, payload, handler, summary)
+        self._buckets[name] = TokenBucket(self.rate_per_s, self.burst, self.clock)
 
     def handle(self, name: str, raw: bytes | str | None) -> dict[str, Any]:
         """The handler's answer for ``raw``; ``CommandError`` when refused."""
         command = self.commands.get(name)
         if command is None:
             raise CommandError(f"unknown command {name!r} (known: {', '.join(sorted(self.commands))})")
+        if name not in UNLIMITED:
+            with self.lock:
+                allowed = self._buckets[name].take()
+            if not allowed:
+                self.refused_rate += 1
+                raise CommandError(
+                    f"rate limited: at most {self.rate_per_s:g} {name} commands per second (burst {self.burst})"
+                )
         payload = parse_payload(command.payload, raw)
-        answer = command.handler(payload)
+        with self.lock:
+            answer = command.handler(payload)
         return _finite(answer)
 
 

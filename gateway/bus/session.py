@@ -1,7 +1,8 @@
 """The Zenoh side of the io process: publishers at per-key rates, liveliness, queryables.
 
-Queryable callbacks run on Zenoh's own threads; they only validate, read shared memory
-and write request slots under a lock, and reply at once.
+Queryable callbacks run on Zenoh's own threads: the command table validates the payload
+and runs the handler there, and a handler takes ``ZenohBus.lock`` (the state lock the io loop
+also takes) only for its short state changes, never across file I/O or a spawn.
 """
 
 from __future__ import annotations
@@ -82,8 +83,9 @@ class ZenohBus:
         def on_query(query: zenoh.Query) -> None:
             try:
                 raw = query.payload.to_bytes() if query.payload is not None else b""
-                with self.lock:
-                    result = table.handle(name, raw)
+                # The table serialises commands by its own lock; the handlers take the state
+                # lock (self.lock, also the io loop's) only for their short state changes.
+                result = table.handle(name, raw)
                 query.reply(key, json.dumps({"ok": True, **result}), encoding=zenoh.Encoding.APPLICATION_JSON)
             except CommandError as exc:
                 query.reply_err(json.dumps({"ok": False, "error": str(exc)}))

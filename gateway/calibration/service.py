@@ -11,12 +11,14 @@ loop (its heartbeat, the valves) nor the core loop waits for it; a client polls 
 YAML into ``calibration.output_dir`` and hands a config with the new
 ``sources.<name>.extrinsics`` to the core, as ``config/reload`` does.
 
-The handlers run under the Zenoh bus lock, as the io loop's calls to :meth:`on_telemetry`
-and :meth:`poll` do, so the state needs no lock of its own.
+The io loop calls :meth:`on_telemetry` and :meth:`poll` under the bus's state lock; the
+handlers take that lock only for their short state changes, and write the recording, spawn
+the solver and write the extrinsics without it, so the loop never waits on file I/O.
 """
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import math
 import multiprocessing
@@ -178,7 +180,11 @@ class CalibrationService:
         slots: dict[str, Any],
         apply_config: Callable[[Any], dict[str, Any]],
         job_factory: Callable[[tuple], SolveJob] = ProcessSolveJob,
+        state_lock: Any = None,
     ) -> None:
+        # The state lock is the one the io loop holds for on_telemetry/poll: the handlers
+        # take it only for their short state changes, never across file I/O or a spawn.
+        self._state = state_lock if state_lock is not None else contextlib.nullcontext()
         self.cfg = cfg
         self.slots = slots
         self.apply_config = apply_config
@@ -273,6 +279,10 @@ class CalibrationService:
 
     # -- commands -----------------------------------------------------------------------
     def cmd_start(self, args: CalibrationStartPayload) -> dict[str, Any]:
+        with self._state:
+            return self._start(args)
+
+    def _start(self, args: CalibrationStartPayload) -> dict[str, Any]:
         if self.state in ("recording", "solving"):
             raise CommandError(f"refused: a calibration is already {self.state} (source {self.source}); stop it first")
         source = args.source
@@ -291,9 +301,26 @@ class CalibrationService:
         return self.status()
 
     def cmd_stop(self, args: CalibrationStopPayload) -> dict[str, Any]:
+        with self._state:
+            prepared = self._prepare_stop(args)
+            if prepared is None:
+                return self.status()
+        try:
+            # writing the recording and spawning the solver take tens of milliseconds: off the lock
+            job = self.job_factory(prepared)
+        except Exception as exc:
+            with self._state:
+                self.state, self.error = "failed", f"the solver did not start: {type(exc).__name__}: {exc}"
+                return self.status()
+        with self._state:
+            self.job = job
+            return self.status()
+
+    def _prepare_stop(self, args: CalibrationStopPayload) -> tuple | None:
+        """Under the state lock: check, copy the recording, mark solving; None: nothing to start."""
         if self.state in ("solving", "done", "failed", "applied"):
             self._collect()
-            return self.status()
+            return None
         if self.state not in ("recording", "recorded"):
             raise CommandError("refused: no calibration is recording (send cmd/calibration/start first)")
         method = args.method or self.cfg.calibration.method
@@ -318,41 +345,41 @@ class CalibrationService:
             self.cfg.sources[self.source].extrinsics.T_tcp_sensor.matrix(),
         )
         self.method = method
-        self.job = self.job_factory(args_tuple)
-        self.state = "solving"
-        return self.status()
+        self.state = "solving"  # the job is attached once it runs (poll waits for it meanwhile)
+        return args_tuple
 
     def cmd_status(self, args: NoPayload) -> dict[str, Any]:
-        self._collect()
-        return self.status()
+        with self._state:
+            self._collect()
+            return self.status()
 
     def cmd_apply(self, args: NoPayload) -> dict[str, Any]:
-        self._collect()
-        if self.result is None:
+        with self._state:
+            self._collect()
+            result, source, cfg, state, error = self.result, self.source, self.cfg, self.state, self.error
+        if result is None or source is None:
             raise CommandError(
-                f"refused: no calibration result to apply (state {self.state}"
-                + (f": {self.error}" if self.error else "")
-                + ")"
+                f"refused: no calibration result to apply (state {state}" + (f": {error}" if error else "") + ")"
             )
         from gateway.calibration.files import write_extrinsics
         from gateway.config import parse_config
 
-        eps = self.result.epsilon_calib
+        eps = result.epsilon_calib
         if not math.isfinite(eps):
             raise CommandError("refused: the result has no residuals, so no epsilon_calib")
-        out_dir = Path(self.cfg.calibration.output_dir)
+        out_dir = Path(cfg.calibration.output_dir)
         try:
             out_dir.mkdir(parents=True, exist_ok=True)
             stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%dT%H%M%SZ")
-            path = out_dir / f"{self.source}-{stamp}.yaml"
-            write_extrinsics(path, self.result, KIND_OF_SOURCE[self.source])
+            path = out_dir / f"{source}-{stamp}.yaml"
+            write_extrinsics(path, result, KIND_OF_SOURCE[source])
         except OSError as exc:
             raise CommandError(f"cannot write the extrinsics into {out_dir}: {exc.strerror or exc}") from None
-        data = self.cfg.model_dump(mode="json")
-        data["sources"][self.source]["extrinsics"] = {
+        data = cfg.model_dump(mode="json")
+        data["sources"][source]["extrinsics"] = {
             "file": str(path),
-            "T_base_world": _pose(self.result.T_base_world),
-            "T_tcp_sensor": _pose(self.result.T_tcp_sensor),
+            "T_base_world": _pose(result.T_base_world),
+            "T_tcp_sensor": _pose(result.T_tcp_sensor),
             "epsilon_calib": float(eps),
         }
         try:
@@ -360,9 +387,10 @@ class CalibrationService:
         except ValueError as exc:
             raise CommandError(f"the calibrated config does not validate: {exc}") from None
         answer = self.apply_config(new)
-        self.applied = {"generation": answer["generation"], "file": str(path)}
-        self.state = "applied"
-        return self.status()
+        with self._state:
+            self.applied = {"generation": answer["generation"], "file": str(path)}
+            self.state = "applied"
+            return self.status()
 
     def status(self) -> dict[str, Any]:
         msg: dict[str, Any] = {

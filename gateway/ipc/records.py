@@ -250,7 +250,22 @@ def sim_valves_dtype(m: int) -> np.dtype:
     return np.dtype([("t_ns", "i8"), ("valves", "f8", (m,)), ("enabled", "?")])
 
 
-SIM_FAULT_FLAGS = ("stop_encoders", "stop_marker", "stop_camera", "invalid_marker", "invalid_camera", "reject_valves")
+SIM_FAULT_FLAGS = (
+    "stop_encoders",  # every CAN node stops its PDOs
+    "stop_marker",  # no NatNet frames
+    "stop_camera",  # no camera frames
+    "invalid_marker",  # tracking-invalid NatNet frames
+    "invalid_camera",  # black frames
+    "reject_valves",  # the Modbus controller answers writes with an exception
+    # device faults of the protocol devices (the fault table, issue 17)
+    "freeze_encoder",  # the first joint's node keeps sending PDOs with a frozen value
+    "encoder_heartbeat_lost",  # the first joint's node stops its heartbeat (PDOs go on)
+    "can_garbage",  # the first joint's node sends garbage frames beside its PDOs
+    "can_hub_down",  # the socketcand hub and its nodes are gone (restarted when cleared)
+    "modbus_gone",  # the Modbus valve controller is gone (restarted when cleared)
+    "valve_watchdog",  # the controller stops taking writes: its comms watchdog trips
+    "malformed_marker",  # the simulated Motive floods malformed packets
+)
 SIM_FAULTS = np.dtype([(flag, "?") for flag in SIM_FAULT_FLAGS])
 
 

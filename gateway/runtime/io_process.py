@@ -13,6 +13,7 @@ import json
 import logging
 import os
 import signal
+import stat
 import time
 from typing import Any
 
@@ -43,7 +44,7 @@ from gateway.bus.messages import (
 )
 from gateway.bus.session import RateGate, ZenohBus
 from gateway.calibration.service import CalibrationService
-from gateway.config import ConfigError, GatewayConfig, load_config, parse_config
+from gateway.config import ConfigError, GatewayConfig, load_config_text, parse_config
 from gateway.ipc.links import SimLink
 from gateway.ipc.mailbox import SharedSegment
 from gateway.ipc.records import CONFIG_BLOB_BYTES, CONTROLLERS, PROCESS_NAMES, layout_for
@@ -55,6 +56,46 @@ log = logging.getLogger("hdlr.io")
 
 POSE_KEYS = {"tcp/kinematic": "kinematic", "tcp/slam": "slam", "tcp/marker": "marker"}
 STATS_WINDOW = 2000  # ticks of lateness/compute kept for the health percentiles
+
+
+def read_config_file_checked(path: str, allowed_dirs: list[str], max_bytes: int) -> tuple[str, str]:
+    """(resolved path, text) of a config file a command names, or a ``CommandError``.
+
+    Only a regular file (not a FIFO, a device or a directory) under one of ``allowed_dirs``
+    after resolving symbolic links, named ``*.yaml``/``*.yml``, of at most ``max_bytes``,
+    UTF-8.  Opened non-blocking, so a FIFO cannot stall the reader before it is refused;
+    the refusal never says what a file outside the directories contains.
+    """
+    real = os.path.realpath(path)
+    if not any(os.path.commonpath([real, d]) == d for d in allowed_dirs):
+        raise CommandError(
+            f"refused: {path} is outside the directories a reload may read "
+            f"({', '.join(allowed_dirs) or 'none: the gateway runs on the bundled default'}; "
+            "commands.reload_dirs adds more)"
+        )
+    if not real.endswith((".yaml", ".yml")):
+        raise CommandError(f"refused: {path} is not a .yaml/.yml file")
+    try:
+        fd = os.open(real, os.O_RDONLY | os.O_NONBLOCK | os.O_NOFOLLOW | os.O_CLOEXEC)
+    except OSError as exc:
+        raise CommandError(f"refused: cannot open {path}: {exc.strerror}") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise CommandError(f"refused: {path} is not a regular file")
+        if st.st_size > max_bytes:
+            raise CommandError(
+                f"refused: {path} has {st.st_size} bytes, more than commands.max_config_bytes = {max_bytes}"
+            )
+        data = os.read(fd, max_bytes + 1)
+        if len(data) > max_bytes:
+            raise CommandError(f"refused: {path} grew beyond commands.max_config_bytes = {max_bytes}")
+    finally:
+        os.close(fd)
+    try:
+        return real, data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise CommandError(f"config refused: {path} is not UTF-8 text (byte {exc.start})") from None
 
 
 def io_driver_names(cfg: GatewayConfig) -> list[str]:
@@ -102,7 +143,10 @@ class IoService:
         self.request_counter = 0
         self._validator = Pipeline(pipeline_params(cfg))
         self.calibration = CalibrationService(
-            cfg, {name: self.segment.slot(name) for name in cfg.sources}, self.hand_config_to_core
+            cfg,
+            {name: self.segment.slot(name) for name in cfg.sources},
+            self.hand_config_to_core,
+            state_lock=self.bus.lock,
         )
 
     @staticmethod
@@ -198,7 +242,8 @@ class IoService:
 
     # -- commands -----------------------------------------------------------------------
     def command_table(self) -> CommandTable:
-        table = CommandTable()
+        c = self.cfg.commands
+        table = CommandTable(rate_per_s=c.rate_per_s, burst=c.burst)
         table.add("status", NoPayload, self.cmd_status, "health plus the config path, key root and publish counts")
         table.add("config/reload", ReloadPayload, self.cmd_reload, "validate a config file and hand it to the core")
         table.add("positioning/goto", GotoPayload, self.cmd_goto, "drive the joints to a target")
@@ -212,28 +257,43 @@ class IoService:
         return table
 
     def cmd_status(self, args: NoPayload) -> dict[str, Any]:
-        h = self.health()
+        with self.bus.lock:
+            h = self.health()
         h["config_path"] = self.config_path
         h["key_root"] = self.cfg.key_root
         h["published"] = dict(self.bus.published)
         return h
 
+    def reload_dirs(self) -> list[str]:
+        """The directories cmd/config/reload may read from (resolved): the running config's own
+        and ``commands.reload_dirs``."""
+        dirs = [os.path.realpath(d) for d in self.cfg.commands.reload_dirs]
+        if self.config_path:
+            dirs.insert(0, os.path.dirname(os.path.realpath(self.config_path)))
+        return dirs
+
     def cmd_reload(self, args: ReloadPayload) -> dict[str, Any]:
+        # Runs on a Zenoh thread under the command lock, not the state lock: the io loop goes
+        # on while the file is read and validated.
         path = args.path or self.config_path
         if not path:
             raise CommandError('no config path: the gateway was started on the bundled default; pass {"path": ...}')
+        if not os.path.isabs(path) and self.config_path:
+            path = os.path.join(os.path.dirname(self.config_path), path)
+        real = read_config_file_checked(path, self.reload_dirs(), self.cfg.commands.max_config_bytes)
         try:
-            new = load_config(path)
+            new = load_config_text(real[1], real[0])
         except ConfigError as exc:
             raise CommandError(f"config refused, the running one is kept: {exc}") from None
         answer = self.hand_config_to_core(new)
-        self.config_path = str(path)
-        return {**answer, "path": str(path)}
+        self.config_path = real[0]
+        return {**answer, "path": real[0]}
 
     def hand_config_to_core(self, new: GatewayConfig) -> dict[str, Any]:
         """Make ``new`` the running config: checked for restart-only changes, handed to the
         core through the config blob with the next generation (config/reload and
-        calibration/apply both come here)."""
+        calibration/apply both come here).  The checks and the validating pipeline are
+        built outside the state lock; only the hand-over takes it."""
         changed = restart_only_changes(self.cfg, new)
         if changed:
             raise CommandError(
@@ -243,6 +303,11 @@ class IoService:
         if len(blob) > CONFIG_BLOB_BYTES:
             raise CommandError(f"config too large to hand to the core ({len(blob)} bytes > {CONFIG_BLOB_BYTES})")
         validator = Pipeline(pipeline_params(new))
+        gates = self._make_gates(new)
+        with self.bus.lock:
+            return self._hand_over(new, blob, validator, gates)
+
+    def _hand_over(self, new: GatewayConfig, blob: bytes, validator: Pipeline, gates: dict[str, RateGate]) -> dict:
         self.config_generation += 1
         rec = self.config_slot.stage()
         rec["generation"] = self.config_generation
@@ -250,7 +315,7 @@ class IoService:
         rec["data"][: len(blob)] = np.frombuffer(blob, np.uint8)
         self.config_slot.publish()
         self.cfg = new
-        self.gates = self._make_gates(new)
+        self.gates = gates
         self._validator = validator
         self.calibration.update_config(new)
         return {"generation": self.config_generation}
@@ -273,13 +338,16 @@ class IoService:
         return {"controller": controller, "request": self.request_counter}
 
     def cmd_goto(self, args: GotoPayload) -> dict[str, Any]:
-        return self._request("joint_goto", np.asarray(args.joints, dtype=float))
+        with self.bus.lock:
+            return self._request("joint_goto", np.asarray(args.joints, dtype=float))
 
     def cmd_abort(self, args: NoPayload) -> dict[str, Any]:
-        return self._request("idle")
+        with self.bus.lock:
+            return self._request("idle")
 
     def cmd_mode(self, args: ModePayload) -> dict[str, Any]:
-        return self._request(args.controller)
+        with self.bus.lock:
+            return self._request(args.controller)
 
     # -- main loop ----------------------------------------------------------------------
     async def run(self) -> None:
@@ -287,7 +355,6 @@ class IoService:
         self.bus.open()
         self.bus.serve(self.command_table())
         self.telemetry.start_at_head()
-        health_gate_period = 1.0 / self.cfg.rate_hz("health")
         next_health = time.monotonic()
         ready = False
         # a driver start that waits on its device (a connect or bring-up timeout, seconds on a
@@ -317,6 +384,7 @@ class IoService:
                     self.host.write_health(now_ns)
                     self.calibration.poll(now_ns)
                     if time.monotonic() >= next_health:
+                        health_gate_period = 1.0 / self.cfg.rate_hz("health")  # live: a reload changes it
                         next_health += health_gate_period
                         if next_health < time.monotonic():
                             next_health = time.monotonic() + health_gate_period

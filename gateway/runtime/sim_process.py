@@ -22,6 +22,7 @@ import numpy as np
 import zenoh
 
 from core.se3 import pose_from_transform, transform_inverse
+from gateway.bus.commands import CommandError, SimFaultPayload, parse_payload
 from gateway.bus.session import zenoh_config
 from gateway.config import GatewayConfig, ZenohConfig, parse_config
 from gateway.ipc.mailbox import SharedSegment, Slot, unlink_segment
@@ -118,7 +119,11 @@ class Simulation:
             if not faults.try_read(faults_out):
                 return {}
             f = faults_out[0]
-            return {"stop": bool(f["stop_marker"]), "invalid": bool(f["invalid_marker"])}
+            return {
+                "stop": bool(f["stop_marker"]),
+                "invalid": bool(f["invalid_marker"]),
+                "malformed": bool(f["malformed_marker"]),
+            }
 
         n = self.sim.natnet
         try:
@@ -185,15 +190,51 @@ class Simulation:
     def apply_device_faults(self) -> None:
         """Map the sim/fault flags onto the protocol devices (called from the plant loop)."""
         faults = self.faults.read()[0]
-        state = {name: bool(faults[name]) for name in ("stop_encoders", "reject_valves")}
+        state = {name: bool(faults[name]) for name in DEVICE_FAULTS}
         if state == self._device_faults:
             return
         previous, self._device_faults = self._device_faults, state
-        if self.can is not None and state["stop_encoders"] != previous.get("stop_encoders", False):
-            for joint in self.cfg.joint_names:
-                self.can.set_fault(joint, "stop_pdo", state["stop_encoders"])
-        if self.valve_device is not None and state["reject_valves"] != previous.get("reject_valves", False):
-            self.valve_device.set_fault("reject_writes", state["reject_valves"])
+
+        def changed(name: str) -> bool:
+            return state[name] != previous.get(name, False)
+
+        if changed("can_hub_down"):
+            if state["can_hub_down"] and self.can is not None:
+                self.can.stop()
+                self.can = None
+            elif not state["can_hub_down"]:
+                self._start_can()
+                previous = {
+                    k: (v if not k.startswith(("stop_enc", "freeze", "encoder_", "can_g")) else False)
+                    for k, v in previous.items()
+                }  # a fresh bus: its faults are applied again
+        if changed("modbus_gone"):
+            if state["modbus_gone"] and self.valve_device is not None:
+                self.valve_device.stop()
+                self.valve_device = None
+            elif not state["modbus_gone"]:
+                self._start_valve_controller()
+                previous = {
+                    k: (v if k not in ("reject_valves", "valve_watchdog") else False) for k, v in previous.items()
+                }
+        first = self.cfg.joint_names[0]
+        if self.can is not None:
+            if state["stop_encoders"] != previous.get("stop_encoders", False):
+                for joint in self.cfg.joint_names:
+                    self.can.set_fault(joint, "stop_pdo", state["stop_encoders"])
+            for flag, node_fault in (
+                ("freeze_encoder", "freeze"),
+                ("encoder_heartbeat_lost", "stop_heartbeat"),
+                ("can_garbage", "garbage"),
+            ):
+                if state[flag] != previous.get(flag, False):
+                    self.can.set_fault(first, node_fault, state[flag])
+        if self.valve_device is not None:
+            if state["reject_valves"] != previous.get("reject_valves", False):
+                self.valve_device.set_fault("reject_writes", state["reject_valves"])
+            if state["valve_watchdog"] != previous.get("valve_watchdog", False):
+                self.valve_device.set_fault("stop_answering", state["valve_watchdog"])
+        # malformed_marker is read by the simulated Motive itself, every frame
 
     def stop_devices(self) -> None:
         if self.natnet is not None:
@@ -217,17 +258,15 @@ class Simulation:
 
     def _on_fault(self, query: zenoh.Query) -> None:
         try:
-            raw = query.payload.to_string() if query.payload is not None else "{}"
-            args = json.loads(raw or "{}")
-            if not isinstance(args, dict):
-                raise ValueError("payload must be a JSON object of fault flags")
-            unknown = set(args) - set(SIM_FAULT_FLAGS)
-            if unknown:
-                raise ValueError(f"unknown fault flags {sorted(unknown)}; known: {list(SIM_FAULT_FLAGS)}")
-            result = self.set_faults(**{k: bool(v) for k, v in args.items()})
+            raw = query.payload.to_bytes() if query.payload is not None else b""
+            # the same strict schema as the gateway's commands: "false" is not a boolean
+            args = parse_payload(SimFaultPayload, raw).model_dump(exclude_none=True)
+            result = self.set_faults(**args)
             query.reply(query.key_expr, json.dumps({"ok": True, "faults": result}))
-        except (ValueError, json.JSONDecodeError) as exc:
+        except CommandError as exc:
             query.reply_err(json.dumps({"ok": False, "error": str(exc)}))
+        except Exception as exc:  # never let a fault query take the simulator down
+            query.reply_err(json.dumps({"ok": False, "error": f"internal error: {type(exc).__name__}: {exc}"}))
 
     def set_faults(self, **flags: bool) -> dict[str, bool]:
         with self._fault_lock:
@@ -327,6 +366,18 @@ class Simulation:
             self.session = None
         self.segment.close()
         self.segment.unlink()
+
+
+DEVICE_FAULTS = (
+    "stop_encoders",
+    "reject_valves",
+    "freeze_encoder",
+    "encoder_heartbeat_lost",
+    "can_garbage",
+    "can_hub_down",
+    "modbus_gone",
+    "valve_watchdog",
+)
 
 
 def sim_zenoh_config(cfg: GatewayConfig) -> ZenohConfig:
