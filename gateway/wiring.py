@@ -30,6 +30,8 @@ def pipeline_params(cfg: GatewayConfig) -> PipelineParams:
                 max_quality=src.max_quality,
                 epsilon_calib=src.extrinsics.epsilon_calib,
                 prefilter=prefilter(cfg.pipeline.fusion, name),
+                hold_ns=int(src.hold_ms * 1e6),
+                recover_ns=int(src.recover_ms * 1e6),
             )
         )
     preferred = (cfg.pipeline.preferred_source,) + tuple(
@@ -89,6 +91,10 @@ RESTART_ONLY_KEYS = (
     "zenoh.listen",
     "zenoh.connect",
     "zenoh.multicast_scouting",
+    "zenoh.settings",  # the session is opened once: auth, TLS, access control
+    "commands",  # the command limits: a reload must not widen them
+    "calibration.output_dir",  # where a command may write
+    "log_level",  # set once per process at start
     "encoders.driver",
     "valves.driver",
 )

@@ -1,7 +1,8 @@
 """The Zenoh side of the io process: publishers at per-key rates, liveliness, queryables.
 
-Queryable callbacks run on Zenoh's own threads; they only validate, read shared memory
-and write request slots under a lock, and reply at once.
+Queryable callbacks run on Zenoh's own threads: the command table validates the payload
+and runs the handler there, and a handler takes ``ZenohBus.lock`` (the state lock the io loop
+also takes) only for its short state changes, never across file I/O or a spawn.
 """
 
 from __future__ import annotations
@@ -19,6 +20,9 @@ from gateway.config import ZenohConfig
 log = logging.getLogger("hdlr.zenoh")
 
 
+SHM_KEY = "transport/shared_memory"
+
+
 def zenoh_config(z: ZenohConfig) -> zenoh.Config:
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(z.mode))
@@ -27,6 +31,11 @@ def zenoh_config(z: ZenohConfig) -> zenoh.Config:
         conf.insert_json5("listen/endpoints", json.dumps(z.listen))
     if z.connect:
         conf.insert_json5("connect/endpoints", json.dumps(z.connect))
+    if not any(k == SHM_KEY or k.startswith(SHM_KEY + "/") for k in z.settings):
+        # Zenoh's shared-memory transport leaves a "<n>.zenoh" file in /dev/shm for every
+        # session that ends abnormally; the gateway's messages are small, so it stays off
+        # unless a site turns it on in zenoh.settings.
+        conf.insert_json5(SHM_KEY + "/enabled", "false")
     for path, value in z.settings.items():
         try:
             conf.insert_json5(path, json.dumps(value))
@@ -74,8 +83,9 @@ class ZenohBus:
         def on_query(query: zenoh.Query) -> None:
             try:
                 raw = query.payload.to_bytes() if query.payload is not None else b""
-                with self.lock:
-                    result = table.handle(name, raw)
+                # The table serialises commands by its own lock; the handlers take the state
+                # lock (self.lock, also the io loop's) only for their short state changes.
+                result = table.handle(name, raw)
                 query.reply(key, json.dumps({"ok": True, **result}), encoding=zenoh.Encoding.APPLICATION_JSON)
             except CommandError as exc:
                 query.reply_err(json.dumps({"ok": False, "error": str(exc)}))
