@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from core.control import JointTrajectory, Pt1JointController, Pt1Params
 from core.fusion import FusionOutput, FusionParams, FusionSource, PoseFusion, Prefilter
 from core.kinematics import DHChain
 from core.se3 import quat_from_matrix, transform_inverse
@@ -63,6 +64,25 @@ class ControllerParams:
     max_command: float = 0.6
     deadband_compensation: float = 0.05
     goto_tolerance: float = 0.002
+    # "p": the plain P-controller of docs/methods.md §7 (a step to the target);
+    # "pt1": joint_goto follows a JointTrajectory under the P-III eq. 21 controller (§7.2)
+    law: str = "p"
+    time_constant_s: float = 0.02
+    feedforward: tuple[float, ...] | float = 0.0
+    rate_limit_per_s: float = 10.0
+    max_speed: tuple[float, ...] | float = 0.2  # per joint, rad/s or m/s (trajectory limits)
+    max_accel: tuple[float, ...] | float = 0.3  # per joint, rad/s² or m/s²
+
+    def pt1(self) -> Pt1Params:
+        return Pt1Params(
+            kp=self.kp,
+            time_constant_s=self.time_constant_s,
+            feedforward=self.feedforward,
+            deadband_compensation=self.deadband_compensation,
+            tolerance=self.goto_tolerance,
+            max_command=self.max_command,
+            rate_limit_per_s=self.rate_limit_per_s,
+        )
 
 
 @dataclass(frozen=True)
@@ -161,6 +181,12 @@ class Pipeline:
         self._hold_pending = False
         self._target = np.zeros(self.n)
         self._last_t_ns: int | None = None
+        c = params.controller
+        if c.law not in ("p", "pt1"):
+            raise ValueError(f"controller law must be 'p' or 'pt1', got {c.law!r}")
+        self._pt1 = Pt1JointController(c.pt1(), self.n) if c.law == "pt1" else None
+        self._trajectory: JointTrajectory | None = None
+        self._trajectory_pending = False
 
     # -- commands from outside (applied between ticks) ----------------------------------
     def request_controller(self, controller: str, target: np.ndarray | None = None) -> None:
@@ -178,6 +204,11 @@ class Pipeline:
             self._target[:] = target
         self._controller = controller
         self._hold_pending = controller == HOLD
+        # pt1: a new trajectory from wherever the joints are on the next tick
+        self._trajectory_pending = controller == JOINT_GOTO
+        self._trajectory = None
+        if self._pt1 is not None:
+            self._pt1.reset()
 
     # -- one tick ---------------------------------------------------------------------
     def step(self, inputs: PipelineInputs, t_ns: int) -> PipelineOutputs:
@@ -278,10 +309,10 @@ class Pipeline:
         # (the ignore: selected is None only with HALT_NO_VISUAL set, so the lookup never gets None)
         out.mode = HALT if halt else FUSED if out.selected == "fused" else SINGLE_SOURCE_MODE[out.selected]  # type: ignore[index]
 
-        self._control(out, q)
+        self._control(out, q, t_ns)
         return out
 
-    def _control(self, out: PipelineOutputs, q: np.ndarray) -> None:
+    def _control(self, out: PipelineOutputs, q: np.ndarray, t_ns: int) -> None:
         valves = out.valves
         if out.mode == HALT:
             # Safety: a HALT drops any motion request; the operator commands again.
@@ -295,6 +326,17 @@ class Pipeline:
             self._target[:] = q
             self._hold_pending = False
         c = self.params.controller
+        if self._pt1 is not None and self._controller == JOINT_GOTO:
+            t_s = t_ns * 1e-9
+            if self._trajectory_pending:
+                self._trajectory = JointTrajectory(q, self._target, c.max_speed, c.max_accel, t0_s=t_s)
+                self._trajectory_pending = False
+            assert self._trajectory is not None  # built on the first goto tick above
+            q_ref, qd_ref = self._trajectory.sample(t_s)
+            valves[:] = self._pt1.step(q, q_ref, qd_ref, out.dt_ns * 1e-9)
+            out.valves_enabled = True
+            out.controller = self._controller
+            return
         err = self._target - q
         u = c.kp * err
         outside = np.abs(err) > c.goto_tolerance

@@ -224,6 +224,26 @@ class ControllerConfig(StrictModel):
     max_command: FiniteFloat = Field(default=0.6, gt=0, le=1.0)
     deadband_compensation: FiniteFloat = Field(default=0.05, ge=0, lt=1.0)
     goto_tolerance: FiniteFloat = Field(default=0.002, gt=0)
+    # "p": step to the target under P-control; "pt1": a trajectory within max_speed/max_accel,
+    # tracked by P-III eq. 21 (P + first-order lag, feed-forward, rate limit); docs/methods.md §7.2
+    law: Literal["p", "pt1"] = "p"
+    time_constant_s: FiniteFloat = Field(default=0.02, ge=0, le=5.0)
+    feedforward: FiniteFloat | list[FiniteFloat] = 0.0
+    rate_limit_per_s: FiniteFloat = Field(default=10.0, gt=0)
+    max_speed: FiniteFloat | list[FiniteFloat] = 0.2
+    max_accel: FiniteFloat | list[FiniteFloat] = 0.3
+
+    @field_validator("feedforward", "max_speed", "max_accel")
+    @classmethod
+    def _non_negative(cls, v: float | list[float], info: Any) -> float | list[float]:
+        values = v if isinstance(v, list) else [v]
+        if (
+            not values
+            or any(x < 0 for x in values)
+            or (info.field_name != "feedforward" and any(x <= 0 for x in values))
+        ):
+            raise ValueError("must be a number or a per-joint list, every value > 0 (feedforward >= 0)")
+        return v
 
 
 class PrefilterConfig(StrictModel):

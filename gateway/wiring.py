@@ -45,6 +45,12 @@ def pipeline_params(cfg: GatewayConfig) -> PipelineParams:
             max_command=c.max_command,
             deadband_compensation=c.deadband_compensation,
             goto_tolerance=c.goto_tolerance,
+            law=c.law,
+            time_constant_s=c.time_constant_s,
+            feedforward=tuple(c.feedforward) if isinstance(c.feedforward, list) else c.feedforward,
+            rate_limit_per_s=c.rate_limit_per_s,
+            max_speed=tuple(c.max_speed) if isinstance(c.max_speed, list) else c.max_speed,
+            max_accel=tuple(c.max_accel) if isinstance(c.max_accel, list) else c.max_accel,
         ),
         fusion=fusion_params(cfg.pipeline.fusion, cfg.loop.rate_hz),
     )

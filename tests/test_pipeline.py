@@ -828,3 +828,33 @@ def test_only_preferred_sources_are_fused():
     out = run_ticks(pipe, 0, 80)
     assert out.mode == SLAM_ONLY and pipe.fused_names == ("slam",)
     np.testing.assert_allclose(out.fused.T_base_tcp[:3, 3], fk(Q0)[:3, 3] + SLAM_OFFSET, atol=1e-9)
+
+
+def test_joint_goto_pt1_follows_a_limited_trajectory_and_reaches_the_target():
+    """law pt1: the joints follow a trajectory within max_speed (eq. 21 controller) to the target."""
+    ctrl = ControllerParams(
+        kp=4.0,
+        max_command=0.9,
+        deadband_compensation=0.0,
+        goto_tolerance=0.001,
+        law="pt1",
+        time_constant_s=0.02,
+        feedforward=2.0,
+        rate_limit_per_s=20.0,
+        max_speed=0.2,
+        max_accel=0.4,
+    )
+    pipe = Pipeline(make_params(controller=ctrl))
+    target = Q0 + np.array([0.3, 0.2, -0.25, 0.4, -0.3, 0.5])
+    pipe.request_controller(JOINT_GOTO, target)
+    q, t, dt = Q0.copy(), NOW, 2 * MS
+    fastest = 0.0
+    for _ in range(3000):  # 6 s
+        out = pipe.step(good_inputs(q, now=t, age_ns=0), t)
+        qd = 0.5 * out.valves  # an integrating plant: speed ∝ valve
+        fastest = max(fastest, float(np.max(np.abs(qd))))
+        q = q + qd * dt / 1e9
+        t += dt
+    assert np.all(np.abs(target - q) <= 0.001)
+    assert fastest <= 0.2 * 1.15  # the trajectory's speed limit, plus the P correction's share
+    assert out.controller == JOINT_GOTO and out.valves_enabled
