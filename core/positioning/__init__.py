@@ -1,0 +1,1 @@
+"""Vision-aided precise positioning with motion-based local calibration (P-V, docs/methods.md §7)."""
