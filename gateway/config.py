@@ -309,6 +309,23 @@ class CalibrationConfig(StrictModel):
     method: Literal["robust", "hmm", "cpd", "lsq", "icp"] = "robust"  # stop's default method
 
 
+class RecordingConfig(StrictModel):
+    """MCAP recording in the io process (gateway/recording; README "Recording")."""
+
+    enabled: bool = False  # record from start-up; cmd/recording/start|stop at any time
+    directory: str = "/var/lib/hdlr-gateway/recordings"  # cmd/recording/start paths must lie inside
+    rotate_mb: FiniteFloat = Field(default=1024.0, gt=0)  # a new file after this many MB ...
+    rotate_s: FiniteFloat = Field(default=3600.0, gt=0)  # ... or this many seconds
+    # shell patterns of the topics to record (without the leading slash): "*" is every channel;
+    # replay needs telemetry, inputs/* and config
+    channels: list[str] = Field(default_factory=lambda: ["*"], min_length=1)
+    compression: Literal["zstd", "lz4"] = "zstd"
+    chunk_kb: int = Field(default=1024, ge=16, le=65536)  # a chunk is finished at this size ...
+    flush_s: FiniteFloat = Field(default=1.0, gt=0, le=60)  # ... or after this long: what a crash can lose
+    fsync: bool = False  # fsync each finished chunk (survives a power loss too)
+    truth: bool = True  # in simulation, also record sim/truth/** (for `report --reference truth`)
+
+
 class GatewayConfig(StrictModel):
     machine: str = Field(pattern=r"^[A-Za-z0-9_-]+$")
     boom: str = Field(pattern=r"^[A-Za-z0-9_-]+$")
@@ -322,6 +339,7 @@ class GatewayConfig(StrictModel):
     pipeline: PipelineConfig = PipelineConfig()
     sim: SimConfig | None = None
     calibration: CalibrationConfig = CalibrationConfig()
+    recording: RecordingConfig = RecordingConfig()
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
 
     @property

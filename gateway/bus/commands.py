@@ -74,7 +74,14 @@ class CalibrationStopPayload(Payload):
         return method
 
 
+class RecordingStartPayload(Payload):
+    # absolute, or relative to recording.directory; must stay inside it and end in .mcap
+    path: str | None = Field(default=None, min_length=1, max_length=4096)
+
+
 Handler = Callable[[Any], dict[str, Any]]
+# told of every command handled: (name, payload as parsed JSON or the raw text, ok, reply)
+Observer = Callable[[str, Any, bool, dict[str, Any]], None]
 
 
 @dataclass(frozen=True)
@@ -153,8 +160,9 @@ def parse_payload(model: type[Payload], raw: bytes | str | None) -> Payload:
 class CommandTable:
     """The commands a gateway answers, by name (``status``, ``positioning/goto``, ...)."""
 
-    def __init__(self) -> None:
+    def __init__(self, observer: Observer | None = None) -> None:
         self.commands: dict[str, Command] = {}
+        self.observer = observer
 
     def add(self, name: str, payload: type[Payload], handler: Handler, summary: str) -> None:
         if name in self.commands:
@@ -163,12 +171,40 @@ class CommandTable:
 
     def handle(self, name: str, raw: bytes | str | None) -> dict[str, Any]:
         """The handler's answer for ``raw``; ``CommandError`` when refused."""
+        try:
+            answer = self._handle(name, raw)
+        except CommandError as exc:
+            self._observe(name, raw, False, {"ok": False, "error": str(exc)})
+            raise
+        self._observe(name, raw, True, {"ok": True, **answer})
+        return answer
+
+    def _handle(self, name: str, raw: bytes | str | None) -> dict[str, Any]:
         command = self.commands.get(name)
         if command is None:
             raise CommandError(f"unknown command {name!r} (known: {', '.join(sorted(self.commands))})")
         payload = parse_payload(command.payload, raw)
         answer = command.handler(payload)
         return _finite(answer)
+
+    def _observe(self, name: str, raw: bytes | str | None, ok: bool, reply: dict[str, Any]) -> None:
+        if self.observer is None:
+            return
+        text = raw.decode("utf-8", "replace") if isinstance(raw, bytes) else (raw or "")
+        try:
+            payload: Any = (
+                json.loads(text, parse_constant=_reject_constant)
+                if text.strip() and len(text) <= MAX_PAYLOAD_BYTES
+                else None
+            )
+        except ValueError:
+            payload = text[:1024]
+        if isinstance(payload, (int, float, list, bool)):
+            payload = text[:1024]
+        try:
+            self.observer(name, payload, ok, reply)
+        except Exception:  # the observer (the recorder) never changes a command's answer
+            pass
 
 
 def _finite(answer: dict[str, Any]) -> dict[str, Any]:

@@ -23,6 +23,10 @@ COMMAND_MODULES = (
     "gateway.cli.fuse",
     "gateway.cli.calibrate",
     "gateway.cli.vo",
+    "gateway.cli.replay",
+    "gateway.cli.export",
+    "gateway.cli.report",
+    "gateway.cli.foxglove",
 )
 
 

@@ -109,6 +109,19 @@ def telemetry_dtype(n: int, m: int) -> np.dtype:
             ("fusion", FUSION),
             ("valves", "f8", (m,)),
             ("valves_enabled", "?"),
+            # What the pipeline consumed this tick besides the joints above, so that a recording
+            # of the ring replays it exactly (gateway/recording): each visual source's raw sample
+            # (T_world_sensor as its mailbox held it), the slow inputs in force, the last
+            # controller request applied and the configuration generation running.
+            ("joints_count", "u8"),
+            ("raw_slam", POSE_SAMPLE),
+            ("raw_marker", POSE_SAMPLE),
+            ("output_path_ok", "?"),
+            ("external_halt", "?"),
+            ("request", "u8"),
+            ("request_controller", "i4"),
+            ("request_target", "f8", (n,)),
+            ("config_generation", "u8"),
         ]
     )
 

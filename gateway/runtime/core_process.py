@@ -89,6 +89,11 @@ class CoreLoop:
         self.heartbeat_timeout_ns = int(cfg.processes.heartbeat_timeout_ms * 1e6)
         self.rt_report = None
         self.rejected_generation = 0
+        # The slow inputs and the generation live in the telemetry record from tick to tick.
+        tf = self.tele.fields
+        tf["output_path_ok"][0] = self.inputs.output_path_ok
+        tf["config_generation"][0] = self.config_generation
+        tf["request"][0] = self.last_request
 
     def _bind_inputs(self) -> None:
         """Pipeline inputs whose arrays are views on the local records: no copies per tick."""
@@ -108,6 +113,13 @@ class CoreLoop:
             for n in self.source_names
         ]
         t = self.tele
+        # Each source's raw sample is copied into the telemetry as the mailbox held it (one
+        # memcpy each): the recorder's input channels and the replay's inputs (gateway/recording).
+        self._raw_copies = []
+        for name in self.source_names:
+            offset = t.dtype.fields[f"raw_{name}"][1]
+            local = self.source_locals[name]
+            self._raw_copies.append((t.bytes[offset : offset + local.dtype.itemsize], local.bytes))
         self._tele_poses = {"kinematic": t.sub("kinematic")} | {n: t.sub(n) for n in self.source_names}
         self._tele_poses_order = [(self._tele_poses[n], n) for n in self.source_names]
         self._tele_fused = t.sub("fused")
@@ -147,8 +159,14 @@ class CoreLoop:
             self.io_heartbeat_seen = (hb, now_ns)
         io_alive = hb > 0 and now_ns - self.io_heartbeat_seen[1] <= self.heartbeat_timeout_ns
         self.inputs.output_path_ok = bool(self.io_status["output_path_ok"][0]) and io_alive
+        tf = self.tele.fields
+        tf["output_path_ok"][0] = self.inputs.output_path_ok
+        tf["external_halt"][0] = self.inputs.external_halt
         if self.request_slot.read_local(self.request) and int(self.request["request"][0]) != self.last_request:
             self.last_request = int(self.request["request"][0])
+            tf["request"][0] = self.last_request
+            tf["request_controller"][0] = self.request["controller"][0]
+            tf["request_target"][:] = self.request["target"]
             try:
                 self.pipeline.request_controller(
                     CONTROLLERS[int(self.request["controller"][0])], self.request["target"].copy()
@@ -178,6 +196,11 @@ class CoreLoop:
         self.cfg = cfg
         self.pipeline = pipeline
         self._bind_inputs()
+        tf = self.tele.fields
+        tf["config_generation"][0] = generation
+        # the new inputs start from their defaults until the next slow tick: recorded as such
+        tf["output_path_ok"][0] = self.inputs.output_path_ok
+        tf["external_halt"][0] = self.inputs.external_halt
 
     # -- outputs ------------------------------------------------------------------------
     def _write_outputs(self, out, lateness_ns: int, compute_ns: int) -> None:
@@ -220,6 +243,9 @@ class CoreLoop:
             self._write_fusion(fo)
         t["joint_positions"][:] = self.inputs.joint_positions
         t["joint_valid"][:] = self.inputs.joint_valid
+        t["joints_count"][0] = self.joints["count"][0]
+        for dst, src in self._raw_copies:
+            dst[:] = src
         self.telemetry.push_local(self.tele)
 
     def _write_fusion(self, fo) -> None:

@@ -28,6 +28,7 @@ from gateway.bus.commands import (
     GotoPayload,
     ModePayload,
     NoPayload,
+    RecordingStartPayload,
     ReloadPayload,
 )
 from gateway.bus.messages import (
@@ -47,6 +48,7 @@ from gateway.config import ConfigError, GatewayConfig, load_config, parse_config
 from gateway.ipc.links import SimLink
 from gateway.ipc.mailbox import SharedSegment
 from gateway.ipc.records import CONFIG_BLOB_BYTES, CONTROLLERS, PROCESS_NAMES, layout_for
+from gateway.recording.recorder import Recorder, RecordingPathError
 from gateway.runtime.driver_host import DriverHost, make_driver, read_health_table
 from gateway.wiring import pipeline_params, restart_only_changes
 
@@ -102,6 +104,9 @@ class IoService:
         self.calibration = CalibrationService(
             cfg, {name: self.segment.slot(name) for name in cfg.sources}, self.hand_config_to_core
         )
+        # The recorder (gateway/recording): a thread of its own behind a bounded queue.
+        self.recorder = Recorder(cfg, config_path, self.config_generation)
+        self._truth_sub = None
 
     @staticmethod
     def _make_gates(cfg: GatewayConfig) -> dict[str, RateGate]:
@@ -146,6 +151,7 @@ class IoService:
                     self.bus.put("fusion", fusion_message(rec, fused_sources))
         self.last_rec = recs[-1:].copy()
         self.calibration.on_telemetry(recs)
+        self.recorder.on_telemetry(recs)
 
     def publish_target(self) -> None:
         """The camera process's marker view (``target``), each new record once, at its rate."""
@@ -155,7 +161,9 @@ class IoService:
             return
         self._target_count = count
         if self.gates["target"].due(int(rec["t_ns"])):
-            self.bus.put("target", target_message(rec))
+            msg = target_message(rec)
+            self.bus.put("target", msg)
+            self.recorder.on_message("/target", msg, msg["t_ns"])
 
     def health(self) -> dict[str, Any]:
         now = time.monotonic_ns()
@@ -192,11 +200,13 @@ class IoService:
         msg = health_message(now, mode_code, halt_mask, drivers, stats, processes, controller)
         msg["selected_source"] = selected
         msg["config_generation"] = self.config_generation
+        rec_status = self.recorder.status()
+        msg["recording"] = {k: rec_status[k] for k in ("state", "detail", "path", "bytes", "dropped_ticks")}
         return msg
 
     # -- commands -----------------------------------------------------------------------
     def command_table(self) -> CommandTable:
-        table = CommandTable()
+        table = CommandTable(observer=self._record_command)
         table.add("status", NoPayload, self.cmd_status, "health plus the config path, key root and publish counts")
         table.add("config/reload", ReloadPayload, self.cmd_reload, "validate a config file and hand it to the core")
         table.add("positioning/goto", GotoPayload, self.cmd_goto, "drive the joints to a target")
@@ -207,7 +217,51 @@ class IoService:
         table.add("calibration/stop", CalibrationStopPayload, cal.cmd_stop, "stop recording and solve")
         table.add("calibration/status", NoPayload, cal.cmd_status, "the calibration's state and result")
         table.add("calibration/apply", NoPayload, cal.cmd_apply, "write the result and make it the running config")
+        table.add("recording/start", RecordingStartPayload, self.cmd_recording_start, "start an MCAP recording")
+        table.add("recording/stop", NoPayload, self.cmd_recording_stop, "stop the recording (the file is finished)")
+        table.add("recording/status", NoPayload, self.cmd_recording_status, "the recorder's state, file and counts")
         return table
+
+    def _record_command(self, name: str, payload: Any, ok: bool, reply: dict[str, Any]) -> None:
+        if name != "recording/status":  # polled; the status is in every health message anyway
+            self.recorder.on_command(name, payload, ok, reply)
+
+    def cmd_recording_start(self, args: RecordingStartPayload) -> dict[str, Any]:
+        try:
+            return self.recorder.start(args.path)
+        except RecordingPathError as exc:
+            raise CommandError(str(exc)) from None
+
+    def cmd_recording_stop(self, args: NoPayload) -> dict[str, Any]:
+        return self.recorder.stop()
+
+    def cmd_recording_status(self, args: NoPayload) -> dict[str, Any]:
+        return self.recorder.status()
+
+    async def _record_while_starting(self) -> None:
+        """While the drivers start (seconds, on a real network) the ring is drained into the
+        recorder alone, so that it does not lap before the main loop runs."""
+        while True:
+            self.recorder.on_telemetry(self.telemetry.pop_all())
+            await asyncio.sleep(0.005)
+
+    def _subscribe_truth(self) -> None:
+        """In simulation the recorder also takes ``sim/truth/**`` (for ``report --reference
+        truth``).  Only the recorder: nothing the gateway estimates ever reads it."""
+        if self.cfg.sim is None or not self.cfg.recording.truth or self.bus.session is None:
+            return
+        root = f"{self.cfg.key_root}/sim/truth/"
+        recorder = self.recorder
+
+        def on_truth(sample: Any) -> None:
+            try:
+                key = str(sample.key_expr)
+                msg = json.loads(sample.payload.to_bytes())
+                recorder.on_message("/sim/truth/" + key[len(root) :], msg)
+            except Exception:
+                pass
+
+        self._truth_sub = self.bus.session.declare_subscriber(f"{root}**", on_truth)
 
     def cmd_status(self, args: NoPayload) -> dict[str, Any]:
         h = self.health()
@@ -251,6 +305,7 @@ class IoService:
         self.gates = self._make_gates(new)
         self._validator = validator
         self.calibration.update_config(new)
+        self.recorder.on_config(new, self.config_generation, "reload")
         return {"generation": self.config_generation}
 
     def _request(self, controller: str, target: np.ndarray | None = None) -> dict[str, Any]:
@@ -281,10 +336,22 @@ class IoService:
 
     # -- main loop ----------------------------------------------------------------------
     async def run(self) -> None:
-        await self.host.start_all()
+        if self.cfg.recording.enabled:
+            # From the oldest record the ring still holds: a recording enabled by the config
+            # then starts with the core's first tick (replay needs the pipeline's start).
+            self.telemetry.read_index = max(0, self.telemetry.written - self.telemetry.capacity)
+            self.recorder.start()
+            early = asyncio.create_task(self._record_while_starting(), name="io-early-recording")
+            try:
+                await self.host.start_all()
+            finally:
+                await cancel_and_wait(early)
+        else:
+            self.telemetry.start_at_head()
+            await self.host.start_all()
         self.bus.open()
         self.bus.serve(self.command_table())
-        self.telemetry.start_at_head()
+        self._subscribe_truth()
         health_gate_period = 1.0 / self.cfg.rate_hz("health")
         next_health = time.monotonic()
         ready = False
@@ -318,7 +385,9 @@ class IoService:
                         next_health += health_gate_period
                         if next_health < time.monotonic():
                             next_health = time.monotonic() + health_gate_period
-                        self.bus.put("health", self.health())
+                        health = self.health()
+                        self.bus.put("health", health)
+                        self.recorder.on_message("/health", health, health["t_ns"])
                 await asyncio.sleep(0.005)
         finally:
             await cancel_and_wait(retrying)
@@ -344,7 +413,13 @@ class IoService:
         )
         await self.host.stop([n for n in self.host.drivers if n != "valves"])
         self.calibration.close()
+        if self._truth_sub is not None:
+            try:
+                self._truth_sub.undeclare()
+            except Exception:
+                pass
         self.bus.close()
+        self.recorder.close()
         if self.sim is not None:
             self.sim.close()
 

@@ -1,0 +1,5 @@
+"""wip"""
+
+
+def register(sub):
+    pass
