@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from core.se3 import euler_xyz_from_matrix, matrix_from_quat, quat_from_matrix, quat_slerp
+from core.se3 import euler_xyz_from_matrix, matrix_from_quat, quat_slerp
 from gateway.ipc.records import HALT_REASONS, MODES
 from gateway.recording.channels import POSE_SOURCES
 from gateway.recording.reader import Recording
@@ -198,7 +198,8 @@ def write_report(
     for k in range(3):
         axs[k].plot(t, np.where(ref_ok, ref_pos[:, k], np.nan), color=COLORS[ref_name], lw=0.8, label=ref_name)
         if "fused" in shown:
-            axs[k].plot(t, np.where(series.valid["fused"], dof["fused"][:, k], np.nan), color=COLORS["fused"], lw=0.8, label="fused")
+            fused_k = np.where(series.valid["fused"], dof["fused"][:, k], np.nan)
+            axs[k].plot(t, fused_k, color=COLORS["fused"], lw=0.8, label="fused")
         axs[k].set_ylabel(f"{AXES[k]} [m]")
     for s in [s for s in ("slam", "marker", "fused") if s in shown]:
         ok = series.valid[s] & ref_ok
@@ -219,7 +220,8 @@ def write_report(
             style = "-" if v < 3 else ":"
             axs[0].plot(t, series.weights[s][:, v], style, lw=0.8, color=COLORS.get(s), label=f"{s} {var_name}")
             with np.errstate(invalid="ignore"):
-                axs[1].semilogy(t, series.variances[s][:, v], style, lw=0.8, color=COLORS.get(s), label=f"{s} {var_name}")
+                var_v = series.variances[s][:, v]
+                axs[1].semilogy(t, var_v, style, lw=0.8, color=COLORS.get(s), label=f"{s} {var_name}")
     for v, var_name in enumerate(series.variables):
         axs[2].plot(t, series.window[:, v], lw=0.8, label=var_name)
     axs[0].set_ylabel("weight")
@@ -237,7 +239,7 @@ def write_report(
     axs[0].step(t, series.mode, where="post", lw=1.0)
     axs[0].set_yticks(range(len(MODES)), MODES)
     axs[0].set_ylabel("mode")
-    for row, (bit, text) in enumerate(HALT_REASONS.items()):
+    for row, bit in enumerate(HALT_REASONS):
         on = (series.halt_mask & bit) != 0
         axs[1].fill_between(t, row - 0.4, row + 0.4, where=on, step="post", color="tab:red", alpha=0.7)
     axs[1].set_yticks(range(len(HALT_REASONS)), list(HALT_REASONS.values()), fontsize=8)
@@ -283,7 +285,7 @@ def write_report(
             continue
         e = np.full((len(t), 6), np.nan)
         e[ok] = errors(series.T[s][ok], T_ref[ok])
-        for k, ax_name in enumerate(AXES):
+        for k in range(len(AXES)):
             axs[k % 3, k // 3].plot(t, e[:, k], lw=0.7, color=COLORS[s], label=s)
     for k, ax_name in enumerate(AXES):
         axs[k % 3, k // 3].set_ylabel(f"e_{ax_name} [{UNITS[ax_name]}]")
@@ -292,7 +294,3 @@ def write_report(
     save(fig, "errors.png")
 
     return {"reference": reference, "table": rows, "figures": figures, "out": str(out)}
-
-
-def quat_of(T: np.ndarray) -> np.ndarray:
-    return quat_from_matrix(T[:3, :3])
