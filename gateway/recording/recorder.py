@@ -155,6 +155,8 @@ class Recorder:
         self.dropped_ticks = 0
         self.lost_ticks = 0  # ticks that arrived while no file could be written
         self.messages = 0
+        self._last_tick: int | None = None
+        self._flushed_tick: int | None = None  # the last tick in a finished chunk: safe from a crash
         self._encoder = self._make_encoder(cfg)
         self._thread = threading.Thread(target=self._run, name="hdlr-recorder", daemon=True)
         self._thread.start()
@@ -208,6 +210,7 @@ class Recorder:
                 "messages": self.messages,
                 "dropped_ticks": self.dropped_ticks,
                 "lost_ticks": self.lost_ticks,
+                "flushed_tick": self._flushed_tick,
                 "directory": str(self.cfg.recording.directory),
             }
 
@@ -279,6 +282,7 @@ class Recorder:
         elif kind == "tele":
             for topic, t, msg in self._encoder.encode(item[1], self._want):
                 self._file.write(topic, t, msg)
+            self._last_tick = int(item[1]["tick"][-1])
             self._count()
         elif kind == "msg":
             _, topic, t, msg = item
@@ -314,6 +318,8 @@ class Recorder:
             self._file.writer.flush()  # finishes the chunk: what a crash can lose ends here
             if self.cfg.recording.fsync:
                 os.fsync(self._file.stream.fileno())
+            with self._lock:
+                self._flushed_tick = self._last_tick
 
     def _next_path(self) -> Path:
         rc = self.cfg.recording
