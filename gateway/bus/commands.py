@@ -76,7 +76,14 @@ class CalibrationStopPayload(Payload):
         return method
 
 
+class RecordingStartPayload(Payload):
+    # absolute, or relative to recording.directory; must stay inside it and end in .mcap
+    path: str | None = Field(default=None, min_length=1, max_length=4096)
+
+
 Handler = Callable[[Any], dict[str, Any]]
+# told of every command handled: (name, payload as parsed JSON or the raw text, ok, reply)
+Observer = Callable[[str, Any, bool, dict[str, Any]], None]
 
 
 @dataclass(frozen=True)
@@ -200,8 +207,15 @@ class CommandTable:
     own rate limit (``rate_per_s``, ``burst``), except ``positioning/abort``.
     """
 
-    def __init__(self, rate_per_s: float = 20.0, burst: int = 20, clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self,
+        rate_per_s: float = 20.0,
+        burst: int = 20,
+        clock: Callable[[], float] = time.monotonic,
+        observer: Observer | None = None,
+    ) -> None:
         self.commands: dict[str, Command] = {}
+        self.observer = observer
         self.rate_per_s, self.burst, self.clock = rate_per_s, burst, clock
         self._buckets: dict[str, TokenBucket] = {}
         self.lock = threading.Lock()
@@ -215,6 +229,15 @@ class CommandTable:
 
     def handle(self, name: str, raw: bytes | str | None) -> dict[str, Any]:
         """The handler's answer for ``raw``; ``CommandError`` when refused."""
+        try:
+            answer = self._handle(name, raw)
+        except CommandError as exc:
+            self._observe(name, raw, False, {"ok": False, "error": str(exc)})
+            raise
+        self._observe(name, raw, True, {"ok": True, **answer})
+        return answer
+
+    def _handle(self, name: str, raw: bytes | str | None) -> dict[str, Any]:
         command = self.commands.get(name)
         if command is None:
             raise CommandError(f"unknown command {name!r} (known: {', '.join(sorted(self.commands))})")
@@ -230,6 +253,27 @@ class CommandTable:
         with self.lock:
             answer = command.handler(payload)
         return _finite(answer)
+
+    def _observe(self, name: str, raw: bytes | str | None, ok: bool, reply: dict[str, Any]) -> None:
+        if self.observer is None:
+            return
+        text = raw.decode("utf-8", "replace") if isinstance(raw, bytes) else (raw or "")
+        payload: Any = None
+        # the payload as the recorder keeps it: parsed only where parse_payload would have
+        # (bounded size and depth), else the text itself, cut short
+        if text.strip() and len(text) <= MAX_PAYLOAD_BYTES and _depth(text) <= MAX_PAYLOAD_DEPTH:
+            try:
+                payload = json.loads(text, parse_constant=_reject_constant)
+            except ValueError:
+                payload = text[:1024]
+        elif text.strip():
+            payload = text[:1024]
+        if isinstance(payload, (int, float, list, bool)):
+            payload = text[:1024]
+        try:
+            self.observer(name, payload, ok, reply)
+        except Exception:  # the observer (the recorder) never changes a command's answer
+            pass
 
 
 def _finite(answer: dict[str, Any]) -> dict[str, Any]:
