@@ -118,7 +118,17 @@ class ProcessesConfig(StrictModel):
     camera_process: bool = True
 
 
-PUBLISHED_KEYS = ("joints", "tcp/kinematic", "tcp/slam", "tcp/marker", "tcp/fused", "fusion", "health", "target")
+PUBLISHED_KEYS = (
+    "joints",
+    "tcp/kinematic",
+    "tcp/slam",
+    "tcp/marker",
+    "tcp/fused",
+    "fusion",
+    "health",
+    "target",
+    "info",
+)
 DEFAULT_RATES_HZ = {
     "joints": 50.0,
     "tcp/kinematic": 50.0,
@@ -128,6 +138,7 @@ DEFAULT_RATES_HZ = {
     "fusion": 10.0,
     "health": 2.0,
     "target": 10.0,
+    "info": 1.0,  # what a client needs to draw the machine (kinematics, joints, commands)
 }
 
 

@@ -62,6 +62,16 @@ class ZenohBus:
         self.publisher(key).put(json.dumps(message, separators=(",", ":")))
         self.published[key] = self.published.get(key, 0) + 1
 
+    def put_bytes(self, key: str, payload: bytes, encoding: zenoh.Encoding = zenoh.Encoding.IMAGE_JPEG) -> None:
+        """A binary state key (the camera preview); its own publisher and encoding."""
+        pub = self._publishers.get(key)
+        if pub is None:
+            assert self.session is not None
+            pub = self.session.declare_publisher(f"{self.root}/{key}", encoding=encoding)
+            self._publishers[key] = pub
+        pub.put(payload)
+        self.published[key] = self.published.get(key, 0) + 1
+
     def serve(self, table: CommandTable) -> None:
         """Declare ``<root>/cmd/<name>`` for every command of ``table``."""
         for name in table.commands:

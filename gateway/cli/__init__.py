@@ -23,6 +23,9 @@ COMMAND_MODULES = (
     "gateway.cli.fuse",
     "gateway.cli.calibrate",
     "gateway.cli.vo",
+    "gateway.cli.ui",
+    "gateway.cli.monitor",
+    "gateway.cli.router",
 )
 
 

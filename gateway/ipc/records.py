@@ -196,6 +196,21 @@ TARGET = np.dtype(
 )
 
 
+# The camera's preview image (``camera/left/jpeg``): one JPEG, written by the eye-in-hand
+# driver at its preview rate, published by io.  An image that does not fit is not written.
+CAMERA_JPEG_BYTES = 128 * 1024
+CAMERA_JPEG = np.dtype(
+    [
+        ("count", "u8"),
+        ("t_ns", "i8"),
+        ("width", "u4"),
+        ("height", "u4"),
+        ("length", "u4"),
+        ("data", "u1", (CAMERA_JPEG_BYTES,)),
+    ]
+)
+
+
 def control_request_dtype(n: int) -> np.dtype:
     return np.dtype([("request", "u8"), ("controller", "i4"), ("target", "f8", (n,))])
 
@@ -216,6 +231,7 @@ def gateway_layout(n_joints: int, n_valves: int, ring_capacity: int) -> SegmentL
     layout.add_slot("config_blob", CONFIG_BLOB)
     layout.add_slot("control_request", control_request_dtype(n_joints))
     layout.add_slot("target", TARGET)
+    layout.add_slot("camera_jpeg", CAMERA_JPEG)
     return layout
 
 

@@ -98,6 +98,17 @@ class IoService:
         self.stop_event = asyncio.Event()
         self.config_generation = 0
         self.request_counter = 0
+        self.goto_target: np.ndarray | None = None  # the joint target of the running joint_goto
+        self._commands: tuple[str, ...] = ()
+        self.jpeg_slot = self.segment.slot("camera_jpeg")
+        self._jpeg = np.zeros(1, self.jpeg_slot.dtype)
+        self._jpeg_count = 0
+        self._next_jpeg_check = 0.0
+        slam = cfg.sources.get("slam")
+        preview = (
+            slam.driver.get("preview", {}) if slam is not None and slam.driver.get("type") == "stereo_vo" else None
+        )
+        self.camera_jpeg_enabled = preview is not None and bool(preview.get("enabled", True))
         self._validator = Pipeline(pipeline_params(cfg))
         self.calibration = CalibrationService(
             cfg, {name: self.segment.slot(name) for name in cfg.sources}, self.hand_config_to_core
@@ -157,6 +168,21 @@ class IoService:
         if self.gates["target"].due(int(rec["t_ns"])):
             self.bus.put("target", target_message(rec))
 
+    def publish_jpeg(self) -> None:
+        """The camera's preview (``camera/left/jpeg``): each new image once, as the camera
+        process wrote it (it limits the rate where the encoding costs)."""
+        now = time.monotonic()
+        if not self.camera_jpeg_enabled or now < self._next_jpeg_check:
+            return
+        self._next_jpeg_check = now + 0.05  # the slot is large: looked at 20 times a second
+        rec = self.jpeg_slot.read(self._jpeg)[0]
+        count = int(rec["count"])
+        if count == 0 or count == self._jpeg_count:
+            return
+        self._jpeg_count = count
+        n = int(rec["length"])
+        self.bus.put_bytes("camera/left/jpeg", rec["data"][:n].tobytes())
+
     def health(self) -> dict[str, Any]:
         now = time.monotonic_ns()
         drivers = read_health_table(self.segment.slot("io_health"), now)
@@ -192,7 +218,38 @@ class IoService:
         msg = health_message(now, mode_code, halt_mask, drivers, stats, processes, controller)
         msg["selected_source"] = selected
         msg["config_generation"] = self.config_generation
+        msg["positioning"] = self.positioning(controller)
         return msg
+
+    def positioning(self, controller: str) -> dict[str, Any]:
+        """The running ``joint_goto``: its target and what is left of the way (target minus
+        the joints of the last tick), so that a client can show progress."""
+        if controller != "joint_goto" or self.goto_target is None or self.last_rec is None:
+            return {"active": False, "target": None, "error": None, "tolerance": None}
+        q = self.last_rec[0]["joint_positions"]
+        return {
+            "active": True,
+            "target": [float(x) for x in self.goto_target],
+            "error": [float(t - x) for t, x in zip(self.goto_target, q)],
+            "tolerance": float(self.cfg.pipeline.controller.goto_tolerance),
+        }
+
+    def info(self) -> dict[str, Any]:
+        """``info``: what a client needs to draw and command this machine: the key root, the
+        joints and the DH chain of the running configuration, the sources, the commands."""
+        kin = self.cfg.kinematics
+        return {
+            "t_ns": time.monotonic_ns(),
+            "machine": self.cfg.machine,
+            "boom": self.cfg.boom,
+            "key_root": self.cfg.key_root,
+            "joints": list(self.cfg.joint_names),
+            "kinematics": kin.model_dump(mode="json"),
+            "sources": sorted(self.cfg.sources),
+            "commands": sorted(self._commands),
+            "camera_jpeg": self.camera_jpeg_enabled,
+            "config_generation": self.config_generation,
+        }
 
     # -- commands -----------------------------------------------------------------------
     def command_table(self) -> CommandTable:
@@ -271,7 +328,10 @@ class IoService:
         return {"controller": controller, "request": self.request_counter}
 
     def cmd_goto(self, args: GotoPayload) -> dict[str, Any]:
-        return self._request("joint_goto", np.asarray(args.joints, dtype=float))
+        target = np.asarray(args.joints, dtype=float)
+        answer = self._request("joint_goto", target)
+        self.goto_target = target
+        return answer
 
     def cmd_abort(self, args: NoPayload) -> dict[str, Any]:
         return self._request("idle")
@@ -283,10 +343,14 @@ class IoService:
     async def run(self) -> None:
         await self.host.start_all()
         self.bus.open()
-        self.bus.serve(self.command_table())
+        table = self.command_table()
+        self._commands = tuple(table.commands)
+        self.bus.serve(table)
         self.telemetry.start_at_head()
         health_gate_period = 1.0 / self.cfg.rate_hz("health")
         next_health = time.monotonic()
+        info_period = 1.0 / self.cfg.rate_hz("info")
+        next_info = time.monotonic()
         ready = False
         # a driver start that waits on its device (a connect or bring-up timeout, seconds on a
         # real network) would otherwise pause this loop's heartbeat: io taken for hung, restarted
@@ -312,6 +376,7 @@ class IoService:
                 with self.bus.lock:
                     self.drain_telemetry()
                     self.publish_target()
+                    self.publish_jpeg()
                     self.host.write_health(now_ns)
                     self.calibration.poll(now_ns)
                     if time.monotonic() >= next_health:
@@ -319,6 +384,9 @@ class IoService:
                         if next_health < time.monotonic():
                             next_health = time.monotonic() + health_gate_period
                         self.bus.put("health", self.health())
+                    if time.monotonic() >= next_info:
+                        next_info = time.monotonic() + info_period
+                        self.bus.put("info", self.info())
                 await asyncio.sleep(0.005)
         finally:
             await cancel_and_wait(retrying)

@@ -323,10 +323,17 @@ class Simulation:
 
 
 def sim_zenoh_config(cfg: GatewayConfig) -> ZenohConfig:
-    """The simulator joins the gateway's Zenoh network by connecting to its listeners."""
+    """The simulator joins the gateway's Zenoh network by connecting to its listeners (or to
+    what the gateway connects to: a site's router), under the gateway's own Zenoh user where
+    the site authenticates users (``transport/auth/usrpwd`` user and password, nothing else:
+    the simulator serves no access control of its own)."""
     z = cfg.zenoh
     connect = list(z.connect) or list(z.listen)
-    return ZenohConfig(mode="peer", connect=connect, multicast_scouting=z.multicast_scouting)
+    settings = {}
+    usrpwd = z.settings.get("transport/auth/usrpwd")
+    if isinstance(usrpwd, dict) and usrpwd.get("user"):
+        settings["transport/auth/usrpwd"] = {"user": usrpwd["user"], "password": usrpwd.get("password")}
+    return ZenohConfig(mode="peer", connect=connect, multicast_scouting=z.multicast_scouting, settings=settings)
 
 
 def sim_main(config_json: str, duration_s: float | None = None, with_zenoh: bool = True) -> None:

@@ -1,0 +1,133 @@
+"""The cabin UI in a real browser (headless Chromium) against a running simulated gateway."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+from harness import GatewayProcess, Probe, free_port, make_config
+from ui_harness import ARTIFACTS, UiProcess, chromium_path
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(300)]
+
+STARTUP_S = 90.0  # the gateway's five processes and the UI's import on a loaded 2-core machine
+UP = {"MARKER_ONLY", "FUSED", "SLAM_ONLY"}
+
+
+def _root(data: dict) -> str:
+    return f"hdlr/{data['machine']}/{data['boom']}"
+
+
+@pytest.fixture(scope="module")
+def rig(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("ui")
+    # health at 5 Hz: HALT reaches the page well inside the 1 s the test allows
+    path, data = make_config(tmp, lambda d: d["zenoh"]["rates_hz"].update({"health": 5, "joints": 20}))
+    endpoint = data["zenoh"]["listen"][0]
+    r = {"gw": GatewayProcess(path), "data": data, "path": path, "root": _root(data)}
+    ui = probe = None
+    try:
+        # the UI first: it must find the gateway by itself whenever it comes up
+        r["ui"] = ui = UiProcess(free_port(), endpoint, tmp / "ui.log")
+        r["probe"] = probe = Probe(endpoint, _root(data), wait_s=STARTUP_S)
+        yield r
+    finally:
+        if probe is not None:
+            probe.close()
+        if ui is not None:
+            ui.close()
+        r["gw"].close()  # the one running now (a test restarts it)
+
+
+@pytest.fixture(scope="module")
+def page(rig):
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=chromium_path(), args=["--no-sandbox"])
+        try:
+            pg = browser.new_page(viewport={"width": 1400, "height": 1100})
+            pg.goto(rig["ui"].url)
+            yield pg
+        finally:
+            browser.close()
+
+
+def _mode(page) -> str:
+    return page.inner_text("#mode").strip()
+
+
+def _wait(predicate, timeout: float, what: str, page=None):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.02)
+    extra = f"\nmode {_mode(page)!r}" if page is not None else ""
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}{extra}")
+
+
+def test_page_shows_live_joints_and_the_mode(rig, page):
+    _wait(lambda: _mode(page) in UP, STARTUP_S, "an operating mode on the page", page)
+    first = page.locator(".joint-value").all_inner_texts()
+    assert len(first) == len(rig["data"]["kinematics"]["joints"])
+    # the scripted motion moves every joint; a second later the shown values differ
+    _wait(lambda: page.locator(".joint-value").all_inner_texts() != first, 5.0, "the joint values to change")
+    # pushed, not polled: the page counts the state messages it received
+    n0 = int(page.get_attribute("body", "data-updates"))
+    time.sleep(2.0)
+    rate = (int(page.get_attribute("body", "data-updates")) - n0) / 2.0
+    assert rate >= 10.0, f"{rate} updates/s"
+    # the site overview, the drivers and the processes are there
+    assert page.locator(f'#site tr[data-root="{rig["root"]}"]').count() == 1
+    for driver in ("encoders", "valves", "marker", "slam"):
+        assert page.locator(f'#drivers tr[data-driver="{driver}"]').count() == 1, driver
+    assert "core up" in page.inner_text("#processes")
+    assert "lateness p50" in page.inner_text("#loop")
+    # every TCP estimate and the sim truth are listed next to the drawing
+    _wait(lambda: page.locator("#tcp [data-source=truth]").count() == 1, 5.0, "the sim truth")
+    for src in ("kinematic", "marker", "slam"):
+        assert page.locator(f"#tcp [data-source={src}]").count() == 1, src
+    # without access control every user may command: the controls are shown
+    _wait(lambda: page.is_visible("#controls"), 10.0, "the controls")
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    time.sleep(3.0)  # a few seconds of the fusion plot
+    page.screenshot(path=str(ARTIFACTS / "ui.png"), full_page=True)
+    assert (ARTIFACTS / "ui.png").stat().st_size > 10_000
+
+
+def test_halt_and_its_reason_reach_the_page_within_a_second(rig, page):
+    probe = rig["probe"]
+    _wait(lambda: _mode(page) in UP, STARTUP_S, "an operating mode on the page", page)
+    t0 = time.monotonic()
+    ok, answer = probe.query("sim/fault", {"stop_marker": True, "stop_camera": True})
+    assert ok, answer
+    try:
+        _wait(lambda: _mode(page) == "HALT", 3.0, "HALT on the page", page)
+        t_halt = time.monotonic() - t0
+        _wait(
+            lambda: "no visual TCP source available" in page.inner_text("#halt-reasons"),
+            3.0,
+            "the HALT reason in words",
+        )
+        t_reason = time.monotonic() - t0
+        page.screenshot(path=str(ARTIFACTS / "ui-halt.png"), full_page=True)
+        print(f"HALT on the page after {t_halt:.3f} s, its reason after {t_reason:.3f} s")
+        assert t_halt < 1.0 and t_reason < 1.0, (t_halt, t_reason)
+        assert "mode-HALT" in page.get_attribute("#mode-banner", "class")
+    finally:
+        ok, answer = probe.query("sim/fault", {"stop_marker": False, "stop_camera": False})
+        assert ok, answer
+    _wait(lambda: _mode(page) in UP, 30.0, "recovery from HALT on the page", page)
+
+
+def test_the_page_follows_a_gateway_restart(rig, page):
+    _wait(lambda: _mode(page) in UP, STARTUP_S, "an operating mode on the page", page)
+    rig["gw"].stop()
+    _wait(lambda: _mode(page) == "GATEWAY GONE", 5.0, "the page to show the gateway gone", page)
+    gw = GatewayProcess(rig["path"])
+    rig["gw"] = gw
+    _wait(lambda: _mode(page) in UP, STARTUP_S, "the restarted gateway's mode on the page", page)
+    joints = page.locator(".joint-value").all_inner_texts()
+    _wait(lambda: page.locator(".joint-value").all_inner_texts() != joints, 5.0, "live joints after the restart")
