@@ -106,6 +106,9 @@ class DriverContext:
     sim: SimulationLink | None = None
     #: The eye-in-hand camera: the writer of the ``target`` mailbox, ``target(message, count)``.
     target: Callable[[dict[str, Any], int], None] | None = None
+    #: The eye-in-hand camera: the writer of its preview image, ``preview(jpeg, width, height,
+    #: t_ns) -> bool`` (False: too large, dropped), published as ``camera/left/jpeg``.
+    preview: Callable[[bytes, int, int, int], bool] | None = None
     #: The eye-in-hand camera: where the encoders and extrinsics put the camera in the vo
     #: frame at a time (``T_vo_cam``), or None without a fresh prediction.
     predict_camera_pose: Callable[[int], Any] | None = None

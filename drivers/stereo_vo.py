@@ -85,6 +85,16 @@ class MarkersConfig(StrictModel):
         return self
 
 
+class PreviewConfig(StrictModel):
+    """The camera preview for the cabin UI (``camera/left/jpeg``): the left rectified image
+    with the detected markers drawn, as a JPEG, at a low rate (encoding costs a few ms)."""
+
+    enabled: bool = True
+    rate_hz: float = Field(default=2.0, gt=0, le=15)
+    quality: int = Field(default=70, ge=10, le=95)
+    scale: float = Field(default=0.5, gt=0, le=1.0)  # of the image's width and height
+
+
 class StereoVoConfig(DriverConfig):
     """``type: stereo_vo``: a camera plug-in, a VO backend plug-in, and the markers.
 
@@ -99,6 +109,7 @@ class StereoVoConfig(DriverConfig):
     static_mask: dict[Literal["left", "right"], list[list[tuple[float, float]]]] | None = None
     frame_timeout_ms: float = Field(default=2000.0, gt=0)  # no frame (or no VO answer) for this long: FAULT
     markers: MarkersConfig | None = None
+    preview: PreviewConfig = Field(default_factory=PreviewConfig)
     _camera_config: Any = PrivateAttr(default=None)
     _backend_config: Any = PrivateAttr(default=None)
 
@@ -133,6 +144,35 @@ class StereoVoConfig(DriverConfig):
         return self._backend_config
 
 
+def render_preview(
+    image: np.ndarray,
+    detections: list[tuple[int, np.ndarray]],
+    markers: MarkersConfig | None,
+    scale: float,
+    quality: int,
+) -> tuple[bytes, tuple[int, int]]:
+    """``image`` (grey or BGR) scaled by ``scale``, the markers' outlines and ids drawn on it,
+    as JPEG bytes, and the JPEG's (width, height)."""
+    import cv2
+
+    colour = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR) if image.ndim == 2 else image.copy()
+    if scale != 1.0:
+        colour = cv2.resize(colour, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+    tool = markers.tool_id if markers is not None else None
+    oois = set(markers.ooi_ids) if markers is not None else set()
+    for marker_id, corners in detections:
+        bgr = (80, 220, 80) if marker_id == tool else (0, 160, 255) if marker_id in oois else (160, 160, 160)
+        pts = np.round(np.asarray(corners, dtype=float) * scale).astype(np.int32).reshape(-1, 1, 2)
+        cv2.polylines(colour, [pts], True, bgr, 2, cv2.LINE_AA)
+        cv2.circle(colour, tuple(int(v) for v in pts[0, 0]), 3, bgr, -1)  # the first corner: the orientation
+        org = tuple(int(v) for v in pts[:, 0].min(axis=0) - (0, 4))
+        cv2.putText(colour, str(marker_id), org, cv2.FONT_HERSHEY_SIMPLEX, 0.5, bgr, 1, cv2.LINE_AA)
+    ok, buf = cv2.imencode(".jpg", colour, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise RuntimeError("JPEG encoding failed")
+    return buf.tobytes(), (int(colour.shape[1]), int(colour.shape[0]))
+
+
 class StereoVo(PoseSource):
     role: ClassVar[str] = "source"
     Config: ClassVar[type[DriverConfig]] = StereoVoConfig
@@ -154,6 +194,9 @@ class StereoVo(PoseSource):
         self.last_good: np.ndarray | None = None
         self._needs_anchor = True
         self._last_frame_mono = 0.0
+        self.previews = 0
+        self._next_preview = 0.0
+        self._detections: list[tuple[int, np.ndarray]] = []  # (id, corners (4, 2)) of the last detection
 
     # -- the parts: plug-ins named by the config ---------------------------------------------
     def make_source(self) -> StereoCamera:
@@ -261,7 +304,9 @@ class StereoVo(PoseSource):
 
     def health(self):
         h = self._health
-        h.counters.update(frames=self.frames, tracked=self.tracked, lost=self.lost, anchors=self.anchors)
+        h.counters.update(
+            frames=self.frames, tracked=self.tracked, lost=self.lost, anchors=self.anchors, previews=self.previews
+        )
         restarts = self._vo.restarts if self._vo is not None else None  # a worker's restarts
         if restarts is not None:
             h.counters["vo_restarts"] = int(restarts)
@@ -342,6 +387,21 @@ class StereoVo(PoseSource):
         self.set_health(HealthState.OK if ok else HealthState.DEGRADED, detail, last_sample_ns=now)
         if self._markers is not None and self.frames % self.config.markers.every_n_frames == 0:
             self._update_markers(left, t_ns)
+        self._maybe_preview(left, t_ns)
+
+    # -- preview -----------------------------------------------------------------------------
+    def _maybe_preview(self, left: np.ndarray, t_ns: int) -> None:
+        """At most ``preview.rate_hz``: the left image with the markers last detected drawn
+        (tool green, OOIs orange, others grey), JPEG-encoded into the preview slot."""
+        p = self.config.preview
+        writer = self.ctx.preview
+        now = time.monotonic()
+        if not p.enabled or writer is None or now < self._next_preview:
+            return
+        self._next_preview = now + 1.0 / p.rate_hz
+        jpeg, (w, h) = render_preview(left, self._detections, self.config.markers, p.scale, p.quality)
+        if writer(jpeg, w, h, t_ns):
+            self.previews += 1
 
     # -- markers -----------------------------------------------------------------------------
     def _make_markers(self, K: np.ndarray) -> Any:
@@ -363,7 +423,9 @@ class StereoVo(PoseSource):
 
     def _update_markers(self, left: np.ndarray, t_ns: int) -> None:
         detector, averager, estimator = self._markers
-        estimator.update(t_ns, averager.update(detector.detect(left)))
+        observations = detector.detect(left)
+        self._detections = [(o.id, o.corners) for o in observations]
+        estimator.update(t_ns, averager.update(observations))
         writer = self.ctx.target
         if writer is None:
             return

@@ -39,6 +39,9 @@ def test_wheel_ships_the_default_config_and_the_console_script(tmp_path):
         metadata = next(zf.read(n).decode() for n in names if n.endswith("METADATA"))
         shipped_default = zf.read("gateway/config_files/default.yaml").decode()
     assert "gateway/config_files/hiab033.yaml" in names
+    # the cabin UI's page is served from the wheel: nothing fetched at run time
+    for asset in ("index.html", "app.js", "style.css", "favicon.svg"):
+        assert f"gateway/ui/static/{asset}" in names, asset
     assert shipped_default == (REPO / "config" / "default.yaml").read_text()
     for package in (
         "core",
@@ -51,6 +54,7 @@ def test_wheel_ships_the_default_config_and_the_console_script(tmp_path):
         "gateway/calibration",
         "gateway/cli",
         "gateway/tools",
+        "gateway/ui",
         "drivers",
         "sim_drivers",
     ):

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
 import time
 
 import pytest
-from harness import GatewayProcess, Probe, free_port, make_config
+from harness import REPO, GatewayProcess, Probe, free_port, make_config
 from ui_harness import ARTIFACTS, UiProcess, chromium_path
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(300)]
@@ -47,6 +50,8 @@ def page(rig):
         browser = pw.chromium.launch(executable_path=chromium_path(), args=["--no-sandbox"])
         try:
             pg = browser.new_page(viewport={"width": 1400, "height": 1100})
+            pg.requested = []
+            pg.on("request", lambda request: pg.requested.append(request.url))
             pg.goto(rig["ui"].url)
             yield pg
         finally:
@@ -91,6 +96,8 @@ def test_page_shows_live_joints_and_the_mode(rig, page):
         assert page.locator(f"#tcp [data-source={src}]").count() == 1, src
     # without access control every user may command: the controls are shown
     _wait(lambda: page.is_visible("#controls"), 10.0, "the controls")
+    # everything the page loaded came from the UI server itself
+    assert page.requested and all(u.startswith(rig["ui"].url) for u in page.requested), page.requested
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     time.sleep(3.0)  # a few seconds of the fusion plot
     page.screenshot(path=str(ARTIFACTS / "ui.png"), full_page=True)
@@ -120,6 +127,53 @@ def test_halt_and_its_reason_reach_the_page_within_a_second(rig, page):
         ok, answer = probe.query("sim/fault", {"stop_marker": False, "stop_camera": False})
         assert ok, answer
     _wait(lambda: _mode(page) in UP, 30.0, "recovery from HALT on the page", page)
+
+
+def test_monitor_once_json(rig):
+    endpoint = rig["data"]["zenoh"]["listen"][0]
+    rig["probe"].wait_for(
+        lambda: (rig["probe"].latest("health") or {}).get("mode") in UP, STARTUP_S, "an operating mode"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-m", "gateway.cli", "monitor", "--connect", endpoint, "--once", "--json", "--wait", "10"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 0, proc.stderr
+    doc = json.loads(proc.stdout)
+    (g,) = [g for g in doc["gateways"] if g["root"] == rig["root"]]
+    assert g["alive"] is True and g["mode"] in UP | {"HALT"}
+    assert set(g["joints"]) == {j["name"] for j in rig["data"]["kinematics"]["joints"]}
+    assert {"kinematic", "slam", "marker", "fused"} <= set(g["tcp"])
+    assert len(g["tcp"]["kinematic"]["position"]) == 3
+    assert {"encoders", "valves", "marker", "slam"} <= set(g["drivers"])
+    assert g["drivers"]["valves"]["state"] in {"OK", "DEGRADED", "STARTING", "FAULT", "STOPPED"}
+    assert g["loop"]["rate_hz"] == 1000 and "p99" in g["loop"]["lateness_us"]
+    assert g["processes"]["core"]["alive"] is True
+    # and the plain text summary names the same
+    text = subprocess.run(
+        [sys.executable, "-m", "gateway.cli", "monitor", "--connect", endpoint, "--once", "--wait", "10"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert text.returncode == 0, text.stderr
+    assert rig["root"] in text.stdout and "tcp kinematic" in text.stdout and "loop 1000 Hz" in text.stdout
+
+
+def test_monitor_once_without_a_gateway_says_so(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, "-m", "gateway.cli", "monitor", "--connect", f"tcp/127.0.0.1:{free_port()}"]
+        + ["--once", "--json", "--wait", "1"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 1 and json.loads(proc.stdout) == {"gateways": []}
 
 
 def test_the_page_follows_a_gateway_restart(rig, page):

@@ -23,8 +23,8 @@ def zenoh_config(z: ZenohConfig) -> zenoh.Config:
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(z.mode))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(z.multicast_scouting)))
-    if z.listen:
-        conf.insert_json5("listen/endpoints", json.dumps(z.listen))
+    # always: a peer given no listen endpoint would otherwise listen on every interface
+    conf.insert_json5("listen/endpoints", json.dumps(z.listen))
     if z.connect:
         conf.insert_json5("connect/endpoints", json.dumps(z.connect))
     for path, value in z.settings.items():

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from gateway.ipc.mailbox import SharedSegment, Slot
-from gateway.ipc.records import MAX_OOI_MARKERS, sim_layout
+from gateway.ipc.records import CAMERA_JPEG_BYTES, MAX_OOI_MARKERS, sim_layout
 
 
 class SlotWriter:
@@ -142,6 +142,31 @@ class TargetWriter:
             rec["distance_m"] = float(offset["distance_m"]) if known else float("nan")
         finally:
             self.slot.commit()
+
+
+class JpegWriter:
+    """Writes the camera preview (a JPEG of the left image, ``camera/left/jpeg``) into the
+    ``camera_jpeg`` slot for the io process to publish; an image larger than the slot is
+    dropped, and said so by the return value."""
+
+    def __init__(self, slot: Slot) -> None:
+        self.slot = slot
+        self.count = 0
+
+    def __call__(self, jpeg: bytes, width: int, height: int, t_ns: int) -> bool:
+        if len(jpeg) > CAMERA_JPEG_BYTES:
+            return False
+        self.count += 1
+        rec = self.slot.begin()
+        try:
+            rec["count"] = self.count
+            rec["t_ns"] = int(t_ns)
+            rec["width"], rec["height"] = int(width), int(height)
+            rec["length"] = len(jpeg)
+            rec["data"][: len(jpeg)] = np.frombuffer(jpeg, np.uint8)
+        finally:
+            self.slot.commit()
+        return True
 
 
 class KinematicCameraPrediction:

@@ -18,7 +18,7 @@ import numpy as np
 from drivers.base import Backoff, Driver, DriverContext, Health, HealthState
 from drivers.registry import driver_class
 from gateway.config import GatewayConfig, validate_driver_block
-from gateway.ipc.links import KinematicCameraPrediction, SimLink, SlotReader, SlotWriter, TargetWriter
+from gateway.ipc.links import JpegWriter, KinematicCameraPrediction, SimLink, SlotReader, SlotWriter, TargetWriter
 from gateway.ipc.mailbox import SharedSegment, Slot
 from gateway.ipc.records import MAX_COUNTERS, MAX_DRIVERS_PER_PROCESS
 
@@ -59,6 +59,7 @@ def make_driver(
         core_lost=core_lost if name == "valves" else None,
         sim=sim,
         target=TargetWriter(segment.slot("target")) if is_camera else None,
+        preview=JpegWriter(segment.slot("camera_jpeg")) if is_camera else None,
         predict_camera_pose=KinematicCameraPrediction(cfg, segment) if is_camera else None,
     )
     return cls(dcfg, ctx)

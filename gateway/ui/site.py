@@ -64,7 +64,8 @@ def client_config(
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps(listen))
     if mode == "peer":
-        if not listen and not (zenoh_config and json.loads(conf.get_json("listen/endpoints"))):
+        configured = json.loads(conf.get_json("listen/endpoints"))
+        if not listen and not (isinstance(configured, list) and configured):  # not Zenoh's per-mode default
             conf.insert_json5("listen/endpoints", "[]")
         # open after at most a second whether or not anything answers, then keep trying
         conf.insert_json5("connect/timeout_ms", "1000")
