@@ -48,9 +48,12 @@ def site(tmp_path_factory):
     try:
         wait_for_port(router_ep, 60.0)
         paths = {m: site_config(tmp, m, router_ep) for m in MACHINES}
+        ui = UiProcess(free_port(), router_ep, tmp / "ui.log", zenoh_config=SITE / "viewer.json5")
+        # one after the other: three gateways importing numpy and scipy at once on two loaded
+        # cores can miss the supervisor's 15 s start-up grace
         for m in MACHINES:
             gateways[m] = GatewayProcess(paths[m])
-        ui = UiProcess(free_port(), router_ep, tmp / "ui.log", zenoh_config=SITE / "viewer.json5")
+            ui.wait_site(lambda gs, m=m: _up(gs, m, gateways[m]), STARTUP_S, f"{m} alive with a mode")
         yield {"router": router, "gateways": gateways, "paths": paths, "ui": ui, "tmp": tmp}
     finally:
         if ui is not None:
@@ -64,14 +67,17 @@ def _by_machine(gateways: list[dict]) -> dict[str, dict]:
     return {g["machine"]: g for g in gateways}
 
 
+def _up(gateways: list[dict], machine: str, process: GatewayProcess | None = None) -> bool:
+    if process is not None and process.proc.poll() is not None:
+        raise AssertionError(f"{machine} exited with {process.proc.returncode}:\n{process.log()[-3000:]}")
+    g = _by_machine(gateways).get(machine)
+    return bool(g and g["alive"] and g["mode"])
+
+
 def test_one_ui_sees_every_machine_and_follows_one_going_and_coming_back(site):
     ui = site["ui"]
 
-    def all_up(gateways):
-        seen = _by_machine(gateways)
-        return all(m in seen and seen[m]["alive"] and seen[m]["mode"] for m in MACHINES)
-
-    ui.wait_site(all_up, STARTUP_S, "m1, m2, m3 alive with a mode")
+    ui.wait_site(lambda gs: all(_up(gs, m) for m in MACHINES), STARTUP_S, "m1, m2, m3 alive with a mode")
     assert "access control on" in site["router"].log()
 
     from playwright.sync_api import sync_playwright
@@ -123,12 +129,8 @@ def test_one_ui_sees_every_machine_and_follows_one_going_and_coming_back(site):
             assert site["gateways"]["m2"].proc.wait(timeout=30) == 0
 
             # m2 starts again: back with its mode
-            site["gateways"]["m2"] = GatewayProcess(site["paths"]["m2"])
-            ui.wait_site(
-                lambda gs: _by_machine(gs)["m2"]["alive"] and _by_machine(gs)["m2"]["mode"],
-                STARTUP_S,
-                "m2 back with a mode",
-            )
+            m2 = site["gateways"]["m2"] = GatewayProcess(site["paths"]["m2"])
+            ui.wait_site(lambda gs: _up(gs, "m2", m2), STARTUP_S, "m2 back with a mode")
             deadline = time.monotonic() + 10
             while time.monotonic() < deadline and rows()["m2"][0] != "true":
                 time.sleep(0.05)

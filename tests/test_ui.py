@@ -185,3 +185,50 @@ def test_the_page_follows_a_gateway_restart(rig, page):
     _wait(lambda: _mode(page) in UP, STARTUP_S, "the restarted gateway's mode on the page", page)
     joints = page.locator(".joint-value").all_inner_texts()
     _wait(lambda: page.locator(".joint-value").all_inner_texts() != joints, 5.0, "live joints after the restart")
+
+
+def test_monitor_redraws_in_place_on_a_terminal():
+    import os
+    import pty
+    import select
+    import signal
+
+    master, slave = pty.openpty()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "gateway.cli", "monitor", "--connect", f"tcp/127.0.0.1:{free_port()}"]
+        + ["--interval", "0.1"],
+        cwd=REPO,
+        stdout=slave,
+        stderr=subprocess.STDOUT,
+    )
+    os.close(slave)
+    out = b""
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and out.count(b"\x1b[H") < 5:
+            ready, _, _ = select.select([master], [], [], 0.5)
+            if ready:
+                out += os.read(master, 65536)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=20) == 0
+        while True:
+            ready, _, _ = select.select([master], [], [], 0.5)
+            if not ready:
+                break
+            try:
+                chunk = os.read(master, 65536)
+            except OSError:
+                break
+            if not chunk:
+                break
+            out += chunk
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+        os.close(master)
+    # the alternate screen, redrawn from the top left each time, restored at the end
+    assert out.startswith(b"\x1b[?1049h"), out[:40]
+    assert out.count(b"\x1b[H") >= 5
+    assert b"no gateway seen yet" in out
+    assert out.rstrip().endswith(b"\x1b[?1049l"), out[-40:]
