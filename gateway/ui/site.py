@@ -39,16 +39,17 @@ def client_config(
     zenoh_config: str | None = None,
     connect: list[str] | None = None,
     listen: list[str] | None = None,
-    mode: str = "peer",
+    mode: str = "client",
     multicast_scouting: bool = False,
 ) -> zenoh.Config:
     """A Zenoh config: the file (Zenoh's own JSON5 format) if given, then the mode and the
     endpoints from the command line; multicast scouting off unless asked for.  A relative
     ``transport/auth/usrpwd/dictionary_file`` is taken relative to the file.
 
-    The UI and the monitor are peers that listen nowhere and only connect: unlike Zenoh's
-    client mode, a peer opens while its router or gateway is not up yet and keeps trying
-    (``connect/retry``), and it reconnects after the other side restarts.
+    The UI and the monitor are Zenoh clients: a router routes between clients and peers
+    (it does not route between two peers, which expect to reach each other directly), and
+    a client reconnects by itself after its router or gateway restarts (``connect/retry``);
+    ``Site`` retries the first connection.
     """
     conf = zenoh.Config.from_file(zenoh_config) if zenoh_config else zenoh.Config()
     if zenoh_config:
@@ -63,16 +64,12 @@ def client_config(
         conf.insert_json5("connect/endpoints", json.dumps(connect))
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps(listen))
-    if mode == "peer":
-        configured = json.loads(conf.get_json("listen/endpoints"))
-        if not listen and not (isinstance(configured, list) and configured):  # not Zenoh's per-mode default
-            conf.insert_json5("listen/endpoints", "[]")
-        # open after at most a second whether or not anything answers, then keep trying
+    if mode == "client":
+        # give up the first try after a second (Site tries again); once connected, reconnect fast
         conf.insert_json5("connect/timeout_ms", "1000")
-        conf.insert_json5("connect/exit_on_failure", "false")
-        conf.insert_json5(
-            "connect/retry", json.dumps({"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2})
-        )
+        conf.insert_json5("connect/exit_on_failure", "true")
+        retry = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
+        conf.insert_json5("connect/retry", json.dumps(retry))
     return conf
 
 
@@ -146,14 +143,42 @@ class Site:
         self.goto_started: dict[str, list[float]] = {}
 
     def open(self) -> Site:
-        self.session = zenoh.open(self.conf)
-        self._subs.append(self.session.declare_subscriber(f"{PREFIX}/**", self._on_sample))
-        self._subs.append(
-            self.session.liveliness().declare_subscriber(f"{PREFIX}/*/*/alive", self._on_alive, history=True)
-        )
+        """Connect now if the router or gateway answers, else keep trying in the background."""
+        self._stop = threading.Event()
+        self.last_error: str | None = None
+        if not self._try_open():
+            self._opener = threading.Thread(target=self._open_loop, name="zenoh-open", daemon=True)
+            self._opener.start()
         return self
 
+    def _try_open(self) -> bool:
+        try:
+            session = zenoh.open(self.conf)
+        except zenoh.ZError as exc:
+            self.last_error = str(exc)
+            return False
+        self._subs.append(session.declare_subscriber(f"{PREFIX}/**", self._on_sample))
+        self._subs.append(session.liveliness().declare_subscriber(f"{PREFIX}/*/*/alive", self._on_alive, history=True))
+        self.session = session
+        self.last_error = None
+        return True
+
+    def _open_loop(self) -> None:
+        while not self._stop.is_set():
+            if self._try_open():
+                return
+            log.info("Zenoh: %s; trying again", self.last_error)
+            self._stop.wait(1.0)
+
+    @property
+    def connected(self) -> bool:
+        return self.session is not None
+
     def close(self) -> None:
+        self._stop.set()
+        opener = getattr(self, "_opener", None)
+        if opener is not None:
+            opener.join(timeout=10)
         for sub in self._subs:
             try:
                 sub.undeclare()
@@ -280,7 +305,8 @@ class Site:
     ) -> tuple[bool, dict[str, Any]]:
         """Query ``<root>/cmd/<name>``: (ok, the gateway's answer), or (False, why) when no
         reply came (access control, or nobody answers)."""
-        assert self.session is not None
+        if self.session is None:
+            return False, {"ok": False, "error": f"not connected to Zenoh: {self.last_error}", "no_reply": True}
         kwargs: dict[str, Any] = {"timeout": timeout}
         if payload is not None:
             kwargs["payload"] = json.dumps(payload)
