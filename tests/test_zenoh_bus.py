@@ -38,6 +38,26 @@ def test_zenoh_config_turns_multicast_scouting_off_and_sets_endpoints():
     assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
     assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7999"]
     assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7998"]
+    # a peer given no listen endpoint listens nowhere (Zenoh's own default: every interface)
+    conf = zenoh_config(ZenohConfig(connect=["tcp/127.0.0.1:7998"]))
+    assert json.loads(conf.get_json("listen/endpoints")) == []
+
+
+def test_the_simulator_logs_in_as_the_gateway_and_takes_no_other_setting():
+    from gateway.runtime.sim_process import sim_zenoh_config
+
+    class Cfg:
+        zenoh = ZenohConfig(
+            connect=["tcp/127.0.0.1:7447"],
+            settings={
+                "transport/auth/usrpwd": {"user": "gateway", "password": "pw", "dictionary_file": "/etc/users.txt"},
+                "access_control": {"enabled": False},
+            },
+        )
+
+    z = sim_zenoh_config(Cfg)
+    assert z.mode == "peer" and z.connect == ["tcp/127.0.0.1:7447"]
+    assert z.settings == {"transport/auth/usrpwd": {"user": "gateway", "password": "pw"}}
 
 
 def test_zenoh_settings_pass_through_and_bad_ones_are_refused_at_validation():
