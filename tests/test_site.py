@@ -15,6 +15,9 @@ pytestmark = [pytest.mark.integration, pytest.mark.timeout(900)]
 SITE = REPO / "config" / "site"
 STARTUP_S = 300.0  # three gateways (twelve processes), a router, a UI and a browser on two shared cores
 MACHINES = ("m1", "m2", "m3")
+# the site overview's rows as {machine: [data-alive, the mode shown]}
+ROWS_JS = """() => Object.fromEntries([...document.querySelectorAll('#site tbody tr')].map(tr =>
+    [tr.dataset.root.split('/')[1], [tr.dataset.alive, tr.querySelector('.site-mode').textContent]]))"""
 
 
 def site_config(tmp_path, machine: str, router: str):
@@ -89,11 +92,8 @@ def test_one_ui_sees_every_machine_and_follows_one_going_and_coming_back(site):
             page.goto(ui.url)
 
             def rows():
-                out = {}
-                for tr in page.locator("#site tbody tr").all():
-                    root = tr.get_attribute("data-root")
-                    out[root.split("/")[1]] = (tr.get_attribute("data-alive"), tr.locator(".site-mode").inner_text())
-                return out
+                # one round trip to the browser: on a loaded machine each costs a lot
+                return {m: tuple(v) for m, v in page.evaluate(ROWS_JS).items()}
 
             deadline = time.monotonic() + 30
             while time.monotonic() < deadline and not all(
@@ -113,14 +113,20 @@ def test_one_ui_sees_every_machine_and_follows_one_going_and_coming_back(site):
             page.screenshot(path=str(ARTIFACTS / "ui-site.png"), full_page=True)
 
             # m2 stops: gone from the overview within 2 s
+            # (timed in the page itself: the first animation frame that shows m2 gone)
+            page.evaluate(
+                """() => { window.goneAt = null; window.stopAt = performance.now();
+                    const look = () => { const tr = document.querySelector('#site tr[data-root="hdlr/m2/boom1"]');
+                        if (tr && tr.dataset.alive === 'false') window.goneAt = performance.now();
+                        else requestAnimationFrame(look); };
+                    requestAnimationFrame(look); }"""
+            )
             t0 = time.monotonic()
             site["gateways"]["m2"].proc.send_signal(15)
             ui.wait_site(lambda gs: not _by_machine(gs)["m2"]["alive"], 10, "m2 gone")
             t_gone_api = time.monotonic() - t0
-            deadline = t0 + 10
-            while time.monotonic() < deadline and rows()["m2"][0] != "false":
-                time.sleep(0.02)
-            t_gone_page = time.monotonic() - t0
+            page.wait_for_function("() => window.goneAt !== null", timeout=10_000)
+            t_gone_page = page.evaluate("() => (window.goneAt - window.stopAt) / 1000")
             print(f"m2 gone: UI server after {t_gone_api:.2f} s, page after {t_gone_page:.2f} s")
             assert t_gone_page < 2.0, t_gone_page
             assert rows()["m2"][1] == "GONE"

@@ -58,6 +58,17 @@ def page(rig):
             browser.close()
 
 
+HALT_WATCH_JS = """() => { window.haltAt = null; window.faultAt = performance.now();
+    const look = () => {
+        const mode = document.getElementById('mode').textContent;
+        const reasons = document.getElementById('halt-reasons').textContent;
+        if (mode === 'HALT' && reasons.includes('no visual TCP source available'))
+            window.haltAt = performance.now();
+        else requestAnimationFrame(look);
+    };
+    requestAnimationFrame(look); }"""
+
+
 def _mode(page) -> str:
     return page.inner_text("#mode").strip()
 
@@ -107,21 +118,18 @@ def test_page_shows_live_joints_and_the_mode(rig, page):
 def test_halt_and_its_reason_reach_the_page_within_a_second(rig, page):
     probe = rig["probe"]
     _wait(lambda: _mode(page) in UP, STARTUP_S, "an operating mode on the page", page)
-    t0 = time.monotonic()
+    # timed in the page: from before the fault is sent to the first animation frame showing
+    # HALT with its reason (the Python side's own round trips to the browser are slow here)
+    page.evaluate(HALT_WATCH_JS)
     ok, answer = probe.query("sim/fault", {"stop_marker": True, "stop_camera": True})
     assert ok, answer
     try:
-        _wait(lambda: _mode(page) == "HALT", 3.0, "HALT on the page", page)
-        t_halt = time.monotonic() - t0
-        _wait(
-            lambda: "no visual TCP source available" in page.inner_text("#halt-reasons"),
-            3.0,
-            "the HALT reason in words",
-        )
-        t_reason = time.monotonic() - t0
+        page.wait_for_function("() => window.haltAt !== null", timeout=5_000)
+        t_page = page.evaluate("() => (window.haltAt - window.faultAt) / 1000")
+        ARTIFACTS.mkdir(parents=True, exist_ok=True)
         page.screenshot(path=str(ARTIFACTS / "ui-halt.png"), full_page=True)
-        print(f"HALT on the page after {t_halt:.3f} s, its reason after {t_reason:.3f} s")
-        assert t_halt < 1.0 and t_reason < 1.0, (t_halt, t_reason)
+        print(f"HALT with its reason on the page {t_page:.3f} s after the fault was sent")
+        assert t_page < 1.0, t_page
         assert "mode-HALT" in page.get_attribute("#mode-banner", "class")
     finally:
         ok, answer = probe.query("sim/fault", {"stop_marker": False, "stop_camera": False})
