@@ -116,6 +116,9 @@ class ProcessesConfig(StrictModel):
     # by its own freshness (sources.slam.timeout_ms), so killing it early buys nothing.
     camera_heartbeat_timeout_ms: float = Field(default=3000.0, gt=0)
     camera_process: bool = True
+    # How long a freshly spawned child may take to its first heartbeat (imports take seconds;
+    # tens of them on a host shared by several simulated machines).
+    startup_grace_ms: float = Field(default=15000.0, gt=0)
 
 
 PUBLISHED_KEYS = (

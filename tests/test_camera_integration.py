@@ -8,6 +8,7 @@ import os
 import signal
 import time
 
+import cv2
 import numpy as np
 import pytest
 from harness import GatewayProcess, Probe, children_of, make_config
@@ -75,6 +76,16 @@ def test_rendered_camera_is_tracked_and_published_with_the_markers(tmp_path):
         target = probe.wait_for(lambda: probe.latest("target"), 30, "a target message")
         assert target["frame"] == "cam" and target["tool"]["id"] == 0
         assert probe.wait_for(lambda: (t := probe.latest("target")) and t["tool"]["valid"], 30, "the tool marker seen")
+        # the camera preview for the cabin UI: a JPEG of the left image at half size, at most
+        # at the preview rate (2 Hz by default), with the markers drawn (the tool's in green)
+        t1 = time.monotonic()
+        raw = probe.wait_for(lambda: probe.latest("camera/left/jpeg"), 30, "a camera/left/jpeg image")["_raw"]
+        image = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_COLOR)
+        assert image is not None and image.shape == (188, 336, 3), None if image is None else image.shape
+        time.sleep(3.0)
+        n = len(probe.since("camera/left/jpeg", t1))
+        assert 1 <= n <= 2.0 * (time.monotonic() - t1) + 2, n
+        assert probe.latest("health")["drivers"]["slam"]["counters"]["previews"] > 0
         assert gw.stop() == 0
         assert "Traceback" not in gw.log()
     finally:

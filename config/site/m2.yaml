@@ -7,9 +7,10 @@
 machine: m2
 boom: boom1
 loop: {rate_hz: 500, sched_fifo_priority: null, lock_memory: false}
-# several simulated machines share this host's cores: a child starved for half a second is
-# not a hung one here (on a machine of its own keep the default heartbeat_timeout_ms, 500)
-processes: {camera_process: false, heartbeat_timeout_ms: 2000}
+# several simulated machines share this host's cores: a child starved for half a second, or
+# slow to import at start, is not a hung one here (on a machine of its own keep the defaults:
+# heartbeat_timeout_ms 500, startup_grace_ms 15000)
+processes: {camera_process: false, heartbeat_timeout_ms: 2000, startup_grace_ms: 60000}
 zenoh:
   mode: peer
   listen: []
