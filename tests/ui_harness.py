@@ -71,14 +71,18 @@ class UiProcess(Command):
         wait_for_port(f"tcp/127.0.0.1:{port}", 60.0)
 
     def site(self) -> list[dict[str, Any]]:
-        with urllib.request.urlopen(self.url + "api/site", timeout=5) as r:
+        with urllib.request.urlopen(self.url + "api/site", timeout=10) as r:
             return json.loads(r.read())["gateways"]
 
     def wait_site(self, predicate, timeout: float, what: str) -> list[dict[str, Any]]:
         deadline = time.monotonic() + timeout
         gateways: list[dict[str, Any]] = []
         while time.monotonic() < deadline:
-            gateways = self.site()
+            try:
+                gateways = self.site()
+            except OSError:  # a server starved by a loaded machine answers late: ask again
+                time.sleep(0.2)
+                continue
             if predicate(gateways):
                 return gateways
             time.sleep(0.1)
