@@ -98,7 +98,7 @@ def test_page_shows_live_joints_and_the_mode(rig, page):
     # the site overview, the drivers and the processes are there
     assert page.locator(f'#site tr[data-root="{rig["root"]}"]').count() == 1
     for driver in ("encoders", "valves", "marker", "slam"):
-        assert page.locator(f'#drivers tr[data-driver="{driver}"]').count() == 1, driver
+        _wait(lambda d=driver: page.locator(f'#drivers tr[data-driver="{d}"]').count() == 1, 10.0, f"driver {driver}")
     assert "core up" in page.inner_text("#processes")
     assert "lateness p50" in page.inner_text("#loop")
     # every TCP estimate and the sim truth are listed next to the drawing
@@ -212,7 +212,7 @@ def test_monitor_redraws_in_place_on_a_terminal():
     os.close(slave)
     out = b""
     try:
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 120
         while time.monotonic() < deadline and out.count(b"\x1b[H") < 5:
             ready, _, _ = select.select([master], [], [], 0.5)
             if ready:

@@ -137,14 +137,9 @@ def cmd_monitor(args: argparse.Namespace) -> int:
 
 def _complete(site, pattern: str) -> bool:
     """Every live gateway seen has sent its health and joints (and at least one is there)."""
-    roots = [r for r in site.roots() if fnmatch.fnmatchcase(r, pattern)]
-    if not roots:
-        return False
-    for r in roots:
-        view = site.view_snapshot(r)
-        if view is None or (view["alive"] and not {"health", "joints"} <= set(view["latest"])):
-            return False
-    return True
+    views = [site.view_snapshot(r) for r in site.roots() if fnmatch.fnmatchcase(r, pattern)]
+    live = [v for v in views if v is not None and v["alive"]]
+    return bool(live) and all({"health", "joints"} <= set(v["latest"]) for v in live)
 
 
 def _live(site, args: argparse.Namespace) -> int:

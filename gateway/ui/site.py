@@ -161,7 +161,31 @@ class Site:
         self._subs.append(session.liveliness().declare_subscriber(f"{PREFIX}/*/*/alive", self._on_alive, history=True))
         self.session = session
         self.last_error = None
+        # the tokens already there, asked once: a state message may come before its token's
+        # history sample, and must not make a live gateway look gone meanwhile
+        try:
+            for reply in session.liveliness().get(f"{PREFIX}/*/*/alive", timeout=2.0):
+                if reply.ok is not None:
+                    self._mark_alive(str(reply.ok.key_expr), True)
+        except zenoh.ZError as exc:
+            log.debug("liveliness query failed: %s", exc)
         return True
+
+    def _mark_alive(self, key: str, alive: bool) -> None:
+        split = split_key(key)
+        if split is None or split[1] != "alive":
+            return
+        with self.lock:
+            view = self._view(split[0])
+            if view.alive == alive:
+                return
+            view.alive = alive
+            view.alive_changed = time.monotonic()
+            view.can_command = None  # a restarted gateway, or another one: ask again
+            if not alive:
+                view.latest.clear()
+                view.received_at.clear()
+                view.jpeg = None
 
     def _open_loop(self) -> None:
         while not self._stop.is_set():
@@ -202,19 +226,7 @@ class Site:
         return view
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
-        key = str(sample.key_expr)
-        split = split_key(key)
-        if split is None or split[1] != "alive":
-            return
-        with self.lock:
-            view = self._view(split[0])
-            view.alive = sample.kind == zenoh.SampleKind.PUT
-            view.alive_changed = time.monotonic()
-            view.can_command = None  # a restarted gateway, or another one: ask again
-            if not view.alive:
-                view.latest.clear()
-                view.received_at.clear()
-                view.jpeg = None
+        self._mark_alive(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         split = split_key(str(sample.key_expr))
