@@ -68,7 +68,7 @@ class UiProcess(Command):
             args += ["--zenoh-config", str(zenoh_config)]
         super().__init__(args, log_path)
         self.url = f"http://127.0.0.1:{port}/"
-        wait_for_port(f"tcp/127.0.0.1:{port}", 60.0)
+        wait_for_port(f"tcp/127.0.0.1:{port}", 180.0)  # its imports, on a loaded machine
 
     def site(self) -> list[dict[str, Any]]:
         with urllib.request.urlopen(self.url + "api/site", timeout=10) as r:

@@ -18,6 +18,7 @@ const hdlr = {
   updates: 0,
   jpegUrl: null,
   gotoFilledFor: null,
+  renderPending: false,
 
   connect() {
     const ws = new WebSocket(`${location.protocol === "https:" ? "wss" : "ws"}://${location.host}/ws`);
@@ -87,7 +88,15 @@ const hdlr = {
       while (this.fusion.length && now - this.fusion[0].t > 60) this.fusion.shift();
     }
     document.body.dataset.updates = String(this.updates);
-    this.render(now);
+    // one render per animation frame however many messages arrived: a slow machine drops
+    // frames, never falls behind the stream
+    if (!this.renderPending) {
+      this.renderPending = true;
+      requestAnimationFrame(() => {
+        this.renderPending = false;
+        this.render(performance.now() / 1000);
+      });
+    }
   },
 
   render(now) {
