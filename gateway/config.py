@@ -124,9 +124,22 @@ class ProcessesConfig(StrictModel):
     # priority, below the core's (null: do not ask; without the privilege it runs on as is
     # and says so once).
     io_sched_fifo_priority: int | None = Field(default=50, ge=1, le=99)
+    # How long a freshly spawned child may take to its first heartbeat (imports take seconds;
+    # tens of them on a host shared by several simulated machines).
+    startup_grace_ms: float = Field(default=15000.0, gt=0)
 
 
-PUBLISHED_KEYS = ("joints", "tcp/kinematic", "tcp/slam", "tcp/marker", "tcp/fused", "fusion", "health", "target")
+PUBLISHED_KEYS = (
+    "joints",
+    "tcp/kinematic",
+    "tcp/slam",
+    "tcp/marker",
+    "tcp/fused",
+    "fusion",
+    "health",
+    "target",
+    "info",
+)
 DEFAULT_RATES_HZ = {
     "joints": 50.0,
     "tcp/kinematic": 50.0,
@@ -136,6 +149,7 @@ DEFAULT_RATES_HZ = {
     "fusion": 10.0,
     "health": 2.0,
     "target": 10.0,
+    "info": 1.0,  # what a client needs to draw the machine (kinematics, joints, commands)
 }
 
 

@@ -27,8 +27,8 @@ def zenoh_config(z: ZenohConfig) -> zenoh.Config:
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(z.mode))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(z.multicast_scouting)))
-    if z.listen:
-        conf.insert_json5("listen/endpoints", json.dumps(z.listen))
+    # always: a peer given no listen endpoint would otherwise listen on every interface
+    conf.insert_json5("listen/endpoints", json.dumps(z.listen))
     if z.connect:
         conf.insert_json5("connect/endpoints", json.dumps(z.connect))
     if not any(k == SHM_KEY or k.startswith(SHM_KEY + "/") for k in z.settings):
@@ -69,6 +69,16 @@ class ZenohBus:
 
     def put(self, key: str, message: dict[str, Any]) -> None:
         self.publisher(key).put(json.dumps(message, separators=(",", ":")))
+        self.published[key] = self.published.get(key, 0) + 1
+
+    def put_bytes(self, key: str, payload: bytes, encoding: zenoh.Encoding = zenoh.Encoding.IMAGE_JPEG) -> None:
+        """A binary state key (the camera preview); its own publisher and encoding."""
+        pub = self._publishers.get(key)
+        if pub is None:
+            assert self.session is not None
+            pub = self.session.declare_publisher(f"{self.root}/{key}", encoding=encoding)
+            self._publishers[key] = pub
+        pub.put(payload)
         self.published[key] = self.published.get(key, 0) + 1
 
     def serve(self, table: CommandTable) -> None:

@@ -27,6 +27,9 @@ COMMAND_MODULES = (
     "gateway.cli.export",
     "gateway.cli.report",
     "gateway.cli.foxglove",
+    "gateway.cli.ui",
+    "gateway.cli.monitor",
+    "gateway.cli.router",
 )
 
 
