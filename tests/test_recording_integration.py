@@ -1,0 +1,105 @@
+"""Record 20 s of the embedded simulation, SIGKILL the whole gateway, then: the file
+replays with the live outputs (tcp/* within 1e-9), exports TUM files that evo_ape reads,
+and gives the report's tables and figures; cmd/recording/* answer on the way."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from gateway.recording.reader import read_recording
+from tests.harness import REPO, GatewayProcess, Probe, make_config, shm_entries
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(600)]
+
+
+def _cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "gateway.cli", *args], cwd=REPO, capture_output=True, text=True, timeout=timeout
+    )
+
+
+def test_record_sigkill_replay_export_report(tmp_path):
+    rec_dir = tmp_path / "rec"
+
+    def mutate(d):
+        d["recording"] = {"enabled": True, "directory": str(rec_dir)}
+
+    path, data = make_config(tmp_path, mutate)
+    root = f"hdlr/{data['machine']}/{data['boom']}"
+    shm_before = shm_entries()
+    gw = GatewayProcess(path)
+    probe = None
+    try:
+        probe = Probe(data["zenoh"]["listen"][0], root)
+        probe.wait_for(lambda: (probe.latest("health") or {}).get("mode") not in (None, "HALT"), 90, "a visual mode")
+        ok, status = probe.query("cmd/recording/status")
+        assert ok and status["state"] == "recording", status
+        ok, refused = probe.query("cmd/recording/start", {"path": "../outside.mcap"})
+        assert not ok and "outside the recording directory" in refused["error"]
+        assert probe.latest("health")["recording"]["state"] == "recording"
+        time.sleep(20)
+        ok, status = probe.query("cmd/recording/status")
+        assert ok and status["flushed_tick"] > 15000, status
+    finally:
+        gw.kill_all()  # SIGKILL: supervisor, core, io, camera, sim at once
+        if probe is not None:
+            probe.close()
+        gw.close()
+        for name in shm_entries() - shm_before:  # a killed gateway leaves its segments behind
+            try:
+                os.unlink(f"/dev/shm/{name}")
+            except FileNotFoundError:
+                pass
+    files = sorted(rec_dir.glob("*.mcap"))
+    assert len(files) == 1
+    rec = read_recording(files, topics={"/telemetry", "/commands", "/sim/truth/tcp"})
+    assert rec.finished == [False]  # killed: no summary, read up to the last whole chunk
+    ticks = [m["tick"] for m in rec.topic("/telemetry")]
+    assert ticks[0] == 0 and ticks == list(range(len(ticks))) and len(ticks) > 15000
+    commands = rec.topic("/commands")
+    assert any(c["name"] == "recording/start" and not c["ok"] for c in commands)
+    assert rec.topic("/sim/truth/tcp")
+
+    out = tmp_path / "replay"
+    r = _cli("replay", str(files[0]), "--as-fast-as-possible", "--out", str(out))
+    assert r.returncode == 0, r.stdout + r.stderr
+    summary = json.loads(r.stdout)
+    assert summary["equal"] and summary["compared_ticks"] == len(ticks) and not summary["gaps"]
+    assert all(d <= 1e-9 for d in summary["max_abs_diff"].values()), summary
+    assert (out / "replay.json").exists() and (out / "replay.mcap").exists()
+
+    tum, csv_dir = tmp_path / "tum", tmp_path / "csv"
+    r = _cli("export", str(files[0]), "--tum", str(tum), "--csv", str(csv_dir))
+    assert r.returncode == 0, r.stderr
+    for name in ("tcp_kinematic.tum", "tcp_fused.tum", "sensor_marker.tum", "truth_tcp.tum"):
+        assert (tum / name).stat().st_size > 0, name
+    assert (csv_dir / "telemetry.csv").read_text().count("\n") == len(ticks) + 1
+    assert (csv_dir / "fusion.csv").exists()
+    evo_ape = shutil.which("evo_ape") or str(Path(sys.executable).parent / "evo_ape")
+    env = {**os.environ, "MPLBACKEND": "Agg", "HOME": str(tmp_path)}  # evo writes its settings under ~
+    r = subprocess.run(
+        [evo_ape, "tum", str(tum / "truth_tcp.tum"), str(tum / "tcp_kinematic.tum"), "--t_max_diff", "0.02"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
+    )
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "rmse" in r.stdout and "compared pose pairs" in r.stdout
+
+    report = tmp_path / "report"
+    r = _cli("report", str(files[0]), "--out", str(report), "--reference", "truth")
+    assert r.returncode == 0, r.stderr
+    assert len(list(report.glob("*.png"))) >= 6
+    table = (report / "errors.md").read_text()
+    for source in ("kinematic", "slam", "marker", "fused"):
+        assert f"| {source} |" in table
+    assert (report / "errors.csv").read_text().startswith("source,samples,mean_x,max_x")
