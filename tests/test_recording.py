@@ -359,3 +359,38 @@ def test_channel_patterns():
     assert not wanted("/health", ["telemetry", "inputs/*"])
     assert all(wanted(t, list(REPLAY_TOPICS)) for t in REPLAY_TOPICS)
     assert MODE_CODE["HALT"] == 0 and CONTROLLERS[0] == "idle"
+
+
+def test_replay_publish_republishes_under_the_recorded_key_root(tmp_path):
+    from tests.harness import Probe, free_port
+
+    cfg = _config(tmp_path)
+    recs = simulated_run(cfg, 4000)
+    _record(cfg, recs, extra=False, path="pub.mcap").close()
+    port = free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "gateway.cli", "replay", str(tmp_path / "rec" / "pub.mcap"), "--speed", "1"]
+        + ["--publish", "--listen", f"tcp/127.0.0.1:{port}"],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    probe = None
+    try:
+        probe = Probe(f"tcp/127.0.0.1:{port}", cfg.key_root, wait_s=60)
+        probe.wait_for(lambda: probe.count("tcp/kinematic") >= 5, 60, "replayed tcp/kinematic")
+        out, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        if probe is not None:
+            probe.close()
+    assert proc.returncode == 0, err
+    assert json.loads(out)["equal"]
+    by_t = {int(r["t_ns"]): r for r in recs}
+    msgs = probe.since("tcp/kinematic", 0)
+    for m in msgs:
+        assert m["source"] == "kinematic" and m["frame"] == "base"
+        assert np.array_equal(m["position"], by_t[m["loop_t_ns"]]["kinematic"]["T"][:3, 3])
+    assert probe.count("joints") and probe.count("tcp/fused")
