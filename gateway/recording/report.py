@@ -251,7 +251,7 @@ def write_report(
     # 5. loop lateness histogram
     fig, ax = plt.subplots(figsize=(8, 4.5))
     hi = max(float(np.percentile(series.lateness_us, 99.9)) * 1.5, 10.0)
-    bins = np.linspace(0, hi, 120)
+    bins = np.linspace(0, hi, 120).tolist()
     ax.hist(np.clip(series.lateness_us, 0, hi), bins=bins, log=True, color="tab:blue", alpha=0.8, label="lateness")
     ax.hist(np.clip(series.compute_us, 0, hi), bins=bins, log=True, color="tab:orange", alpha=0.5, label="compute")
     p50, p99 = np.percentile(series.lateness_us, [50, 99])
