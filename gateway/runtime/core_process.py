@@ -116,8 +116,10 @@ class CoreLoop:
         # Each source's raw sample is copied into the telemetry as the mailbox held it (one
         # memcpy each): the recorder's input channels and the replay's inputs (gateway/recording).
         self._raw_copies = []
+        fields = t.dtype.fields
+        assert fields is not None  # a structured record
         for name in self.source_names:
-            offset = t.dtype.fields[f"raw_{name}"][1]
+            offset = fields[f"raw_{name}"][1]
             local = self.source_locals[name]
             self._raw_copies.append((t.bytes[offset : offset + local.dtype.itemsize], local.bytes))
         self._tele_poses = {"kinematic": t.sub("kinematic")} | {n: t.sub(n) for n in self.source_names}

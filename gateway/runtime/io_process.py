@@ -106,7 +106,7 @@ class IoService:
         )
         # The recorder (gateway/recording): a thread of its own behind a bounded queue.
         self.recorder = Recorder(cfg, config_path, self.config_generation)
-        self._truth_sub = None
+        self._truth_sub: Any = None
 
     @staticmethod
     def _make_gates(cfg: GatewayConfig) -> dict[str, RateGate]:
