@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -93,7 +94,8 @@ def test_record_sigkill_replay_export_report(tmp_path):
         env=env,
     )
     assert r.returncode == 0, r.stdout + r.stderr
-    assert "rmse" in r.stdout and "compared pose pairs" in r.stdout
+    rmse = float(re.search(r"rmse\s+([0-9.eE+-]+)", r.stdout).group(1))  # m: the droop and DH errors
+    assert 0.001 < rmse < 0.1, r.stdout
 
     report = tmp_path / "report"
     r = _cli("report", str(files[0]), "--out", str(report), "--reference", "truth")
