@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
+import yaml
 
 from gateway.recording.reader import read_recording
 from tests.harness import REPO, GatewayProcess, Probe, make_config, shm_entries
@@ -46,7 +47,15 @@ def test_record_sigkill_replay_export_report(tmp_path):
         ok, refused = probe.query("cmd/recording/start", {"path": "../outside.mcap"})
         assert not ok and "outside the recording directory" in refused["error"]
         assert probe.latest("health")["recording"]["state"] == "recording"
-        time.sleep(20)
+        time.sleep(10)
+        # a live reload: the core builds a new pipeline, and the replay must follow it exactly
+        changed = yaml.safe_load(path.read_text())
+        changed["sources"]["marker"]["max_deviation_m"] = 0.3
+        other = tmp_path / "changed.yaml"
+        other.write_text(yaml.safe_dump(changed))
+        ok, reloaded = probe.query("cmd/config/reload", {"path": str(other)})
+        assert ok and reloaded["generation"] == 1, reloaded
+        time.sleep(10)
         ok, status = probe.query("cmd/recording/status")
         assert ok and status["flushed_tick"] > 15000, status
     finally:
@@ -74,6 +83,7 @@ def test_record_sigkill_replay_export_report(tmp_path):
     assert r.returncode == 0, r.stdout + r.stderr
     summary = json.loads(r.stdout)
     assert summary["equal"] and summary["compared_ticks"] == len(ticks) and not summary["gaps"]
+    assert len(summary["config_changes"]) == 1  # generation 1 from the reload, replayed as the core ran it
     assert all(d <= 1e-9 for d in summary["max_abs_diff"].values()), summary
     assert (out / "replay.json").exists() and (out / "replay.mcap").exists()
 

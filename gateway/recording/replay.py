@@ -150,6 +150,21 @@ class TelemetryFiller:
         return r
 
 
+def _apply(inputs: PipelineInputs, stream: str, m: dict[str, Any]) -> None:
+    """One recorded input into the pipeline's inputs, as the core's mailbox read does."""
+    if stream == "joints":
+        inputs.joints_t_ns = int(m["t_ns"])
+        inputs.joint_positions[:] = [_f(x) for x in m["positions"]]
+        inputs.joint_valid[:] = m["valid"]
+    else:
+        sample = inputs.sources[stream]
+        sample.t_ns = int(m["t_ns"])
+        sample.position[:] = [_f(x) for x in m["position"]]
+        sample.quaternion[:] = [_f(x) for x in m["quaternion"]]
+        sample.valid = bool(m["valid"])
+        sample.quality = _f(m["quality"])
+
+
 def _config(rec: Recording, generation: int, override: GatewayConfig | None) -> GatewayConfig:
     if override is not None:
         return override
@@ -180,6 +195,8 @@ def replay(
     for s in inputs.sources:
         streams[s] = rec.topic(f"/inputs/{s}")
     cursor = {k: 0 for k in streams}
+    latest: dict[str, dict[str, Any] | None] = {k: None for k in streams}
+    restore = False
     last_request = int(tele[0]["request"])
     res.first_tick = int(tele[0]["tick"])
     res.exact_from_tick = res.first_tick if res.first_tick == 0 else None
@@ -197,20 +214,13 @@ def replay(
         for k, items in streams.items():
             c = cursor[k]
             while c < len(items) and items[c]["tick"] <= tick:
-                m = items[c]
-                if k == "joints":
-                    inputs.joints_t_ns = int(m["t_ns"])
-                    inputs.joint_positions[:] = [_f(x) for x in m["positions"]]
-                    inputs.joint_valid[:] = m["valid"]
-                else:
-                    sample = inputs.sources[k]
-                    sample.t_ns = int(m["t_ns"])
-                    sample.position[:] = [_f(x) for x in m["position"]]
-                    sample.quaternion[:] = [_f(x) for x in m["quaternion"]]
-                    sample.valid = bool(m["valid"])
-                    sample.quality = _f(m["quality"])
+                latest[k] = items[c]
+                _apply(inputs, k, items[c])
                 c += 1
+            if c == cursor[k] and restore and latest[k] is not None:
+                _apply(inputs, k, latest[k])  # the tick after a reload reads every mailbox again
             cursor[k] = c
+        restore = False
         if int(msg["request"]) != last_request:
             last_request = int(msg["request"])
             try:
@@ -222,6 +232,12 @@ def replay(
             cfg = _config(rec, generation, override)
             pipeline = Pipeline(pipeline_params(cfg))
             filler.set_fusion_static(pipeline)
+            # The core rebinds fresh inputs on a reload: on that tick the pipeline sees no sample
+            # times and no valid source (the values stay: they are views on the mailbox copies).
+            inputs.joints_t_ns = 0
+            for sample in inputs.sources.values():
+                sample.t_ns, sample.valid, sample.quality = 0, False, 0.0
+            restore = True
             res.config_changes.append(tick)
             if res.exact_from_tick is None and not res.gaps:
                 res.exact_from_tick = tick  # a fresh pipeline, live and here

@@ -32,6 +32,7 @@ from gateway.ipc.records import (
 )
 from gateway.wiring import pipeline_params
 
+IO_WAIT_S = 60.0  # with recording.enabled, the first tick waits this long at most for io
 SLOW_INPUT_EVERY = 8  # supervisor / io status / requests are read every n-th tick
 SOURCE_CODE = {"slam": 1, "marker": 2, "fused": 3}
 CONTROLLER_CODE = {name: i for i, name in enumerate(CONTROLLERS)}
@@ -306,6 +307,24 @@ class CoreLoop:
         self.hist_compute[min(compute // 1000, hist_last)] += 1
 
     # -- the loop -----------------------------------------------------------------------
+    def wait_for_io(self, timeout_s: float) -> bool:
+        """Before the first tick, wait until the io process has started its recorder (with
+        ``recording.enabled``; io then writes its pid into its status slot): the recording then
+        holds the ring from tick 0, starts with the pipeline and replays exactly.  The core's
+        heartbeat goes on meanwhile; a shutdown ends the wait."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            self.io_status_slot.read_local(self.io_status)
+            if int(self.io_status["pid"][0]) > 0:
+                return True
+            self.supervisor_slot.read_local(self.supervisor)
+            if self.supervisor["shutdown"][0] or self.stop_requested:
+                return False
+            self.heartbeat += 1
+            self._write_status(time.monotonic_ns(), HALT, 0)
+            time.sleep(0.01)
+        return False
+
     def run(self, max_ticks: int | None = None) -> None:
         period = self.period_ns
         monotonic_ns = time.monotonic_ns
@@ -350,6 +369,12 @@ def core_main(config_json: str, segment_name: str) -> None:
     st["sched_fifo"][0] = report.sched_fifo
     st["memory_locked"][0] = report.memory_locked
     loop.status_slot.write_local(loop.status)
+    if cfg.recording.enabled and not loop.wait_for_io(IO_WAIT_S):
+        print(
+            f"hdlr-gateway core: io did not start within {IO_WAIT_S:.0f} s; the recording misses the first ticks",
+            file=sys.stderr,
+            flush=True,
+        )
     gc.collect()
     gc.freeze()
     gc.disable()  # the loop allocates no reference cycles; a collection would be a latency spike

@@ -341,6 +341,16 @@ class IoService:
             # then starts with the core's first tick (replay needs the pipeline's start).
             self.telemetry.read_index = max(0, self.telemetry.written - self.telemetry.capacity)
             self.recorder.start()
+            # the core waits for io's pid before its first tick (core_process.wait_for_io); the
+            # heartbeat stays 0 until the main loop runs, so the supervisor's start-up grace holds
+            self.status_slot.write(
+                heartbeat=0,
+                t_ns=time.monotonic_ns(),
+                pid=os.getpid(),
+                ready=False,
+                output_path_ok=False,
+                valves_safe=bool(self.valves.outputs_safe),
+            )
             early = asyncio.create_task(self._record_while_starting(), name="io-early-recording")
             try:
                 await self.host.start_all()
