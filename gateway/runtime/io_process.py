@@ -163,7 +163,7 @@ class IoService:
         )
         # The recorder (gateway/recording): a thread of its own behind a bounded queue.
         self.recorder = Recorder(cfg, config_path, self.config_generation)
-        self._truth_sub = None
+        self._truth_sub: Any = None
 
     @staticmethod
     def _make_gates(cfg: GatewayConfig) -> dict[str, RateGate]:
@@ -471,6 +471,16 @@ class IoService:
             # then starts with the core's first tick (replay needs the pipeline's start).
             self.telemetry.read_index = max(0, self.telemetry.written - self.telemetry.capacity)
             self.recorder.start()
+            # the core waits for io's pid before its first tick (core_process.wait_for_io); the
+            # heartbeat stays 0 until the main loop runs, so the supervisor's start-up grace holds
+            self.status_slot.write(
+                heartbeat=0,
+                t_ns=time.monotonic_ns(),
+                pid=os.getpid(),
+                ready=False,
+                output_path_ok=False,
+                valves_safe=bool(self.valves.outputs_safe),
+            )
             early = asyncio.create_task(self._record_while_starting(), name="io-early-recording")
             try:
                 await self.host.start_all()
