@@ -77,6 +77,16 @@ class LocalCalibration:
     dimension: str
     samples: int
     inliers: int
+    # the kinematic model's camera rotation where the calibration was made: the local
+    # correction is R_base_cam · R_base_cam_model⁻¹ (None for a bare fit)
+    R_base_cam_model: Array | None = None
+
+    def correction(self) -> Array:
+        """The rotation that turns the model's camera rotation into the calibrated one."""
+        if self.R_base_cam_model is None:
+            return np.eye(3)
+        out: Array = self.R_base_cam @ self.R_base_cam_model.T
+        return out
 
     def to_message(self) -> dict[str, object]:
         w, x, y, z = _quat_wxyz(self.R_base_cam)
@@ -84,6 +94,7 @@ class LocalCalibration:
             "method": self.method,
             "quaternion": [w, x, y, z],
             "rotation_vector": [float(v) for v in Rotation.from_matrix(self.R_base_cam).as_rotvec()],
+            "correction_deg": math.degrees(float(Rotation.from_matrix(self.correction()).magnitude())),
             "residual_m": self.residual_m,
             "bound_deg": self.bound_deg,
             "dimension": self.dimension,
@@ -270,4 +281,4 @@ def kinematic_calibration(R_base_tcp: npt.ArrayLike, R_tcp_cam: npt.ArrayLike) -
     R = np.asarray(R_base_tcp, dtype=float) @ np.asarray(R_tcp_cam, dtype=float)
     if R.shape != (3, 3) or not np.all(np.isfinite(R)):
         raise ValueError("R_base_tcp and R_tcp_cam must be finite 3x3 rotations")
-    return LocalCalibration(R, "kinematic", math.nan, math.nan, "none", 0, 0)
+    return LocalCalibration(R, "kinematic", math.nan, math.nan, "none", 0, 0, R)
