@@ -363,7 +363,13 @@ class StereoVo(PoseSource):
 
     def _update_markers(self, left: np.ndarray, t_ns: int) -> None:
         detector, averager, estimator = self._markers
-        estimator.update(t_ns, averager.update(detector.detect(left)))
+        # Markers are detected on the rectified image, so their poses are in the rectified left
+        # frame; ``target`` carries them in the physical camera frame ``cam``, the frame of VO's
+        # poses and of the extrinsics T_tcp_sensor (P-V's kinematic baseline turns a camera
+        # vector into base through those).  T_cam_marker = T_rect_cam⁻¹ · T_rect_marker.
+        T_cam_rect = self._T_rect_cam.T
+        averaged = averager.update(detector.detect(left))
+        estimator.update(t_ns, {i: T_cam_rect @ T for i, T in averaged.items()})
         writer = self.ctx.target
         if writer is None:
             return

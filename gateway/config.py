@@ -128,6 +128,7 @@ DEFAULT_RATES_HZ = {
     "fusion": 10.0,
     "health": 2.0,
     "target": 10.0,
+    "positioning": 5.0,
 }
 
 
@@ -329,6 +330,38 @@ class CalibrationConfig(StrictModel):
     method: Literal["robust", "hmm", "cpd", "lsq", "icp"] = "robust"  # stop's default method
 
 
+class OoiConfig(StrictModel):
+    """An object of interest: a board of markers; the OOI is their middle (P-V's board of three)."""
+
+    marker_ids: list[Annotated[int, Field(ge=0)]] = Field(min_length=1, max_length=8)
+    description: str = ""
+
+    @field_validator("marker_ids")
+    @classmethod
+    def _unique(cls, ids: list[int]) -> list[int]:
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"marker ids repeat: {ids}")
+        return ids
+
+
+class PositioningConfig(StrictModel):
+    """Vision-aided positioning (``cmd/positioning/goto`` with an ``ooi``; docs/methods.md §7)."""
+
+    oois: dict[Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]{1,64}$")], OoiConfig] = {}
+    tool_point_tcp: tuple[FiniteFloat, FiniteFloat, FiniteFloat] = (0.0, 0.0, 0.0)  # the tool tip in tcp [m]
+    tool_tip_in_marker: tuple[FiniteFloat, FiniteFloat, FiniteFloat] = (0.0, 0.0, 0.0)  # the tip in the tool marker
+    look_frames: int = Field(default=10, ge=1, le=200)
+    settle_s: FiniteFloat = Field(default=0.8, gt=0, le=30)
+    still_s: FiniteFloat = Field(default=0.3, ge=0, le=30)
+    still_band: FiniteFloat = Field(default=0.0012, gt=0)
+    arrive_tolerance: FiniteFloat = Field(default=0.004, gt=0)
+    move_timeout_s: FiniteFloat = Field(default=60.0, gt=0)
+    target_timeout_s: FiniteFloat = Field(default=2.0, gt=0, le=60)
+    timeout_s: FiniteFloat = Field(default=600.0, gt=0)
+    calibration_amplitude_m: FiniteFloat = Field(default=0.08, gt=0, le=1.0)
+    limit_margin: FiniteFloat = Field(default=0.01, ge=0)
+
+
 class GatewayConfig(StrictModel):
     machine: str = Field(pattern=r"^[A-Za-z0-9_-]+$")
     boom: str = Field(pattern=r"^[A-Za-z0-9_-]+$")
@@ -342,6 +375,7 @@ class GatewayConfig(StrictModel):
     pipeline: PipelineConfig = PipelineConfig()
     sim: SimConfig | None = None
     calibration: CalibrationConfig = CalibrationConfig()
+    positioning: PositioningConfig = PositioningConfig()
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
 
     @property

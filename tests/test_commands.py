@@ -27,9 +27,26 @@ from gateway.bus.commands import (
 @pytest.mark.parametrize(
     "model, raw, named",
     [
-        (GotoPayload, "{}", "joints: Field required"),
+        (GotoPayload, "{}", 'give either "joints" (a joint target) or "ooi"'),
+        (GotoPayload, '{"joints": [0.1], "ooi": "board1"}', 'give either "joints"'),
+        (GotoPayload, '{"joints": [0.1], "standoff_m": 0.1}', "standoff_m: only with an ooi goal"),
+        (GotoPayload, '{"ooi": "b", "tolerance_m": 0}', "tolerance_m: Input should be greater than 0"),
+        (GotoPayload, '{"ooi": "b", "tolerance_m": -0.1}', "tolerance_m: Input should be greater than 0"),
+        (GotoPayload, '{"ooi": "b", "tolerance_m": 0.51}', "tolerance_m: Input should be less than or equal to 0.5"),
+        (GotoPayload, '{"ooi": "b", "tolerance_m": NaN}', "tolerance_m: Input should be a finite number"),
+        (GotoPayload, '{"ooi": "b", "standoff_m": Infinity}', "standoff_m: Input should be a finite number"),
+        (
+            GotoPayload,
+            '{"ooi": "b", "max_iterations": 0}',
+            "max_iterations: Input should be greater than or equal to 1",
+        ),
+        (GotoPayload, '{"ooi": "b", "max_iterations": 21}', "max_iterations: Input should be less than or equal to 20"),
+        (GotoPayload, '{"ooi": "b", "max_iterations": 2.5}', "max_iterations: Input should be a valid integer"),
+        (GotoPayload, '{"ooi": "b", "calibration": "magic"}', "calibration: Input should be 'trajectory', 'line'"),
+        (GotoPayload, '{"ooi": 3}', "ooi: Input should be a valid string"),
+        (GotoPayload, '{"ooi": ""}', "ooi: String should have at least 1 character"),
         (GotoPayload, '{"joints": ["0.1", 0.2]}', "joints.0: Input should be a valid number"),
-        (GotoPayload, '{"joints": [0.1, NaN]}', "NaN is not a number JSON allows"),
+        (GotoPayload, '{"joints": [0.1, NaN]}', "joints.1: Input should be a finite number"),
         (GotoPayload, '{"joints": [1e999]}', "joints.0: Input should be a finite number"),
         (GotoPayload, '{"joints": [true]}', "joints.0: Input should be a valid number"),
         (GotoPayload, json.dumps({"joints": [0.0] * (MAX_JOINTS + 1)}), "joints: List should have at most"),
@@ -72,6 +89,14 @@ def test_an_oversized_payload_is_refused_before_it_is_parsed():
 
 def test_valid_payloads_are_typed():
     assert parse_payload(GotoPayload, '{"joints": [0, 0.5, -1]}').joints == [0.0, 0.5, -1.0]
+    goto = parse_payload(GotoPayload, '{"ooi": "board1", "tolerance_m": 0.002, "calibration": "line"}')
+    assert (goto.ooi, goto.tolerance_m, goto.max_iterations, goto.calibration, goto.standoff_m) == (
+        "board1",
+        0.002,
+        3,
+        "line",
+        0.05,
+    )
     assert parse_payload(NoPayload, b"") == NoPayload()
     assert parse_payload(NoPayload, None) == NoPayload()
     start = parse_payload(CalibrationStartPayload, '{"source": "marker"}')

@@ -18,7 +18,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 # A command payload is a few hundred bytes; anything near this is a mistake or an attack,
 # refused before it is parsed.
@@ -47,7 +47,25 @@ class ReloadPayload(Payload):
 
 
 class GotoPayload(Payload):
-    joints: list[float] = Field(min_length=1, max_length=MAX_JOINTS)
+    """Either ``{"joints": [...]}`` (joint_goto) or ``{"ooi": NAME, ...}`` (vision-aided
+    positioning, P-V); the OOI's options are refused with a joint target."""
+
+    joints: list[float] | None = Field(default=None, min_length=1, max_length=MAX_JOINTS)
+    ooi: str | None = Field(default=None, min_length=1, max_length=64)
+    tolerance_m: float = Field(default=0.003, gt=0, le=0.5)
+    max_iterations: int = Field(default=3, ge=1, le=20)
+    calibration: Literal["trajectory", "line", "reuse", "none"] = "trajectory"
+    standoff_m: float = Field(default=0.05, ge=0, le=2.0)
+
+    @model_validator(mode="after")
+    def _one_goal(self) -> GotoPayload:
+        if (self.joints is None) == (self.ooi is None):
+            raise ValueError('give either "joints" (a joint target) or "ooi" (an object of interest), not both')
+        if self.joints is not None:
+            extra = sorted(self.model_fields_set & {"tolerance_m", "max_iterations", "calibration", "standoff_m"})
+            if extra:
+                raise ValueError(f"{', '.join(extra)}: only with an ooi goal, not with joints")
+        return self
 
 
 class ModePayload(Payload):
@@ -107,8 +125,10 @@ def _depth(raw: str) -> int:
     return deepest
 
 
-def _reject_constant(name: str) -> float:
-    raise ValueError(f"{name} is not a number JSON allows")
+def _constant(name: str) -> float:
+    # NaN / Infinity are not JSON, but refusing them here could not say where they were: they
+    # are parsed as floats and refused by the schema (allow_inf_nan=False), naming the field
+    return float(name)
 
 
 def _field_errors(exc: ValidationError) -> str:
@@ -139,7 +159,7 @@ def parse_payload(model: type[Payload], raw: bytes | str | None) -> Payload:
         if _depth(raw) > MAX_PAYLOAD_DEPTH:
             raise CommandError(f"payload nests deeper than {MAX_PAYLOAD_DEPTH} levels")
         try:
-            data = json.loads(raw, parse_constant=_reject_constant)
+            data = json.loads(raw, parse_constant=_constant)
         except (json.JSONDecodeError, ValueError) as exc:
             raise CommandError(f"payload is not JSON: {exc}") from None
     if not isinstance(data, dict):

@@ -48,6 +48,7 @@ from gateway.ipc.links import SimLink
 from gateway.ipc.mailbox import SharedSegment
 from gateway.ipc.records import CONFIG_BLOB_BYTES, CONTROLLERS, PROCESS_NAMES, layout_for
 from gateway.runtime.driver_host import DriverHost, make_driver, read_health_table
+from gateway.runtime.positioning_service import PositioningService
 from gateway.wiring import pipeline_params, restart_only_changes
 
 log = logging.getLogger("hdlr.io")
@@ -102,10 +103,11 @@ class IoService:
         self.calibration = CalibrationService(
             cfg, {name: self.segment.slot(name) for name in cfg.sources}, self.hand_config_to_core
         )
+        self.positioning = PositioningService(cfg)
 
     @staticmethod
     def _make_gates(cfg: GatewayConfig) -> dict[str, RateGate]:
-        keys = ["joints", *POSE_KEYS, "tcp/fused", "fusion", "target"]
+        keys = ["joints", *POSE_KEYS, "tcp/fused", "fusion", "target", "positioning"]
         return {k: RateGate(cfg.rate_hz(k)) for k in keys}
 
     def _core_dead(self) -> bool:
@@ -199,8 +201,10 @@ class IoService:
         table = CommandTable()
         table.add("status", NoPayload, self.cmd_status, "health plus the config path, key root and publish counts")
         table.add("config/reload", ReloadPayload, self.cmd_reload, "validate a config file and hand it to the core")
-        table.add("positioning/goto", GotoPayload, self.cmd_goto, "drive the joints to a target")
-        table.add("positioning/abort", NoPayload, self.cmd_abort, "stop: the idle controller, valves zero")
+        table.add(
+            "positioning/goto", GotoPayload, self.cmd_goto, "drive the joints to a target, or the tool to an OOI (P-V)"
+        )
+        table.add("positioning/abort", NoPayload, self.cmd_abort, "stop at once: any positioning, valves zero")
         table.add("mode", ModePayload, self.cmd_mode, "select the idle or hold controller")
         cal = self.calibration
         table.add("calibration/start", CalibrationStartPayload, cal.cmd_start, "start recording a calibration motion")
@@ -251,6 +255,7 @@ class IoService:
         self.gates = self._make_gates(new)
         self._validator = validator
         self.calibration.update_config(new)
+        self.positioning.update_config(new)
         return {"generation": self.config_generation}
 
     def _request(self, controller: str, target: np.ndarray | None = None) -> dict[str, Any]:
@@ -271,13 +276,54 @@ class IoService:
         return {"controller": controller, "request": self.request_counter}
 
     def cmd_goto(self, args: GotoPayload) -> dict[str, Any]:
-        return self._request("joint_goto", np.asarray(args.joints, dtype=float))
+        if args.ooi is None:
+            assert args.joints is not None  # the payload holds exactly one of them
+            answer = self._request("joint_goto", np.asarray(args.joints, dtype=float))
+            self.positioning.abort("controller changed: a joint goto")
+            return answer
+        mode = mode_name(int(self.last_rec[0]["mode"])) if self.last_rec is not None else "HALT"
+        if mode == "HALT":
+            raise CommandError(f"refused: the gateway is in HALT ({', '.join(self.health()['halt_reasons'])})")
+        return self.positioning.start(args, self.target_slot.read(self._target)[0])
 
     def cmd_abort(self, args: NoPayload) -> dict[str, Any]:
-        return self._request("idle")
+        aborted = self.positioning.abort("operator abort")
+        answer = self._request("idle")
+        self.publish_positioning(force=True)
+        return {**answer, "positioning_aborted": aborted}
 
     def cmd_mode(self, args: ModePayload) -> dict[str, Any]:
-        return self._request(args.controller)
+        answer = self._request(args.controller)
+        self.positioning.abort(f"controller changed to {args.controller}")
+        return answer
+
+    def step_positioning(self) -> None:
+        """One turn of the P-V sequence on the latest telemetry and marker view."""
+        if self.last_rec is None or not self.positioning.active:
+            return
+        cmd = self.positioning.step(self.last_rec[0], self.target_slot.read(self._target)[0])
+        if cmd is None or cmd.kind == "none":
+            return
+        try:
+            if cmd.kind == "goto":
+                self._request("joint_goto", cmd.q_target)
+            elif cmd.kind == "hold":
+                self._request("hold")
+            else:
+                self._request("idle")
+        except CommandError as exc:
+            # refused by the core's checks (HALT, limits): stop, and say why
+            self.positioning.abort(f"controller refused: {exc}")
+            self._request("idle")
+
+    def publish_positioning(self, force: bool = False) -> None:
+        t = int(self.last_rec[0]["t_ns"]) if self.last_rec is not None else time.monotonic_ns()
+        msg = self.positioning.message(t)
+        if msg is None:
+            return
+        if force or self.positioning.phase_changed or (self.positioning.active and self.gates["positioning"].due(t)):
+            self.positioning.phase_changed = False
+            self.bus.put("positioning", msg)
 
     # -- main loop ----------------------------------------------------------------------
     async def run(self) -> None:
@@ -312,6 +358,8 @@ class IoService:
                 with self.bus.lock:
                     self.drain_telemetry()
                     self.publish_target()
+                    self.step_positioning()
+                    self.publish_positioning()
                     self.host.write_health(now_ns)
                     self.calibration.poll(now_ns)
                     if time.monotonic() >= next_health:
