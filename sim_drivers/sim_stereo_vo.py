@@ -30,8 +30,20 @@ import numpy as np
 from pydantic import Field
 
 from core.se3 import transform_from_pose, transform_inverse
-from drivers.base import DriverContext, SimulationLink
+from drivers.base import DriverContext, SimulationLink, StrictModel
 from drivers.stereo_types import CameraConfig, StereoCalibration, StereoCamera, StereoFrame
+
+
+class SimulatedBoardConfig(StrictModel):
+    """An OOI board on the wall (P-V): ``marker_ids`` evenly round the wall point (x_m, y_m);
+    its truth is published on ``sim/truth/ooi/<name>``."""
+
+    name: str = Field(pattern=r"^[A-Za-z0-9_-]{1,64}$")
+    x_m: float
+    y_m: float
+    marker_ids: list[int] = Field(min_length=1, max_length=8)
+    marker_size_m: float = Field(default=0.04, gt=0, le=1.0)
+    radius_m: float = Field(default=0.08, gt=0, le=2.0)
 
 
 class SimulatedCameraConfig(CameraConfig):
@@ -54,6 +66,16 @@ class SimulatedCameraConfig(CameraConfig):
     ooi_markers: list[tuple[int, float, float, float, float]] = Field(
         default_factory=lambda: [(1, 0.25, -0.9, 0.45, 0.0), (2, 0.25, 0.8, -0.35, 0.4), (3, 0.25, 0.35, 0.75, -0.3)]
     )
+    ooi_boards: list[SimulatedBoardConfig] = []
+
+    def all_ooi_markers(self) -> list[tuple[int, float, float, float, float]]:
+        """The single OOI markers and every board's markers, as wall-frame entries."""
+        from sim_drivers.stereo_scene import board_markers
+
+        out = [tuple(m) for m in self.ooi_markers]
+        for b in self.ooi_boards:
+            out += board_markers(b.x_m, b.y_m, b.marker_ids, b.marker_size_m, b.radius_m)
+        return out  # type: ignore[return-value]
 
 
 def _pose(rec: Any, name: str) -> np.ndarray:
@@ -120,7 +142,7 @@ class SimulatedStereoCamera(StereoCamera):
             texel_m=c.texel_m,
             seed=c.seed,
             wall_size_m=tuple(c.wall_size_m),
-            ooi=[tuple(m) for m in c.ooi_markers],
+            ooi=c.all_ooi_markers(),
             tool_marker_id=c.tool_marker_id,
             **marker_kw,
         )

@@ -116,6 +116,32 @@ def tool_marker_pose_in_cam(T_tcp_cam: np.ndarray, T_tcp_tool: np.ndarray) -> np
     return np.linalg.inv(T_tcp_cam) @ T_tcp_tool @ flip
 
 
+def wall_facing(T_base_cam0: np.ndarray, distance_m: float) -> np.ndarray:
+    """``T_base_wall`` of a wall square-on to a camera pose, ``distance_m`` ahead on its optical
+    axis, wall x along the camera's x and wall y up the image (wall z back at the camera)."""
+    T0 = check_rigid_transform(T_base_cam0, "T_base_cam0")
+    d = _positive(distance_m, "distance_m")
+    R0 = T0[:3, :3]
+    R_wall = np.column_stack([R0[:, 0], -R0[:, 1], -R0[:, 2]])
+    return make_transform(R_wall, T0[:3, 3] + d * R0[:, 2])
+
+
+def board_markers(
+    x_m: float, y_m: float, marker_ids: Sequence[int], marker_size_m: float, radius_m: float
+) -> list[tuple[int, float, float, float, float]]:
+    """An OOI board (P-V): its markers evenly round the point (x, y) of the wall, the first
+    straight above it, as ``(id, size_m, x_m, y_m, angle_rad)`` entries of the wall's OOI markers.
+    The OOI is the middle of the markers: the point itself."""
+    n = len(marker_ids)
+    out = []
+    for k, marker_id in enumerate(marker_ids):
+        a = math.pi / 2 + 2 * math.pi * k / n
+        out.append(
+            (int(marker_id), float(marker_size_m), x_m + radius_m * math.cos(a), y_m + radius_m * math.sin(a), 0.0)
+        )
+    return out
+
+
 # Default OOI markers: (id, size [m], x, y [m] in the wall frame, in-plane rotation [rad])
 DEFAULT_OOI = (
     (1, 0.15, -0.9, 0.45, 0.0),
@@ -221,11 +247,7 @@ class Scene:
         axis, wall x along the camera's x and wall y up the image; OOI markers given as
         ``(id, size_m, x_m, y_m, angle_rad)`` in the wall plane; the tool marker when both
         ``T_tcp_cam`` and ``T_tcp_tool`` are given."""
-        T0 = check_rigid_transform(T_base_cam0, "T_base_cam0")
-        d = _positive(distance_m, "distance_m")
-        R0 = T0[:3, :3]
-        R_wall = np.column_stack([R0[:, 0], -R0[:, 1], -R0[:, 2]])
-        T_base_wall = make_transform(R_wall, T0[:3, 3] + d * R0[:, 2])
+        T_base_wall = wall_facing(T_base_cam0, distance_m)
         markers = []
         for entry in ooi:
             if len(entry) != 5:

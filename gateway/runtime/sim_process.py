@@ -211,7 +211,32 @@ class Simulation:
             k: self.session.declare_publisher(f"{self.root}/sim/truth/{k}", encoding=zenoh.Encoding.APPLICATION_JSON)
             for k in ("tcp", "camera", "marker", "tool", "joints")
         }
+        self._ooi_truth = self._ooi_boards()
+        for name in self._ooi_truth:
+            self._pubs[f"ooi/{name}"] = self.session.declare_publisher(
+                f"{self.root}/sim/truth/ooi/{name}", encoding=zenoh.Encoding.APPLICATION_JSON
+            )
         self._fault_q = self.session.declare_queryable(f"{self.root}/sim/fault", self._on_fault)
+
+    def _ooi_boards(self) -> dict[str, np.ndarray]:
+        """``T_base_board`` of each OOI board of the simulated camera's scene (position: the
+        board's point on the wall, z: the wall's outward normal), built the way the camera
+        builds its scene: the wall square-on to the VO start frame (sim.T_base_vo)."""
+        slam = self.cfg.sources.get("slam")
+        camera = (slam.driver.get("camera") or {}) if slam is not None else {}
+        if camera.get("type") != "sim" or not camera.get("ooi_boards"):
+            return {}
+        from sim_drivers.sim_stereo_vo import SimulatedCameraConfig
+        from sim_drivers.stereo_scene import wall_facing
+
+        c = SimulatedCameraConfig.model_validate(camera)
+        T_base_wall = wall_facing(np.linalg.inv(self.T_vo_base), c.wall_distance_m)
+        out = {}
+        for b in c.ooi_boards:
+            T = np.eye(4)
+            T[:3, 3] = [b.x_m, b.y_m, 0.0]
+            out[b.name] = T_base_wall @ T
+        return out
 
     def _on_fault(self, query: zenoh.Query) -> None:
         try:
@@ -268,6 +293,8 @@ class Simulation:
         self._pubs["camera"].put(json.dumps(_pose_msg(p.T_base_cam(), now_ns, "truth")))
         self._pubs["marker"].put(json.dumps(_pose_msg(p.T_base_rb(), now_ns, "truth")))
         self._pubs["tool"].put(json.dumps(_pose_msg(p.T_base_tool(), now_ns, "truth")))
+        for name, T_board in self._ooi_truth.items():
+            self._pubs[f"ooi/{name}"].put(json.dumps(_pose_msg(T_board, now_ns, "truth")))
         self._pubs["joints"].put(
             json.dumps(
                 {

@@ -1,0 +1,115 @@
+"""P-V in the embedded simulation through the real paths: encoders over CANopen, valves over
+Modbus, the rendered eye-in-hand camera with VO and ArUco markers in the camera process, the
+sequence in the io process.  ``cmd/positioning/goto`` on an OOI board must end within 10 mm of
+the goal by the simulator's truth (``sim/truth/ooi/<NAME>``, ``sim/truth/tool``)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from harness import GatewayProcess, Probe, make_config
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(600)]
+
+Q_VIEW = [0.0, 0.3, -0.8, 0.0, 0.5, 0.0]  # sim.plant.q_initial: the VO start pose the wall faces
+STANDOFF = 0.05
+
+
+def _config(tmp_path):
+    def mutate(data):
+        d = data["sources"]["slam"]["driver"]
+        cam = d["camera"]
+        cam["fps"] = 10
+        # the wall 0.75 m ahead of the start view, one board of three 4 cm markers round a point
+        # within the tool's reach; the single big wall markers are left out of this scene
+        cam["wall_distance_m"] = 0.75
+        cam["ooi_markers"] = []
+        cam["ooi_boards"] = [{"name": "board1", "x_m": 0.1, "y_m": -0.1, "marker_ids": [10, 11, 12]}]
+        d["markers"]["ooi_ids"] = [10, 11, 12]
+        d["markers"]["sizes_m"] = {0: 0.04, 10: 0.04, 11: 0.04, 12: 0.04}
+        d["markers"]["every_n_frames"] = 1
+        data["sources"]["slam"]["timeout_ms"] = 500
+        data["positioning"] = {
+            "oois": {"board1": {"marker_ids": [10, 11, 12]}},
+            "tool_point_tcp": [0.0, 0.0, 0.25],  # sim.plant.T_tcp_tool: the marker is on the tip
+            "look_frames": 4,
+            "settle_s": 0.8,
+            "target_timeout_s": 5.0,
+        }
+        data["pipeline"]["controller"] = {
+            "law": "pt1",
+            "kp": 6.0,
+            "time_constant_s": 0.02,
+            "feedforward": [4.0, 5.0, 4.0, 2.0, 2.0, 2.0],
+            "deadband_compensation": 0.07,
+            "goto_tolerance": 0.0004,
+            "max_command": 0.8,
+            "rate_limit_per_s": 10.0,
+            "max_speed": [0.15, 0.12, 0.15, 0.3, 0.3, 0.3],
+            "max_accel": [0.3, 0.25, 0.3, 0.6, 0.6, 0.6],
+        }
+
+    return make_config(tmp_path, mutate, camera="rendered")
+
+
+def test_goto_ooi_ends_within_10_mm_of_the_goal_by_the_truth(tmp_path):
+    path, data = _config(tmp_path)
+    gw = GatewayProcess(path)
+    probe = None
+    try:
+        probe = Probe(data["zenoh"]["listen"][0], f"hdlr/{data['machine']}/{data['boom']}")
+        probe.wait_for(lambda: (h := probe.latest("health")) and h["mode"] != "HALT", 120, "the gateway out of HALT")
+        ok, reply = probe.query("cmd/positioning/goto", {"joints": Q_VIEW})
+        assert ok, reply
+
+        def at_view():
+            j = probe.latest("joints")
+            return j and max(abs(a - b) for a, b in zip(j["positions"], Q_VIEW)) < 0.003
+
+        probe.wait_for(at_view, 60, "the crane at the viewing pose")
+        probe.wait_for(
+            lambda: (t := probe.latest("target")) and all(m["valid"] for m in t["ooi"]) and t["tool"]["valid"],
+            60,
+            "the tool and the board's markers seen",
+        )
+        # refused before anything moves: an unknown OOI, a bad tolerance
+        ok, reply = probe.query("cmd/positioning/goto", {"ooi": "nowhere"})
+        assert not ok and "ooi: unknown OOI 'nowhere'" in reply["error"]
+        ok, reply = probe.query("cmd/positioning/goto", {"ooi": "board1", "tolerance_m": 0.0})
+        assert not ok and "tolerance_m" in reply["error"]
+
+        ok, reply = probe.query(
+            "cmd/positioning/goto",
+            {
+                "ooi": "board1",
+                "tolerance_m": 0.003,
+                "max_iterations": 5,
+                "calibration": "trajectory",
+                "standoff_m": STANDOFF,
+            },
+        )
+        assert ok, reply
+        final = probe.wait_for(
+            lambda: (m := probe.latest("positioning")) and m["phase"] in ("done", "failed", "aborted") and m,
+            420,
+            "the positioning to end",
+        )
+        board = probe.latest("sim/truth/ooi/board1")
+        tool = probe.latest("sim/truth/tool")
+        assert board is not None and tool is not None
+        from scipy.spatial.transform import Rotation
+
+        w, x, y, z = board["quaternion"]
+        normal = Rotation.from_quat([x, y, z, w]).as_matrix()[:, 2]
+        goal = np.asarray(board["position"]) + STANDOFF * normal
+        error = float(np.linalg.norm(np.asarray(tool["position"]) - goal))
+        print(f"positioning: {final}\ntrue tool-to-goal error {error * 1000:.1f} mm")
+        assert final["phase"] == "done", final
+        assert error <= 0.010, (error, final)
+        assert final["calibration"]["method"] == "trajectory" and final["visual_control_inputs"] >= 1
+        assert gw.stop() == 0
+        assert "Traceback" not in gw.log()
+    finally:
+        if probe is not None:
+            probe.close()
+        gw.close()
