@@ -353,7 +353,7 @@ class PositioningConfig(StrictModel):
     look_frames: int = Field(default=10, ge=1, le=200)
     settle_s: FiniteFloat = Field(default=0.8, gt=0, le=30)
     still_s: FiniteFloat = Field(default=0.5, ge=0, le=30)
-    still_band: FiniteFloat = Field(default=0.0005, gt=0)
+    still_band: FiniteFloat = Field(default=0.0008, gt=0)
     arrive_tolerance: FiniteFloat = Field(default=0.004, gt=0)
     move_timeout_s: FiniteFloat = Field(default=60.0, gt=0)
     target_timeout_s: FiniteFloat = Field(default=2.0, gt=0, le=60)

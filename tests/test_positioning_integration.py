@@ -42,7 +42,7 @@ def _config(tmp_path):
             "time_constant_s": 0.02,
             "feedforward": [4.0, 5.0, 4.0, 2.0, 2.0, 2.0],
             "deadband_compensation": 0.07,
-            "goto_tolerance": 0.0004,
+            "goto_tolerance": 0.0005,
             "max_command": 0.8,
             "rate_limit_per_s": 10.0,
             "max_speed": [0.15, 0.12, 0.15, 0.3, 0.3, 0.3],

@@ -103,7 +103,7 @@ class SequenceParams:
     look_frames: int = 10
     settle_s: float = 0.5
     still_s: float = 0.5  # joints still this long counts as arrived
-    still_band: float = 0.0005  # rad (m): "still" = every joint within this band (one or two encoder steps)
+    still_band: float = 0.0008  # rad (m): "still" = every joint within this band (two encoder steps)
     arrive_tolerance: float = 0.004  # rad (m) from the joint target
     move_timeout_s: float = 30.0
     ack_timeout_s: float = 1.0  # the core shows joint_goto within this
