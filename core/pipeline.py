@@ -62,7 +62,7 @@ class SourceParams:
 class ControllerParams:
     kp: float = 2.0  # valve fraction per rad (or per m) of joint error
     max_command: float = 0.6
-    deadband_compensation: float = 0.05
+    deadband_compensation: float | tuple[float, ...] = 0.05  # one per joint, or one for all
     goto_tolerance: float = 0.002
     # "p": the plain P-controller of docs/methods.md §7 (a step to the target);
     # "pt1": joint_goto follows a JointTrajectory under the P-III eq. 21 controller (§7.2)
@@ -185,6 +185,12 @@ class Pipeline:
         if c.law not in ("p", "pt1"):
             raise ValueError(f"controller law must be 'p' or 'pt1', got {c.law!r}")
         self._pt1 = Pt1JointController(c.pt1(), self.n) if c.law == "pt1" else None
+        u_db = np.asarray(c.deadband_compensation, dtype=float)
+        if u_db.shape not in ((), (self.n,)):
+            raise ValueError(
+                f"deadband_compensation must be one number or one per joint ({self.n}), got {u_db.tolist()}"
+            )
+        self._u_db = np.broadcast_to(u_db, (self.n,)).copy()
         self._trajectory: JointTrajectory | None = None
         self._trajectory_pending = False
 
@@ -340,7 +346,7 @@ class Pipeline:
         err = self._target - q
         u = c.kp * err
         outside = np.abs(err) > c.goto_tolerance
-        u += np.where(outside, np.sign(u) * c.deadband_compensation, 0.0)
+        u += np.where(outside, np.sign(u) * self._u_db, 0.0)
         # saturate after the deadband compensation: |valve| never exceeds max_command
         np.clip(u, -c.max_command, c.max_command, out=u)
         valves[:] = np.where(outside, u, 0.0)

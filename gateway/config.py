@@ -223,7 +223,8 @@ class ValvesConfig(StrictModel):
 class ControllerConfig(StrictModel):
     kp: FiniteFloat = Field(default=2.0, gt=0)
     max_command: FiniteFloat = Field(default=0.6, gt=0, le=1.0)
-    deadband_compensation: FiniteFloat = Field(default=0.05, ge=0, lt=1.0)
+    # one number, or one per joint (valves differ in their dead zone)
+    deadband_compensation: FiniteFloat | list[FiniteFloat] = 0.05
     goto_tolerance: FiniteFloat = Field(default=0.002, gt=0)
     # "p": step to the target under P-control; "pt1": a trajectory within max_speed/max_accel,
     # tracked by P-III eq. 21 (P + first-order lag, feed-forward, rate limit); docs/methods.md §7.2
@@ -233,6 +234,14 @@ class ControllerConfig(StrictModel):
     rate_limit_per_s: FiniteFloat = Field(default=10.0, gt=0)
     max_speed: FiniteFloat | list[FiniteFloat] = 0.2
     max_accel: FiniteFloat | list[FiniteFloat] = 0.3
+
+    @field_validator("deadband_compensation")
+    @classmethod
+    def _fraction(cls, v: float | list[float]) -> float | list[float]:
+        values = v if isinstance(v, list) else [v]
+        if not values or any(not 0 <= x < 1.0 for x in values):
+            raise ValueError("must be a valve fraction in [0, 1), or a per-joint list of them")
+        return v
 
     @field_validator("feedforward", "max_speed", "max_accel")
     @classmethod

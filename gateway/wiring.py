@@ -43,7 +43,9 @@ def pipeline_params(cfg: GatewayConfig) -> PipelineParams:
         controller=ControllerParams(
             kp=c.kp,
             max_command=c.max_command,
-            deadband_compensation=c.deadband_compensation,
+            deadband_compensation=tuple(c.deadband_compensation)
+            if isinstance(c.deadband_compensation, list)
+            else c.deadband_compensation,
             goto_tolerance=c.goto_tolerance,
             law=c.law,
             time_constant_s=c.time_constant_s,

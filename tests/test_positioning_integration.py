@@ -41,7 +41,7 @@ def _config(tmp_path):
             "kp": 6.0,
             "time_constant_s": 0.02,
             "feedforward": [4.0, 5.0, 4.0, 2.0, 2.0, 2.0],
-            "deadband_compensation": 0.07,
+            "deadband_compensation": [0.07, 0.06, 0.06, 0.09, 0.09, 0.09],  # a little above the valves' dead zones
             "goto_tolerance": 0.0005,
             "max_command": 0.8,
             "rate_limit_per_s": 10.0,
