@@ -150,6 +150,7 @@ DEFAULT_RATES_HZ = {
     "health": 2.0,
     "target": 10.0,
     "info": 1.0,  # what a client needs to draw the machine (kinematics, joints, commands)
+    "positioning": 5.0,
 }
 
 
@@ -250,7 +251,8 @@ class ValvesConfig(StrictModel):
 class ControllerConfig(StrictModel):
     kp: FiniteFloat = Field(default=2.0, gt=0)
     max_command: FiniteFloat = Field(default=0.6, gt=0, le=1.0)
-    deadband_compensation: FiniteFloat = Field(default=0.05, ge=0, lt=1.0)
+    # one number, or one per joint (valves differ in their dead zone)
+    deadband_compensation: FiniteFloat | list[FiniteFloat] = 0.05
     goto_tolerance: FiniteFloat = Field(default=0.002, gt=0)
     # "p": step to the target under P-control; "pt1": a trajectory within max_speed/max_accel,
     # tracked by P-III eq. 21 (P + first-order lag, feed-forward, rate limit); docs/methods.md §7.2
@@ -260,6 +262,14 @@ class ControllerConfig(StrictModel):
     rate_limit_per_s: FiniteFloat = Field(default=10.0, gt=0)
     max_speed: FiniteFloat | list[FiniteFloat] = 0.2
     max_accel: FiniteFloat | list[FiniteFloat] = 0.3
+
+    @field_validator("deadband_compensation")
+    @classmethod
+    def _fraction(cls, v: float | list[float]) -> float | list[float]:
+        values = v if isinstance(v, list) else [v]
+        if not values or any(not 0 <= x < 1.0 for x in values):
+            raise ValueError("must be a valve fraction in [0, 1), or a per-joint list of them")
+        return v
 
     @field_validator("feedforward", "max_speed", "max_accel")
     @classmethod
@@ -388,6 +398,38 @@ class RecordingConfig(StrictModel):
     truth: bool = True  # in simulation, also record sim/truth/** (for `report --reference truth`)
 
 
+class OoiConfig(StrictModel):
+    """An object of interest: a board of markers; the OOI is their middle (P-V's board of three)."""
+
+    marker_ids: list[Annotated[int, Field(ge=0)]] = Field(min_length=1, max_length=8)
+    description: str = ""
+
+    @field_validator("marker_ids")
+    @classmethod
+    def _unique(cls, ids: list[int]) -> list[int]:
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"marker ids repeat: {ids}")
+        return ids
+
+
+class PositioningConfig(StrictModel):
+    """Vision-aided positioning (``cmd/positioning/goto`` with an ``ooi``; docs/methods.md §7)."""
+
+    oois: dict[Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]{1,64}$")], OoiConfig] = {}
+    tool_point_tcp: tuple[FiniteFloat, FiniteFloat, FiniteFloat] = (0.0, 0.0, 0.0)  # the tool tip in tcp [m]
+    tool_tip_in_marker: tuple[FiniteFloat, FiniteFloat, FiniteFloat] = (0.0, 0.0, 0.0)  # the tip in the tool marker
+    look_frames: int = Field(default=10, ge=1, le=200)
+    settle_s: FiniteFloat = Field(default=0.8, gt=0, le=30)
+    still_s: FiniteFloat = Field(default=0.5, ge=0, le=30)
+    still_band: FiniteFloat = Field(default=0.0008, gt=0)
+    arrive_tolerance: FiniteFloat = Field(default=0.004, gt=0)
+    move_timeout_s: FiniteFloat = Field(default=60.0, gt=0)
+    target_timeout_s: FiniteFloat = Field(default=2.0, gt=0, le=60)
+    timeout_s: FiniteFloat = Field(default=600.0, gt=0)
+    calibration_amplitude_m: FiniteFloat = Field(default=0.08, gt=0, le=1.0)
+    limit_margin: FiniteFloat = Field(default=0.01, ge=0)
+
+
 class GatewayConfig(StrictModel):
     machine: str = Field(pattern=r"^[A-Za-z0-9_-]+$")
     boom: str = Field(pattern=r"^[A-Za-z0-9_-]+$")
@@ -403,6 +445,7 @@ class GatewayConfig(StrictModel):
     calibration: CalibrationConfig = CalibrationConfig()
     commands: CommandsConfig = CommandsConfig()
     recording: RecordingConfig = RecordingConfig()
+    positioning: PositioningConfig = PositioningConfig()
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
 
     @property

@@ -52,6 +52,7 @@ from gateway.ipc.records import CONFIG_BLOB_BYTES, CONTROLLERS, PROCESS_NAMES, l
 from gateway.recording.recorder import Recorder, RecordingPathError
 from gateway.runtime.driver_host import DriverHost, make_driver, read_health_table
 from gateway.runtime.lifeline import ParentWatch, die_with_parent
+from gateway.runtime.positioning_service import PositioningService
 from gateway.wiring import pipeline_params, restart_only_changes
 
 log = logging.getLogger("hdlr.io")
@@ -164,10 +165,11 @@ class IoService:
         # The recorder (gateway/recording): a thread of its own behind a bounded queue.
         self.recorder = Recorder(cfg, config_path, self.config_generation)
         self._truth_sub: Any = None
+        self.positioning = PositioningService(cfg)
 
     @staticmethod
     def _make_gates(cfg: GatewayConfig) -> dict[str, RateGate]:
-        keys = ["joints", *POSE_KEYS, "tcp/fused", "fusion", "target"]
+        keys = ["joints", *POSE_KEYS, "tcp/fused", "fusion", "target", "positioning"]
         return {k: RateGate(cfg.rate_hz(k)) for k in keys}
 
     def _core_dead(self) -> bool:
@@ -274,10 +276,10 @@ class IoService:
         msg["config_generation"] = self.config_generation
         rec_status = self.recorder.status()
         msg["recording"] = {k: rec_status[k] for k in ("state", "detail", "path", "bytes", "dropped_ticks")}
-        msg["positioning"] = self.positioning(controller)
+        msg["joint_goto"] = self.joint_goto_progress(controller)
         return msg
 
-    def positioning(self, controller: str) -> dict[str, Any]:
+    def joint_goto_progress(self, controller: str) -> dict[str, Any]:
         """The running ``joint_goto``: its target and what is left of the way (target minus
         the joints of the last tick), so that a client can show progress."""
         if controller != "joint_goto" or self.goto_target is None or self.last_rec is None:
@@ -313,8 +315,10 @@ class IoService:
         table = CommandTable(rate_per_s=c.rate_per_s, burst=c.burst, observer=self._record_command)
         table.add("status", NoPayload, self.cmd_status, "health plus the config path, key root and publish counts")
         table.add("config/reload", ReloadPayload, self.cmd_reload, "validate a config file and hand it to the core")
-        table.add("positioning/goto", GotoPayload, self.cmd_goto, "drive the joints to a target")
-        table.add("positioning/abort", NoPayload, self.cmd_abort, "stop: the idle controller, valves zero")
+        table.add(
+            "positioning/goto", GotoPayload, self.cmd_goto, "drive the joints to a target, or the tool to an OOI (P-V)"
+        )
+        table.add("positioning/abort", NoPayload, self.cmd_abort, "stop at once: any positioning, valves zero")
         table.add("mode", ModePayload, self.cmd_mode, "select the idle or hold controller")
         cal = self.calibration
         table.add("calibration/start", CalibrationStartPayload, cal.cmd_start, "start recording a calibration motion")
@@ -430,6 +434,7 @@ class IoService:
         self._validator = validator
         self.calibration.update_config(new)
         self.recorder.on_config(new, self.config_generation, "reload")
+        self.positioning.update_config(new)
         return {"generation": self.config_generation}
 
     def _request(self, controller: str, target: np.ndarray | None = None) -> dict[str, Any]:
@@ -450,19 +455,60 @@ class IoService:
         return {"controller": controller, "request": self.request_counter}
 
     def cmd_goto(self, args: GotoPayload) -> dict[str, Any]:
-        target = np.asarray(args.joints, dtype=float)
+        if args.ooi is None:
+            assert args.joints is not None  # the payload holds exactly one of them
+            target = np.asarray(args.joints, dtype=float)
+            with self.bus.lock:
+                answer = self._request("joint_goto", target)
+                self.positioning.abort("controller changed: a joint goto")
+            self.goto_target = target
+            return answer
         with self.bus.lock:
-            answer = self._request("joint_goto", target)
-        self.goto_target = target
-        return answer
+            mode = mode_name(int(self.last_rec[0]["mode"])) if self.last_rec is not None else "HALT"
+            if mode == "HALT":
+                raise CommandError(f"refused: the gateway is in HALT ({', '.join(self.health()['halt_reasons'])})")
+            return self.positioning.start(args, self.target_slot.read(self._target)[0])
 
     def cmd_abort(self, args: NoPayload) -> dict[str, Any]:
         with self.bus.lock:
-            return self._request("idle")
+            aborted = self.positioning.abort("operator abort")
+            answer = self._request("idle")
+            self.publish_positioning(force=True)
+        return {**answer, "positioning_aborted": aborted}
 
     def cmd_mode(self, args: ModePayload) -> dict[str, Any]:
         with self.bus.lock:
-            return self._request(args.controller)
+            answer = self._request(args.controller)
+            self.positioning.abort(f"controller changed to {args.controller}")
+        return answer
+
+    def step_positioning(self) -> None:
+        """One turn of the P-V sequence on the latest telemetry and marker view."""
+        if self.last_rec is None or not self.positioning.active:
+            return
+        cmd = self.positioning.step(self.last_rec[0], self.target_slot.read(self._target)[0])
+        if cmd is None or cmd.kind == "none":
+            return
+        try:
+            if cmd.kind == "goto":
+                self._request("joint_goto", cmd.q_target)
+            elif cmd.kind == "hold":
+                self._request("hold")
+            else:
+                self._request("idle")
+        except CommandError as exc:
+            # refused by the core's checks (HALT, limits): stop, and say why
+            self.positioning.abort(f"controller refused: {exc}")
+            self._request("idle")
+
+    def publish_positioning(self, force: bool = False) -> None:
+        t = int(self.last_rec[0]["t_ns"]) if self.last_rec is not None else time.monotonic_ns()
+        msg = self.positioning.message(t)
+        if msg is None:
+            return
+        if force or self.positioning.phase_changed or (self.positioning.active and self.gates["positioning"].due(t)):
+            self.positioning.phase_changed = False
+            self.bus.put("positioning", msg)
 
     # -- main loop ----------------------------------------------------------------------
     async def run(self) -> None:
@@ -523,6 +569,8 @@ class IoService:
                     self.drain_telemetry()
                     self.publish_target()
                     self.publish_jpeg()
+                    self.step_positioning()
+                    self.publish_positioning()
                     self.host.write_health(now_ns)
                     self.calibration.poll(now_ns)
                     if time.monotonic() >= next_health:

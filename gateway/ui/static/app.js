@@ -385,7 +385,7 @@ function renderTarget(t, v) {
 }
 
 function renderPositioning(h, joints, v) {
-  const p = h && h.positioning;
+  const p = h && h.joint_goto;
   if (!p || !p.active) {
     $("progress-text").textContent = h ? `controller ${h.controller}: no positioning running` : "—";
     $("progress").value = 0;
