@@ -115,6 +115,9 @@ class ProcessesConfig(StrictModel):
     # heartbeat may pause for longer, and the pipeline already guards the eye-in-hand source
     # by its own freshness (sources.slam.timeout_ms), so killing it early buys nothing.
     camera_heartbeat_timeout_ms: float = Field(default=3000.0, gt=0)
+    # The first heartbeat of a freshly spawned child (imports take seconds; on a loaded
+    # machine tens of seconds).
+    startup_grace_s: float = Field(default=15.0, gt=0, le=600)
     camera_process: bool = True
     # The io process carries the encoder samples to the core and the commands to the valves:
     # on a loaded machine an ordinary process waits tens of milliseconds for a CPU, which

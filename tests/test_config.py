@@ -732,7 +732,9 @@ def _both(*changes: Callable[[dict], None]) -> Callable[[dict], None]:
             id="zenoh.settings",
         ),
         pytest.param(_set("commands", {"reload_dirs": ["/"]}), ["commands"], id="commands"),
-        pytest.param(_set("calibration", {"output_dir": "/tmp/elsewhere"}), ["calibration.output_dir"], id="output_dir"),
+        pytest.param(
+            _set("calibration", {"output_dir": "/tmp/elsewhere"}), ["calibration.output_dir"], id="output_dir"
+        ),
         pytest.param(_set("zenoh", "rates_hz", "health", 5), [], id="health rate (live)"),
         pytest.param(
             _both(

@@ -12,7 +12,7 @@ import sys
 from gateway.cli.common import load
 
 # Each module's ``register(scenario_subparsers)`` adds one ``sim scenario <name>``.
-SCENARIO_MODULES = ("gateway.scenarios.fusion_cases",)
+SCENARIO_MODULES = ("gateway.scenarios.fusion_cases", "gateway.scenarios.faults")
 
 
 def cmd_sim(args: argparse.Namespace) -> int:

@@ -354,6 +354,16 @@ class IoService:
         await self.host.start_all()
         self.bus.open()
         self.bus.serve(self.command_table())
+        prio = self.cfg.processes.io_sched_fifo_priority
+        if prio is not None:
+            # Start-up is over (imports, drivers, the Zenoh session with its threads): now
+            # every thread of this process, and the ones it starts later, run at SCHED_FIFO
+            # below the core, so that the host's load does not delay encoder samples and
+            # valve writes by tens of milliseconds.
+            from gateway.runtime.realtime import fifo_all_threads
+
+            for msg in fifo_all_threads(prio):
+                log.warning("io process: %s", msg)
         self.telemetry.start_at_head()
         next_health = time.monotonic()
         ready = False
@@ -427,13 +437,6 @@ def io_main(config_json: str, config_path: str | None, segment_name: str) -> Non
     logging.basicConfig(level=cfg.log_level, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
     # canopen narrates every PDO mapping and NMT command at INFO; the driver says what matters
     logging.getLogger("canopen").setLevel(max(logging.getLevelName(cfg.log_level), logging.WARNING))
-    from gateway.runtime.realtime import apply_realtime
-
-    if cfg.processes.io_sched_fifo_priority is not None:
-        # Before Zenoh and python-can start their threads: they inherit the policy.
-        report = apply_realtime(cfg.processes.io_sched_fifo_priority, lock_memory=False)
-        for msg in report.messages:
-            log.warning("io process: %s", msg)
     service = IoService(cfg, config_path, segment_name)
 
     async def main() -> None:

@@ -249,3 +249,32 @@ def drop_realtime(unlock_memory: bool = True) -> bool:
         except (OSError, AttributeError):
             ok = False
     return ok
+
+
+def fifo_all_threads(priority: int) -> list[str]:
+    """SCHED_FIFO ``priority`` for every thread of this process as it is now (the asyncio
+    loop, Zenoh's and python-can's threads), plus the calling thread's later children.
+
+    Called once start-up is over: importing and building drivers at a real-time priority
+    would starve every ordinary process (the core's own start-up among them) for seconds.
+    Never raises; returns what the kernel refused, in words (said once by the caller).
+    """
+    messages: list[str] = []
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        tids = [0]
+    refused = 0
+    for tid in tids:
+        try:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+        except ProcessLookupError:
+            continue  # a thread that ended meanwhile
+        except (OSError, ValueError) as exc:
+            refused += 1
+            if refused == 1:
+                messages.append(
+                    f"SCHED_FIFO priority {priority} refused ({exc}): running with SCHED_OTHER; "
+                    f"grant LimitRTPRIO={priority} in the unit or CAP_SYS_NICE"
+                )
+    return messages

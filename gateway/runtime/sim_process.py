@@ -13,7 +13,6 @@ import logging
 import multiprocessing as mp
 import os
 import signal
-import sys
 import threading
 import time
 from typing import Any
@@ -326,6 +325,12 @@ class Simulation:
         period_ns = int(1e9 / self.sim.rate_hz)
         truth_every = max(1, int(round(self.sim.rate_hz / self.sim.truth_rate_hz)))
         self.start_devices()
+        if self.sim.sched_fifo_priority is not None:
+            # after start-up (see fifo_all_threads): the device threads and the plant loop
+            from gateway.runtime.realtime import fifo_all_threads
+
+            for msg in fifo_all_threads(self.sim.sched_fifo_priority):
+                log.warning("sim process: %s", msg)
         start = time.monotonic_ns()
         deadline = start
         from gateway.runtime.lifeline import ParentWatch
@@ -380,11 +385,27 @@ DEVICE_FAULTS = (
 )
 
 
+SIM_CLIENT_SETTINGS = frozenset(
+    {
+        "transport/auth/usrpwd/user",
+        "transport/auth/usrpwd/password",
+        "transport/link/tls/root_ca_certificate",
+        "transport/link/tls/enable_mtls",
+        "transport/link/tls/connect_certificate",
+        "transport/link/tls/connect_private_key",
+        "transport/shared_memory/enabled",
+    }
+)
+
+
 def sim_zenoh_config(cfg: GatewayConfig) -> ZenohConfig:
     """The simulator joins the gateway's Zenoh network by connecting to its listeners."""
     z = cfg.zenoh
     connect = list(z.connect) or list(z.listen)
-    return ZenohConfig(mode="peer", connect=connect, multicast_scouting=z.multicast_scouting)
+    # With config/secure the simulator authenticates as the gateway's own session: its user
+    # and password, and for TLS the CA (and with mTLS the gateway's client certificate).
+    settings = {k: v for k, v in z.settings.items() if k in SIM_CLIENT_SETTINGS}
+    return ZenohConfig(mode="peer", connect=connect, multicast_scouting=z.multicast_scouting, settings=settings)
 
 
 def sim_main(config_json: str, duration_s: float | None = None, with_zenoh: bool = True) -> None:
@@ -393,11 +414,6 @@ def sim_main(config_json: str, duration_s: float | None = None, with_zenoh: bool
 
     die_with_parent(signal.SIGTERM)  # a child of the supervisor goes with it (no-op standalone)
     cfg = parse_config(json.loads(config_json), "<sim>")
-    if cfg.sim is not None and cfg.sim.sched_fifo_priority is not None:
-        from gateway.runtime.realtime import apply_realtime
-
-        for msg in apply_realtime(cfg.sim.sched_fifo_priority, lock_memory=False).messages:
-            print(f"hdlr-gateway sim: {msg}", file=sys.stderr, flush=True)
     simulation = Simulation(cfg)
     signal.signal(signal.SIGTERM, lambda *_: setattr(simulation, "stop_requested", True))
     try:

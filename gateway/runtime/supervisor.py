@@ -40,7 +40,6 @@ EXIT_OK = 0
 EXIT_CORE_DIED = 3
 EXIT_START_FAILED = 4
 SPAWN = mp.get_context("spawn")  # fork after zenoh.open hangs (docs/architecture.md)
-STARTUP_GRACE_S = 15.0  # first heartbeat of a freshly spawned child (imports take seconds)
 # What a child's death means (docs/architecture.md "What a process's death means"): the io
 # process writes the valves and the simulator is the machine, so while either is down the
 # core HALTs; the core's death stops the gateway (valves zeroed by io, exit 3); the camera
@@ -224,7 +223,7 @@ class Gateway:
                     self._write_supervisor()
                 continue
             first_beat_pending = child.last_beat_at == child.started_at
-            grace = STARTUP_GRACE_S if first_beat_pending else timeout
+            grace = self.cfg.processes.startup_grace_s if first_beat_pending else timeout
             if now - child.last_beat_at > grace:
                 self._child_died(child, f"hung (no heartbeat for {now - child.last_beat_at:.3f} s)")
 
