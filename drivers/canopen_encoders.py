@@ -463,7 +463,9 @@ class CanopenEncoders(JointSource):
                     if bus_ts:
                         # The frame's age by its bus timestamp: a backlog in a socket buffer must
                         # not pass for a fresh sample.
-                        age_ns = int((time.time() - timestamp) * 1e9)
+                        # (a non-finite stamp -- found by fuzzing -- is another clock too)
+                        age_s = time.time() - timestamp if math.isfinite(timestamp) else math.inf
+                        age_ns = int(age_s * 1e9) if abs(age_s) < MAX_BUS_AGE_NS * 1e-9 else MAX_BUS_AGE_NS
                         if -1_000_000_000 < age_ns < MAX_BUS_AGE_NS:
                             sampled = now - max(age_ns, 0)
                             if age_ns > ch.pdo_timeout_ns:

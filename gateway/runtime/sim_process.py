@@ -345,7 +345,7 @@ class Simulation:
             self.step(period_ns * 1e-9, now)
             if self.steps % truth_every == 0:
                 self.publish_truth(now)
-                self.apply_device_faults()
+            self.apply_device_faults()  # every step: a fault takes effect within one plant period
             deadline += period_ns
             remaining = deadline - time.monotonic_ns()
             if remaining > 0:

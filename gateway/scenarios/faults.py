@@ -41,6 +41,8 @@ from typing import Any
 import numpy as np
 import yaml
 
+from gateway.ipc.records import SIM_FAULT_FLAGS
+
 MOCK_CAMERA = {
     "type": "sim_camera",
     "rate_hz": 40,
@@ -165,13 +167,13 @@ class Watch:
         self.sim_name = sim_name
         self.sim: Any = None
         self.lock = threading.Lock()
-        self.samples: list[tuple[float, int, bool, bool, tuple[int, ...]]] = []
+        self.samples: list[tuple[float, int, bool, bool, tuple[int, ...], int]] = []
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="fault-watch", daemon=True)
         self._thread.start()
 
-    def _sim_valves(self, now_ns: int) -> tuple[bool, bool]:
-        """(valves zero at the controller, the simulator is there)."""
+    def _sim_valves(self, now_ns: int) -> tuple[bool, bool, int]:
+        """(valves zero at the controller, the simulator is there, its fault flags as bits)."""
         from gateway.ipc.mailbox import SharedSegment
         from gateway.ipc.records import sim_layout
         from gateway.runtime.sim_process import VALVE_TIMEOUT_NS
@@ -180,38 +182,41 @@ class Watch:
             try:
                 self.sim = SharedSegment(sim_layout(self.n), self.sim_name)
             except (FileNotFoundError, ValueError):
-                return True, False  # no simulator: no controller, no plant, nothing moves
+                return True, False, 0  # no simulator: no controller, no plant, nothing moves
         if not os.path.exists(f"/dev/shm/{self.sim_name}"):
             self.sim.close()
             self.sim = None
-            return True, False
+            return True, False, 0
         try:
             rec = self.sim.slot("valves").read(timeout_s=0.01)[0]
+            flags = self.sim.slot("faults").read(timeout_s=0.01)[0]
         except Exception:
-            return True, True
+            return True, True, 0
+        bits = sum(1 << i for i, name in enumerate(SIM_FAULT_FLAGS) if bool(flags[name]))
         stale = now_ns - int(rec["t_ns"]) > VALVE_TIMEOUT_NS
         zero = stale or not bool(rec["enabled"]) or float(np.max(np.abs(rec["valves"]))) < 1e-6
-        return zero, True
+        return zero, True, bits
 
     def _run(self) -> None:
-        core = self.gw.slot("core_status")
+        # the mode of every tick: the core writes it with each command
+        command = self.gw.slot("command")
         sup = self.gw.slot("supervisor")
-        out_c, out_s = np.zeros(1, core.dtype), np.zeros(1, sup.dtype)
+        out_c, out_s = np.zeros(1, command.dtype), np.zeros(1, sup.dtype)
         while not self._stop.is_set():
             now = time.monotonic()
-            mode = int(out_c[0]["mode"]) if core.try_read(out_c) else -1
+            mode = int(out_c[0]["mode"]) if command.try_read(out_c) else -1
             sup.try_read(out_s)
-            zero, sim_up = self._sim_valves(time.monotonic_ns())
+            zero, sim_up, bits = self._sim_valves(time.monotonic_ns())
             restarts = tuple(int(x) for x in out_s[0]["restarts"])
             with self.lock:
-                self.samples.append((now, mode, zero, sim_up, restarts))
+                self.samples.append((now, mode, zero, sim_up, restarts, bits))
             time.sleep(0.001)
 
-    def since(self, t0: float) -> list[tuple[float, int, bool, bool, tuple[int, ...]]]:
+    def since(self, t0: float) -> list[tuple[float, int, bool, bool, tuple[int, ...], int]]:
         with self.lock:
             return [s for s in self.samples if s[0] >= t0]
 
-    def last(self) -> tuple[float, int, bool, bool, tuple[int, ...]]:
+    def last(self) -> tuple[float, int, bool, bool, tuple[int, ...], int]:
         """The latest sample (waits for the first)."""
         while True:
             with self.lock:
@@ -287,10 +292,12 @@ class Mover:
         cmd = self.watch.gw.slot("command")
         out = np.zeros(1, cmd.dtype)
         while not self._stop.is_set():
-            if self.watch.mode() not in ("HALT", "?") and cmd.try_read(out) and not bool(out[0]["enabled"]):
-                self.k += 1
-                self.client.query("positioning/goto", {"joints": TARGETS[self.k % 2]}, timeout=1.0)
-            time.sleep(0.2)
+            if self.watch.mode() not in ("HALT", "?") and cmd.try_read(out):
+                arrived = bool(out[0]["enabled"]) and float(np.max(np.abs(out[0]["valves"]))) < 1e-6
+                if not bool(out[0]["enabled"]) or arrived:
+                    self.k += 1
+                    self.client.query("positioning/goto", {"joints": TARGETS[self.k % 2]}, timeout=1.0)
+            time.sleep(0.1)
 
     def close(self) -> None:
         self._stop.set()
@@ -376,7 +383,11 @@ def _kill(name: str, sig: int = signal.SIGKILL) -> Callable[[Run], None]:
 
 
 def _flag(flag: str) -> tuple[Callable[[Run], None], Callable[[Run], None]]:
-    return (lambda run: run.client.fault(**{flag: True}), lambda run: run.client.fault(**{flag: False}))
+    def inject(run: Run) -> None:
+        run.client.fault(**{flag: True})
+        run.fault_bit = 1 << SIM_FAULT_FLAGS.index(flag)
+
+    return (inject, lambda run: run.client.fault(**{flag: False}))
 
 
 def _sigstop_io(run: Run) -> None:
@@ -525,6 +536,7 @@ class Run:
         self.watch = Watch(self.cfg, segment, self.cfg.sim.shm_name)
         self.client = self._connect(self.cfg.zenoh.listen[0], 90.0)
         self.mover: Mover | None = None
+        self.fault_bit = 0
 
     def _connect(self, endpoint: str, timeout: float) -> Client:
         """A client once the io process listens (it opens Zenoh after its drivers started)."""
@@ -590,7 +602,14 @@ def measure(run: Run, fault: Fault, recover_timeout_s: float) -> Row:
     driving = not run.watch.last()[2]
     restarts0 = run.watch.last()[4]
     t0 = time.monotonic()
+    run.fault_bit = 0
     fault.inject(run)
+    if run.fault_bit:
+        # a simulator fault starts when its flag is set in the simulation segment (the query's
+        # own latency is not the gateway's); the devices apply it within one plant step
+        t_flag = _first(run.watch.since(t0), t0, lambda s: bool(s[5] & run.fault_bit))
+        if t_flag is not None:
+            t0 += t_flag / 1e3
     t_inject_done = time.monotonic()
     time.sleep(max(0.0, fault.hold_s - (t_inject_done - t0)))
     window = run.watch.since(t0)
