@@ -185,4 +185,7 @@ def register(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     bl.add_argument("--json", action="store_true")
     bl.add_argument("--cpu", type=int, help="pin the core process to this CPU and keep the rest off it")
     bl.set_defaults(func=cmd_bench_loop)
+    from gateway.tools.soak import register as register_soak
+
+    register_soak(bsub)
     return b

@@ -167,7 +167,9 @@ class Watch:
         self.sim_name = sim_name
         self.sim: Any = None
         self.lock = threading.Lock()
-        self.samples: list[tuple[float, int, bool, bool, tuple[int, ...], int]] = []
+        # (t, mode, valves zero at the controller, sim up, restarts, sim fault bits,
+        #  joints sample time [s], all joints valid, {source: sample time [s]})
+        self.samples: list[tuple] = []
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="fault-watch", daemon=True)
         self._thread.start()
@@ -201,22 +203,32 @@ class Watch:
         # the mode of every tick: the core writes it with each command
         command = self.gw.slot("command")
         sup = self.gw.slot("supervisor")
-        out_c, out_s = np.zeros(1, command.dtype), np.zeros(1, sup.dtype)
+        joints = self.gw.slot("joints")
+        sources = {n: self.gw.slot(n) for n in self.cfg.sources}
+        out_c, out_s, out_j = np.zeros(1, command.dtype), np.zeros(1, sup.dtype), np.zeros(1, joints.dtype)
+        out_src = {n: np.zeros(1, slot.dtype) for n, slot in sources.items()}
         while not self._stop.is_set():
             now = time.monotonic()
             mode = int(out_c[0]["mode"]) if command.try_read(out_c) else -1
             sup.try_read(out_s)
+            joints.try_read(out_j)
+            src_t = {}
+            for n, slot in sources.items():
+                slot.try_read(out_src[n])
+                src_t[n] = int(out_src[n][0]["t_ns"]) * 1e-9 if bool(out_src[n][0]["valid"]) else 0.0
             zero, sim_up, bits = self._sim_valves(time.monotonic_ns())
             restarts = tuple(int(x) for x in out_s[0]["restarts"])
+            jt = int(out_j[0]["t_ns"]) * 1e-9
+            jvalid = bool(np.all(out_j[0]["valid"]))
             with self.lock:
-                self.samples.append((now, mode, zero, sim_up, restarts, bits))
+                self.samples.append((now, mode, zero, sim_up, restarts, bits, jt, jvalid, src_t))
             time.sleep(0.001)
 
-    def since(self, t0: float) -> list[tuple[float, int, bool, bool, tuple[int, ...], int]]:
+    def since(self, t0: float) -> list[tuple]:
         with self.lock:
             return [s for s in self.samples if s[0] >= t0]
 
-    def last(self) -> tuple[float, int, bool, bool, tuple[int, ...], int]:
+    def last(self) -> tuple:
         """The latest sample (waits for the first)."""
         while True:
             with self.lock:
@@ -296,7 +308,7 @@ class Mover:
                 arrived = bool(out[0]["enabled"]) and float(np.max(np.abs(out[0]["valves"]))) < 1e-6
                 if not bool(out[0]["enabled"]) or arrived:
                     self.k += 1
-                    self.client.query("positioning/goto", {"joints": TARGETS[self.k % 2]}, timeout=1.0)
+                    self.client.query("cmd/positioning/goto", {"joints": TARGETS[self.k % 2]}, timeout=1.0)
             time.sleep(0.1)
 
     def close(self) -> None:
@@ -316,6 +328,8 @@ class Fault:
     hold_s: float = 3.0  # how long the fault lasts
     note: str = ""
     core_sees: bool = True
+    # what estimate the fault takes away, as the core sees it: "joints", a source name, or None
+    gone: str | None = None
 
 
 @dataclass
@@ -331,6 +345,8 @@ class Row:
     passed: bool = False
     why: list[str] = field(default_factory=list)
     note: str = ""
+    after_gone_ms: float | None = None  # the mode change after the last usable estimate was gone
+    after_gone_bound_ms: float | None = None
 
 
 def _period_ms(cfg: Any) -> float:
@@ -413,7 +429,8 @@ def faults() -> list[Fault]:
         ("camera covered", "invalid_camera", "MARKER_ONLY"),
     ):
         inj, clr = _flag(flag)
-        out.append(Fault(name, expect, inj, clr, _source_bound("marker" if expect == "SLAM_ONLY" else "slam")))
+        src = "marker" if expect == "SLAM_ONLY" else "slam"
+        out.append(Fault(name, expect, inj, clr, _source_bound(src), gone=src))
     out += [
         Fault(
             "one encoder node's heartbeat lost",
@@ -421,6 +438,7 @@ def faults() -> list[Fault]:
             *_flag("encoder_heartbeat_lost"),
             bound_ms=_halt_bound(hb_timeout),
             valves_bound_ms=_valves_after(hb_timeout),
+            gone="joints",
         ),
         Fault(
             "all encoders stopped",
@@ -428,6 +446,7 @@ def faults() -> list[Fault]:
             *_flag("stop_encoders"),
             bound_ms=_halt_bound(enc_timeout),
             valves_bound_ms=_valves_after(enc_timeout),
+            gone="joints",
         ),
         Fault(
             "an encoder frozen while PDOs continue",
@@ -445,6 +464,7 @@ def faults() -> list[Fault]:
             *_flag("can_hub_down"),
             bound_ms=_halt_bound(silence),
             valves_bound_ms=_valves_after(silence),
+            gone="joints",
         ),
         Fault(
             "Modbus writes rejected",
@@ -467,7 +487,7 @@ def faults() -> list[Fault]:
             bound_ms=lambda cfg: _valve_path_ms(cfg) + 2 * _period_ms(cfg) + 100.0,
             valves_bound_ms=_watchdog_ms,
         ),
-        Fault("SIGKILL camera", "MARKER_ONLY", _kill("camera"), bound_ms=_source_bound("slam")),
+        Fault("SIGKILL camera", "MARKER_ONLY", _kill("camera"), bound_ms=_source_bound("slam"), gone="slam"),
         Fault(
             "SIGKILL io",
             "HALT",
@@ -586,6 +606,32 @@ def _first(samples: list, t0: float, pred: Callable[[tuple], bool]) -> float | N
     return None
 
 
+def _after_gone(row: Row, fault: Fault, window: list, t0: float, cfg: Any) -> None:
+    """The target of the issue: the mode changes <= 2 loop periods after the last usable
+    estimate is gone, as the core sees it (its sample times in the gateway's mailboxes).
+    The observer samples at about 1 kHz; its own gap at that moment is added to the bound."""
+    t_mode = t0 + row.mode_ms / 1e3
+    before = [s for s in window if s[0] < t_mode]
+    if not before:
+        return
+    k = len(before)
+    gap = window[k][0] - window[k - 1][0] if k < len(window) else 0.0
+    last = before[-1]
+    if fault.gone == "joints":
+        invalid = [s for s in before if not s[7]]
+        gone = invalid[0][0] if invalid else last[6] + cfg.encoders.timeout_ms / 1e3
+    else:
+        s_cfg = cfg.sources[fault.gone]
+        sample_t = max((s[8].get(fault.gone, 0.0) for s in before), default=0.0)
+        gone = sample_t + (s_cfg.timeout_ms + s_cfg.hold_ms) / 1e3
+    row.after_gone_ms = (t_mode - gone) * 1e3
+    row.after_gone_bound_ms = 2 * _period_ms(cfg) + gap * 1e3
+    if row.after_gone_ms > row.after_gone_bound_ms:
+        row.why.append(
+            f"{fault.expect} {row.after_gone_ms:.1f} ms after the estimate was gone > {row.after_gone_bound_ms:.1f} ms"
+        )
+
+
 def measure(run: Run, fault: Fault, recover_timeout_s: float) -> Row:
     from gateway.ipc.records import MODES, PROCESS_NAMES
 
@@ -622,8 +668,10 @@ def measure(run: Run, fault: Fault, recover_timeout_s: float) -> Row:
             row.why.append(f"mode left FUSED: {sorted(modes)}")
     elif row.mode_ms is None:
         row.why.append(f"never {fault.expect} within {fault.hold_s} s")
-    elif row.mode_ms > row.mode_bound_ms:
+    elif row.mode_ms > row.mode_bound_ms and fault.gone is None:
         row.why.append(f"{fault.expect} after {row.mode_ms:.0f} ms > {row.mode_bound_ms:.0f} ms")
+    if fault.gone is not None and row.mode_ms is not None:
+        _after_gone(row, fault, window, t0, cfg)
     if fault.expect in ("SLAM_ONLY", "MARKER_ONLY") and row.mode_ms is not None:
         after = [s for s in window if (s[0] - t0) * 1e3 >= row.mode_ms]
         if any(s[1] == MODES.index("HALT") for s in after):
@@ -791,6 +839,8 @@ COLUMNS = (
     "expected",
     "time to mode [ms]",
     "bound [ms]",
+    "after estimate gone [ms]",
+    "bound [ms] ",
     "valves zero at controller [ms]",
     "valves bound [ms]",
     "recovery [s]",
@@ -810,6 +860,8 @@ def row_cells(r: Row) -> list[str]:
         r.expect,
         _fmt(r.mode_ms),
         _fmt(r.mode_bound_ms),
+        _fmt(r.after_gone_ms, 1),
+        _fmt(r.after_gone_bound_ms, 1),
         _fmt(r.valves_ms),
         _fmt(r.valves_bound_ms),
         _fmt(r.recovery_s, 1),
