@@ -43,8 +43,19 @@ class CalibrationFileError(ValueError):
 # -- atomic writes ----------------------------------------------------------------------
 
 
+def fsync_dir(directory: str | Path) -> None:
+    """Make a rename in ``directory`` durable (the directory entry itself is data too)."""
+    fd = os.open(directory, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
 def write_text_atomic(path: str | Path, text: str) -> Path:
-    """Write ``text`` to ``path`` through a temporary file and a rename (atomic on POSIX)."""
+    """Write ``text`` to ``path``: a temporary file beside it, fsync, rename over ``path``,
+    fsync of the directory -- after a power cut the file is the old one or the new one,
+    never a torn or empty one."""
     path = Path(path)
     directory = path.parent if str(path.parent) else Path(".")
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
@@ -54,6 +65,7 @@ def write_text_atomic(path: str | Path, text: str) -> Path:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+        fsync_dir(directory)
     except BaseException:
         try:
             os.unlink(tmp)

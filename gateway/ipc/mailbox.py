@@ -323,7 +323,10 @@ class SharedSegment:
         self.layout = layout
         self.owner = create
         if create:
-            name = name or f"hdlr-{os.getpid()}-{secrets.token_hex(4)}"
+            # HDLR_GATEWAY_SHM_PREFIX: test runs that must not be mistaken for another's
+            # leftovers (a test that sweeps /dev/shm/hdlr-* would remove them) use their own.
+            prefix = os.environ.get("HDLR_GATEWAY_SHM_PREFIX", "hdlr")
+            name = name or f"{prefix}-{os.getpid()}-{secrets.token_hex(4)}"
             self.shm = shared_memory.SharedMemory(name=name, create=True, size=max(layout.size, 1))
             self.shm.buf[: layout.size] = bytes(layout.size)
         else:

@@ -81,7 +81,7 @@ def scenario_config(base: dict[str, Any], camera: str, tag: str) -> dict[str, An
     data["zenoh"]["connect"] = []
     data["zenoh"]["multicast_scouting"] = False
     sim = data["sim"]
-    sim["shm_name"] = f"hdlr-faults-{os.getpid()}-{tag}"
+    sim["shm_name"] = f"faults-{os.getpid()}-{tag}"
     marker = data["sources"]["marker"]["driver"]
     if marker.get("type") == "natnet":
         cmd_port, data_port = _free_port(socket.SOCK_DGRAM), _free_port(socket.SOCK_DGRAM)
@@ -103,7 +103,12 @@ class Gateway:
     def __init__(self, config_path: Path, log_path: Path, lock_dir: Path) -> None:
         self.log_path = log_path
         self._log = open(log_path, "ab")
-        env = {**os.environ, "HDLR_GATEWAY_LOCK_DIR": str(lock_dir), "PYTHONUNBUFFERED": "1"}
+        env = {
+            **os.environ,
+            "HDLR_GATEWAY_LOCK_DIR": str(lock_dir),
+            "HDLR_GATEWAY_SHM_PREFIX": "faultgw",  # not hdlr-*: other test runs sweep those
+            "PYTHONUNBUFFERED": "1",
+        }
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "gateway.cli", "run", "--config", str(config_path)],
             stdout=self._log,
