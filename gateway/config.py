@@ -126,7 +126,7 @@ class ProcessesConfig(StrictModel):
     io_sched_fifo_priority: int | None = Field(default=50, ge=1, le=99)
     # How long a freshly spawned child may take to its first heartbeat (imports take seconds;
     # tens of them on a host shared by several simulated machines).
-    startup_grace_ms: float = Field(default=15000.0, gt=0)
+    startup_grace_ms: float = Field(default=15000.0, gt=0, le=600_000)
 
 
 PUBLISHED_KEYS = (

@@ -311,4 +311,7 @@ def register(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     br.add_argument("--config")
     br.add_argument("--json", action="store_true")
     br.set_defaults(func=cmd_bench_recording)
+    from gateway.tools.soak import register as register_soak
+
+    register_soak(bsub)
     return b

@@ -12,7 +12,12 @@ import sys
 from gateway.cli.common import load
 
 # Each module's ``register(scenario_subparsers)`` adds one ``sim scenario <name>``.
-SCENARIO_MODULES = ("gateway.scenarios.fusion_cases", "gateway.scenarios.fusion_rates", "gateway.scenarios.positioning")
+SCENARIO_MODULES = (
+    "gateway.scenarios.fusion_cases",
+    "gateway.scenarios.fusion_rates",
+    "gateway.scenarios.positioning",
+    "gateway.scenarios.faults",
+)
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
