@@ -302,6 +302,13 @@ class DHChain:
         return F
 
     # ------------------------------------------------------------------ public API
+    def forward_rows(self, ql: list[float]) -> Sequence[float]:
+        """The first three rows of ``T_base_tcp`` (12 floats, row-major) for ``ql``, a list of
+        n finite floats: :meth:`forward` without the checks and without allocating an array,
+        for the per-tick path that has checked its joints already."""
+        rows, _ = self._chain_1d(ql, False)
+        return self._tcp_1d(rows)
+
     def forward(self, q: npt.ArrayLike) -> npt.NDArray[np.float64]:
         """TCP pose ``T_base_tcp``: (4, 4) for q of shape (n,), (..., 4, 4) for (..., n).
 

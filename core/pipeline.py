@@ -136,9 +136,6 @@ class Pipeline:
         unknown = set(params.preferred) - {s.name for s in params.sources} - set(SINGLE_SOURCE_MODE)
         if unknown:
             raise ValueError(f"preferred sources {sorted(unknown)} are not known sources")
-        self._T_sensor_tcp = {s.name: transform_inverse(s.T_tcp_sensor) for s in params.sources}
-        self._T_world_sensor = np.eye(4)
-        self._tmp = np.eye(4)
         self.outputs = PipelineOutputs(valves=np.zeros(self.n))
         self.outputs.sources = {s.name: SourceEstimate() for s in params.sources}
         by_name = {s.name: s for s in params.sources}
@@ -151,7 +148,29 @@ class Pipeline:
         )
         self._f_available = [False] * len(fused)
         self._f_t_ns = [0] * len(fused)
-        self._f_T = [self.outputs.sources[n].T_base_tcp for n in self.fused_names]
+        # each fused source's pose in base as 7 numbers (px py pz qw qx qy qz), set per tick
+        self._f_pose: list[tuple[float, ...]] = [(0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0)] * len(fused)
+        f_index = {n: k for k, n in enumerate(self.fused_names)}
+        # Per source, on Python floats (the tick composes them; numpy's per-call overhead on
+        # 3-vectors and 4x4s costs more than the arithmetic): T_base_world and T_sensor_tcp as
+        # 12 row-major numbers and their rotations as quaternions, a flat view of the first
+        # three rows of the source's estimate (written in place every tick), and its index
+        # among the fused sources (None: not fused).
+        self._src = [
+            (
+                s,
+                self.outputs.sources[s.name],
+                _rows12(s.T_base_world),
+                _quat(s.T_base_world),
+                _rows12(transform_inverse(s.T_tcp_sensor)),
+                _quat(transform_inverse(s.T_tcp_sensor)),
+                self.outputs.sources[s.name].T_base_tcp.reshape(16)[:12],
+                f_index.get(s.name),
+            )
+            for s in params.sources
+        ]
+        self._kin_T12 = self.outputs.kinematic.T_base_tcp.reshape(16)[:12]
+        self._kin_p = (0.0, 0.0, 0.0)
         self._f_est = [self.outputs.sources[n] for n in self.fused_names]
         if self.fusion is not None:
             self.outputs.fusion = self.fusion.out
@@ -199,17 +218,22 @@ class Pipeline:
         kin = out.kinematic
         q = inputs.joint_positions
         fresh = 0 <= t_ns - inputs.joints_t_ns <= p.encoder_timeout_ns
-        if fresh and bool(inputs.joint_valid.all()) and math.isfinite(float(q.sum())):
-            kin.T_base_tcp = p.chain.forward(q)
+        ql: list[float] = q.tolist()
+        if fresh and bool(inputs.joint_valid.all()) and math.isfinite(sum(ql)):
+            r = p.chain.forward_rows(ql)
+            self._kin_T12[:] = r
+            kp = self._kin_p = (r[3], r[7], r[11])
             kin.available, kin.t_ns, kin.why = True, inputs.joints_t_ns, ""
         else:
             kin.available = False
             kin.why = "stale" if not fresh else "joint invalid"
             halt |= HALT_ENCODERS
+            kp = self._kin_p
 
-        # Visual sources into base, availability.
-        for s in p.sources:
-            est = out.sources[s.name]
+        # Visual sources into base (T_base_tcp = T_base_world · T_world_sensor · T_sensor_tcp),
+        # availability.  Written out on floats for speed: two 3x4 products and two quaternion
+        # products instead of numpy calls on 4x4s.
+        for s, est, bw, qbw, st, qst, T12, k_fused in self._src:
             sample = inputs.sources[s.name]
             est.t_ns = sample.t_ns
             est.available = False
@@ -222,7 +246,6 @@ class Pipeline:
             if s.max_quality is not None and not (sample.quality <= s.max_quality):
                 est.why = f"quality {sample.quality:.4g} above {s.max_quality:.4g}"
                 continue
-            # Plain floats: this runs every tick, and per-element numpy access costs more.
             px, py, pz = sample.position.tolist()
             if not (math.isfinite(px) and math.isfinite(py) and math.isfinite(pz)):
                 est.why = "non-finite position"
@@ -232,22 +255,46 @@ class Pipeline:
             if not (n2 > 1e-12 and math.isfinite(n2)):
                 est.why = "invalid quaternion"
                 continue
-            k = 2.0 / n2
-            xx, yy, zz = k * qx * qx, k * qy * qy, k * qz * qz
-            xy, xz, yz = k * qx * qy, k * qx * qz, k * qy * qz
-            wx, wy, wz = k * qw * qx, k * qw * qy, k * qw * qz
-            Tws = self._T_world_sensor
-            Tws[:3] = (
-                (1.0 - yy - zz, xy - wz, xz + wy, px),
-                (xy + wz, 1.0 - xx - zz, yz - wx, py),
-                (xz - wy, yz + wx, 1.0 - xx - yy, pz),
+            k = 1.0 / math.sqrt(n2)
+            qw, qx, qy, qz = qw * k, qx * k, qy * k, qz * k
+            # q_base_tcp = q_base_world ⊗ q_world_sensor ⊗ q_sensor_tcp
+            aw, ax, ay, az = qbw
+            bw_, bx, by, bz = (
+                aw * qw - ax * qx - ay * qy - az * qz,
+                aw * qx + ax * qw + ay * qz - az * qy,
+                aw * qy - ax * qz + ay * qw + az * qx,
+                aw * qz + ax * qy - ay * qx + az * qw,
             )
-            T_out = est.T_base_tcp
-            np.matmul(s.T_base_world, Tws, out=self._tmp)
-            np.matmul(self._tmp, self._T_sensor_tcp[s.name], out=T_out)
+            cw, cx, cy, cz = qst
+            ow = bw_ * cw - bx * cx - by * cy - bz * cz
+            ox = bw_ * cx + bx * cw + by * cz - bz * cy
+            oy = bw_ * cy - bx * cz + by * cw + bz * cx
+            oz = bw_ * cz + bx * cy - by * cx + bz * cw
+            if ow < 0.0:  # the canonical sign, as quat_from_matrix gives it
+                ow, ox, oy, oz = -ow, -ox, -oy, -oz
+            # its rotation matrix, and the position T_base_world · (R_ws · t_st + p_ws)
+            xx, yy, zz = 2.0 * ox * ox, 2.0 * oy * oy, 2.0 * oz * oz
+            xy, xz, yz = 2.0 * ox * oy, 2.0 * ox * oz, 2.0 * oy * oz
+            wx, wy, wz = 2.0 * ow * ox, 2.0 * ow * oy, 2.0 * ow * oz
+            xx2, yy2, zz2 = 2.0 * qx * qx, 2.0 * qy * qy, 2.0 * qz * qz
+            xy2, xz2, yz2 = 2.0 * qx * qy, 2.0 * qx * qz, 2.0 * qy * qz
+            wx2, wy2, wz2 = 2.0 * qw * qx, 2.0 * qw * qy, 2.0 * qw * qz
+            tx, ty, tz = st[3], st[7], st[11]
+            sx = (1.0 - yy2 - zz2) * tx + (xy2 - wz2) * ty + (xz2 + wy2) * tz + px
+            sy = (xy2 + wz2) * tx + (1.0 - xx2 - zz2) * ty + (yz2 - wx2) * tz + py
+            sz = (xz2 - wy2) * tx + (yz2 + wx2) * ty + (1.0 - xx2 - yy2) * tz + pz
+            X = bw[0] * sx + bw[1] * sy + bw[2] * sz + bw[3]
+            Y = bw[4] * sx + bw[5] * sy + bw[6] * sz + bw[7]
+            Z = bw[8] * sx + bw[9] * sy + bw[10] * sz + bw[11]
+            T12[:] = (
+                1.0 - yy - zz, xy - wz, xz + wy, X,
+                xy + wz, 1.0 - xx - zz, yz - wx, Y,
+                xz - wy, yz + wx, 1.0 - xx - yy, Z,
+            )  # fmt: skip
+            if k_fused is not None:
+                self._f_pose[k_fused] = (X, Y, Z, ow, ox, oy, oz)
             if kin.available:
-                K = kin.T_base_tcp
-                dx, dy, dz = T_out[0, 3] - K[0, 3], T_out[1, 3] - K[1, 3], T_out[2, 3] - K[2, 3]
+                dx, dy, dz = X - kp[0], Y - kp[1], Z - kp[2]
                 dist = math.sqrt(dx * dx + dy * dy + dz * dz)
                 if dist > s.max_deviation_m:
                     est.why = f"implausible: {dist:.3f} m from the kinematic TCP"
@@ -264,7 +311,7 @@ class Pipeline:
             for k, est in enumerate(self._f_est):
                 avail[k] = est.available
                 ts[k] = est.t_ns
-            fo = self.fusion.step(t_ns, avail, ts, self._f_T)
+            fo = self.fusion.step(t_ns, avail, ts, self._f_pose)
             fused.available = fo.valid
             fused.t_ns = fo.t_ns
             fused.why = fo.state
@@ -315,6 +362,17 @@ class Pipeline:
     @property
     def controller_target(self) -> np.ndarray:
         return self._target.copy()
+
+
+def _quat(T: np.ndarray) -> tuple[float, float, float, float]:
+    """The rotation of a 4x4 transform as a unit quaternion (w, x, y, z) of Python floats."""
+    w, x, y, z = quat_from_matrix(np.asarray(T, dtype=float)[:3, :3]).tolist()
+    return (w, x, y, z)
+
+
+def _rows12(T: np.ndarray) -> tuple[float, ...]:
+    """The first three rows of a 4x4 transform as 12 Python floats, row-major."""
+    return tuple(np.asarray(T, dtype=float)[:3].ravel().tolist())
 
 
 def pose_of(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
