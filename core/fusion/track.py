@@ -4,6 +4,7 @@ and in ``so3`` mode its noise estimate and χ² gate."""
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Sequence
 
 import numpy as np
@@ -74,7 +75,8 @@ class Track:
             span = int(round(params.N_max * params.Ts * 1e9))
             self._gate_spans = (span, span)
             self.pair = StampedWindow(6, cap, 4)  # eq. 7: differences from the reference source
-        self._hist: list[tuple[int, list[float], Quat]] = []  # so3: accepted values, oldest first
+        # so3: the last HISTORY accepted values (t, p, q), oldest first
+        self._hist: deque[tuple[int, list[float], Quat]] = deque(maxlen=HISTORY)
         self.deactivate()
 
     # -- availability ---------------------------------------------------------------------
@@ -198,8 +200,6 @@ class Track:
         if hist and t_ns <= hist[-1][0]:
             hist.clear()  # a clock that went back: no interpolation across it
         hist.append((t_ns, self.p, self.q))
-        if len(hist) > HISTORY:
-            del hist[0]
         return True
 
     def value_at(self, t_ns: int) -> tuple[list[float], Quat] | None:

@@ -298,10 +298,16 @@ class StampedWindow:
         lo = m - s.capacity
         if lo < 0:
             lo = 0
+        prev_span, prev_a = -1, 0
         for w, chans in enumerate(groups, start=first_window):
             span = spans[w - first_window]
             if rewind[w]:
                 a = self.start(w, now, span, min_samples)
+            elif span == prev_span:
+                # the window before had the same span: its start is this one's (the start of a
+                # span is unique), so the scan is not repeated (x, y, z usually share N)
+                starts[w] = starts[w - 1]
+                a = prev_a
             else:  # the common case of start(), inlined: the window start only moves forward
                 a = starts[w]
                 if a < lo:
@@ -312,6 +318,7 @@ class StampedWindow:
                 starts[w] = a
                 if m - a < min_samples:
                     a = m - min_samples if m - min_samples > lo else lo
+            prev_span, prev_a = span, a
             n = m - a
             if n < 2:
                 for k in chans:
