@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -169,6 +170,9 @@ class Pipeline:
             )
             for s in params.sources
         ]
+        # per source, the sample mapped last: [t_ns, why it was unusable ("" if usable), its X, Y,
+        # Z in base, position, quaternion] -- a held sample is not mapped again
+        self._memo: dict[str, list[Any]] = {s.name: [None, "", 0.0, 0.0, 0.0, None, None] for s in params.sources}
         self._kin_T12 = self.outputs.kinematic.T_base_tcp.reshape(16)[:12]
         self._kin_p = (0.0, 0.0, 0.0)
         self._f_est = [self.outputs.sources[n] for n in self.fused_names]
@@ -246,14 +250,25 @@ class Pipeline:
             if s.max_quality is not None and not (sample.quality <= s.max_quality):
                 est.why = f"quality {sample.quality:.4g} above {s.max_quality:.4g}"
                 continue
-            px, py, pz = sample.position.tolist()
-            if not (math.isfinite(px) and math.isfinite(py) and math.isfinite(pz)):
-                est.why = "non-finite position"
+            memo = self._memo[s.name]
+            pos, quat = sample.position.tolist(), sample.quaternion.tolist()
+            if sample.t_ns == memo[0] and pos == memo[5] and quat == memo[6]:
+                # The sample this source mapped last (a held value: the mailbox still holds
+                # it): its pose in base is in T12 and _f_pose already, or it was unusable.
+                if memo[1]:
+                    est.why = memo[1]
+                    continue
+                self._plausible(est, s, memo[2], memo[3], memo[4], kin.available, kp)
                 continue
-            qw, qx, qy, qz = sample.quaternion.tolist()
+            memo[0], memo[5], memo[6] = sample.t_ns, pos, quat
+            px, py, pz = pos
+            if not (math.isfinite(px) and math.isfinite(py) and math.isfinite(pz)):
+                est.why = memo[1] = "non-finite position"
+                continue
+            qw, qx, qy, qz = quat
             n2 = qw * qw + qx * qx + qy * qy + qz * qz
             if not (n2 > 1e-12 and math.isfinite(n2)):
-                est.why = "invalid quaternion"
+                est.why = memo[1] = "invalid quaternion"
                 continue
             k = 1.0 / math.sqrt(n2)
             qw, qx, qy, qz = qw * k, qx * k, qy * k, qz * k
@@ -293,13 +308,8 @@ class Pipeline:
             )  # fmt: skip
             if k_fused is not None:
                 self._f_pose[k_fused] = (X, Y, Z, ow, ox, oy, oz)
-            if kin.available:
-                dx, dy, dz = X - kp[0], Y - kp[1], Z - kp[2]
-                dist = math.sqrt(dx * dx + dy * dy + dz * dz)
-                if dist > s.max_deviation_m:
-                    est.why = f"implausible: {dist:.3f} m from the kinematic TCP"
-                    continue
-            est.available, est.why = True, ""
+            memo[1:5] = ("", X, Y, Z)
+            self._plausible(est, s, X, Y, Z, kin.available, kp)
 
         # Fusion (P-IV) and mode (docs/methods.md §2): FUSED with two or more sources taking part,
         # the single-source mode with one (or, while none takes part yet, the best available),
@@ -334,6 +344,19 @@ class Pipeline:
 
         self._control(out, q)
         return out
+
+    @staticmethod
+    def _plausible(
+        est: SourceEstimate, s: SourceParams, X: float, Y: float, Z: float, kin_ok: bool, kp: tuple[float, ...]
+    ) -> None:
+        """The last availability check: within ``max_deviation_m`` of the kinematic TCP."""
+        if kin_ok:
+            dx, dy, dz = X - kp[0], Y - kp[1], Z - kp[2]
+            dist = math.sqrt(dx * dx + dy * dy + dz * dz)
+            if dist > s.max_deviation_m:
+                est.why = f"implausible: {dist:.3f} m from the kinematic TCP"
+                return
+        est.available, est.why = True, ""
 
     def _control(self, out: PipelineOutputs, q: np.ndarray) -> None:
         valves = out.valves

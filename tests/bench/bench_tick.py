@@ -2,9 +2,12 @@
 
 Runs ``CoreLoop.tick`` of the shipped default config (6 joints, two visual sources, both
 available) on synthetic mailbox contents, and as a baseline the bare forward kinematics
-of the same chain, in the same run.  Prints percentiles; asserts nothing.
+of the same chain, in the same run.  Prints percentiles; asserts nothing.  By default both
+sources deliver a new sample on every tick (the worst case: every tick gates, books and
+fuses two samples); ``--every N`` delivers them on every N-th tick only, one source offset by
+half of that from the other (``--every 10``: 100 Hz, as a tracker).
 
-    .venv/bin/python tests/bench/bench_tick.py [--ticks 20000]
+    .venv/bin/python tests/bench/bench_tick.py [--ticks 20000] [--every 1]
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from gateway.runtime.core_process import CoreLoop
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--ticks", type=int, default=20000)
+    ap.add_argument("--every", type=int, default=1, help="a new sample of each source every N ticks")
     args = ap.parse_args()
     cfg = load_config(default_config_path())
     with SharedSegment(layout_for(cfg), create=True) as seg:
@@ -48,8 +52,9 @@ def main() -> None:
             t = now()
             joints.write(t_ns=t, positions=q, valid=np.ones(len(q), bool))
             io_status.write(heartbeat=i + 1, output_path_ok=True)
-            for slot, p, quat in samples:
-                slot.write(t_ns=t, position=p, quaternion=quat, valid=True, quality=0.0)
+            for k, (slot, p, quat) in enumerate(samples):
+                if (i + k * (args.every // 2)) % args.every == 0:
+                    slot.write(t_ns=t, position=p, quaternion=quat, valid=True, quality=0.0)
             a = now()
             loop.tick(a, 0)
             b = now()
