@@ -28,6 +28,10 @@ def default_data() -> dict:
 def config(**fusion) -> object:
     data = default_data()
     data.setdefault("pipeline", {})["fusion"] = fusion
+    # these tests are about the telemetry, not the mode hysteresis (tests/test_mode_hysteresis.py):
+    # a source counts from its first good sample
+    for source in data["sources"].values():
+        source["recover_ms"] = 0
     return parse_config(data, "<test>")
 
 
