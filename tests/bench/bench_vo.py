@@ -1,30 +1,35 @@
-"""Benchmark: the two VO backends on a synthetic HARD stereo sequence, in the same run.
+"""Benchmark: the VO backends on a recorded or synthetic stereo sequence, ORB-SLAM3 as the baseline, in one run.
 
-The sequence (``sim_drivers/stereo_sequence.py``, preset ``hard``: motion blur, exposure
-ramps and steps, right/left gain mismatch 0.88, noise, vignetting; 672x376 at 30 Hz, the
-thesis's ZED VGA mode, P-I, P-II) is rendered once into ``--work`` and reused.  The
-ORB-SLAM3 vocabulary is trained (``drivers/orb_vocabulary.py``) on ANOTHER rendering of
-the same kind of rock wall (other seed), as a site vocabulary would be.
+    .venv/bin/python tests/bench/bench_vo.py --sequence DIR [--vocabulary voc.txt] [--frames N]
+    .venv/bin/python tests/bench/bench_vo.py --preset hard|easy [--frames 300] [--work /tmp/hdlr-bench-vo]
 
-Printed per backend (markdown): tracked / lost frames, ATE (RMS after the best SE(3)
-alignment, Umeyama without scale, over the tracked frames), drift (position error at the
-last tracked frame WITHOUT alignment -- ``vo`` is the first camera, as the ground truth's
-frame -- per metre travelled), per-frame time p50/p95, and the ratios opencv/orbslam3;
-each twice: with the tool marker (rigid with the eye-in-hand camera, always at the same
-image place) masked out of both images (``static_mask``, from markers.yaml), and with it
-left in view, where every feature on it votes for "no motion".
+``--sequence`` takes any EuRoC-layout folder (``mav0/cam0``, ``mav0/cam1`` with their
+``sensor.yaml``) that has ground truth as ``gt_tum.txt`` or ``groundtruth.tum`` (TUM, the
+left camera) or ``mav0/state_groundtruth_estimate0/data.csv`` (EuRoC, the body; mapped onto
+the left camera through its ``T_BS``).  Unrectified pairs are rectified first, and the poses
+mapped back onto the original left camera, as ``hdlr-gateway vo`` does.  The ORB vocabulary
+is ``--vocabulary``, else the one ``*voc*.txt`` file in DIR.  ``--preset`` renders the
+synthetic rock wall (``sim_drivers/stereo_sequence.py``) into ``--work`` and trains a site
+vocabulary on another rendering of that kind of wall (other seed), as a site would.
 
-Threads: the OpenCV backend runs in this process with ``cv2.setNumThreads(1)`` and one
-BLAS thread: one core.  ORB-SLAM3 runs in its worker with its own threads (tracking, local
-mapping, loop closing; its bundled OpenCV is not reachable to limit); its "per-frame time"
-is the wall time of ``track_stereo`` inside the worker (the tracking thread's latency,
-local mapping running in parallel), and "CPU/frame" is the worker's total CPU time (all
-threads, /proc/<pid>/stat utime+stime) divided by the frames -- what it costs in cores.
-For opencv "CPU/frame" is the calling thread's CPU time (``time.thread_time``), which
-other load on a shared machine does not inflate; the wall-time percentiles it does (the
-load average is printed).
+Three runs over the same frames:
 
-    .venv/bin/python tests/bench/bench_vo.py [--frames 300] [--work /tmp/hdlr-bench-vo]
+* ``opencv``: the project's VO (``drivers/vo_opencv.py``) in this process, one OpenCV and
+  one BLAS thread;
+* ``orbslam3``: the ``orbslam3`` backend (``drivers/vo_orbslam3.py``: ORB-SLAM3 in its
+  watched worker; the time includes the pipe);
+* ``orbslam3-direct``: the baseline, ``pyorbslam3.Slam.track_stereo`` called in a process of
+  its own with the same settings, nothing around it; the time is that call's.
+
+Printed (markdown): frames tracked (OK and a pose) / all, sessions (a backend that lost
+track and began again), ATE and RPE as evo computes them (``evo_ape tum --align``: RMS of
+the position error after the SE(3) Umeyama alignment, no scale, over the tracked frames;
+``evo_rpe --delta 1 --delta_unit m``: RMS of the translation and rotation of the relative
+pose error between poses 1 m of ground-truth path apart, per metre), wall time per frame
+(mean and p95 of each frame's track call), and the ratios opencv / orbslam3-direct with
+the issue's targets (ATE <= 1.2x, time <= 0.5x).  ORB-SLAM3 runs its own threads (local
+mapping, loop closing) beside tracking; its CPU time (all threads, /proc) per frame is
+printed too.  Both share the machine with whatever else runs: compare within one run.
 """
 
 from __future__ import annotations
@@ -35,7 +40,9 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import argparse  # noqa: E402
+import multiprocessing as mp  # noqa: E402
 import sys  # noqa: E402
+import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
@@ -45,9 +52,12 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from core.calibration.alignment import fit_rigid  # noqa: E402
+from core.se3 import transform_from_pose  # noqa: E402
 from drivers.euroc_sequence import EurocSequence  # noqa: E402
 from drivers.stereo_types import TrackingState, iterate  # noqa: E402
 from gateway.cli.fuse import read_tum  # noqa: E402
+
+# -- ground truth and metrics (evo's definitions) ------------------------------------------
 
 
 def _cpu_seconds(pid: int) -> float:
@@ -55,154 +65,272 @@ def _cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime
 
 
-def _ensure_sequence(path: Path, frames: int, preset_name: str, seed: int) -> None:
+def load_ground_truth(seq_dir: Path, calib) -> tuple[np.ndarray, np.ndarray]:
+    """``(t_ns (n,), T_world_leftcam (n, 4, 4))`` from the first ground-truth file found."""
+    for name in ("gt_tum.txt", "groundtruth.tum"):
+        path = seq_dir / name
+        if path.is_file():
+            tum = read_tum(path)
+            return tum.t_ns, np.array([transform_from_pose(p, q) for p, q in zip(tum.position, tum.quaternion)])
+    for mav0 in (seq_dir / "mav0", seq_dir):
+        csv = mav0 / "state_groundtruth_estimate0" / "data.csv"
+        if csv.is_file():
+            rows = np.loadtxt(csv, delimiter=",", comments="#", usecols=range(8))
+            T_body = np.array([transform_from_pose(r[1:4], r[4:8]) for r in rows])  # EuRoC: p xyz, q wxyz
+            return rows[:, 0].astype(np.int64), T_body @ calib.T_body_left
+    raise SystemExit(
+        f"{seq_dir}: no ground truth (gt_tum.txt, groundtruth.tum or mav0/state_groundtruth_estimate0/data.csv)"
+    )
+
+
+def associate(t_est: np.ndarray, t_gt: np.ndarray, max_diff_ns: int = 10_000_000) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs (estimate, ground truth) of the nearest stamps within ``max_diff_ns`` (evo's 10 ms)."""
+    order = np.argsort(t_gt)
+    ts = t_gt[order]
+    pos = np.clip(np.searchsorted(ts, t_est), 1, len(ts) - 1)
+    nearer = np.where(np.abs(ts[pos - 1] - t_est) <= np.abs(ts[pos] - t_est), pos - 1, pos)
+    ok = np.abs(ts[nearer] - t_est) <= max_diff_ns
+    return np.nonzero(ok)[0], order[nearer[ok]]
+
+
+def ate_rpe(T_est: np.ndarray, T_gt: np.ndarray, delta_m: float = 1.0) -> dict:
+    """ATE (SE(3) Umeyama, no scale) and RPE over ``delta_m`` of path, as evo_ape/evo_rpe compute them."""
+    R, t = fit_rigid(T_est[:, :3, 3], T_gt[:, :3, 3])
+    ate = float(np.sqrt(np.mean(np.sum((T_est[:, :3, 3] @ R.T + t - T_gt[:, :3, 3]) ** 2, axis=1))))
+    path = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(T_gt[:, :3, 3], axis=0), axis=1))))
+    trans, rot = [], []
+    for i in range(len(T_gt)):
+        j = int(np.searchsorted(path, path[i] + delta_m))  # evo: the first pose at least delta further
+        if j >= len(T_gt):
+            break
+        E = np.linalg.inv(np.linalg.inv(T_gt[i]) @ T_gt[j]) @ (np.linalg.inv(T_est[i]) @ T_est[j])
+        trans.append(np.linalg.norm(E[:3, 3]))
+        rot.append(np.degrees(np.arccos(np.clip((np.trace(E[:3, :3]) - 1) / 2, -1, 1))))
+    rpe_t = float(np.sqrt(np.mean(np.square(trans)))) / delta_m if trans else float("nan")
+    rpe_r = float(np.sqrt(np.mean(np.square(rot)))) / delta_m if rot else float("nan")
+    return {"ate": ate, "rpe_t": rpe_t, "rpe_r": rpe_r, "path": float(path[-1])}
+
+
+_OS3_NOT_INITIALIZED, _OS3_LOST = 1, 4  # ORB-SLAM3 Tracking::eTrackingState
+
+
+# -- the runs ------------------------------------------------------------------------------
+
+
+class Sequence:
+    """The frames once in memory, rectified, and how poses map back to the original left camera."""
+
+    def __init__(self, seq_dir: Path, frames: int | None) -> None:
+        with EurocSequence(seq_dir) as seq:
+            raw = list(iterate(seq))[:frames]
+        self.dir, self.calib = seq_dir, seq.calibration
+        self.fps = seq.fps
+        rectifier = None if raw[0].rectified else self.calib.rectifier()
+        if rectifier is None:
+            self.K, self.baseline_m, R_left = self.calib.K_left, self.calib.baseline_m, np.eye(3)
+        else:
+            self.K, self.baseline_m, R_left = rectifier.K_rect, rectifier.baseline_m, rectifier.R_left
+        self.T_rect_orig = np.eye(4)
+        self.T_rect_orig[:3, :3] = R_left
+        self.frames = [
+            (f.t_ns, *((f.left, f.right) if rectifier is None else rectifier.rectify(f.left, f.right))) for f in raw
+        ]
+        self.t_ns = np.array([t for t, _l, _r in self.frames], dtype=np.int64)
+
+    def to_original(self, T_vo_rect: np.ndarray) -> np.ndarray:
+        return self.T_rect_orig.T @ T_vo_rect @ self.T_rect_orig
+
+
+def run_backend(vo, seq: Sequence, pid: int | None = None) -> dict:
+    poses, times, sessions = [], [], set()
+    cpu0 = _cpu_seconds(pid) if pid else 0.0
+    for t_ns, left, right in seq.frames:
+        t0 = time.perf_counter()
+        r = vo.track(left, right, t_ns * 1e-9)
+        times.append(time.perf_counter() - t0)
+        ok = r.state == TrackingState.OK and r.T_vo_cam is not None
+        poses.append(seq.to_original(r.T_vo_cam) if ok else None)
+        if ok and vo.sessions is not None:
+            sessions.add(vo.sessions)
+    cpu = (_cpu_seconds(pid) - cpu0) / len(seq.frames) if pid else float("nan")
+    return {"poses": poses, "times": np.array(times), "sessions": len(sessions) or 1, "cpu": cpu}
+
+
+def _direct_worker(conn, vocabulary: str, settings: str, frames: list) -> None:
+    """ORB-SLAM3 with nothing around it: one Slam, track_stereo per frame, timed here."""
+    import pyorbslam3 as pos
+
+    slam = pos.Slam(vocabulary, settings, pos.Sensor.STEREO)
+    out, ok_states = [], (int(pos.TrackingState.OK), int(getattr(pos.TrackingState, "OK_KLT", 5)))
+    for t_ns, left, right in frames:
+        t0 = time.perf_counter()
+        r = slam.track_stereo(left, right, t_ns * 1e-9)
+        dt = time.perf_counter() - t0
+        good = bool(r.pose_valid) and int(r.state) in ok_states
+        out.append((np.asarray(r.pose_wc, float) if good else None, dt, int(r.state)))
+    cpu = os.times()
+    slam.shutdown()
+    conn.send((out, cpu.user + cpu.system))
+
+
+def run_orbslam3_direct(seq: Sequence, vocabulary: Path, settings: Path) -> dict:
+    """The frames go to the child once, before the clock starts; each track_stereo is timed there."""
+    ctx = mp.get_context("spawn")
+    parent, child = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_direct_worker, args=(child, str(vocabulary), str(settings), seq.frames))
+    proc.start()
+    child.close()
+    out, cpu = parent.recv()
+    proc.join(30.0)
+    poses, sessions, previous = [], 0, None
+    for pose, _dt, state in out:
+        # ORB-SLAM3 begins a new map (a new origin) when it tracks again after LOST or a reset
+        sessions += pose is not None and previous in (None, _OS3_NOT_INITIALIZED, _OS3_LOST)
+        previous = state
+        poses.append(seq.to_original(pose) if pose is not None else None)
+    times = np.array([dt for _p, dt, _s in out])
+    return {"poses": poses, "times": times, "sessions": sessions, "cpu": cpu / len(out)}
+
+
+def score(result: dict, seq: Sequence, t_gt: np.ndarray, T_gt: np.ndarray, delta_m: float) -> dict:
+    ok = np.array([p is not None for p in result["poses"]])
+    est_idx, gt_idx = associate(seq.t_ns[ok], t_gt)
+    T_est = np.array([p for p in result["poses"] if p is not None])[est_idx]
+    m = ate_rpe(T_est, T_gt[gt_idx], delta_m) if len(est_idx) >= 3 else {"ate": np.nan, "rpe_t": np.nan}
+    times = result["times"] * 1e3
+    return dict(
+        m,
+        tracked=int(ok.sum()),
+        frames=len(ok),
+        sessions=result["sessions"],
+        mean_ms=float(times.mean()),
+        p95_ms=float(np.percentile(times, 95)),
+        cpu_ms=result["cpu"] * 1e3,
+    )
+
+
+# -- synthetic presets ---------------------------------------------------------------------
+
+
+def _ensure_synthetic(path: Path, frames: int, preset_name: str, seed: int) -> None:
     from sim_drivers.stereo_sequence import preset, write_sequence
 
     if (path / "groundtruth.tum").is_file() and len(read_tum(path / "groundtruth.tum").t_ns) == frames:
         return
     p = preset(preset_name)
     t0 = time.perf_counter()
-    write_sequence(path, frames, p["rate_hz"], p["width"], p["height"], p["effects"], seed=seed)
+    # No tool marker: it is rigid with the camera and would need the static mask (tested elsewhere).
+    write_sequence(path, frames, p["rate_hz"], p["width"], p["height"], p["effects"], seed=seed, tool_marker=False)
     print(f"rendered {frames} {preset_name} frames into {path} in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
 
 
-def _ensure_vocabulary(work: Path, images: int) -> Path:
+def _site_vocabulary(work: Path, images: int) -> Path:
     from drivers.orb_vocabulary import extract_orb_descriptors, save_vocabulary, train_vocabulary
 
     voc = work / "site_voc.txt"
     if voc.is_file():
         return voc
     train_dir = work / "train"
-    _ensure_sequence(train_dir, images, "easy", seed=11)
+    _ensure_synthetic(train_dir, images, "easy", seed=11)
     with EurocSequence(train_dir) as seq:
         lefts = [f.left for f in iterate(seq)]
-    t0 = time.perf_counter()
     desc, index = extract_orb_descriptors(lefts, n_features=1000)
     save_vocabulary(train_vocabulary(desc, index, k=10, levels=4), voc)
-    print(
-        f"trained {voc} from {len(lefts)} images ({len(desc)} descriptors) in {time.perf_counter() - t0:.0f} s",
-        file=sys.stderr,
-    )
     return voc
 
 
-def _run(backend, frames, pid: int | None):
-    poses, times, states, cpu_here = [], [], [], 0.0
-    cpu0 = _cpu_seconds(pid) if pid else 0.0
-    for frame in frames:
-        t0, c0 = time.perf_counter(), time.thread_time()
-        r = backend.track(frame.left, frame.right, frame.t_ns * 1e-9)
-        wall = time.perf_counter() - t0
-        cpu_here += time.thread_time() - c0
-        times.append(getattr(backend, "last_track_s", wall) if pid else wall)
-        states.append(r.state)
-        poses.append(r.T_vo_cam[:3, 3].copy() if r.T_vo_cam is not None and r.state == TrackingState.OK else None)
-    # In-process backend: this thread's CPU time (unaffected by other load on the machine).
-    cpu = (_cpu_seconds(pid) - cpu0) / len(frames) if pid else cpu_here / len(frames)
-    return poses, np.array(times), states, cpu
-
-
-def _tool_masks(seq_dir: Path, calib) -> tuple[np.ndarray, np.ndarray] | None:
-    """Left/right masks of the tool marker plate (rigid with the camera, markers.yaml), 10 px margin."""
-    import yaml
-
-    from core.se3 import transform_from_pose
-    from sim_drivers.stereo_scene import marker_plate_masks
-
-    doc = yaml.safe_load((seq_dir / "markers.yaml").read_text())
-    tool = doc.get("tool_marker")
-    if tool is None:
-        return None
-    T_cam_tool = transform_from_pose(tool["position"], tool["quaternion_wxyz"])
-    half = 0.5 * tool["size_m"] * 1.6  # the plate: square + 0.25 size margin each side, + slack
-    return marker_plate_masks(T_cam_tool, half, calib, dilate_px=21)
-
-
-def _metrics(poses, truth: np.ndarray) -> dict:
-    ok = np.array([p is not None for p in poses])
-    est = np.array([p for p in poses if p is not None])
-    gt = truth[ok]
-    R, t = fit_rigid(est, gt)
-    ate = float(np.sqrt(np.mean(np.sum((est @ R.T + t - gt) ** 2, axis=1))))
-    last = int(np.nonzero(ok)[0][-1])
-    travelled = float(np.sum(np.linalg.norm(np.diff(truth[: last + 1], axis=0), axis=1)))
-    drift = float(np.linalg.norm(est[-1] - gt[-1]) / travelled)
-    return {"tracked": int(ok.sum()), "lost": int((~ok).sum()), "ate": ate, "drift": drift, "travelled": travelled}
+def _find_vocabulary(seq_dir: Path, given: str | None) -> Path | None:
+    if given:
+        return Path(given)
+    found = sorted(p for p in seq_dir.glob("*voc*.txt") if p.is_file())
+    return found[0] if len(found) == 1 else None
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--frames", type=int, default=300)
-    ap.add_argument("--work", default="/tmp/hdlr-bench-vo")
-    ap.add_argument("--train-images", type=int, default=80)
-    ap.add_argument("--backends", default="opencv,orbslam3")
+    src = ap.add_mutually_exclusive_group(required=True)
+    src.add_argument("--sequence", help="EuRoC-layout folder with ground truth")
+    src.add_argument("--preset", choices=("easy", "hard"), help="render the synthetic rock wall")
+    ap.add_argument("--frames", type=int, help="use the first N frames (synthetic default 300)")
+    ap.add_argument("--vocabulary", help="DBoW2 text vocabulary for ORB-SLAM3")
+    ap.add_argument("--work", default="/tmp/hdlr-bench-vo", help="where synthetic sequences are rendered")
+    ap.add_argument("--train-images", type=int, default=80, help="synthetic: images for the site vocabulary")
+    ap.add_argument("--rpe-delta-m", type=float, default=1.0, help="RPE over this much path (evo --delta_unit m)")
+    ap.add_argument("--runs", default="opencv,orbslam3,orbslam3-direct")
     args = ap.parse_args(argv)
-    work = Path(args.work)
-    seq_dir = work / f"hard_{args.frames}"
-    _ensure_sequence(seq_dir, args.frames, "hard", seed=0)
-    truth = read_tum(seq_dir / "groundtruth.tum").position
-    with EurocSequence(seq_dir) as seq:
-        frames = list(iterate(seq))
-    calib = seq.calibration
-    K, b, w, h = calib.K_left, calib.baseline_m, calib.width, calib.height
-    masks = _tool_masks(seq_dir, calib)
-    rows = {}
-    variants = [("tool masked", masks), ("tool in view", None)] if masks is not None else [("", None)]
-    for label, mask in variants:
-        if "opencv" in args.backends:
+    runs = [r.strip() for r in args.runs.split(",") if r.strip()]
+    if args.preset:
+        work = Path(args.work)
+        frames = args.frames or 300
+        seq_dir = work / f"{args.preset}_{frames}"
+        _ensure_synthetic(seq_dir, frames, args.preset, seed=0)
+        vocabulary = _site_vocabulary(work, args.train_images) if any("orbslam3" in r for r in runs) else None
+    else:
+        seq_dir = Path(args.sequence)
+        vocabulary = _find_vocabulary(seq_dir, args.vocabulary)
+    seq = Sequence(seq_dir, args.frames)
+    t_gt, T_gt = load_ground_truth(seq_dir, seq.calib)
+    h, w = seq.frames[0][1].shape
+    if any("orbslam3" in r for r in runs) and vocabulary is None:
+        raise SystemExit(f"{seq_dir}: give --vocabulary (no single *voc*.txt there) or --runs opencv")
+    rows: dict[str, dict] = {}
+    notes: dict[str, str] = {}
+    cv2.setNumThreads(1)
+    for name in runs:
+        if name == "opencv":
             from drivers.vo_opencv import OpenCvStereoVO
 
-            cv2.setNumThreads(1)
-            vo = OpenCvStereoVO(K, b, w, h, static_mask=mask)
-            poses, times, states, cpu = _run(vo, frames, None)
-            rows[("opencv", label)] = dict(
-                _metrics(poses, truth),
-                p50=np.median(times),
-                p95=np.percentile(times, 95),
-                cpu=cpu,
-                extra=f"{vo.n_relocalisations} relocalisations, {vo.n_reanchors} "
-                f"re-anchors, {len(vo.keyframes)} keyframes",
+            vo = OpenCvStereoVO(seq.K, seq.baseline_m, w, h)
+            res = run_backend(vo, seq)
+            notes[name] = (
+                f"{vo.n_relocalisations} relocalisations, {vo.n_reanchors} re-anchors, "
+                f"{vo.n_keyframes} keyframes, {vo.n_window_adjustments} window BAs"
             )
-        if "orbslam3" in args.backends:
+            vo.close()
+        elif name == "orbslam3":
             from drivers.vo_orbslam3 import Orbslam3VO
 
-            vo = Orbslam3VO(K, b, w, h, _ensure_vocabulary(work, args.train_images), fps=30.0, static_mask=mask)
+            vo = Orbslam3VO(seq.K, seq.baseline_m, w, h, vocabulary, fps=seq.fps)
             try:
-                poses, times, states, cpu = _run(vo, frames, vo.worker_pid)
+                res = run_backend(vo, seq, vo.worker_pid)
             finally:
                 vo.close()
-            rows[("orbslam3", label)] = dict(
-                _metrics(poses, truth),
-                p50=np.median(times),
-                p95=np.percentile(times, 95),
-                cpu=cpu,
-                extra=f"{vo.restarts} worker restarts",
-            )
+            notes[name] = f"{vo.restarts} worker restarts"
+        elif name == "orbslam3-direct":
+            from drivers.vo_orbslam3 import orbslam3_settings, write_settings
+
+            with tempfile.TemporaryDirectory(prefix="hdlr-bench-os3-") as tmp:
+                settings = Path(tmp) / "stereo.yaml"
+                write_settings(settings, orbslam3_settings(seq.K, seq.baseline_m, w, h, seq.fps))
+                res = run_orbslam3_direct(seq, vocabulary, settings)
+            notes[name] = "baseline: pyorbslam3.Slam.track_stereo, same settings"
+        else:
+            raise SystemExit(f"unknown run {name!r} (opencv, orbslam3, orbslam3-direct)")
+        rows[name] = score(res, seq, t_gt, T_gt, args.rpe_delta_m)
+    first = next(iter(rows.values()))
     print(
-        f"\nVO on {args.frames} frames, preset hard, {w}x{h} @ 30 Hz "
-        f"(path {next(iter(rows.values()))['travelled']:.2f} m; load average {os.getloadavg()[0]:.1f} "
-        f"on {os.cpu_count()} CPUs)\n"
+        f"\nVO on {seq_dir.name}: {len(seq.frames)} frames {w}x{h} at {seq.fps:.1f} Hz, path {first['path']:.2f} m "
+        f"(load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs)\n"
     )
     print(
-        "| backend | tool marker | tracked | lost | ATE [mm] | drift [% of path] | p50 [ms] | p95 [ms] | "
-        "CPU/frame [ms] | notes |"
+        f"| run | tracked | sessions | ATE [m] | RPE [%/m, {args.rpe_delta_m:g} m] | RPE [deg/m] | "
+        "ms/frame mean | p95 | CPU ms/frame | notes |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|")
-    for (name, label), r in rows.items():
-        cpu = f"{r['cpu'] * 1e3:.1f}"
+    for name, r in rows.items():
         print(
-            f"| {name} | {label} | {r['tracked']} | {r['lost']} | {r['ate'] * 1e3:.1f} | {r['drift'] * 100:.2f} | "
-            f"{r['p50'] * 1e3:.1f} | {r['p95'] * 1e3:.1f} | {cpu} | {r['extra']} |"
+            f"| {name} | {r['tracked']}/{r['frames']} ({100 * r['tracked'] / r['frames']:.0f} %) | {r['sessions']} | "
+            f"{r['ate']:.4f} | {100 * r['rpe_t']:.2f} | {r['rpe_r']:.3f} | {r['mean_ms']:.1f} | {r['p95_ms']:.1f} | "
+            f"{r['cpu_ms']:.1f} | {notes[name]} |"
         )
-    for _label, _mask in variants:
-        if ("opencv", _label) in rows and ("orbslam3", _label) in rows:
-            a, o = rows[("opencv", _label)], rows[("orbslam3", _label)]
-            print(
-                f"| opencv/orbslam3 | {_label} | | | {a['ate'] / o['ate']:.2f} | "
-                f"{a['drift'] / max(o['drift'], 1e-12):.2f} | {a['p50'] / o['p50']:.2f} | "
-                f"{a['p95'] / o['p95']:.2f} | "
-                f"{a['cpu'] / o['cpu']:.2f} | targets: ATE <= 1.5, time <= 0.5 |"
-            )
+    if "opencv" in rows and "orbslam3-direct" in rows:
+        a, o = rows["opencv"], rows["orbslam3-direct"]
+        met = a["tracked"] == a["frames"] and a["ate"] <= 1.2 * o["ate"] and a["mean_ms"] <= 0.5 * o["mean_ms"]
+        print(
+            f"\nopencv / orbslam3-direct: ATE {a['ate'] / o['ate']:.2f}x (target <= 1.2), time "
+            f"{a['mean_ms'] / o['mean_ms']:.2f}x (target <= 0.5), tracked {a['tracked']}/{a['frames']}: "
+            f"{'targets met' if met else 'targets NOT met'}"
+        )
     return 0
 
 
