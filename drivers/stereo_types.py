@@ -258,6 +258,13 @@ class VoBackend(abc.ABC):
     @abc.abstractmethod
     def close(self) -> None: ...
 
+    def set_motion_prior(self, T_prev_cur: np.ndarray) -> None:
+        """Optional hint before the next :meth:`track`: the left (rectified) camera's motion
+        since the previous frame as another sensor sees it (the driver's kinematic TCP delta
+        from the joint encoders).  A backend may seed its matching with it; the default
+        ignores it."""
+        return None
+
 
 VisualOdometry = VoBackend
 

@@ -154,6 +154,7 @@ class StereoVo(PoseSource):
         self.last_good: np.ndarray | None = None
         self._needs_anchor = True
         self._last_frame_mono = 0.0
+        self._predicted_prev: np.ndarray | None = None  # the kinematic camera pose at the previous frame
 
     # -- the parts: plug-ins named by the config ---------------------------------------------
     def make_source(self) -> StereoCamera:
@@ -298,6 +299,7 @@ class StereoVo(PoseSource):
         now = self.ctx.clock_ns()
         t_ns = int(frame.t_ns) if self.live_clock() else now
         left, right = (frame.left, frame.right) if frame.rectified else self._rectifier.rectify(frame.left, frame.right)
+        self._give_motion_prior(frame)
         result = self._vo.track(left, right, t_ns / 1e9)
         ok = result.state == TrackingState.OK and result.T_vo_cam is not None
         if ok:
@@ -342,6 +344,19 @@ class StereoVo(PoseSource):
         self.set_health(HealthState.OK if ok else HealthState.DEGRADED, detail, last_sample_ns=now)
         if self._markers is not None and self.frames % self.config.markers.every_n_frames == 0:
             self._update_markers(left, t_ns)
+
+    def _give_motion_prior(self, frame: StereoFrame) -> None:
+        """The kinematic TCP delta since the previous frame (encoders and extrinsics), in the
+        rectified left camera frame, as the backend's motion prior; nothing without encoders."""
+        predict = self.ctx.predict_camera_pose
+        if predict is None or not self.live_clock():
+            return
+        T_vo_cam = predict(int(frame.t_ns))
+        previous, self._predicted_prev = self._predicted_prev, T_vo_cam
+        if T_vo_cam is None or previous is None:
+            return
+        T_prev_cur = np.linalg.inv(previous) @ np.asarray(T_vo_cam, dtype=float)
+        self._vo.set_motion_prior(self._T_rect_cam @ T_prev_cur @ self._T_rect_cam.T)
 
     # -- markers -----------------------------------------------------------------------------
     def _make_markers(self, K: np.ndarray) -> Any:

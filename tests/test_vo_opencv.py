@@ -1,6 +1,7 @@
 """OpenCV stereo VO: tracks a synthetic textured wall with small ATE, survives exposure and
-gain mismatch, relocalises after a blackout, rejects bad arguments; ``hdlr-gateway vo``
-writes a TUM trajectory (rectified and unrectified sequences).
+gain mismatch, a sharp slew and 0.5 m per frame at 2.5 m, relocalises after a blackout,
+rejects bad arguments; ``hdlr-gateway vo`` writes a TUM trajectory (rectified and
+unrectified sequences), each tracking session to its own file.
 
 The synthetic pairs here (a random multi-scale texture on a plane, warped exactly by the
 plane-induced homography of each camera) are also used by test_vo_orbslam3.py.
@@ -30,10 +31,10 @@ def wall_texture(seed: int = 0, h: int = 1400, w: int = 2000) -> np.ndarray:
     return np.clip(128 + 45 * acc, 0, 255).astype(np.uint8)
 
 
-def render(texture: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:
-    """The wall z = WALL_Z (texture centred on the world z axis) seen by a camera at T_world_cam."""
+def render(texture: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray, wall_z: float = WALL_Z) -> np.ndarray:
+    """The wall z = wall_z (texture centred on the world z axis) seen by a camera at T_world_cam."""
     h, w = texture.shape
-    A = np.array([[TEXEL_M, 0, -TEXEL_M * w / 2], [0, TEXEL_M, -TEXEL_M * h / 2], [0, 0, WALL_Z]])
+    A = np.array([[TEXEL_M, 0, -TEXEL_M * w / 2], [0, TEXEL_M, -TEXEL_M * h / 2], [0, 0, wall_z]])
     A[:, 2] -= T_world_cam[:3, 3]
     H = K @ T_world_cam[:3, :3].T @ A
     return cv2.warpPerspective(texture, H, (WIDTH, HEIGHT), flags=cv2.INTER_LINEAR)
@@ -320,3 +321,89 @@ def test_cli_takes_the_calibration_from_calib_yaml(tmp_path, sequence):
     wrong = tmp_path / "wrong.tum"  # the same sequence with the focal length of its sensor.yaml
     assert main(["--sequence", str(tmp_path / "seq"), "--out", str(wrong)]) == 0
     assert np.abs(read_tum(wrong).position - truth_in_vo).max() > 0.04
+
+
+# -- hard motion -----------------------------------------------------------------------------
+
+
+def _pose(rotvec, position) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(np.asarray(rotvec, float))[0]
+    T[:3, 3] = position
+    return T
+
+
+def _track_all(vo, frames):
+    results = [vo.track(left, right, i / 30.0) for i, (left, right, _T) in enumerate(frames)]
+    assert all(r.state == TrackingState.OK for r in results), [(i, r.detail) for i, r in enumerate(results)]
+    T_vo_world = np.linalg.inv(frames[0][2])
+    truth = [T_vo_world @ T for _l, _r, T in frames]
+    position_error = max(np.linalg.norm(r.T_vo_cam[:3, 3] - T[:3, 3]) for r, T in zip(results, truth))
+    R_err = [r.T_vo_cam[:3, :3].T @ T[:3, :3] for r, T in zip(results, truth)]
+    angle_error = max(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))) for R in R_err)
+    return results, position_error, angle_error
+
+
+def test_a_sharp_slew_is_tracked():
+    """The boom slewing: the camera yaws 7 degrees per frame (30 px at the image centre) for
+    five frames, stops, and swings back as sharply: constant velocity is wrong at each start
+    and stop."""
+    texture = wall_texture(0)
+    yaw = np.radians([0, 0, 7, 14, 21, 28, 35, 35, 35, 28, 21, 14, 7, 0, 0])
+    poses = [_pose([0.0, a, 0.0], [0.02 * i, 0.0, 0.0]) for i, a in enumerate(yaw)]
+    right = _pose([0, 0, 0], [BASELINE, 0, 0])
+    frames = [(render(texture, K_IDEAL, T), render(texture, K_IDEAL, T @ right), T) for T in poses]
+    vo = OpenCvStereoVO(K_IDEAL, BASELINE, WIDTH, HEIGHT)
+    _results, position_error, angle_error = _track_all(vo, frames)
+    assert position_error < 0.03 and angle_error < 1.0, (position_error, angle_error)
+
+
+def test_half_a_metre_per_frame_at_2_5_m_is_tracked():
+    """0.5 m between frames in front of a wall 2.5 m away (50 px of image motion), reversing
+    at the ends (where the constant-velocity prediction is 1 m off)."""
+    texture = wall_texture(1)
+    xs = [-1.0, -0.5, 0.0, 0.5, 1.0, 0.5, 0.0, -0.5, -1.0]
+    poses = [_pose([0.0, 0.0, 0.0], [x, 0.1 * (i % 2), 0.0]) for i, x in enumerate(xs)]
+    right = _pose([0, 0, 0], [BASELINE, 0, 0])
+    frames = [(render(texture, K_IDEAL, T, 2.5), render(texture, K_IDEAL, T @ right, 2.5), T) for T in poses]
+    vo = OpenCvStereoVO(K_IDEAL, BASELINE, WIDTH, HEIGHT)
+    _results, position_error, angle_error = _track_all(vo, frames)
+    assert position_error < 0.03 and angle_error < 1.0, (position_error, angle_error)
+
+
+def test_the_motion_prior_replaces_constant_velocity_once():
+    vo = OpenCvStereoVO(K_IDEAL, BASELINE, WIDTH, HEIGHT)
+    with pytest.raises(ValueError, match="T_prev_cur must be a finite 4x4"):
+        vo.set_motion_prior(np.eye(3))
+    texture = wall_texture(2)
+    # a jump the last motion cannot predict, told by the prior (as the encoders would)
+    poses = [_pose([0, 0, 0], [0.0, 0, 0]), _pose([0, 0, 0], [0.02, 0, 0]), _pose([0, 0.12, 0], [-0.6, 0.2, 0])]
+    right = _pose([0, 0, 0], [BASELINE, 0, 0])
+    frames = [(render(texture, K_IDEAL, T, 2.5), render(texture, K_IDEAL, T @ right, 2.5), T) for T in poses]
+    vo.track(*frames[0][:2], 0.0)
+    vo.track(*frames[1][:2], 0.1)
+    vo.set_motion_prior(np.linalg.inv(poses[1]) @ poses[2])
+    r = vo.track(*frames[2][:2], 0.2)
+    assert r.state == TrackingState.OK and vo._motion_prior is None
+    assert np.linalg.norm(r.T_vo_cam[:3, 3] - poses[2][:3, 3]) < 0.02
+
+
+def test_cli_writes_each_tracking_session_to_its_own_file(tmp_path, sequence, capsys):
+    """Tracked, then 35 black frames (lost for good: a new session after 30), then a wall never
+    seen before: the second session's origin is a guess, so it is not appended to the first."""
+    from gateway.cli.vo import main
+
+    black = np.zeros((HEIGHT, WIDTH), np.uint8)
+    other = synthetic_sequence(8, seed=7)
+    frames = list(sequence[:12]) + [(black, black, None)] * 35 + other
+    write_euroc(tmp_path / "seq", frames, StereoCalibration.ideal(WIDTH, HEIGHT, FX, BASELINE))
+    out = tmp_path / "traj.tum"
+    (tmp_path / "traj.session3.tum").write_text("# a stale file of an earlier run\n")
+    assert main(["--sequence", str(tmp_path / "seq"), "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    first, second = read_positions(out), read_positions(tmp_path / "traj.session2.tum")
+    assert len(first[0]) == 12 and len(second[0]) == 8
+    assert second[0][0] == 1_000_000_000 + 47 * 33_333_333  # the first frame of the other wall
+    assert not (tmp_path / "traj.session3.tum").exists()
+    assert "session 2 begins at frame 47" in err and "traj.session2.tum" in err and "in 2 sessions" in err
+    assert ate_m(first[1], np.array([T[:3, 3] for _l, _r, T in sequence[:12]])) < 0.02

@@ -11,6 +11,15 @@ then those of the ORIGINAL left camera, in the frame of the original left camera
 first tracked frame (``T = R_left^T · T_vo_rect · R_left``).  Untracked frames are left
 out of the file (as are ORB-SLAM3's RECENTLY_LOST predictions).  A progress bar goes to stderr.
 
+Sessions: a backend that lost track for good begins a new session (the ``opencv`` backend
+after ``reanchor_after_frames`` lost frames, ORB-SLAM3 with a new map, a restarted worker).
+Its origin is a guess (the backend anchors it on its last good pose; the camera's motion
+during the gap is not observed), so the sessions are not written as one trajectory: the
+first goes to ``--out``, session ``k`` (k >= 2) to ``<out stem>.session<k><out suffix>``
+(``traj.tum`` -> ``traj.session2.tum``), each a TUM file of its own, and stderr says where
+each session begins and which file holds it.  Session files of an earlier run under the
+same name are removed first.
+
 ``hdlr-gateway vo train-vocabulary --images DIR --out voc.txt`` trains a site vocabulary
 (DBoW2 text format, ``drivers/orb_vocabulary.py``) from every image under ``DIR``.
 """
@@ -99,8 +108,12 @@ def run_vo(args: argparse.Namespace) -> int:
     T_rect_orig[:3, :3] = R_left
     T_orig_rect = T_rect_orig.T.copy()
     backend = _make_backend(args, K, baseline_m, calib.width, calib.height, fps)
-    t_out, p_out, q_out, times = [], [], [], []
+    sessions: list[dict] = []  # per session: its first frame and its poses
+    times = []
     n_lost = 0
+    session_key = None  # the backend's session count at the last tracked frame
+    reinitialised = False  # without a session count: NOT_INITIALIZED after tracking starts a new one
+    untracked = 0  # frames since the last tracked one
     try:
         frame, index = first, 0
         while frame is not None and index < total:
@@ -109,35 +122,64 @@ def run_vo(args: argparse.Namespace) -> int:
             result = backend.track(left, right, frame.t_ns * 1e-9)
             times.append(time.perf_counter() - t0)
             if result.T_vo_cam is not None and result.state == TrackingState.OK:
+                key = backend.sessions
+                if not sessions or (key is not None and key != session_key) or (key is None and reinitialised):
+                    sessions.append({"frame": index, "t_ns": [], "p": [], "q": [], "gap": untracked})
+                    if len(sessions) > 1:
+                        print(
+                            f"\nhdlr-gateway vo: session {len(sessions)} begins at frame {index} "
+                            f"(t = {frame.t_ns * 1e-9:.3f} s) after {untracked} untracked frames "
+                            f"({result.detail}); its origin is a guess, so it is written to "
+                            f"{_session_path(Path(args.out), len(sessions))}, not appended to the last session",
+                            file=sys.stderr,
+                        )
+                session_key, reinitialised, untracked = key, False, 0
                 T = T_orig_rect @ result.T_vo_cam @ T_rect_orig
-                t_out.append(frame.t_ns)
-                p_out.append(T[:3, 3])
-                q_out.append(quat_from_matrix(T[:3, :3]))
+                sessions[-1]["t_ns"].append(frame.t_ns)
+                sessions[-1]["p"].append(T[:3, 3])
+                sessions[-1]["q"].append(quat_from_matrix(T[:3, :3]))
             else:
+                untracked += 1
+                reinitialised |= bool(sessions) and result.state == TrackingState.NOT_INITIALIZED
                 n_lost += result.state in (TrackingState.LOST, TrackingState.RECENTLY_LOST)
                 if hasattr(backend, "wait_until_ready"):
                     # Offline there is no camera to keep up with: let a restarted worker load.
                     backend.wait_until_ready(60.0)
             index += 1
             if index % 5 == 0 or index == total:
-                _progress(index, total, len(t_out), result.state.name)
+                _progress(index, total, sum(len(s["t_ns"]) for s in sessions), result.state.name)
             frame = sequence.read()
     finally:
         backend.close()
         sequence.close()
         sys.stderr.write("\n")
-    if not t_out:
+    out = Path(args.out)
+    for stale in out.parent.glob(f"{out.stem}.session*{out.suffix}"):
+        if stale.stem[len(out.stem) + len(".session") :].isdigit():
+            stale.unlink()
+    if not sessions:
         print(f"hdlr-gateway vo: no frame of {seq_dir} was tracked; nothing written", file=sys.stderr)
         return 1
-    write_tum(args.out, np.array(t_out, dtype=np.int64), np.array(p_out), np.array(q_out))
+    files = []
+    for k, session in enumerate(sessions, start=1):
+        path = _session_path(out, k)
+        write_tum(path, np.array(session["t_ns"], dtype=np.int64), np.array(session["p"]), np.array(session["q"]))
+        files.append(f"{path} ({len(session['t_ns'])} poses from frame {session['frame']})")
     ms = np.array(times) * 1e3
+    n_poses = sum(len(session["t_ns"]) for session in sessions)
+    where = f"to {files[0]}" if len(files) == 1 else f"in {len(files)} sessions: " + ", ".join(files)
     print(
-        f"hdlr-gateway vo: {args.backend} on {index} frames of {seq_dir}: {len(t_out)} poses to {args.out} "
+        f"hdlr-gateway vo: {args.backend} on {index} frames of {seq_dir}: {n_poses} poses {where} "
         f"({n_lost} lost), {np.median(ms):.1f} ms/frame median, {np.percentile(ms, 95):.1f} p95"
         f"{'' if rectifier is None else ', rectified here'}",
         file=sys.stderr,
     )
     return 0
+
+
+def _session_path(out: Path, k: int) -> Path:
+    """Session 1 in ``out`` itself, session k in ``<stem>.session<k><suffix>`` beside it."""
+    return out if k == 1 else out.with_name(f"{out.stem}.session{k}{out.suffix}")
 
 
 def _image_files(folder: Path) -> list[Path]:
