@@ -171,6 +171,7 @@ class Driver(abc.ABC):
 
     role: ClassVar[str] = "source"  # "source" (writes ctx.output) or "sink" (reads ctx.commands)
     Config: ClassVar[type[DriverConfig]] = DriverConfig
+
     def __init__(self, config: DriverConfig, ctx: DriverContext) -> None:
         self.config = config
         self.ctx = ctx

@@ -349,8 +349,8 @@ class StereoVo(PoseSource):
         """The kinematic TCP delta since the previous frame (encoders and extrinsics), in the
         rectified left camera frame, as the backend's motion prior; nothing without encoders."""
         predict = self.ctx.predict_camera_pose
-        if predict is None or not self.live_clock():
-            return
+        if predict is None or not self.live_clock() or type(self._vo).set_motion_prior is VoBackend.set_motion_prior:
+            return  # no encoders, a recording, or a backend that takes no hint: nothing to ask them
         T_vo_cam = predict(int(frame.t_ns))
         previous, self._predicted_prev = self._predicted_prev, T_vo_cam
         if T_vo_cam is None or previous is None:

@@ -52,7 +52,7 @@ from pydantic import Field
 from scipy.optimize import least_squares
 from scipy.sparse import coo_matrix
 
-from core.se3 import so3_exp
+from core.se3 import se3_exp, se3_log, so3_exp
 from drivers.stereo_types import TrackingState, VoBackend, VoBackendConfig, VoResult, VoSetup
 
 __all__ = ["OpenCvStereoVO", "static_masks"]
@@ -171,7 +171,7 @@ class OpenCvStereoVO(VoBackend):
         keyframe_inlier_ratio: float = 0.6,
         keyframe_motion_ratio: float = 0.1,
         keyframe_rotation_deg: float = 5.0,
-        ransac_reprojection_px: float = 2.0,
+        ransac_reprojection_px: float = 3.0,
         klt_window_px: int = 15,
         klt_levels: int = 3,
         recently_lost_frames: int = 10,
@@ -179,6 +179,8 @@ class OpenCvStereoVO(VoBackend):
         max_keyframes: int = 200,
         relocalisation_candidates: int = 6,
         window_keyframes: int = 4,
+        window_points: int = 300,
+        adjust_every_keyframes: int = 2,
         static_mask=None,
     ) -> None:
         K = np.asarray(K, dtype=float)
@@ -220,10 +222,12 @@ class OpenCvStereoVO(VoBackend):
             or max_keyframes < 1
             or relocalisation_candidates < 1
             or window_keyframes < 2
+            or adjust_every_keyframes < 1
         ):
             raise ValueError(
                 "need recently_lost_frames >= 1, reanchor_after_frames >= recently_lost_frames, "
-                "max_keyframes >= 1, relocalisation_candidates >= 1 and window_keyframes >= 2"
+                "max_keyframes >= 1, relocalisation_candidates >= 1, window_keyframes >= 2 and "
+                "adjust_every_keyframes >= 1"
             )
         self._static = static_masks(static_mask, int(width), int(height))
         self.K = K
@@ -237,7 +241,9 @@ class OpenCvStereoVO(VoBackend):
         self.ransac_reprojection_px = float(ransac_reprojection_px)
         self.recently_lost_frames, self.reanchor_after_frames = recently_lost_frames, reanchor_after_frames
         self.max_keyframes, self.relocalisation_candidates = max_keyframes, relocalisation_candidates
-        self.window_keyframes = int(window_keyframes)
+        self.window_keyframes, self.window_points = int(window_keyframes), int(window_points)
+        # a window adjustment costs as much as the rest of a keyframe: on every other one
+        self.adjust_every_keyframes = int(adjust_every_keyframes)
         self._klt_window = (int(klt_window_px), int(klt_window_px))
         self._klt_levels = int(klt_levels)
         self._klt_criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 10, 0.03)
@@ -261,7 +267,9 @@ class OpenCvStereoVO(VoBackend):
         self._u_right = np.empty(0)  # their right-image column in the last frame (NaN: none)
         self._prev_left = None
         self._T_vo_cam: np.ndarray | None = None
-        self._velocity = np.eye(4)  # T_prev_cur of the last two tracked frames
+        self._velocity = np.eye(4)  # T_prev_cur of the last two tracked frames ...
+        self._velocity_dt = 0.0  # ... and the time between them [s]
+        self._t_s = 0.0  # stamp of the last tracked frame
         self._motion_prior: np.ndarray | None = None
         self._T_vo_keyframe = np.eye(4)
         self._keyframe_points = 0
@@ -405,7 +413,7 @@ class OpenCvStereoVO(VoBackend):
             return u
         guess = px.copy()
         guess[:, 0] -= disparity_guess.astype(np.float32)
-        levels = self._klt_levels if check_back else 1
+        levels = min(2, self._klt_levels) if check_back else 1
         pr, ok = self._klt(left, right, px, guess, levels)
         disparity = px[:, 0] - pr[:, 0]
         ok &= (np.abs(pr[:, 1] - px[:, 1]) < 1.0) & (disparity > self.min_disparity_px) & self._inside(pr)
@@ -461,7 +469,7 @@ class OpenCvStereoVO(VoBackend):
             dq[:, :, 3:] = np.eye(3)
             return (A @ dq).reshape(-1, 6)
 
-        sol = least_squares(fun, np.zeros(6), jac=jac, loss="huber", f_scale=1.0, max_nfev=10, method="trf")
+        sol = least_squares(fun, np.zeros(6), jac=jac, loss="huber", f_scale=1.0, max_nfev=6, method="trf")
         if not np.all(np.isfinite(sol.x)):
             return T_cam_vo
         R, t = pose(sol.x)
@@ -485,7 +493,14 @@ class OpenCvStereoVO(VoBackend):
         if shared.sum() < 3 * self.min_inliers:
             return
         k_of, uv, ur = k_of[shared], uv[shared], ur[shared]
-        landmarks, j_of = np.unique(ids[shared], return_inverse=True)
+        landmarks, j_of, seen = np.unique(ids[shared], return_inverse=True, return_counts=True)
+        if len(landmarks) > self.window_points:
+            # the best-observed landmarks (ties: the newest); the rest keep their positions
+            chosen = np.zeros(len(landmarks), bool)
+            chosen[np.lexsort((-landmarks, -seen))[: self.window_points]] = True
+            keep = chosen[j_of]
+            k_of, uv, ur = k_of[keep], uv[keep], ur[keep]
+            landmarks, j_of = np.unique(ids[shared][keep], return_inverse=True)
         n_free, n_pts = len(kfs) - 1, len(landmarks)
         T0 = np.array([_invert(kf.T_vo_cam) for kf in kfs])  # T_cam_vo of each keyframe
         P0 = self._xyz[landmarks]
@@ -529,7 +544,7 @@ class OpenCvStereoVO(VoBackend):
 
         x0 = np.concatenate((np.zeros(6 * n_free), P0.ravel()))
         sol = least_squares(
-            fun, x0, jac=jac, loss="huber", f_scale=1.0, max_nfev=8, method="trf", tr_solver="lsmr", x_scale="jac"
+            fun, x0, jac=jac, loss="huber", f_scale=1.0, max_nfev=5, method="trf", tr_solver="lsmr", x_scale="jac"
         )
         if not np.all(np.isfinite(sol.x)):
             return
@@ -550,19 +565,18 @@ class OpenCvStereoVO(VoBackend):
         obj = np.ascontiguousarray(points_vo, dtype=np.float64)
         img = np.ascontiguousarray(px, dtype=np.float64)
         if T_cam_vo_guess is not None:
-            rvec, tvec = _pose_to_rt(T_cam_vo_guess)
+            # The tracks were seeded by the prediction, so few are outliers: the minimal AP3P
+            # solver's adaptive RANSAC ends after a handful of samples (an LM per sample, as
+            # SOLVEPNP_ITERATIVE from the guess does, costs ten times as much).
             ok, rvec, tvec, inliers = cv2.solvePnPRansac(
                 obj,
                 img,
                 self.K,
                 None,
-                rvec,
-                tvec,
-                useExtrinsicGuess=True,
                 iterationsCount=100,
                 reprojectionError=self.ransac_reprojection_px,
                 confidence=0.99,
-                flags=cv2.SOLVEPNP_ITERATIVE,
+                flags=cv2.SOLVEPNP_AP3P,
             )
         else:
             ok, rvec, tvec, inliers = cv2.solvePnPRansac(
@@ -635,16 +649,30 @@ class OpenCvStereoVO(VoBackend):
             raise ValueError(f"t_s must be a finite time in seconds, got {t_s}")
         left = self._normalise(left)
         prior, self._motion_prior = self._motion_prior, None
-        if self.state == TrackingState.NOT_INITIALIZED:
-            return self._initialise(left, right, np.eye(4), "initialised")
-        if self.state in (TrackingState.RECENTLY_LOST, TrackingState.LOST):
-            return self._recover(left, right)
-        T_vo_pred = self._T_vo_cam @ (self._velocity if prior is None else prior)
-        T_cam_vo_pred = _invert(T_vo_pred)
+        if self.state in (TrackingState.NOT_INITIALIZED, TrackingState.RECENTLY_LOST, TrackingState.LOST):
+            result = (
+                self._initialise(left, right, np.eye(4), "initialised")
+                if self.state == TrackingState.NOT_INITIALIZED
+                else self._recover(left, right)
+            )
+            if result.state == TrackingState.OK:
+                self._t_s, self._velocity_dt = t_s, 0.0
+            return result
+        if prior is None:
+            prior = self._velocity
+            dt = t_s - self._t_s
+            if self._velocity_dt > 0 and dt > 0 and abs(dt / self._velocity_dt - 1) > 0.2:
+                # frames dropped or late: constant velocity in time, not per frame
+                prior = se3_exp(se3_log(self._velocity) * min(dt / self._velocity_dt, 4.0))
+        T_cam_vo_pred = _invert(self._T_vo_cam @ prior)
         tracked = self._track_points(self._prev_left, left, T_cam_vo_pred)
-        if tracked is None:
+        _px, z = self._project(T_cam_vo_pred, self._xyz[self._ids])
+        expected = int(np.sum((z > 0) & self._inside(_px)))  # the points the prediction keeps in view
+        if tracked is None or len(tracked[1]) < 0.5 * expected:
             # the motion prior may be wrong (a sudden stop or start): no prediction, a deeper pyramid
-            tracked = self._track_points(self._prev_left, left, None)
+            retried = self._track_points(self._prev_left, left, None)
+            if retried is not None and (tracked is None or len(retried[1]) > len(tracked[1])):
+                tracked = retried
         self._prev_left = left
         if tracked is None:
             found = self._relocalise(left, self.keyframes[-self.relocalisation_candidates :][::-1])
@@ -679,6 +707,7 @@ class OpenCvStereoVO(VoBackend):
             T_vo_cam, added = self._add_keyframe(left, right, T_vo_cam, adjust=True)
             detail += f", keyframe {self.n_keyframes} (+{added} points)"
         self._velocity = _invert(self._T_vo_cam) @ T_vo_cam
+        self._velocity_dt, self._t_s = t_s - self._t_s, t_s
         self._T_vo_cam = self._last_good = T_vo_cam
         return VoResult(T_vo_cam.copy(), TrackingState.OK, float(good.sum()), detail)
 
@@ -693,7 +722,7 @@ class OpenCvStereoVO(VoBackend):
             usable = (z > 0) & self._inside(guess, -self._klt_window[0])
             guess = np.where(usable[:, None], guess, self._points_px).astype(np.float32)
             # the prediction is good to a few pixels: the fine levels suffice (KLT's cost is per level)
-            levels = 1
+            levels = min(2, self._klt_levels)
         else:
             guess, levels = self._points_px.copy(), self._klt_levels + 2
         px, ok = self._klt(prev_left, left, self._points_px, guess, levels)
@@ -747,7 +776,7 @@ class OpenCvStereoVO(VoBackend):
         self.n_keyframes += 1
         if len(self.keyframes) > self.max_keyframes:
             self.keyframes.pop(0)
-        if adjust:
+        if adjust and self.n_keyframes % self.adjust_every_keyframes == 0:
             self._adjust_window()
             T_vo_cam = kf.T_vo_cam.copy()
         self._T_vo_keyframe = T_vo_cam

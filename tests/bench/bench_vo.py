@@ -61,7 +61,11 @@ from gateway.cli.fuse import read_tum  # noqa: E402
 
 
 def _cpu_seconds(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    """utime + stime of a process; NaN once it is gone (a worker restarted)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return float("nan")
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime
 
 
@@ -144,6 +148,7 @@ class Sequence:
 def run_backend(vo, seq: Sequence, pid: int | None = None) -> dict:
     poses, times, sessions = [], [], set()
     cpu0 = _cpu_seconds(pid) if pid else 0.0
+    thread0 = time.thread_time()
     for t_ns, left, right in seq.frames:
         t0 = time.perf_counter()
         r = vo.track(left, right, t_ns * 1e-9)
@@ -152,7 +157,8 @@ def run_backend(vo, seq: Sequence, pid: int | None = None) -> dict:
         poses.append(seq.to_original(r.T_vo_cam) if ok else None)
         if ok and vo.sessions is not None:
             sessions.add(vo.sessions)
-    cpu = (_cpu_seconds(pid) - cpu0) / len(seq.frames) if pid else float("nan")
+    # in this process: this thread's CPU time, which other load on the machine inflates less than wall time
+    cpu = (_cpu_seconds(pid) - cpu0 if pid else time.thread_time() - thread0) / len(seq.frames)
     return {"poses": poses, "times": np.array(times), "sessions": len(sessions) or 1, "cpu": cpu}
 
 
@@ -168,7 +174,7 @@ def _direct_worker(conn, vocabulary: str, settings: str, frames: list) -> None:
         dt = time.perf_counter() - t0
         good = bool(r.pose_valid) and int(r.state) in ok_states
         out.append((np.asarray(r.pose_wc, float) if good else None, dt, int(r.state)))
-    cpu = os.times()
+    cpu = os.times()  # this process: all of ORB-SLAM3's threads
     slam.shutdown()
     conn.send((out, cpu.user + cpu.system))
 
@@ -290,7 +296,8 @@ def main(argv: list[str] | None = None) -> int:
         elif name == "orbslam3":
             from drivers.vo_orbslam3 import Orbslam3VO
 
-            vo = Orbslam3VO(seq.K, seq.baseline_m, w, h, vocabulary, fps=seq.fps)
+            # offline there is no camera to keep up with: a loaded machine must not read as a hung worker
+            vo = Orbslam3VO(seq.K, seq.baseline_m, w, h, vocabulary, fps=seq.fps, frame_timeout_s=60.0)
             try:
                 res = run_backend(vo, seq, vo.worker_pid)
             finally:
