@@ -52,7 +52,7 @@ from pydantic import Field
 from scipy.optimize import least_squares
 from scipy.sparse import coo_matrix
 
-from core.se3 import se3_exp, se3_log, so3_exp
+from core.se3 import se3_exp, se3_log
 from drivers.stereo_types import TrackingState, VoBackend, VoBackendConfig, VoResult, VoSetup
 
 __all__ = ["OpenCvStereoVO", "static_masks"]
@@ -116,6 +116,18 @@ def _skew(v: np.ndarray) -> np.ndarray:
     z = np.zeros(v.shape[:-1])
     x, y, w = v[..., 0], v[..., 1], v[..., 2]
     return np.stack((np.stack((z, -w, y), -1), np.stack((w, z, -x), -1), np.stack((-y, x, z), -1)), -2)
+
+
+def _rotations(w: np.ndarray) -> np.ndarray:
+    """Rodrigues' formula on (k, 3) rotation vectors (core.se3.so3_exp checks its input, which
+    costs more than the rotation here, inside the solvers' loops)."""
+    theta = np.linalg.norm(w, axis=-1)[..., None, None]
+    W = _skew(w)
+    small = theta < 1e-9
+    t = np.where(small, 1.0, theta)
+    a = np.where(small, 1.0, np.sin(t) / t)
+    b = np.where(small, 0.5, (1 - np.cos(t)) / t**2)
+    return np.eye(3) + a * W + b * (W @ W)
 
 
 def _left_jacobian(w: np.ndarray) -> np.ndarray:
@@ -454,7 +466,7 @@ class OpenCvStereoVO(VoBackend):
         q0 = P @ T_cam_vo[:3, :3].T + T_cam_vo[:3, 3]
 
         def pose(x):
-            return so3_exp(x[:3]), x[3:]
+            return cv2.Rodrigues(x[:3])[0], x[3:]
 
         def fun(x):
             R, t = pose(x)
@@ -469,10 +481,19 @@ class OpenCvStereoVO(VoBackend):
             dq[:, :, 3:] = np.eye(3)
             return (A @ dq).reshape(-1, 6)
 
-        sol = least_squares(fun, np.zeros(6), jac=jac, loss="huber", f_scale=1.0, max_nfev=6, method="trf")
-        if not np.all(np.isfinite(sol.x)):
-            return T_cam_vo
-        R, t = pose(sol.x)
+        # Huber by reweighting (weights from the residuals at the start, then once more): MINPACK's
+        # Levenberg-Marquardt has a fraction of the trust-region solver's overhead on 6 unknowns.
+        x = np.zeros(6)
+        for _ in range(2):
+            r = np.abs(fun(x))
+            w = np.sqrt(np.where(r > 1.0, 1.0 / np.maximum(r, 1e-12), 1.0))  # Huber, 1 px
+            sol = least_squares(
+                lambda x, w=w: w * fun(x), x, jac=lambda x, w=w: w[:, None] * jac(x), method="lm", max_nfev=8
+            )
+            if not np.all(np.isfinite(sol.x)):
+                return T_cam_vo
+            x = sol.x
+        R, t = pose(x)
         T = np.eye(4)
         T[:3, :3] = R @ T_cam_vo[:3, :3]
         T[:3, 3] = R @ T_cam_vo[:3, 3] + t
@@ -514,8 +535,9 @@ class OpenCvStereoVO(VoBackend):
 
         def camera_points(x):
             w, t, P = unpack(x)
-            R = so3_exp(w) @ T0[:, :3, :3]  # exp(w_k) R0_k
-            tt = np.einsum("kij,kj->ki", so3_exp(w), T0[:, :3, 3]) + t
+            dR = _rotations(w)
+            R = dR @ T0[:, :3, :3]  # exp(w_k) R0_k
+            tt = np.einsum("kij,kj->ki", dR, T0[:, :3, 3]) + t
             return R, tt, w, t, np.einsum("nij,nj->ni", R[k_of], P[j_of]) + tt[k_of]
 
         def fun(x):
