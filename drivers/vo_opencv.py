@@ -184,7 +184,7 @@ class OpenCvStereoVO(VoBackend):
         keyframe_motion_ratio: float = 0.1,
         keyframe_rotation_deg: float = 5.0,
         ransac_reprojection_px: float = 3.0,
-        klt_window_px: int = 15,
+        klt_window_px: int | None = None,
         klt_levels: int = 3,
         recently_lost_frames: int = 10,
         reanchor_after_frames: int = 30,
@@ -217,6 +217,10 @@ class OpenCvStereoVO(VoBackend):
         ):
             if not 0 < value < 1:
                 raise ValueError(f"{name} must be within (0, 1), got {value}")
+        if klt_window_px is None:
+            # about the same angle of view at any resolution: 15 px on KITTI's 1226, 11 at VGA and below
+            # (KLT's cost grows with the window's area)
+            klt_window_px = max(11, (int(width) // 80) | 1)
         if (
             ransac_reprojection_px <= 0
             or klt_window_px < 5
@@ -293,6 +297,7 @@ class OpenCvStereoVO(VoBackend):
         self.n_reanchors = 0
         self.n_keyframes = 0
         self.n_window_adjustments = 0
+        self.n_prior_misses = 0  # frames where the predicted motion did not hold (tracked again without it)
 
     @property
     def sessions(self) -> int:
@@ -692,6 +697,7 @@ class OpenCvStereoVO(VoBackend):
         expected = int(np.sum((z > 0) & self._inside(_px)))  # the points the prediction keeps in view
         if tracked is None or len(tracked[1]) < 0.5 * expected:
             # the motion prior may be wrong (a sudden stop or start): no prediction, a deeper pyramid
+            self.n_prior_misses += 1
             retried = self._track_points(self._prev_left, left, None)
             if retried is not None and (tracked is None or len(retried[1]) > len(tracked[1])):
                 tracked = retried

@@ -371,7 +371,8 @@ def test_half_a_metre_per_frame_at_2_5_m_is_tracked():
     assert position_error < 0.03 and angle_error < 1.0, (position_error, angle_error)
 
 
-def test_the_motion_prior_replaces_constant_velocity_once():
+@pytest.mark.parametrize("told", [True, False])
+def test_the_motion_prior_replaces_constant_velocity_once(told):
     vo = OpenCvStereoVO(K_IDEAL, BASELINE, WIDTH, HEIGHT)
     with pytest.raises(ValueError, match="T_prev_cur must be a finite 4x4"):
         vo.set_motion_prior(np.eye(3))
@@ -382,10 +383,13 @@ def test_the_motion_prior_replaces_constant_velocity_once():
     frames = [(render(texture, K_IDEAL, T, 2.5), render(texture, K_IDEAL, T @ right, 2.5), T) for T in poses]
     vo.track(*frames[0][:2], 0.0)
     vo.track(*frames[1][:2], 0.1)
-    vo.set_motion_prior(np.linalg.inv(poses[1]) @ poses[2])
+    if told:
+        vo.set_motion_prior(np.linalg.inv(poses[1]) @ poses[2])
     r = vo.track(*frames[2][:2], 0.2)
     assert r.state == TrackingState.OK and vo._motion_prior is None
     assert np.linalg.norm(r.T_vo_cam[:3, 3] - poses[2][:3, 3]) < 0.02
+    # told, the prediction held; untold, constant velocity missed and tracking began again without it
+    assert vo.n_prior_misses == (0 if told else 1)
 
 
 def test_cli_writes_each_tracking_session_to_its_own_file(tmp_path, sequence, capsys):
