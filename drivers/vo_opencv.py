@@ -6,18 +6,18 @@ same kind of estimate with OpenCV (Apache-2.0) and SciPy alone, fast enough for 
 Per frame:
 
 * gain normalisation: each image is mapped affinely to a fixed mean and spread, so exposure
-  steps and a left/right gain mismatch leave KLT's brightness constancy intact (a global
-  map costs 0.1 ms where CLAHE costs 3 ms per megapixel and changes with the view);
+  steps and a left/right gain mismatch leave KLT's brightness constancy intact (0.1 ms a
+  frame, where CLAHE took 3 ms on a KITTI frame);
 * motion prior: the pose is predicted by constant velocity, or by the kinematic TCP delta
   when the gateway gives one (:meth:`OpenCvStereoVO.set_motion_prior`); the map points are
   projected with it and those projections seed pyramidal KLT from the previous left image,
   so a fast motion (0.5 m at 2.5 m, the boom slewing) starts KLT near its answer.  When too
   few points survive, KLT is retried from the previous positions with two more pyramid
   levels, then the frame is matched by ORB descriptors against the last keyframes;
-* pose: ``cv2.solvePnPRansac`` seeded by the prediction, then a motion-only refinement on
-  the stereo reprojection (left u, v and right u, Huber loss, analytic Jacobian) by
-  ``scipy.optimize.least_squares``: the right-image term constrains depth, which the
-  left-only PnP cannot;
+* pose: ``cv2.solvePnPRansac`` (AP3P samples) on the prediction-seeded tracks, LM on its
+  inliers, then a motion-only refinement on the stereo reprojection (left u, v and right u,
+  Huber loss by reweighting, analytic Jacobian) by ``scipy.optimize.least_squares``: the
+  right-image term constrains depth, which the left-only PnP cannot;
 * circular consistency: a point counts only if previous left -> current left (KLT),
   current left -> current right (KLT seeded by the map point's predicted disparity) and the
   map point's reprojection in both images under the refined pose agree; new stereo points
@@ -27,9 +27,10 @@ Per frame:
   image, each cell keeping its own strongest min-eigenvalue corners relative to the cell's
   best -- contrast-adaptive, and spread), matched into the right image on the same row and
   triangulated; ORB descriptors of the keyframe's points are stored for recovery;
-* local window bundle adjustment at each keyframe: the last ``window_keyframes`` keyframe
-  poses (the oldest fixed) and the points they share, on their stereo reprojections, by
-  ``least_squares`` with a sparse analytic Jacobian (``tr_solver="lsmr"``);
+* local window bundle adjustment at every second keyframe: the last ``window_keyframes``
+  keyframe poses (the oldest fixed) and up to ``window_points`` points they share, on their
+  stereo reprojections, by ``least_squares`` with a sparse analytic Jacobian
+  (``tr_solver="lsmr"``);
 * recovery: when tracking fails, the frame's ORB descriptors are matched against the last
   keyframes at once; while lost, against the stored keyframes closest to the last good pose;
   after ``reanchor_after_frames`` lost frames tracking restarts anchored on the last good
@@ -184,7 +185,7 @@ class OpenCvStereoVO(VoBackend):
         keyframe_motion_ratio: float = 0.1,
         keyframe_rotation_deg: float = 5.0,
         ransac_reprojection_px: float = 3.0,
-        klt_window_px: int | None = None,
+        klt_window_px: int = 15,
         klt_levels: int = 3,
         recently_lost_frames: int = 10,
         reanchor_after_frames: int = 30,
@@ -217,10 +218,6 @@ class OpenCvStereoVO(VoBackend):
         ):
             if not 0 < value < 1:
                 raise ValueError(f"{name} must be within (0, 1), got {value}")
-        if klt_window_px is None:
-            # about the same angle of view at any resolution: 15 px on KITTI's 1226, 11 at VGA and below
-            # (KLT's cost grows with the window's area)
-            klt_window_px = max(11, (int(width) // 80) | 1)
         if (
             ransac_reprojection_px <= 0
             or klt_window_px < 5
