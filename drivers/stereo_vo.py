@@ -197,6 +197,7 @@ class StereoVo(PoseSource):
         self.previews = 0
         self._next_preview = 0.0
         self._detections: list[tuple[int, np.ndarray]] = []  # (id, corners (4, 2)) of the last detection
+        self._predicted_prev: np.ndarray | None = None  # the kinematic camera pose at the previous frame
 
     # -- the parts: plug-ins named by the config ---------------------------------------------
     def make_source(self) -> StereoCamera:
@@ -343,6 +344,7 @@ class StereoVo(PoseSource):
         now = self.ctx.clock_ns()
         t_ns = int(frame.t_ns) if self.live_clock() else now
         left, right = (frame.left, frame.right) if frame.rectified else self._rectifier.rectify(frame.left, frame.right)
+        self._give_motion_prior(frame)
         result = self._vo.track(left, right, t_ns / 1e9)
         ok = result.state == TrackingState.OK and result.T_vo_cam is not None
         if ok:
@@ -402,6 +404,19 @@ class StereoVo(PoseSource):
         jpeg, (w, h) = render_preview(left, self._detections, self.config.markers, p.scale, p.quality)
         if writer(jpeg, w, h, t_ns):
             self.previews += 1
+
+    def _give_motion_prior(self, frame: StereoFrame) -> None:
+        """The kinematic TCP delta since the previous frame (encoders and extrinsics), in the
+        rectified left camera frame, as the backend's motion prior; nothing without encoders."""
+        predict = self.ctx.predict_camera_pose
+        if predict is None or not self.live_clock() or type(self._vo).set_motion_prior is VoBackend.set_motion_prior:
+            return  # no encoders, a recording, or a backend that takes no hint: nothing to ask them
+        T_vo_cam = predict(int(frame.t_ns))
+        previous, self._predicted_prev = self._predicted_prev, T_vo_cam
+        if T_vo_cam is None or previous is None:
+            return
+        T_prev_cur = np.linalg.inv(previous) @ np.asarray(T_vo_cam, dtype=float)
+        self._vo.set_motion_prior(self._T_rect_cam @ T_prev_cur @ self._T_rect_cam.T)
 
     # -- markers -----------------------------------------------------------------------------
     def _make_markers(self, K: np.ndarray) -> Any:
