@@ -176,6 +176,7 @@ def render_preview(
 class StereoVo(PoseSource):
     role: ClassVar[str] = "source"
     Config: ClassVar[type[DriverConfig]] = StereoVoConfig
+    config: StereoVoConfig
 
     def __init__(self, config: DriverConfig, ctx) -> None:
         super().__init__(config, ctx)
@@ -198,6 +199,20 @@ class StereoVo(PoseSource):
         self._next_preview = 0.0
         self._detections: list[tuple[int, np.ndarray]] = []  # (id, corners (4, 2)) of the last detection
         self._predicted_prev: np.ndarray | None = None  # the kinematic camera pose at the previous frame
+
+    @property
+    def camera(self) -> StereoCamera:
+        """The open camera (between start() and stop())."""
+        if self._source is None:
+            raise RuntimeError(f"{self.name}: the camera is not open")
+        return self._source
+
+    @property
+    def vo(self) -> VoBackend:
+        """The running VO backend (between start() and stop())."""
+        if self._vo is None:
+            raise RuntimeError(f"{self.name}: the VO backend is not running")
+        return self._vo
 
     # -- the parts: plug-ins named by the config ---------------------------------------------
     def make_source(self) -> StereoCamera:
@@ -321,7 +336,7 @@ class StereoVo(PoseSource):
     def _run(self) -> None:
         while not self._stop.is_set():
             try:
-                frame = self._source.read()
+                frame = self.camera.read()
             except Exception as exc:  # the camera went away: a health state, then try again
                 self._health.errors += 1
                 self.set_health(HealthState.FAULT, f"camera: {type(exc).__name__}: {exc}")
@@ -345,11 +360,12 @@ class StereoVo(PoseSource):
         t_ns = int(frame.t_ns) if self.live_clock() else now
         left, right = (frame.left, frame.right) if frame.rectified else self._rectifier.rectify(frame.left, frame.right)
         self._give_motion_prior(frame)
-        result = self._vo.track(left, right, t_ns / 1e9)
-        ok = result.state == TrackingState.OK and result.T_vo_cam is not None
-        if ok:
-            T_session_cam = self._T_rect_cam.T @ result.T_vo_cam @ self._T_rect_cam
-            sessions = self._vo.sessions
+        result = self.vo.track(left, right, t_ns / 1e9)
+        T_vo_rect = result.T_vo_cam
+        ok = result.state == TrackingState.OK and T_vo_rect is not None
+        if ok and T_vo_rect is not None:
+            T_session_cam = self._T_rect_cam.T @ T_vo_rect @ self._T_rect_cam
+            sessions = self.vo.sessions
             if sessions is not None and sessions != self._backend_sessions:
                 # the backend began a new session and re-anchored it on its last good pose,
                 # which is off by whatever moved during the gap: anchor it from the encoders
@@ -387,7 +403,8 @@ class StereoVo(PoseSource):
         )
         detail = _STATE_TEXT[result.state] + (f": {result.detail}" if result.detail else "")
         self.set_health(HealthState.OK if ok else HealthState.DEGRADED, detail, last_sample_ns=now)
-        if self._markers is not None and self.frames % self.config.markers.every_n_frames == 0:
+        markers = self.config.markers
+        if self._markers is not None and markers is not None and self.frames % markers.every_n_frames == 0:
             self._update_markers(left, t_ns)
         self._maybe_preview(left, t_ns)
 
@@ -409,20 +426,21 @@ class StereoVo(PoseSource):
         """The kinematic TCP delta since the previous frame (encoders and extrinsics), in the
         rectified left camera frame, as the backend's motion prior; nothing without encoders."""
         predict = self.ctx.predict_camera_pose
-        if predict is None or not self.live_clock() or type(self._vo).set_motion_prior is VoBackend.set_motion_prior:
+        if predict is None or not self.live_clock() or type(self.vo).set_motion_prior is VoBackend.set_motion_prior:
             return  # no encoders, a recording, or a backend that takes no hint: nothing to ask them
         T_vo_cam = predict(int(frame.t_ns))
         previous, self._predicted_prev = self._predicted_prev, T_vo_cam
         if T_vo_cam is None or previous is None:
             return
         T_prev_cur = np.linalg.inv(previous) @ np.asarray(T_vo_cam, dtype=float)
-        self._vo.set_motion_prior(self._T_rect_cam @ T_prev_cur @ self._T_rect_cam.T)
+        self.vo.set_motion_prior(self._T_rect_cam @ T_prev_cur @ self._T_rect_cam.T)
 
     # -- markers -----------------------------------------------------------------------------
     def _make_markers(self, K: np.ndarray) -> Any:
         from drivers.aruco_markers import MarkerDetector, MarkerPoseAverager, TargetEstimator
 
         m = self.config.markers
+        assert m is not None  # only called with markers configured
         # the images are rectified: the rectified K, no distortion
         detector = MarkerDetector(
             K,
@@ -437,6 +455,7 @@ class StereoVo(PoseSource):
         return detector, averager, estimator
 
     def _update_markers(self, left: np.ndarray, t_ns: int) -> None:
+        assert self._markers is not None  # only called with markers configured
         detector, averager, estimator = self._markers
         # Markers are detected on the rectified image, so their poses are in the rectified left
         # frame; ``target`` carries them in the physical camera frame ``cam``, the frame of VO's

@@ -264,7 +264,10 @@ class OpenCvStereoVO(VoBackend):
         cell = max(16, int(np.sqrt(self.width * self.height * 4.0 / self.n_features)))
         self._grid = (max(1, round(self.width / cell)), max(1, round(self.height / cell)))
         self._cell_quota = int(np.ceil(self.n_features / (self._grid[0] * self._grid[1])))
-        self._orb = cv2.ORB_create(nfeatures=self.n_features, edgeThreshold=19, patchSize=19, fastThreshold=10)
+        # (OpenCV's stubs omit the ORB factory)
+        self._orb = cv2.ORB_create(  # type: ignore[attr-defined]
+            nfeatures=self.n_features, edgeThreshold=19, patchSize=19, fastThreshold=10
+        )
         self._matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
         self.reset()
 
@@ -292,14 +295,10 @@ class OpenCvStereoVO(VoBackend):
         self._disparity_guess = 0.0
         self.n_relocalisations = 0
         self.n_reanchors = 0
+        self.sessions = 1  # tracking sessions so far: a re-anchor after a long loss starts a new one
         self.n_keyframes = 0
         self.n_window_adjustments = 0
         self.n_prior_misses = 0  # frames where the predicted motion did not hold (tracked again without it)
-
-    @property
-    def sessions(self) -> int:
-        """Tracking sessions so far: a re-anchor after a long loss starts a new one."""
-        return 1 + self.n_reanchors
 
     @property
     def _points_vo(self) -> np.ndarray:
@@ -382,7 +381,7 @@ class OpenCvStereoVO(VoBackend):
         if quota.clip(0).sum() < self._cell_quota:
             return np.empty((0, 2), np.float32)
         small = cv2.pyrDown(image)
-        eig = cv2.cornerMinEigenVal(small, 3, 3)
+        eig = cv2.cornerMinEigenVal(small, 3, ksize=3)
         mask = np.full(small.shape, 255, np.uint8)
         if self._static is not None:
             mask[
@@ -615,8 +614,8 @@ class OpenCvStereoVO(VoBackend):
             )
         if not ok or inliers is None or len(inliers) < self.min_inliers:
             return None
-        inliers = inliers.ravel()
-        rvec, tvec = cv2.solvePnPRefineLM(obj[inliers], img[inliers], self.K, None, rvec, tvec)
+        idx = np.asarray(inliers, dtype=np.intp).ravel()
+        rvec, tvec = cv2.solvePnPRefineLM(obj[idx], img[idx], self.K, None, rvec, tvec)
         T = _rt_to_pose(rvec, tvec)
         if not np.all(np.isfinite(T)):
             return None
@@ -688,6 +687,7 @@ class OpenCvStereoVO(VoBackend):
             if self._velocity_dt > 0 and dt > 0 and abs(dt / self._velocity_dt - 1) > 0.2:
                 # frames dropped or late: constant velocity in time, not per frame
                 prior = se3_exp(se3_log(self._velocity) * min(dt / self._velocity_dt, 4.0))
+        assert self._T_vo_cam is not None and self._prev_left is not None  # a session runs (checked above)
         T_cam_vo_pred = _invert(self._T_vo_cam @ prior)
         tracked = self._track_points(self._prev_left, left, T_cam_vo_pred)
         _px, z = self._project(T_cam_vo_pred, self._xyz[self._ids])
@@ -871,6 +871,7 @@ class OpenCvStereoVO(VoBackend):
             )
             if result.state == TrackingState.OK:
                 self.n_reanchors += 1
+                self.sessions = 1 + self.n_reanchors
             return result
         if self._lost_frames > self.recently_lost_frames:
             self.state = TrackingState.LOST

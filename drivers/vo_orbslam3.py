@@ -263,12 +263,12 @@ class Orbslam3VO(VoBackend):
         self.log_path = Path(self._tmpdir) / "orbslam3.log"
         write_settings(self.settings_path, settings_values)
         self._ctx = mp.get_context("spawn")
-        self._process = None
-        self._conn = None
+        self._process: Any = None  # the spawned worker, once started
+        self._conn: Any = None  # its end of the pipe
         self._ready = False
         self._finalizer = weakref.finalize(self, _finalize, None, self._tmpdir)
-        self.restarts = 0
-        self.sessions = 0  # ORB-SLAM3 maps started (each with its own origin)
+        self.restarts: int = 0
+        self.sessions: int = 0  # ORB-SLAM3 maps started (each with its own origin)
         self._failures = 0  # consecutive, for the backoff
         self._next_start_s = 0.0
         self._anchor = np.eye(4)  # T_vo_world of the current ORB-SLAM3 map
