@@ -57,7 +57,8 @@ def test_goto_ooi_ends_within_10_mm_of_the_goal_by_the_truth(tmp_path):
     gw = GatewayProcess(path)
     probe = None
     try:
-        probe = Probe(data["zenoh"]["listen"][0], f"hdlr/{data['machine']}/{data['boom']}")
+        # the rendered camera, VO and the simulation start together: give the listener time
+        probe = Probe(data["zenoh"]["listen"][0], f"hdlr/{data['machine']}/{data['boom']}", wait_s=180)
         probe.wait_for(lambda: (h := probe.latest("health")) and h["mode"] != "HALT", 120, "the gateway out of HALT")
         ok, reply = probe.query("cmd/positioning/goto", {"joints": Q_VIEW})
         assert ok, reply
