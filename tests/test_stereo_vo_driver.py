@@ -246,7 +246,7 @@ def test_health_follows_tracking_and_the_end_of_a_recording():
     _run_to_end(drv)
     h = drv.health()
     assert h.state == HealthState.STOPPED
-    assert h.counters == {"frames": 2, "tracked": 1, "lost": 1, "anchors": 1}
+    assert h.counters == {"frames": 2, "tracked": 1, "lost": 1, "anchors": 1, "previews": 0}
 
 
 def test_a_camera_error_is_a_fault_and_capture_goes_on():
