@@ -47,6 +47,10 @@ def die_with_parent(sig: int = signal.SIGTERM) -> bool:
     If the parent is already gone (it died between spawning us and this call), ``sig`` is
     raised here and now.
     """
+    import faulthandler
+
+    # `kill -USR1 <pid>` prints every thread's Python stack to stderr (the gateway's log)
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
     parent = multiprocessing.parent_process()
     if parent is None or parent.pid is None:
         return False  # started on its own (``hdlr-gateway sim``), not a child of the supervisor

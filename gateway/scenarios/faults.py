@@ -25,6 +25,7 @@ import argparse
 import csv
 import io
 import json
+import math
 import os
 import random
 import signal
@@ -220,7 +221,7 @@ class Watch:
             src_t = {}
             for n, slot in sources.items():
                 slot.try_read(out_src[n])
-                src_t[n] = int(out_src[n][0]["t_ns"]) * 1e-9 if bool(out_src[n][0]["valid"]) else 0.0
+                src_t[n] = (int(out_src[n][0]["t_ns"]) * 1e-9, bool(out_src[n][0]["valid"]))
             zero, sim_up, bits = self._sim_valves(time.monotonic_ns())
             restarts = tuple(int(x) for x in out_s[0]["restarts"])
             jt = int(out_j[0]["t_ns"]) * 1e-9
@@ -611,24 +612,27 @@ def _first(samples: list, t0: float, pred: Callable[[tuple], bool]) -> float | N
     return None
 
 
-def _after_gone(row: Row, fault: Fault, window: list, t0: float, cfg: Any) -> None:
+def _after_gone(row: Row, fault: Fault, history: list, t0: float, cfg: Any) -> None:
     """The target of the issue: the mode changes <= 2 loop periods after the last usable
     estimate is gone, as the core sees it (its sample times in the gateway's mailboxes).
     The observer samples at about 1 kHz; its own gap at that moment is added to the bound."""
     t_mode = t0 + row.mode_ms / 1e3
-    before = [s for s in window if s[0] < t_mode]
+    before = [s for s in history if s[0] < t_mode]
     if not before:
         return
     k = len(before)
-    gap = window[k][0] - window[k - 1][0] if k < len(window) else 0.0
+    gap = history[k][0] - history[k - 1][0] if k < len(history) else 0.0
     last = before[-1]
     if fault.gone == "joints":
         invalid = [s for s in before if not s[7]]
         gone = invalid[0][0] if invalid else last[6] + cfg.encoders.timeout_ms / 1e3
     else:
         s_cfg = cfg.sources[fault.gone]
-        sample_t = max((s[8].get(fault.gone, 0.0) for s in before), default=0.0)
-        gone = sample_t + (s_cfg.timeout_ms + s_cfg.hold_ms) / 1e3
+        seen = [s[8][fault.gone] for s in before if fault.gone in s[8]]
+        last_valid = max((t for t, ok in seen if ok), default=0.0)
+        first_invalid = min((t for t, ok in seen if not ok and t > last_valid), default=math.inf)
+        # gone: stale timeout_ms after the last valid sample, or the first invalid one; then held
+        gone = min(last_valid + s_cfg.timeout_ms / 1e3, first_invalid) + s_cfg.hold_ms / 1e3
     row.after_gone_ms = (t_mode - gone) * 1e3
     row.after_gone_bound_ms = 2 * _period_ms(cfg) + gap * 1e3
     if row.after_gone_ms > row.after_gone_bound_ms:
@@ -676,7 +680,7 @@ def measure(run: Run, fault: Fault, recover_timeout_s: float) -> Row:
     elif row.mode_ms > row.mode_bound_ms and fault.gone is None:
         row.why.append(f"{fault.expect} after {row.mode_ms:.0f} ms > {row.mode_bound_ms:.0f} ms")
     if fault.gone is not None and row.mode_ms is not None:
-        _after_gone(row, fault, window, t0, cfg)
+        _after_gone(row, fault, run.watch.since(t0 - 2.0), t0, cfg)
     if fault.expect in ("SLAM_ONLY", "MARKER_ONLY") and row.mode_ms is not None:
         after = [s for s in window if (s[0] - t0) * 1e3 >= row.mode_ms]
         if any(s[1] == MODES.index("HALT") for s in after):
