@@ -733,7 +733,7 @@ def terminal_rows(base: dict[str, Any], camera: str, out: Path) -> list[Row]:
         if code != 3:
             row.why.append(f"exit status {code}, expected 3")
         if row.valves_ms is None or row.valves_ms > row.valves_bound_ms:
-            row.why.append(f"valves zero after {row.valves_ms} ms > {row.valves_bound_ms:.0f} ms")
+            row.why.append(f"valves zero after {_fmt(row.valves_ms)} ms > {row.valves_bound_ms:.0f} ms")
         row.restarts = "gateway (exit 3)"
     finally:
         run.close()
@@ -763,7 +763,7 @@ def terminal_rows(base: dict[str, Any], camera: str, out: Path) -> list[Row]:
         if left:
             row.why.append(f"orphans after 10 s: {left}")
         if row.valves_ms is None or row.valves_ms > row.valves_bound_ms:
-            row.why.append(f"valves zero after {row.valves_ms} ms > {row.valves_bound_ms:.0f} ms")
+            row.why.append(f"valves zero after {_fmt(row.valves_ms)} ms > {row.valves_bound_ms:.0f} ms")
         time.sleep(1.0)
         leftover = [p for p in (run.segment, run.cfg.sim.shm_name) if os.path.exists(f"/dev/shm/{p}")]
         zenoh_files = [p for p in os.listdir("/dev/shm") if p.endswith(".zenoh")]
@@ -805,7 +805,7 @@ def baseline_row(run: Run, seconds: float) -> Row:
     changes = sum(1 for a, b in zip(window, window[1:], strict=False) if a[1] != b[1])
     modes = sorted({MODES[s[1]] for s in window if s[1] >= 0})
     moving = sum(1 for s in window if not s[2]) / max(1, len(window))
-    row.note = f"{changes} mode changes, modes {modes}; valves open {100 * moving:.0f} % of the time"
+    row.note = f"modes {modes}; valves open {100 * moving:.0f} % of the time"
     if changes:
         row.why.append(f"{changes} mode changes: {modes}")
     row.mode_ms = 0.0
@@ -830,7 +830,7 @@ def hold_row(run: Run, seconds: float) -> Row:
     after = [s for s in window if row.mode_ms is not None and (s[0] - t0) * 1e3 >= row.mode_ms]
     halts = sum(1 for a, b in zip(after, after[1:], strict=False) if b[1] == 0 and a[1] != 0)
     moving = sum(1 for s in after if not s[2]) / max(1, len(after))
-    row.note = f"{halts} HALT episodes; valves open {100 * moving:.0f} % of the time"
+    row.note = f"valves open {100 * moving:.0f} % of the time"
     if row.mode_ms is None:
         row.why.append("never SLAM_ONLY")
     if halts:
