@@ -202,6 +202,12 @@ def test_config_reload_validates_before_applying(running, tmp_path):
     gw, probe, data, path, _ = running
     import yaml
 
+    # a reload reads only from the running config's own directory (or commands.reload_dirs)
+    outside = tmp_path / "elsewhere.yaml"
+    outside.write_text(path.read_text())
+    ok, reply = probe.query("cmd/config/reload", {"path": str(outside)})
+    assert not ok and "outside the directories a reload may read" in reply["error"], reply
+    tmp_path = path.parent
     bad = tmp_path / "bad.yaml"
     broken = yaml.safe_load(path.read_text())
     broken["sources"]["marker"]["timeout_ms"] = -5

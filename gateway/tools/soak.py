@@ -121,14 +121,19 @@ def soak(base: dict[str, Any], out: Path, minutes: float, every_s: float, warmup
     shm = [r["shm_entries"] for r in after]
     if shm:
         flat &= max(shm) == min(shm)
+        zf = [r["zenoh_shm_files"] for r in after]
         lines += [
             "",
-            f"/dev/shm entries after warm-up: {min(shm)}-{max(shm)} (the whole host's, other users included).",
+            f"/dev/shm entries of this gateway after warm-up: {min(shm)}-{max(shm)}; "
+            f"*.zenoh files on the host (other sessions'; this gateway's shm transport is off): {min(zf)}-{max(zf)}.",
         ]
     lines.append(f"Mode changes after warm-up: {changes} (modes seen: {', '.join(modes)}).")
     lat = [r.get("lateness_us_p99") for r in after if r.get("lateness_us_p99") is not None]
     if lat:
         lines.append(f"Loop lateness p99 over the samples: {min(lat):.0f}-{max(lat):.0f} µs.")
+    overruns = [r.get("overruns") for r in after if r.get("overruns") is not None]
+    if overruns:
+        lines.append(f"Core overruns (skipped periods) during the run: {overruns[-1] - overruns[0]}.")
     lines.append(f"Restarts: {rows[-1]['restarts'] if rows else '-'}. Flat: {'yes' if flat else 'NO'}.")
     write_text_atomic(out / "soak.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
