@@ -734,16 +734,18 @@ def cross_checks(cfg: GatewayConfig) -> list[str]:
                         f"sim.natnet.{key} is {theirs}: the driver would talk to nobody"
                     )
         if getattr(enc, "type", None) == "canopen_encoders" and sim.can is not None:
-            assert enc is not None
+            enc_any: Any = enc  # a CanopenEncodersConfig (by its type)
+            enc_bus = enc_any.bus
             listeners.setdefault(("tcp", sim.can.port), []).append("sim.can.port")
-            port = enc.bus.port if enc.bus.port is not None else 29536
-            if enc.bus.interface == "socketcand" and port != sim.can.port:
+            port = enc_bus.port if enc_bus.port is not None else 29536
+            if enc_bus.interface == "socketcand" and port != sim.can.port:
                 problems.append(
                     f"encoders.driver.bus.port = {port}, but the embedded simulator's CAN hub "
                     f"listens on sim.can.port = {sim.can.port}"
                 )
         if getattr(valves, "type", None) == "modbus_valves":
-            listeners.setdefault(("tcp", valves.port), []).append("valves.driver.port (the simulated controller)")
+            valves_any: Any = valves  # a ModbusValvesConfig (by its type)
+            listeners.setdefault(("tcp", valves_any.port), []).append("valves.driver.port (the simulated controller)")
     for (proto, port), who in sorted(listeners.items()):
         if len(who) > 1:
             problems.append(f"{proto} port {port} is used by {' and '.join(who)}: only one of them can listen on it")
@@ -767,7 +769,8 @@ def _construct_unique_mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode, 
             raise yaml.constructor.ConstructorError(
                 "while constructing a mapping",
                 node.start_mark,
-                f"duplicate key {key!r} (first at line {first.line + 1}): the last one would silently win",
+                f"duplicate key {key!r} (first at line {first.line + 1 if first else '?'}): "
+                "the last one would silently win",
                 key_node.start_mark,
             )
         seen[key] = key_node.start_mark

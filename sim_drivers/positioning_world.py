@@ -146,7 +146,9 @@ class PositioningWorld:
         return out
 
     def goto(self, q: np.ndarray) -> None:
-        self.trajectory = JointTrajectory(self.q_measured(), q, self.max_speed, self.max_accel, t0_s=self.t_s)
+        self.trajectory = JointTrajectory(
+            self.q_measured(), q, self.max_speed.tolist(), self.max_accel.tolist(), t0_s=self.t_s
+        )
         self.ctl.reset()
         self.controller = "joint_goto"
 

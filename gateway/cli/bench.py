@@ -204,7 +204,8 @@ def bench_recording(
                 for reply in session.get(f"{cfg.key_root}/cmd/recording/{name}", timeout=10.0):
                     if reply.ok is not None:
                         return json.loads(reply.ok.payload.to_string())
-                    raise RuntimeError(f"cmd/recording/{name}: {reply.err.payload.to_string()}")
+                    err = reply.err.payload.to_string() if reply.err is not None else "no payload"
+                    raise RuntimeError(f"cmd/recording/{name}: {err}")
                 raise RuntimeError(f"cmd/recording/{name}: no reply")
 
             seg = gw.segment

@@ -30,8 +30,11 @@ import argparse
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+
+from drivers.stereo_types import StereoFrame
 
 __all__ = ["register", "main", "run_vo", "train_vocabulary_command"]
 
@@ -99,12 +102,15 @@ def run_vo(args: argparse.Namespace) -> int:
 
     sequence.open()
     first = sequence.read()
+    if first is None:
+        raise SystemExit(f"vo: {args.sequence} has no frames")
     rectifier = None if first.rectified else calib.rectifier()
+    R_left: Any
     if rectifier is None:
         K, baseline_m, R_left = calib.K_left, calib.baseline_m, np.eye(3)
     else:
         K, baseline_m, R_left = rectifier.K_rect, rectifier.baseline_m, rectifier.R_left
-    T_rect_orig = np.eye(4)
+    T_rect_orig: np.ndarray = np.eye(4)
     T_rect_orig[:3, :3] = R_left
     T_orig_rect = T_rect_orig.T.copy()
     backend = _make_backend(args, K, baseline_m, calib.width, calib.height, fps)
@@ -115,7 +121,8 @@ def run_vo(args: argparse.Namespace) -> int:
     reinitialised = False  # without a session count: NOT_INITIALIZED after tracking starts a new one
     untracked = 0  # frames since the last tracked one
     try:
-        frame, index = first, 0
+        frame: StereoFrame | None = first
+        index = 0
         while frame is not None and index < total:
             left, right = (frame.left, frame.right) if rectifier is None else rectifier.rectify(frame.left, frame.right)
             t0 = time.perf_counter()

@@ -111,7 +111,7 @@ class Slot:
         self.record = self._rec[0]  # the writer fills fields here between begin/commit
         self._scratch = np.zeros(1, entry.dtype)
         self._staged = np.zeros(1, entry.dtype)  # write()/write_record() assemble a record here
-        self._staged_bytes = memoryview(self._staged.view(np.uint8).reshape(-1))
+        self._staged_bytes = memoryview(self._staged.view(np.uint8).reshape(-1))  # type: ignore[arg-type]
         start = base + _aligned(SEQ.itemsize)
         self._shared_bytes = buf[start : start + entry.dtype.itemsize]
         self._scratch_bytes = memoryview(self._scratch.view(np.uint8).reshape(-1))  # type: ignore[arg-type]

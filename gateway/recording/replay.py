@@ -217,8 +217,9 @@ def replay(
                 latest[k] = items[c]
                 _apply(inputs, k, items[c])
                 c += 1
-            if c == cursor[k] and restore and latest[k] is not None:
-                _apply(inputs, k, latest[k])  # the tick after a reload reads every mailbox again
+            last = latest[k]
+            if c == cursor[k] and restore and last is not None:
+                _apply(inputs, k, last)  # the tick after a reload reads every mailbox again
             cursor[k] = c
         restore = False
         if int(msg["request"]) != last_request:

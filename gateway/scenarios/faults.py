@@ -559,7 +559,7 @@ class Run:
         if segment is None:
             raise RuntimeError("the gateway's segment did not appear in 60 s")
         self.segment = segment
-        self.watch = Watch(self.cfg, segment, self.cfg.sim.shm_name)
+        self.watch = Watch(self.cfg, segment, sim_segment_name(self.cfg))
         self.client = self._connect(self.cfg.zenoh.listen[0], 90.0)
         self.mover: Mover | None = None
         self.fault_bit = 0
@@ -612,10 +612,19 @@ def _first(samples: list, t0: float, pred: Callable[[tuple], bool]) -> float | N
     return None
 
 
+def sim_segment_name(cfg: Any) -> str:
+    """The embedded simulator's segment (the fault table runs only on a simulated gateway)."""
+    if cfg.sim is None:
+        raise ValueError("the fault table needs a config with a sim: section")
+    return str(cfg.sim.shm_name)
+
+
 def _after_gone(row: Row, fault: Fault, history: list, t0: float, cfg: Any) -> None:
     """The target of the issue: the mode changes <= 2 loop periods after the last usable
     estimate is gone, as the core sees it (its sample times in the gateway's mailboxes).
     The observer samples at about 1 kHz; its own gap at that moment is added to the bound."""
+    if row.mode_ms is None:
+        return
     t_mode = t0 + row.mode_ms / 1e3
     before = [s for s in history if s[0] < t_mode]
     if not before:
@@ -765,7 +774,7 @@ def terminal_rows(base: dict[str, Any], camera: str, out: Path) -> list[Row]:
         if row.valves_ms is None or row.valves_ms > row.valves_bound_ms:
             row.why.append(f"valves zero after {_fmt(row.valves_ms)} ms > {row.valves_bound_ms:.0f} ms")
         time.sleep(1.0)
-        leftover = [p for p in (run.segment, run.cfg.sim.shm_name) if os.path.exists(f"/dev/shm/{p}")]
+        leftover = [p for p in (run.segment, sim_segment_name(run.cfg)) if os.path.exists(f"/dev/shm/{p}")]
         zenoh_files = [p for p in os.listdir("/dev/shm") if p.endswith(".zenoh")]
         if leftover:
             row.why.append(f"left in /dev/shm: {leftover}")

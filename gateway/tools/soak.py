@@ -46,7 +46,7 @@ def shm_entries(names: tuple[str, ...]) -> tuple[int, int]:
 
 def soak(base: dict[str, Any], out: Path, minutes: float, every_s: float, warmup_s: float, camera: str) -> int:
     from gateway.calibration.files import write_text_atomic
-    from gateway.scenarios.faults import Mover, Run
+    from gateway.scenarios.faults import Mover, Run, sim_segment_name
 
     out.mkdir(parents=True, exist_ok=True)
     run = Run(base, camera, out, "soak")
@@ -66,7 +66,7 @@ def soak(base: dict[str, Any], out: Path, minutes: float, every_s: float, warmup
             next_sample += every_s
             sup = run.watch.gw.slot("supervisor").read()[0]
             ok, health = run.client.query("cmd/status", timeout=3.0)
-            own, zenoh_files = shm_entries((run.segment, run.cfg.sim.shm_name))
+            own, zenoh_files = shm_entries((run.segment, sim_segment_name(run.cfg)))
             row: dict[str, Any] = {"t_s": round(now - t0, 1), "shm_entries": own, "zenoh_shm_files": zenoh_files}
             pids = {"supervisor": run.gw.proc.pid} | {
                 n: int(sup["pids"][i]) for i, n in enumerate(PROCESS_NAMES) if int(sup["pids"][i])
@@ -107,7 +107,7 @@ def soak(base: dict[str, Any], out: Path, minutes: float, every_s: float, warmup
     ]
     flat = True
     for name in ("supervisor", *PROCESS_NAMES):
-        rss = [r.get(f"{name}_rss_kb") for r in after if r.get(f"{name}_rss_kb")]
+        rss: list[float] = [r[f"{name}_rss_kb"] for r in after if r.get(f"{name}_rss_kb")]
         if not rss:
             continue
         fds = [r[f"{name}_fds"] for r in after if r.get(f"{name}_fds")]
@@ -128,10 +128,10 @@ def soak(base: dict[str, Any], out: Path, minutes: float, every_s: float, warmup
             f"*.zenoh files on the host (other sessions'; this gateway's shm transport is off): {min(zf)}-{max(zf)}.",
         ]
     lines.append(f"Mode changes after warm-up: {changes} (modes seen: {', '.join(modes)}).")
-    lat = [r.get("lateness_us_p99") for r in after if r.get("lateness_us_p99") is not None]
+    lat: list[float] = [r["lateness_us_p99"] for r in after if r.get("lateness_us_p99") is not None]
     if lat:
         lines.append(f"Loop lateness p99 over the samples: {min(lat):.0f}-{max(lat):.0f} µs.")
-    overruns = [r.get("overruns") for r in after if r.get("overruns") is not None]
+    overruns: list[int] = [r["overruns"] for r in after if r.get("overruns") is not None]
     if overruns:
         lines.append(f"Core overruns (skipped periods) during the run: {overruns[-1] - overruns[0]}.")
     lines.append(f"Restarts: {rows[-1]['restarts'] if rows else '-'}. Flat: {'yes' if flat else 'NO'}.")
