@@ -402,3 +402,23 @@ def test_replay_publish_republishes_under_the_recorded_key_root(tmp_path):
         assert m["source"] == "kinematic" and m["frame"] == "base"
         assert np.array_equal(m["position"], by_t[m["loop_t_ns"]]["kinematic"]["T"][:3, 3])
     assert probe.count("joints") and probe.count("tcp/fused")
+
+
+def test_the_core_waits_for_io_before_its_first_tick_and_beats_meanwhile(tmp_path):
+    from gateway.ipc.mailbox import SharedSegment
+    from gateway.ipc.records import layout_for
+    from gateway.runtime.core_process import CoreLoop
+
+    cfg = _config(tmp_path, enabled=True)
+    with SharedSegment(layout_for(cfg), create=True) as seg:
+        loop = CoreLoop(cfg, seg)
+        assert not loop.wait_for_io(0.2)  # io has not written its pid: the wait runs out
+        beats = int(seg.slot("core_status").read()[0]["heartbeat"])
+        assert beats >= 5 and loop.ticks == 0  # alive for the supervisor, no tick yet
+        seg.slot("io_status").write(heartbeat=0, t_ns=1, pid=4242, ready=False, output_path_ok=False, valves_safe=True)
+        t0 = time.monotonic()
+        assert loop.wait_for_io(10.0) and time.monotonic() - t0 < 1.0
+        sup = seg.slot("supervisor")
+        seg.slot("io_status").write(heartbeat=0, t_ns=1, pid=0, ready=False, output_path_ok=False, valves_safe=True)
+        sup.write(shutdown=True)
+        assert not loop.wait_for_io(10.0) and time.monotonic() - t0 < 2.0  # a shutdown ends it

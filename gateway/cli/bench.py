@@ -201,10 +201,11 @@ def bench_recording(
             session = zenoh.open(conf)
 
             def command(name: str) -> dict[str, Any]:
-                for reply in session.get(f"{cfg.key_root}/cmd/recording/{name}", timeout=10.0):
-                    if reply.ok is not None:
-                        return json.loads(reply.ok.payload.to_string())
-                    raise RuntimeError(f"cmd/recording/{name}: {reply.err.payload.to_string()}")
+                for _ in range(3):  # a loaded machine may miss one
+                    for reply in session.get(f"{cfg.key_root}/cmd/recording/{name}", timeout=10.0):
+                        if reply.ok is not None:
+                            return json.loads(reply.ok.payload.to_string())
+                        raise RuntimeError(f"cmd/recording/{name}: {reply.err.payload.to_string()}")
                 raise RuntimeError(f"cmd/recording/{name}: no reply")
 
             seg = gw.segment
