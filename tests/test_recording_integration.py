@@ -63,7 +63,10 @@ def test_record_sigkill_replay_export_report(tmp_path):
         if probe is not None:
             probe.close()
         gw.close()
-        for name in shm_entries() - shm_before:  # a killed gateway leaves its segments behind
+        # a killed gateway leaves its segments behind: its own (named after the supervisor's pid)
+        # and the simulation's; nobody else's, though other tests may create some meanwhile
+        ours = {data["sim"]["shm_name"]} | {n for n in shm_entries() if n.startswith(f"hdlr-{gw.pid}-")}
+        for name in ours - shm_before:
             try:
                 os.unlink(f"/dev/shm/{name}")
             except FileNotFoundError:
