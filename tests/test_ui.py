@@ -24,8 +24,13 @@ def _root(data: dict) -> str:
 @pytest.fixture(scope="module")
 def rig(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("ui")
+
     # health at 5 Hz: HALT reaches the page well inside the 1 s the test allows
-    path, data = make_config(tmp, lambda d: d["zenoh"]["rates_hz"].update({"health": 5, "joints": 20}))
+    def mutate(d):
+        d["zenoh"]["rates_hz"].update({"health": 5, "joints": 20})
+        d["processes"]["startup_grace_ms"] = 60000  # imports on a loaded 2-core machine
+
+    path, data = make_config(tmp, mutate)
     endpoint = data["zenoh"]["listen"][0]
     r = {"gw": GatewayProcess(path), "data": data, "path": path, "root": _root(data)}
     ui = probe = None

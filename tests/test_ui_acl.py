@@ -62,6 +62,7 @@ def secured(tmp_path_factory):
 
     def secure(d):
         d["zenoh"]["rates_hz"].update({"health": 5, "joints": 20})
+        d["processes"]["startup_grace_ms"] = 60000  # imports on a loaded 2-core machine
         d["zenoh"]["settings"] = {
             "transport/auth/usrpwd": {"user": "gateway", "password": USERS["gateway"], "dictionary_file": str(users)},
             "access_control": access_control(),
