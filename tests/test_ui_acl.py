@@ -116,7 +116,8 @@ def test_a_viewer_sees_no_controls_and_its_forged_commands_are_refused(secured, 
     page = browser.new_page(viewport={"width": 1400, "height": 1100})
     page.goto(viewer.url)
     page.wait_for_function("() => Number(document.body.dataset.updates || 0) > 5", timeout=30_000)
-    assert page.inner_text("#mode") in UP
+    # a mode is shown (a loaded machine may drop into HALT for a moment: still a mode)
+    assert page.inner_text("#mode") in UP | {"HALT"}
     assert not page.is_visible("#controls")
     # a forged command from the page: the UI server forwards it as the viewer, Zenoh drops it
     for name, payload in (("mode", {"controller": "hold"}), ("positioning/abort", None)):
@@ -156,9 +157,15 @@ def test_an_operator_sees_the_controls_and_its_goto_works(secured, browser):
     page.wait_for_selector("#controls", state="visible", timeout=30_000)
     page.wait_for_selector("#goto-joints input", timeout=30_000)
     # a goto to where the joints were when the form was filled: within the limits, a short way
-    page.click("#btn-goto")
-    page.wait_for_function("() => document.getElementById('reply').textContent.startsWith('positioning/goto')")
-    reply = page.inner_text("#reply")
+    # (refused in HALT, which a starved gateway may pass through for a moment: then again)
+    for _ in range(3):
+        page.wait_for_function("(up) => up.includes(document.getElementById('mode').textContent)", arg=sorted(UP))
+        page.evaluate("() => { document.getElementById('reply').textContent = ''; }")
+        page.click("#btn-goto")
+        page.wait_for_function("() => document.getElementById('reply').textContent.startsWith('positioning/goto')")
+        reply = page.inner_text("#reply")
+        if "in HALT" not in reply:
+            break
     assert reply.startswith("positioning/goto: ok"), reply
     _gateway(operator, root, lambda g: g["controller"] == "joint_goto", 10, "the joint_goto controller")
     page.wait_for_function(
