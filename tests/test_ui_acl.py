@@ -157,17 +157,24 @@ def test_an_operator_sees_the_controls_and_its_goto_works(secured, browser):
     page.wait_for_selector("#controls", state="visible", timeout=30_000)
     page.wait_for_selector("#goto-joints input", timeout=30_000)
     # a goto to where the joints were when the form was filled: within the limits, a short way
-    # (refused in HALT, which a starved gateway may pass through for a moment: then again)
+    # (refused in HALT, and dropped by one: a starved gateway may pass through HALT for a
+    # moment, so a goto that did not take is sent again, three times at most)
     for _ in range(3):
         page.wait_for_function("(up) => up.includes(document.getElementById('mode').textContent)", arg=sorted(UP))
         page.evaluate("() => { document.getElementById('reply').textContent = ''; }")
         page.click("#btn-goto")
         page.wait_for_function("() => document.getElementById('reply').textContent.startsWith('positioning/goto')")
         reply = page.inner_text("#reply")
-        if "in HALT" not in reply:
+        if "in HALT" in reply:
+            continue
+        assert reply.startswith("positioning/goto: ok"), reply
+        try:
+            _gateway(operator, root, lambda g: g["controller"] == "joint_goto", 10, "the joint_goto controller")
             break
-    assert reply.startswith("positioning/goto: ok"), reply
-    _gateway(operator, root, lambda g: g["controller"] == "joint_goto", 10, "the joint_goto controller")
+        except AssertionError:
+            continue
+    else:
+        raise AssertionError(f"the goto never ran; last reply {reply!r}")
     page.wait_for_function(
         "() => document.getElementById('progress-text').textContent.startsWith('joint_goto')", timeout=10_000
     )
