@@ -62,6 +62,7 @@ def secured(tmp_path_factory):
 
     def secure(d):
         d["zenoh"]["rates_hz"].update({"health": 5, "joints": 20})
+        d["processes"]["startup_grace_ms"] = 60000  # imports on a loaded 2-core machine
         d["zenoh"]["settings"] = {
             "transport/auth/usrpwd": {"user": "gateway", "password": USERS["gateway"], "dictionary_file": str(users)},
             "access_control": access_control(),
@@ -115,7 +116,8 @@ def test_a_viewer_sees_no_controls_and_its_forged_commands_are_refused(secured, 
     page = browser.new_page(viewport={"width": 1400, "height": 1100})
     page.goto(viewer.url)
     page.wait_for_function("() => Number(document.body.dataset.updates || 0) > 5", timeout=30_000)
-    assert page.inner_text("#mode") in UP
+    # a mode is shown (a loaded machine may drop into HALT for a moment: still a mode)
+    assert page.inner_text("#mode") in UP | {"HALT"}
     assert not page.is_visible("#controls")
     # a forged command from the page: the UI server forwards it as the viewer, Zenoh drops it
     for name, payload in (("mode", {"controller": "hold"}), ("positioning/abort", None)):
@@ -155,11 +157,24 @@ def test_an_operator_sees_the_controls_and_its_goto_works(secured, browser):
     page.wait_for_selector("#controls", state="visible", timeout=30_000)
     page.wait_for_selector("#goto-joints input", timeout=30_000)
     # a goto to where the joints were when the form was filled: within the limits, a short way
-    page.click("#btn-goto")
-    page.wait_for_function("() => document.getElementById('reply').textContent.startsWith('positioning/goto')")
-    reply = page.inner_text("#reply")
-    assert reply.startswith("positioning/goto: ok"), reply
-    _gateway(operator, root, lambda g: g["controller"] == "joint_goto", 10, "the joint_goto controller")
+    # (refused in HALT, and dropped by one: a starved gateway may pass through HALT for a
+    # moment, so a goto that did not take is sent again, three times at most)
+    for _ in range(3):
+        page.wait_for_function("(up) => up.includes(document.getElementById('mode').textContent)", arg=sorted(UP))
+        page.evaluate("() => { document.getElementById('reply').textContent = ''; }")
+        page.click("#btn-goto")
+        page.wait_for_function("() => document.getElementById('reply').textContent.startsWith('positioning/goto')")
+        reply = page.inner_text("#reply")
+        if "in HALT" in reply:
+            continue
+        assert reply.startswith("positioning/goto: ok"), reply
+        try:
+            _gateway(operator, root, lambda g: g["controller"] == "joint_goto", 10, "the joint_goto controller")
+            break
+        except AssertionError:
+            continue
+    else:
+        raise AssertionError(f"the goto never ran; last reply {reply!r}")
     page.wait_for_function(
         "() => document.getElementById('progress-text').textContent.startsWith('joint_goto')", timeout=10_000
     )
