@@ -126,7 +126,12 @@ function el(tag, attrs, ...children) {
   return e;
 }
 
+let siteShown = "";
 function renderSite(gateways, selected) {
+  // rebuilt only when what it shows changed: a row (and its button) stays put to be clicked
+  const key = JSON.stringify([selected, gateways.map((g) => [g.root, g.alive, g.mode, g.controller])]);
+  if (key === siteShown) return;
+  siteShown = key;
   const body = $("site").tBodies[0];
   body.replaceChildren(
     ...gateways.map((g) => {
