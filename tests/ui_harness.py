@@ -68,7 +68,11 @@ class UiProcess(Command):
             args += ["--zenoh-config", str(zenoh_config)]
         super().__init__(args, log_path)
         self.url = f"http://127.0.0.1:{port}/"
-        wait_for_port(f"tcp/127.0.0.1:{port}", 180.0)  # its imports, on a loaded machine
+        try:
+            wait_for_port(f"tcp/127.0.0.1:{port}", 180.0)  # its imports, on a loaded machine
+        except AssertionError:
+            self.close()  # the caller never gets this object to close: leave no process behind
+            raise
 
     def site(self) -> list[dict[str, Any]]:
         with urllib.request.urlopen(self.url + "api/site", timeout=10) as r:
