@@ -157,6 +157,9 @@ def test_no_command_can_set_valve_outputs():
         "calibration/stop",
         "calibration/status",
         "calibration/apply",
+        "recording/start",
+        "recording/stop",
+        "recording/status",
     }
     for c in commands.values():
         fields = set(c.payload.model_fields)

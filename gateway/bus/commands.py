@@ -140,6 +140,10 @@ def _constant(name: str) -> float:
     return float(name)
 
 
+def _not_json(name: str) -> float:
+    raise ValueError(f"{name} is not JSON")
+
+
 def _field_errors(exc: ValidationError) -> str:
     parts = []
     for err in exc.errors():
@@ -283,8 +287,8 @@ class CommandTable:
         # (bounded size and depth), else the text itself, cut short
         if text.strip() and len(text) <= MAX_PAYLOAD_BYTES and _depth(text) <= MAX_PAYLOAD_DEPTH:
             try:
-                payload = json.loads(text, parse_constant=_constant)
-            except ValueError:
+                payload = json.loads(text, parse_constant=_not_json)
+            except ValueError:  # NaN / Infinity: kept as the text the client sent
                 payload = text[:1024]
         elif text.strip():
             payload = text[:1024]
