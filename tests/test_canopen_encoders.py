@@ -504,9 +504,10 @@ def test_literal_frames_on_a_python_can_virtual_bus_decode_to_joint_values():
                     data=bytes.fromhex("002000010000"),
                     timestamp=time.time() - 0.1,
                 )
-            )  # 100 ms late (a stalled receiver) but newer than the last sample: used, at its bus time
-            assert wait_for(lambda: st()["counters"]["late_frames"] == 2, 1.0) is not None, st()
+            )  # 100 ms late (a stalled receiver), within pdo_timeout_ms, newer than the last sample:
+            # used at its bus time, not counted as late
             assert wait_for(lambda: runner.record()["positions"][0] == pytest.approx(2 * math.pi), 1.0) is not None
+            assert st()["counters"]["late_frames"] == 1, st()
             age_ns = time.monotonic_ns() - int(runner.record()["t_ns"])
             assert int(runner.record()["t_ns"]) > t_before and age_ns >= 100_000_000
         finally:
