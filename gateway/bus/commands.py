@@ -150,8 +150,12 @@ def _field_errors(exc: ValidationError) -> str:
         where = ".".join(str(p) for p in err["loc"]) or "payload"
         if err["type"] == "extra_forbidden":
             parts.append(f"{where}: unknown key")
-        else:
+        elif err["type"] == "missing":
             parts.append(f"{where}: {err['msg']}")
+        else:
+            got = repr(err.get("input"))
+            got = got if len(got) <= 60 else got[:57] + "..."
+            parts.append(f"{where}: {err['msg']}, got {got}")
     return "; ".join(parts)
 
 

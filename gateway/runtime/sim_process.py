@@ -435,6 +435,11 @@ def sim_zenoh_config(cfg: GatewayConfig) -> ZenohConfig:
     # With config/secure the simulator authenticates as the gateway's own session: its user
     # and password, and for TLS the CA (and with mTLS the gateway's client certificate).
     settings = {k: v for k, v in z.settings.items() if k in SIM_CLIENT_SETTINGS}
+    # the same credentials given as one block (config/site): its user and password only,
+    # never the router's dictionary file
+    usrpwd = z.settings.get("transport/auth/usrpwd")
+    if isinstance(usrpwd, dict) and usrpwd.get("user"):
+        settings["transport/auth/usrpwd"] = {"user": usrpwd["user"], "password": usrpwd.get("password")}
     return ZenohConfig(mode="peer", connect=connect, multicast_scouting=z.multicast_scouting, settings=settings)
 
 
