@@ -456,6 +456,8 @@ def test_embedded_simulation_serves_the_plants_rigid_body_and_follows_its_fault_
     data["sim"]["natnet"].update(
         {"command_port": ports[0], "data_port": ports[1], "position_noise_m": 0.0, "orientation_noise_deg": 0.0}
     )
+    # the config loader refuses a driver pointed elsewhere than the embedded simulator
+    data["sources"]["marker"]["driver"].update({"command_port": ports[0], "data_port": ports[1]})
     sim = Simulation(parse_config(data, "<test>"))
     assert sim.uses_natnet()
     thread = threading.Thread(target=sim.run, kwargs={"duration_s": 30.0}, daemon=True)
