@@ -296,8 +296,9 @@ def test_a_crashed_child_is_detected_halted_and_restarted(running):
     camera_pid = status["processes"]["camera"]["pid"]
     probe.clear()
     os.kill(camera_pid, signal.SIGKILL)
-    h = _wait_mode(probe, {"HALT"}, 3)
-    assert "a gateway process is down" in h["halt_reasons"]
+    # the camera is one visual source: its death is a source loss, not a HALT
+    h = _wait_mode(probe, {"MARKER_ONLY"}, 3)
+    assert h["halt_reasons"] == []
 
     def restarted():
         h = probe.latest("health")
