@@ -458,6 +458,8 @@ def test_embedded_simulation_serves_the_plants_rigid_body_and_follows_its_fault_
     )
     # the config loader refuses a driver pointed elsewhere than the embedded simulator
     data["sources"]["marker"]["driver"].update({"command_port": ports[0], "data_port": ports[1]})
+    # in this process: the simulator must not raise the test runner's threads to SCHED_FIFO
+    data["sim"]["sched_fifo_priority"] = None
     sim = Simulation(parse_config(data, "<test>"))
     assert sim.uses_natnet()
     thread = threading.Thread(target=sim.run, kwargs={"duration_s": 30.0}, daemon=True)
