@@ -59,15 +59,8 @@ def free_udp_ports(n: int) -> list[int]:
 
 # The in-process mock of the eye-in-hand source: rendering and tracking at camera rate
 # would double the CPU load of every integration test on a 2-core CI machine; the tests of
-# the camera path ask for it with ``camera="rendered"``.
-MOCK_CAMERA = {
-    "type": "sim_camera",
-    "rate_hz": 40,
-    "position_noise_m": 0.003,
-    "orientation_noise_deg": 0.3,
-    "latency_ms": 25,
-    "seed": 1,
-}
+# the camera path ask for it with ``camera="rendered"``.  The fault table's runs use the same one.
+from gateway.scenarios.faults import MOCK_CAMERA  # noqa: E402
 
 
 def make_config(

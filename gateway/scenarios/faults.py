@@ -44,6 +44,7 @@ import yaml
 
 from gateway.ipc.records import SIM_FAULT_FLAGS
 
+# the light eye-in-hand source of the fault runs and of the integration tests (tests/harness.py)
 MOCK_CAMERA = {
     "type": "sim_camera",
     "rate_hz": 40,
