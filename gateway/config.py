@@ -337,9 +337,13 @@ class SimConfig(StrictModel):
     """The embedded simulation: the plant and its devices, started by ``run``."""
 
     embedded: bool = True
-    # The simulated devices stand for hardware, which the host's load does not delay: the
-    # sim process asks for SCHED_FIFO at this priority (below io's; null: do not ask).
-    sched_fifo_priority: int | None = Field(default=40, ge=1, le=99)
+    # null (the default): the simulator is an ordinary process.  It stands for other
+    # machines; at a real-time priority its ~half a core (the plant at 500 Hz, the CAN,
+    # Modbus and NatNet devices) came before every ordinary process of the host, and on a
+    # 2-core machine a second gateway's start took longer than its grace.  A priority
+    # (below io's) keeps the host's load from delaying the simulated devices' frames: the
+    # fault scenario asks for one, its bounds are the gateway's, not the host's.
+    sched_fifo_priority: int | None = Field(default=None, ge=1, le=99)
     shm_name: str = Field(default="hdlr-sim", pattern=r"^[A-Za-z0-9_.-]{1,64}$")
     rate_hz: float = Field(default=500.0, gt=0, le=2000)
     truth_rate_hz: float = Field(default=50.0, gt=0, le=1000)

@@ -113,8 +113,17 @@ def wait_for_port(endpoint: str, timeout: float) -> None:
                 return
         except OSError:
             if time.monotonic() > deadline:
-                raise AssertionError(f"nothing listens on {endpoint} after {timeout} s") from None
+                raise AssertionError(f"nothing listens on {endpoint} after {timeout} s{_gateways_said()}") from None
             time.sleep(0.1)
+
+
+def _gateways_said() -> str:
+    """What the gateways this test run started last wrote (a failed wait says why)."""
+    parts = []
+    for gw in list(GatewayProcess.started)[-2:]:
+        state = "running" if gw.proc.poll() is None else f"exited {gw.proc.returncode}"
+        parts.append(f"\n--- {gw.log_path} ({state}):\n{gw.log()[-2000:]}")
+    return "".join(parts)
 
 
 class Probe:
@@ -187,6 +196,8 @@ class Probe:
 class GatewayProcess:
     """``hdlr-gateway run`` as a subprocess (the real console entry point)."""
 
+    started: list[GatewayProcess] = []  # newest last, for the diagnostics of a failed wait
+
     def __init__(
         self, config: Path, duration: float | None = None, env: dict | None = None, log_dir: Path | None = None
     ) -> None:
@@ -202,13 +213,15 @@ class GatewayProcess:
         self.proc = subprocess.Popen(
             args, stdout=self._log, stderr=subprocess.STDOUT, cwd=REPO, env={**os.environ, **lock_env, **(env or {})}
         )
+        GatewayProcess.started = [*GatewayProcess.started[-7:], self]
 
     @property
     def pid(self) -> int:
         return self.proc.pid
 
     def log(self) -> str:
-        self._log.flush()
+        if not self._log.closed:
+            self._log.flush()
         return self.log_path.read_text(errors="replace")
 
     def stop(self, sig: int = signal.SIGTERM, timeout: float = 20.0) -> int:

@@ -33,6 +33,7 @@ from sim_drivers.plant import Plant, default_hiab033_params, plant_params_from_d
 
 log = logging.getLogger("hdlr.sim")
 VALVE_TIMEOUT_NS = 100_000_000  # the simulated valve controller's own comms watchdog
+ORPHAN_LINGER_NS = 500_000_000  # how long the simulated devices outlive a dead supervisor
 
 
 def build_plant(cfg: GatewayConfig) -> Plant:
@@ -363,10 +364,22 @@ class Simulation:
         from gateway.runtime.lifeline import ParentWatch
 
         parent = ParentWatch() if mp.parent_process() is not None else None
-        while not self.stop_requested:
+        linger_until: int | None = None
+        while True:
             now = time.monotonic_ns()
-            if parent is not None and self.steps % 256 == 0 and parent.orphaned():
-                break  # the supervisor is gone and the kernel's death signal did not come
+            if linger_until is None:
+                # the kernel's death signal (stop_requested) or, had it not come, the poll
+                orphaned = parent is not None and (self.stop_requested or self.steps % 256 == 0) and parent.orphaned()
+                if orphaned:
+                    # The supervisor died: on a rig the valve controller and the plant outlive
+                    # the computer that drove them, so the simulated ones serve a while longer
+                    # -- io's last write (valves zero, on its own death signal) lands, or the
+                    # controller's comms watchdog acts -- instead of freezing with the gateway.
+                    linger_until = now + ORPHAN_LINGER_NS
+                elif self.stop_requested:
+                    break
+            elif now >= linger_until:
+                break
             if duration_s is not None and now - start >= duration_s * 1e9:
                 break
             self.step(period_ns * 1e-9, now)

@@ -40,6 +40,7 @@ log = logging.getLogger("hdlr.supervisor")
 EXIT_OK = 0
 EXIT_CORE_DIED = 3
 EXIT_START_FAILED = 4
+STACK_DUMP_WAIT_S = 0.3  # for a hung child to print its threads (SIGUSR1) before it is killed
 SPAWN = mp.get_context("spawn")  # fork after zenoh.open hangs (docs/architecture.md)
 # What a child's death means (docs/architecture.md "What a process's death means"): the io
 # process writes the valves and the simulator is the machine, so while either is down the
@@ -224,11 +225,24 @@ class Gateway:
             first_beat_pending = child.last_beat_at == child.started_at
             grace = self.cfg.processes.startup_grace_ms / 1e3 if first_beat_pending else timeout
             if now - child.last_beat_at > grace:
-                self._child_died(child, f"hung (no heartbeat for {now - child.last_beat_at:.3f} s)")
+                self._child_died(
+                    child,
+                    f"hung (no heartbeat for {now - child.last_beat_at:.3f} s)",
+                    # the core's valves-zero path must not wait; the others' stacks say why
+                    dump_stacks=child.name != "core",
+                )
 
-    def _child_died(self, child: Child, how: str) -> None:
+    def _child_died(self, child: Child, how: str, dump_stacks: bool = False) -> None:
         assert child.process is not None
         if child.process.is_alive():
+            if dump_stacks and child.process.pid is not None:
+                # every child registered faulthandler on SIGUSR1 (lifeline.die_with_parent): where
+                # each of its threads hangs goes into the log before the process is killed
+                try:
+                    os.kill(child.process.pid, signal.SIGUSR1)
+                    child.process.join(timeout=STACK_DUMP_WAIT_S)
+                except ProcessLookupError:
+                    pass
             child.process.kill()
         child.process.join(timeout=2.0)
         code = child.process.exitcode

@@ -71,6 +71,9 @@ def _free_port(kind: int = socket.SOCK_STREAM) -> int:
     raise RuntimeError("no free port on 127.0.0.1")
 
 
+SIM_FIFO_PRIORITY = 40
+
+
 def scenario_config(base: dict[str, Any], camera: str, tag: str) -> dict[str, Any]:
     """The config on free loopback ports with its own names, so that it runs beside anything."""
     data = json.loads(json.dumps(base))
@@ -84,6 +87,8 @@ def scenario_config(base: dict[str, Any], camera: str, tag: str) -> dict[str, An
     data["zenoh"]["multicast_scouting"] = False
     sim = data["sim"]
     sim["shm_name"] = f"faults-{os.getpid()}-{tag}"
+    # the simulated devices as hardware, which the host's load does not delay (below io's)
+    sim.setdefault("sched_fifo_priority", SIM_FIFO_PRIORITY)
     marker = data["sources"]["marker"]["driver"]
     if marker.get("type") == "natnet":
         cmd_port, data_port = _free_port(socket.SOCK_DGRAM), _free_port(socket.SOCK_DGRAM)
