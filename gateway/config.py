@@ -344,6 +344,10 @@ class SimConfig(StrictModel):
     # (below io's) keeps the host's load from delaying the simulated devices' frames: the
     # fault scenario asks for one, its bounds are the gateway's, not the host's.
     sched_fifo_priority: int | None = Field(default=None, ge=1, le=99)
+    # Without a real-time priority, a larger share of the CPU than an ordinary process's
+    # (CFS weight 3x at -5): the rendered camera's VO next to it no longer delays its
+    # encoder frames past their timeout, yet nothing waits for it.  null: inherit.
+    nice: int | None = Field(default=-5, ge=-20, le=19)
     shm_name: str = Field(default="hdlr-sim", pattern=r"^[A-Za-z0-9_.-]{1,64}$")
     rate_hz: float = Field(default=500.0, gt=0, le=2000)
     truth_rate_hz: float = Field(default=50.0, gt=0, le=1000)

@@ -246,3 +246,35 @@ def test_never_raises_on_odd_priority(monkeypatch):
 def test_summary_granted():
     r = RealtimeReport(True, 80, True, [2, 3], [])
     assert r.summary() == "SCHED_FIFO 80, memory locked, CPUs 2,3"
+
+
+def test_nice_all_threads_sets_every_thread_and_later_ones_inherit_it():
+    code = textwrap.dedent(
+        """
+        import json, os, threading, time
+        from gateway.runtime.realtime import nice_all_threads
+        stop = threading.Event()
+        before = threading.Thread(target=stop.wait, daemon=True)
+        before.start()
+        msgs = nice_all_threads(7)
+        after = threading.Thread(target=stop.wait, daemon=True)
+        after.start()
+        time.sleep(0.05)
+        nices = {t: int(open(f"/proc/self/task/{t}/stat").read().rsplit(")", 1)[1].split()[16])
+                 for t in os.listdir("/proc/self/task")}
+        print(json.dumps({"msgs": msgs, "nices": sorted(set(nices.values())), "n": len(nices)}))
+        """
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=REPO)
+    assert out.returncode == 0, out.stderr
+    r = json.loads(out.stdout)
+    assert r["msgs"] == [] and r["nices"] == [7] and r["n"] >= 3, r
+
+
+def test_nice_refused_is_said_not_raised(monkeypatch):
+    def refuse(*_a):
+        raise PermissionError(errno.EACCES, "Permission denied")
+
+    monkeypatch.setattr(realtime.os, "setpriority", refuse)
+    msgs = realtime.nice_all_threads(-5)
+    assert len(msgs) == 1 and "niceness -5 refused" in msgs[0] and "CAP_SYS_NICE" in msgs[0]

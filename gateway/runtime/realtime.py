@@ -251,6 +251,26 @@ def drop_realtime(unlock_memory: bool = True) -> bool:
     return ok
 
 
+def nice_all_threads(nice: int) -> list[str]:
+    """The CFS niceness ``nice`` for every thread of this process as it is now, and so for
+    the calling thread's later children (Linux keeps a niceness per thread).  Never raises;
+    returns what the kernel refused, in words."""
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        tids = [0]
+    for tid in tids:
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, nice)
+        except ProcessLookupError:
+            continue
+        except (OSError, ValueError) as exc:
+            return [
+                f"niceness {nice} refused ({exc}): running at the inherited niceness; grant CAP_SYS_NICE or LimitNICE"
+            ]
+    return []
+
+
 def fifo_all_threads(priority: int) -> list[str]:
     """SCHED_FIFO ``priority`` for every thread of this process as it is now (the asyncio
     loop, Zenoh's and python-can's threads), plus the calling thread's later children.

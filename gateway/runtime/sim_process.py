@@ -353,6 +353,11 @@ class Simulation:
         period_ns = int(1e9 / self.sim.rate_hz)
         truth_every = max(1, int(round(self.sim.rate_hz / self.sim.truth_rate_hz)))
         self.start_devices()
+        if self.sim.nice is not None:
+            from gateway.runtime.realtime import nice_all_threads
+
+            for msg in nice_all_threads(self.sim.nice):
+                log.warning("sim process: %s", msg)
         if self.sim.sched_fifo_priority is not None:
             # after start-up (see fifo_all_threads): the device threads and the plant loop
             from gateway.runtime.realtime import fifo_all_threads
