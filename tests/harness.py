@@ -75,7 +75,9 @@ def make_config(
         data["sources"]["slam"]["driver"] = dict(MOCK_CAMERA)
     elif camera != "rendered":
         raise ValueError(f"camera must be 'mock' or 'rendered', got {camera!r}")
-    port = free_port()
+    # distinct: the zenoh listener, the CAN hub and the Modbus controller (drawn apart, two
+    # could land on one port, which check-config refuses)
+    port, can_port, modbus_port = _free_ports(3, socket.SOCK_STREAM)
     data["zenoh"]["listen"] = [f"tcp/127.0.0.1:{port}"]
     data["zenoh"]["multicast_scouting"] = False
     data["sim"]["shm_name"] = f"hdlr-test-{os.getpid()}-{port}"
@@ -86,12 +88,11 @@ def make_config(
         marker.update({"server_address": "127.0.0.1", "command_port": command_port, "data_port": data_port})
     encoders = data["encoders"]["driver"]
     if encoders.get("type") == "canopen_encoders" and data["sim"].get("can"):
-        can_port = free_port()
         encoders["bus"]["port"] = can_port
         data["sim"]["can"]["port"] = can_port
     valves = data["valves"]["driver"]
     if valves.get("type") == "modbus_valves":
-        valves["port"] = free_port()
+        valves["port"] = modbus_port
     data["machine"] = "test"
     if mutate:
         mutate(data)
@@ -276,3 +277,25 @@ def pid_alive(pid: int) -> bool:
         return state != "Z"
     except OSError:
         return False
+
+
+STARTUP_S = 60.0  # five Python processes importing numpy/scipy/zenoh on a loaded 2-core CI machine
+# FUSED needs both sources through the fusion's initialisation phase (N_max = 4000 ticks, 4 s at
+# 1 kHz) after they first appear; until then the mode is the preferred single source.
+UP = {"MARKER_ONLY", "FUSED"}
+
+
+def endpoint_of(data: dict) -> str:
+    return data["zenoh"]["listen"][0]
+
+
+def root_of(data: dict) -> str:
+    return f"hdlr/{data['machine']}/{data['boom']}"
+
+
+def wait_mode(probe: Probe, modes: set[str], timeout: float) -> dict:
+    def check():
+        h = probe.latest("health")
+        return h if h and h["mode"] in modes else None
+
+    return probe.wait_for(check, timeout, f"health.mode in {modes} (last: {probe.latest('health')})")

@@ -285,11 +285,17 @@ def test_live_calibration_on_a_running_gateway(tmp_path):
         assert msg["poses"]["kinematic"] > 300 and msg["poses"]["sensor"] > 300, msg
         # io keeps publishing health while the worker solves
         before = probe.count("health")
-        status = probe.wait_for(
-            lambda: (r := probe.query("cmd/calibration/status", timeout=15.0)[1])["state"] in ("done", "failed") and r,
-            60.0,
-            "the calibration result",
-        )
+        replies: list[dict] = []
+
+        def finished():
+            time.sleep(0.2)  # a poll, within the command table's rate limit
+            replies.append(probe.query("cmd/calibration/status", timeout=15.0)[1])
+            return replies[-1].get("state") in ("done", "failed") and replies[-1]
+
+        status = probe.wait_for(finished, 60.0, "the calibration result")
+        # nothing but the rate limiter may refuse a status poll
+        refused = [r for r in replies if "state" not in r]
+        assert all(r["error"].startswith("rate limited") for r in refused), refused
         assert status["state"] == "done", status
         assert probe.count("health") > before
         # the kinematic TCP is the nominal chain and the plant has DH errors and bending: the

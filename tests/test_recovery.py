@@ -38,7 +38,8 @@ def test_io_and_sim_crashes_are_survived(tmp_path):
         t_kill = time.monotonic()
         h = _mode(probe, "FUSED", 60, io=1)
         assert h["processes"]["io"]["pid"] != pids["io"] and not pid_alive(pids["io"])
-        assert probe.since("tcp/marker", t_kill), "state keys flow again after the io restart"
+        # health is the first key the new io publishes; the state keys follow at their rates
+        probe.wait_for(lambda: probe.since("tcp/marker", t_kill), 10, "state keys flowing again after the io restart")
 
         # The simulation (the devices) dies: HALT while it is gone, then back.
         os.kill(pids["sim"], signal.SIGKILL)

@@ -355,7 +355,10 @@ class Row:
     recovery_s: float | None = None
     restarts: str = ""
     passed: bool = False
-    why: list[str] = field(default_factory=list)
+    why: list[str] = field(default_factory=list)  # what the gateway did wrong
+    # What took longer than its bound: a figure of the machine the table ran on as much as
+    # of the gateway -- the scenario fails a row on it, the test suite reports it (shared CI)
+    late: list[str] = field(default_factory=list)
     note: str = ""
     after_gone_ms: float | None = None  # the mode change after the last usable estimate was gone
     after_gone_bound_ms: float | None = None
@@ -651,7 +654,7 @@ def _after_gone(row: Row, fault: Fault, history: list, t0: float, cfg: Any) -> N
     row.after_gone_ms = (t_mode - gone) * 1e3
     row.after_gone_bound_ms = 2 * _period_ms(cfg) + gap * 1e3
     if row.after_gone_ms > row.after_gone_bound_ms:
-        row.why.append(
+        row.late.append(
             f"{fault.expect} {row.after_gone_ms:.1f} ms after the estimate was gone > {row.after_gone_bound_ms:.1f} ms"
         )
 
@@ -693,7 +696,7 @@ def measure(run: Run, fault: Fault, recover_timeout_s: float) -> Row:
     elif row.mode_ms is None:
         row.why.append(f"never {fault.expect} within {fault.hold_s} s")
     elif row.mode_ms > row.mode_bound_ms and fault.gone is None:
-        row.why.append(f"{fault.expect} after {row.mode_ms:.0f} ms > {row.mode_bound_ms:.0f} ms")
+        row.late.append(f"{fault.expect} after {row.mode_ms:.0f} ms > {row.mode_bound_ms:.0f} ms")
     if fault.gone is not None and row.mode_ms is not None:
         _after_gone(row, fault, run.watch.since(t0 - 2.0), t0, cfg)
     if fault.expect in ("SLAM_ONLY", "MARKER_ONLY") and row.mode_ms is not None:
@@ -707,7 +710,7 @@ def measure(run: Run, fault: Fault, recover_timeout_s: float) -> Row:
         if row.valves_ms is None:
             row.why.append("valves never zero at the controller")
         elif row.valves_bound_ms is not None and row.valves_ms > row.valves_bound_ms:
-            row.why.append(f"valves zero after {row.valves_ms:.0f} ms > {row.valves_bound_ms:.0f} ms")
+            row.late.append(f"valves zero after {row.valves_ms:.0f} ms > {row.valves_bound_ms:.0f} ms")
     t1 = time.monotonic()
     if fault.clear is not None:
         fault.clear(run)
@@ -721,7 +724,7 @@ def measure(run: Run, fault: Fault, recover_timeout_s: float) -> Row:
     )
     if run.gw.proc.poll() is not None:
         row.why.append(f"the gateway exited ({run.gw.proc.returncode})")
-    row.passed = not row.why
+    row.passed = not row.why and not row.late
     return row
 
 
@@ -747,12 +750,14 @@ def terminal_rows(base: dict[str, Any], camera: str, out: Path) -> list[Row]:
         row.mode_bound_ms = 10_000.0
         if code != 3:
             row.why.append(f"exit status {code}, expected 3")
-        if row.valves_ms is None or row.valves_ms > row.valves_bound_ms:
-            row.why.append(f"valves zero after {_fmt(row.valves_ms)} ms > {row.valves_bound_ms:.0f} ms")
+        if row.valves_ms is None:
+            row.why.append("valves never zero at the controller")
+        elif row.valves_ms > row.valves_bound_ms:
+            row.late.append(f"valves zero after {row.valves_ms:.0f} ms > {row.valves_bound_ms:.0f} ms")
         row.restarts = "gateway (exit 3)"
     finally:
         run.close()
-    row.passed = not row.why
+    row.passed = not row.why and not row.late
     rows.append(row)
     # -- supervisor
     run = Run(base, camera, out, "sup")
@@ -777,8 +782,10 @@ def terminal_rows(base: dict[str, Any], camera: str, out: Path) -> list[Row]:
         row.valves_ms = _first(window, t0, lambda s: s[2])
         if left:
             row.why.append(f"orphans after 10 s: {left}")
-        if row.valves_ms is None or row.valves_ms > row.valves_bound_ms:
-            row.why.append(f"valves zero after {_fmt(row.valves_ms)} ms > {row.valves_bound_ms:.0f} ms")
+        if row.valves_ms is None:
+            row.why.append("valves never zero at the controller")
+        elif row.valves_ms > row.valves_bound_ms:
+            row.late.append(f"valves zero after {row.valves_ms:.0f} ms > {row.valves_bound_ms:.0f} ms")
         time.sleep(1.0)
         leftover = [p for p in (run.segment, sim_segment_name(run.cfg)) if os.path.exists(f"/dev/shm/{p}")]
         zenoh_files = [p for p in os.listdir("/dev/shm") if p.endswith(".zenoh")]
@@ -802,7 +809,7 @@ def terminal_rows(base: dict[str, Any], camera: str, out: Path) -> list[Row]:
             row.why.append("the next start said already running")
     finally:
         run2.close()
-    row.passed = not row.why
+    row.passed = not row.why and not row.late
     rows.append(row)
     return rows
 
@@ -824,7 +831,7 @@ def baseline_row(run: Run, seconds: float) -> Row:
     if changes:
         row.why.append(f"{changes} mode changes: {modes}")
     row.mode_ms = 0.0
-    row.passed = not row.why
+    row.passed = not row.why and not row.late
     return row
 
 
@@ -853,7 +860,7 @@ def hold_row(run: Run, seconds: float) -> Row:
     t1 = time.monotonic()
     back = run.wait_mode("FUSED", 60)
     row.recovery_s = None if back is None else time.monotonic() - t1
-    row.passed = not row.why
+    row.passed = not row.why and not row.late
     return row
 
 
@@ -891,7 +898,7 @@ def row_cells(r: Row) -> list[str]:
         _fmt(r.recovery_s, 1),
         r.restarts or "0",
         "PASS" if r.passed else "FAIL",
-        "; ".join([*r.why, r.note] if r.note else r.why),
+        "; ".join([*r.why, *r.late, r.note] if r.note else [*r.why, *r.late]),
     ]
 
 
