@@ -4,6 +4,7 @@ and replay on a recording of a simulated pipeline run."""
 
 from __future__ import annotations
 
+import base64
 import json
 import os
 import signal
@@ -21,7 +22,7 @@ from core.pipeline import Pipeline, PipelineInputs
 from gateway.bus.commands import CommandError, CommandTable, RecordingStartPayload, parse_payload
 from gateway.config import load_config, parse_config
 from gateway.ipc.records import CONTROLLERS, MODE_CODE, telemetry_dtype
-from gateway.recording.channels import CHANNELS, REPLAY_TOPICS, wanted
+from gateway.recording.channels import CHANNELS, REPLAY_TOPICS, compressed_image, wanted
 from gateway.recording.reader import read_recording
 from gateway.recording.recorder import Recorder, RecordingPathError, resolve_recording_path
 from gateway.recording.replay import TelemetryFiller, replay
@@ -114,6 +115,10 @@ def _record(cfg, recs, batch: int = 5, extra: bool = True, **start) -> Recorder:
         t = int(recs[-1]["t_ns"])
         rec.on_message("/health", {"t_ns": t, "mode": "FUSED", "halt_reasons": [], "recording": rec.status()}, t)
         rec.on_message("/target", {"t_ns": t, "frame": "cam", "valid": False, "tool": None, "ooi": []}, t)
+        rec.on_message("/camera/left", compressed_image(b"\xff\xd8\xff\xe0 not a whole jpeg", t), t)
+        rec.on_message(
+            "/positioning", {"t_ns": t, "phase": "looking", "ooi": "board1", "looks": [], "error_m": None}, t
+        )
         rec.on_command("recording/start", {"path": "x.mcap"}, False, {"ok": False, "error": "outside"})
         rec.on_message("/sim/truth/tcp", {"t_ns": t, "position": [1.0, 2.0, 3.0], "quaternion": [1.0, 0, 0, 0]}, t)
         rec.on_config(cfg, 1, "reload")
@@ -162,11 +167,17 @@ def test_every_channel_has_its_schema_and_every_message_validates(tmp_path):
     assert set(CHANNELS) <= set(topics), set(CHANNELS) - set(topics)
     assert topics["/tcp/fused"] == "foxglove.PoseInFrame"
     assert topics["/tf"] == "foxglove.FrameTransforms"
+    assert topics["/camera/left"] == "foxglove.CompressedImage"
     assert topics["/sim/truth/tcp"] == "hdlr.Truth"
     assert {"hdlr.recording", "hdlr.config"} <= names
     assert {"config.json", "extrinsics.json"} <= attachments
     data = read_recording(files[0])
     assert data.finished == [True] and not data.problems
+    (image,) = data.topic("/camera/left")
+    assert base64.b64decode(image["data"]) == b"\xff\xd8\xff\xe0 not a whole jpeg" and image["format"] == "jpeg"
+    assert image["timestamp"] == {"sec": int(recs[-1]["t_ns"]) // 10**9, "nsec": int(recs[-1]["t_ns"]) % 10**9}
+    (pos,) = data.topic("/positioning")
+    assert pos["phase"] == "looking" and pos["ooi"] == "board1"
     tele = data.topic("/telemetry")
     assert [m["tick"] for m in tele] == list(range(1500))
     # each new input once, stamped with the tick that first consumed it

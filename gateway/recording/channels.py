@@ -47,12 +47,26 @@ CHANNELS: dict[str, dict[str, Any]] = {
     "/fusion": schemas.FUSION,
     "/health": schemas.HEALTH,
     "/target": schemas.TARGET,
+    "/positioning": schemas.POSITIONING,
+    "/camera/left": schemas.COMPRESSED_IMAGE,
     "/commands": schemas.COMMAND,
     "/config": schemas.CONFIG,
 }
 TRUTH_PREFIX = "/sim/truth/"
 # what replay needs: without these a recording still plays in Foxglove but does not replay
 REPLAY_TOPICS = ("/telemetry", "/inputs/joints", "/inputs/slam", "/inputs/marker", "/config")
+
+
+def compressed_image(jpeg: bytes, t_ns: int, frame_id: str = "cam") -> dict[str, Any]:
+    """The camera preview as a ``foxglove.CompressedImage`` message (JSON: the JPEG base64)."""
+    import base64
+
+    return {
+        "timestamp": stamp(t_ns),
+        "frame_id": frame_id,
+        "data": base64.b64encode(jpeg).decode("ascii"),
+        "format": "jpeg",
+    }
 
 
 def schema_of(topic: str) -> dict[str, Any]:

@@ -186,6 +186,11 @@ class Recorder:
         if self._active and len(recs):
             self._put(("tele", recs), ticks=len(recs))
 
+    @property
+    def active(self) -> bool:
+        """A recording is wanted (messages given now are kept): callers skip costly conversions otherwise."""
+        return self._active
+
     def on_message(self, topic: str, message: dict[str, Any], t_ns: int | None = None) -> None:
         if self._active:
             self._put(("msg", topic, time.monotonic_ns() if t_ns is None else int(t_ns), message))

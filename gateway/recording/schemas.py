@@ -40,6 +40,11 @@ POSE = _obj({"position": VECTOR3, "orientation": QUATERNION})
 COLOR = _obj({"r": NUM, "g": NUM, "b": NUM, "a": NUM})
 
 POSE_IN_FRAME = _obj({"timestamp": TIME, "frame_id": STR, "pose": POSE}, title="foxglove.PoseInFrame")
+# foxglove.CompressedImage in its JSON encoding: the bytes base64 (Foxglove's JSON schema)
+COMPRESSED_IMAGE = _obj(
+    {"timestamp": TIME, "frame_id": STR, "data": {"type": "string", "contentEncoding": "base64"}, "format": STR},
+    title="foxglove.CompressedImage",
+)
 FRAME_TRANSFORM = _obj(
     {"timestamp": TIME, "parent_frame_id": STR, "child_frame_id": STR, "translation": VECTOR3, "rotation": QUATERNION}
 )
@@ -159,6 +164,7 @@ OPEN_OBJECT: dict[str, Any] = {"type": "object"}
 FUSION = {**OPEN_OBJECT, "title": "hdlr.Fusion", "description": "the Zenoh `fusion` message (README)"}
 HEALTH = {**OPEN_OBJECT, "title": "hdlr.Health", "description": "the Zenoh `health` message (README)"}
 TARGET = {**OPEN_OBJECT, "title": "hdlr.Target", "description": "the Zenoh `target` message (README)"}
+POSITIONING = {**OPEN_OBJECT, "title": "hdlr.Positioning", "description": "the Zenoh `positioning` message (README)"}
 TRUTH = {**OPEN_OBJECT, "title": "hdlr.Truth", "description": "a sim/truth/** message as the simulator published it"}
 COMMAND = _obj(
     {"t_ns": INT, "name": STR, "payload": {"type": ["object", "string", "null"]}, "ok": BOOL, "reply": OPEN_OBJECT},

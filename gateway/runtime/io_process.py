@@ -49,6 +49,7 @@ from gateway.config import ConfigError, GatewayConfig, load_config_text, parse_c
 from gateway.ipc.links import SimLink
 from gateway.ipc.mailbox import SharedSegment
 from gateway.ipc.records import CONFIG_BLOB_BYTES, CONTROLLERS, PROCESS_NAMES, layout_for
+from gateway.recording.channels import compressed_image
 from gateway.recording.recorder import Recorder, RecordingPathError
 from gateway.runtime.driver_host import DriverHost, make_driver, read_health_table
 from gateway.runtime.lifeline import ParentWatch, die_with_parent
@@ -237,7 +238,11 @@ class IoService:
             return
         self._jpeg_count = count
         n = int(rec["length"])
-        self.bus.put_bytes("camera/left/jpeg", rec["data"][:n].tobytes())
+        jpeg = rec["data"][:n].tobytes()
+        self.bus.put_bytes("camera/left/jpeg", jpeg)
+        if self.recorder.active:
+            t_ns = int(rec["t_ns"])
+            self.recorder.on_message("/camera/left", compressed_image(jpeg, t_ns), t_ns)
 
     def health(self) -> dict[str, Any]:
         now = time.monotonic_ns()
@@ -509,6 +514,7 @@ class IoService:
         if force or self.positioning.phase_changed or (self.positioning.active and self.gates["positioning"].due(t)):
             self.positioning.phase_changed = False
             self.bus.put("positioning", msg)
+            self.recorder.on_message("/positioning", msg, t)
 
     # -- main loop ----------------------------------------------------------------------
     async def run(self) -> None:
