@@ -516,7 +516,9 @@ def faults() -> list[Fault]:
             "HALT",
             _kill("sim"),
             bound_ms=lambda cfg: 20.0 + 2 * _period_ms(cfg),
-            valves_bound_ms=lambda cfg: 0.0,
+            # the simulator is the controller: its outputs end with it, and the observer sees
+            # that when the supervisor, polling, unlinks the dead simulator's segment
+            valves_bound_ms=lambda cfg: 20.0 + 2 * _period_ms(cfg),
             note="the simulated controller and plant die with it: nothing moves",
         ),
         Fault(
