@@ -95,11 +95,15 @@ def test_one_ui_sees_every_machine_and_follows_one_going_and_coming_back(site):
                 # one round trip to the browser: on a loaded machine each costs a lot
                 return {m: tuple(v) for m, v in page.evaluate(ROWS_JS).items()}
 
-            deadline = time.monotonic() + 30
-            while time.monotonic() < deadline and not all(
-                r[0] == "true" and r[1] in {"FUSED", "SLAM_ONLY", "MARKER_ONLY", "HALT"} for r in rows().values()
-            ):
-                time.sleep(0.1)
+            def all_shown(shown: dict) -> bool:
+                # every machine's row (none yet before the page's first site message), alive, with a mode
+                return set(shown) == set(MACHINES) and all(
+                    r[0] == "true" and r[1] in {"FUSED", "SLAM_ONLY", "MARKER_ONLY", "HALT"} for r in shown.values()
+                )
+
+            deadline = time.monotonic() + 60  # three gateways and a browser on two cores
+            while time.monotonic() < deadline and not all_shown(rows()):
+                time.sleep(0.2)
             shown = rows()
             assert set(shown) == set(MACHINES), shown
             for m, (alive, mode) in shown.items():

@@ -644,7 +644,10 @@ def _after_gone(row: Row, fault: Fault, history: list, t0: float, cfg: Any) -> N
     gap = history[k][0] - history[k - 1][0] if k < len(history) else 0.0
     last = before[-1]
     if fault.gone == "joints":
-        invalid = [s for s in before if not s[7]]
+        # the first invalid joints sample after the last valid one (the history reaches 2 s
+        # back: an invalid sample of an earlier moment is not this fault's)
+        valid_at = [i for i, s in enumerate(before) if s[7]]
+        invalid = [s for s in before[valid_at[-1] + 1 if valid_at else 0 :] if not s[7]]
         gone = invalid[0][0] if invalid else last[6] + cfg.encoders.timeout_ms / 1e3
     else:
         s_cfg = cfg.sources[fault.gone]
