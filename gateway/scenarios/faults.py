@@ -354,7 +354,6 @@ class Row:
     valves_bound_ms: float | None = None
     recovery_s: float | None = None
     restarts: str = ""
-    passed: bool = False
     why: list[str] = field(default_factory=list)  # what the gateway did wrong
     # What took longer than its bound: a figure of the machine the table ran on as much as
     # of the gateway -- the scenario fails a row on it, the test suite reports it (shared CI)
@@ -362,6 +361,17 @@ class Row:
     note: str = ""
     after_gone_ms: float | None = None  # the mode change after the last usable estimate was gone
     after_gone_bound_ms: float | None = None
+
+    @property
+    def passed(self) -> bool:
+        return not self.why and not self.late
+
+    def judge_valves(self) -> None:
+        """Valves never zero is wrong; zero later than the bound is late."""
+        if self.valves_ms is None:
+            self.why.append("valves never zero at the controller")
+        elif self.valves_bound_ms is not None and self.valves_ms > self.valves_bound_ms:
+            self.late.append(f"valves zero after {self.valves_ms:.0f} ms > {self.valves_bound_ms:.0f} ms")
 
 
 def _period_ms(cfg: Any) -> float:
@@ -712,10 +722,7 @@ def measure(run: Run, fault: Fault, recover_timeout_s: float) -> Row:
         if not driving:
             row.why.append("the valves were not driving when the fault hit")
         row.valves_ms = _first(window, t0, lambda s: s[2])
-        if row.valves_ms is None:
-            row.why.append("valves never zero at the controller")
-        elif row.valves_bound_ms is not None and row.valves_ms > row.valves_bound_ms:
-            row.late.append(f"valves zero after {row.valves_ms:.0f} ms > {row.valves_bound_ms:.0f} ms")
+        row.judge_valves()
     t1 = time.monotonic()
     if fault.clear is not None:
         fault.clear(run)
@@ -729,7 +736,6 @@ def measure(run: Run, fault: Fault, recover_timeout_s: float) -> Row:
     )
     if run.gw.proc.poll() is not None:
         row.why.append(f"the gateway exited ({run.gw.proc.returncode})")
-    row.passed = not row.why and not row.late
     return row
 
 
@@ -755,14 +761,10 @@ def terminal_rows(base: dict[str, Any], camera: str, out: Path) -> list[Row]:
         row.mode_bound_ms = 10_000.0
         if code != 3:
             row.why.append(f"exit status {code}, expected 3")
-        if row.valves_ms is None:
-            row.why.append("valves never zero at the controller")
-        elif row.valves_ms > row.valves_bound_ms:
-            row.late.append(f"valves zero after {row.valves_ms:.0f} ms > {row.valves_bound_ms:.0f} ms")
+        row.judge_valves()
         row.restarts = "gateway (exit 3)"
     finally:
         run.close()
-    row.passed = not row.why and not row.late
     rows.append(row)
     # -- supervisor
     run = Run(base, camera, out, "sup")
@@ -787,10 +789,7 @@ def terminal_rows(base: dict[str, Any], camera: str, out: Path) -> list[Row]:
         row.valves_ms = _first(window, t0, lambda s: s[2])
         if left:
             row.why.append(f"orphans after 10 s: {left}")
-        if row.valves_ms is None:
-            row.why.append("valves never zero at the controller")
-        elif row.valves_ms > row.valves_bound_ms:
-            row.late.append(f"valves zero after {row.valves_ms:.0f} ms > {row.valves_bound_ms:.0f} ms")
+        row.judge_valves()
         time.sleep(1.0)
         leftover = [p for p in (run.segment, sim_segment_name(run.cfg)) if os.path.exists(f"/dev/shm/{p}")]
         zenoh_files = [p for p in os.listdir("/dev/shm") if p.endswith(".zenoh")]
@@ -814,7 +813,6 @@ def terminal_rows(base: dict[str, Any], camera: str, out: Path) -> list[Row]:
             row.why.append("the next start said already running")
     finally:
         run2.close()
-    row.passed = not row.why and not row.late
     rows.append(row)
     return rows
 
@@ -836,7 +834,6 @@ def baseline_row(run: Run, seconds: float) -> Row:
     if changes:
         row.why.append(f"{changes} mode changes: {modes}")
     row.mode_ms = 0.0
-    row.passed = not row.why and not row.late
     return row
 
 
@@ -865,7 +862,6 @@ def hold_row(run: Run, seconds: float) -> Row:
     t1 = time.monotonic()
     back = run.wait_mode("FUSED", 60)
     row.recovery_s = None if back is None else time.monotonic() - t1
-    row.passed = not row.why and not row.late
     return row
 
 
