@@ -251,15 +251,19 @@ def drop_realtime(unlock_memory: bool = True) -> bool:
     return ok
 
 
+def _own_thread_ids() -> list[int]:
+    """This process's threads as they are now (0, the calling thread, where /proc is not there)."""
+    try:
+        return [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        return [0]
+
+
 def nice_all_threads(nice: int) -> list[str]:
     """The CFS niceness ``nice`` for every thread of this process as it is now, and so for
     the calling thread's later children (Linux keeps a niceness per thread).  Never raises;
     returns what the kernel refused, in words."""
-    try:
-        tids = [int(t) for t in os.listdir("/proc/self/task")]
-    except OSError:
-        tids = [0]
-    for tid in tids:
+    for tid in _own_thread_ids():
         try:
             os.setpriority(os.PRIO_PROCESS, tid, nice)
         except ProcessLookupError:
@@ -280,12 +284,8 @@ def fifo_all_threads(priority: int) -> list[str]:
     Never raises; returns what the kernel refused, in words (said once by the caller).
     """
     messages: list[str] = []
-    try:
-        tids = [int(t) for t in os.listdir("/proc/self/task")]
-    except OSError:
-        tids = [0]
     refused = 0
-    for tid in tids:
+    for tid in _own_thread_ids():
         try:
             os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
         except ProcessLookupError:
