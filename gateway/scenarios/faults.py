@@ -43,6 +43,7 @@ import numpy as np
 import yaml
 
 from gateway.ipc.records import SIM_FAULT_FLAGS
+from gateway.scenarios import scenario_parser
 
 # the light eye-in-hand source of the fault runs and of the integration tests (tests/harness.py)
 MOCK_CAMERA = {
@@ -985,11 +986,11 @@ def cmd_faults(args: argparse.Namespace) -> int:
 
 
 def register(scenarios: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    p = scenarios.add_parser(
+    p = scenario_parser(
+        scenarios,
         "faults",
-        help="inject each fault into the running gateway's embedded simulation; write the fault table",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        "inject each fault into the running gateway's embedded simulation; write the fault table",
+        __doc__,
     )
     p.add_argument("--out", required=True, help="directory for faults.md, faults.csv and the gateway logs")
     p.add_argument("--config", help="base config (default: the bundled default.yaml); ports are replaced")

@@ -29,6 +29,7 @@ import numpy as np
 
 from core.fusion import STATES, FusedRun, FusionParams, Trajectory, fuse_trajectories
 from core.se3 import euler_xyz_from_quat, quat_from_euler_xyz
+from gateway.scenarios import run_standalone, scenario_parser
 
 __all__ = ["register", "main", "run_cases", "simulate_sources"]
 
@@ -482,25 +483,14 @@ def cmd_fusion_cases(args: argparse.Namespace) -> int:
 
 def register(scenarios: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add ``fusion-cases`` to the ``sim scenario`` sub-parsers."""
-    p = scenarios.add_parser(
-        "fusion-cases",
-        help="P-IV cases 1-3: figures like Figs. 3-10 and a table",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    p = scenario_parser(scenarios, "fusion-cases", "P-IV cases 1-3: figures like Figs. 3-10 and a table", __doc__)
     _add_arguments(p)
     p.set_defaults(func=cmd_fusion_cases)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(
-        prog="hdlr-gateway sim scenario fusion-cases",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    _add_arguments(p)
-    return cmd_fusion_cases(p.parse_args(argv))
+    return run_standalone("fusion-cases", __doc__, _add_arguments, cmd_fusion_cases, argv)
 
 
 if __name__ == "__main__":

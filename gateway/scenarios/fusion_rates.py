@@ -42,6 +42,7 @@ import numpy as np
 
 from core.fusion import FusionParams, Trajectory, fuse_trajectories
 from core.se3 import quat_from_euler_xyz
+from gateway.scenarios import run_standalone, scenario_parser
 
 __all__ = ["register", "main", "run_sweep", "Cell", "cells"]
 
@@ -403,11 +404,11 @@ def cmd_fusion_rates(args: argparse.Namespace) -> int:
 
 def register(scenarios: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add ``fusion-rates`` to the ``sim scenario`` sub-parsers."""
-    p = scenarios.add_parser(
+    p = scenario_parser(
+        scenarios,
         "fusion-rates",
-        help="the fusion swept over source rates, noise ratios, epsilon_calib and latency",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        "the fusion swept over source rates, noise ratios, epsilon_calib and latency",
+        __doc__,
     )
     _add_arguments(p)
     p.set_defaults(func=cmd_fusion_rates)
@@ -415,13 +416,7 @@ def register(scenarios: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(
-        prog="hdlr-gateway sim scenario fusion-rates",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    _add_arguments(p)
-    return cmd_fusion_rates(p.parse_args(argv))
+    return run_standalone("fusion-rates", __doc__, _add_arguments, cmd_fusion_rates, argv)
 
 
 if __name__ == "__main__":

@@ -39,6 +39,7 @@ from core.control import Pt1Params
 from core.ik import solve_ik
 from core.positioning.sequence import PositioningSequence, SequenceInputs, SequenceParams
 from core.se3 import make_transform
+from gateway.scenarios import scenario_parser
 from sim_drivers.plant import Plant, PlantParams, default_hiab033_params
 from sim_drivers.positioning_world import Board, PositioningWorld
 
@@ -356,11 +357,8 @@ def cmd_positioning(args: argparse.Namespace) -> int:
 
 
 def register(scenarios: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    p = scenarios.add_parser(
-        "positioning",
-        help="P-V: vision-aided positioning on N OOI placements (table and figures)",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+    p = scenario_parser(
+        scenarios, "positioning", "P-V: vision-aided positioning on N OOI placements (table and figures)", __doc__
     )
     p.add_argument("--oois", type=int, default=10, help="number of OOI placements (default 10)")
     p.add_argument("--method", choices=["trajectory", "line", "kinematic", "all"], default="trajectory")
