@@ -121,7 +121,7 @@ def wait_for_port(endpoint: str, timeout: float) -> None:
 def _gateways_said() -> str:
     """What the gateways this test run started last wrote (a failed wait says why)."""
     parts = []
-    for gw in list(GatewayProcess.started)[-2:]:
+    for gw in GatewayProcess.started:
         state = "running" if gw.proc.poll() is None else f"exited {gw.proc.returncode}"
         parts.append(f"\n--- {gw.log_path} ({state}):\n{gw.log()[-2000:]}")
     return "".join(parts)
@@ -197,7 +197,7 @@ class Probe:
 class GatewayProcess:
     """``hdlr-gateway run`` as a subprocess (the real console entry point)."""
 
-    started: list[GatewayProcess] = []  # newest last, for the diagnostics of a failed wait
+    started: list[GatewayProcess] = []  # the last two, newest last, for the diagnostics of a failed wait
 
     def __init__(
         self, config: Path, duration: float | None = None, env: dict | None = None, log_dir: Path | None = None
@@ -214,7 +214,7 @@ class GatewayProcess:
         self.proc = subprocess.Popen(
             args, stdout=self._log, stderr=subprocess.STDOUT, cwd=REPO, env={**os.environ, **lock_env, **(env or {})}
         )
-        GatewayProcess.started = [*GatewayProcess.started[-7:], self]
+        GatewayProcess.started = [*GatewayProcess.started[-1:], self]
 
     @property
     def pid(self) -> int:
