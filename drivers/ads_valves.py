@@ -34,6 +34,7 @@ from drivers.valve_link import (
     CyclicValveSink,
     LinkDown,
     MapMismatch,
+    NoAnswer,
     Rejected,
     StatusBits,
     ValveLinkConfig,
@@ -43,6 +44,7 @@ AMS_NET_ID = r"^\d{1,3}(\.\d{1,3}){5}$"
 # ADS return codes (Beckhoff "ADS Return Codes"): 0x700..0x73F are answers of the device.
 MAP_ERRORS = {0x702, 0x703, 0x710, 0x711, 0x722}  # index group/offset, symbol not found/version
 DEVICE_ERRORS = range(0x700, 0x740)
+ADSERR_CLIENT_SYNCTIMEOUT = 0x745  # "timeout elapsed": the request went unanswered in time
 NO_ERROR = "no error"
 
 
@@ -119,6 +121,8 @@ def classify_ads_error(exc: Exception, what: str) -> Exception:
         return MapMismatch(text)
     if isinstance(code, int) and code in DEVICE_ERRORS:
         return Rejected(text)
+    if code == ADSERR_CLIENT_SYNCTIMEOUT:
+        return NoAnswer(text)
     return LinkDown(text)  # router and client errors: timeout, no route, port not open, lost
 
 

@@ -31,6 +31,7 @@ from drivers.valve_link import (
     CyclicValveSink,
     LinkDown,
     MapMismatch,
+    NoAnswer,
     Rejected,
     StatusBits,
     ValveLinkConfig,
@@ -50,6 +51,18 @@ EXCEPTION_NAMES = {
     11: "gateway target failed to respond",
 }
 MAP_EXCEPTIONS = {1, 2, 3}  # the register map does not fit the device
+# pymodbus says these (ModbusIOException) when a request went unanswered in its own time, or
+# when the answer to an earlier request that we gave up on arrives in place of this one's.
+_UNANSWERED_TEXTS = ("no response received", "transaction id")
+
+
+def _link_error(what: str, exc: Exception) -> LinkDown:
+    """A pymodbus exception as the sink's: a missed answer, or a link that is down."""
+    text = str(exc)
+    if any(t in text.lower() for t in _UNANSWERED_TEXTS):
+        late = "transaction id" in text.lower()
+        return NoAnswer(f"{what}: {'a late answer to an earlier request' if late else 'no answer'} ({text})")
+    return LinkDown(f"{what}: {text}")
 
 
 class ModbusChannel(ChannelScale):
@@ -202,7 +215,7 @@ class ModbusValves(CyclicValveSink):
             try:
                 rr = await client.write_registers(start, values, device_id=cfg.unit_id)
             except ModbusException as exc:
-                raise LinkDown(f"write {start}..{start + len(values) - 1}: {exc}") from None
+                raise _link_error(f"write {start}..{start + len(values) - 1}", exc) from None
             self._raise_if_error(rr, f"write {start}..{start + len(values) - 1}")
 
     async def _read_status(self) -> list[int]:
@@ -215,7 +228,7 @@ class ModbusValves(CyclicValveSink):
         try:
             rr = await read(st.address, count=st.count, device_id=self.config.unit_id)
         except ModbusException as exc:
-            raise LinkDown(f"status read: {exc}") from None
+            raise _link_error("status read", exc) from None
         self._raise_if_error(rr, f"status read {st.address}..{st.address + st.count - 1}")
         words = [int(v) & 0xFFFF for v in rr.registers[: st.count]]
         for i, w in enumerate(words):

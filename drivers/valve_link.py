@@ -17,9 +17,16 @@ of events:
   until a write is accepted again;
 * the status read back shows a fault bit, or outputs enabled after we cleared the enable
   -> health FAULT, ``output_path_ok`` False, safe outputs until the status is clean;
-* no answer in time, or the connection drops (``LinkDown``) -> the transport is closed,
-  ``output_path_ok`` is False and health FAULT with the time of the next attempt;
-  reconnects back off from ``reconnect_min_ms`` doubling to ``reconnect_max_ms``.
+* no answer in time (``NoAnswer``) while driving -> up to ``missed_answers_allowed``
+  in a row are tolerated: the connection stays, health is DEGRADED and ``output_path_ok``
+  unchanged.  A request timeout is as often this computer's own scheduling hiccup as the
+  controller's, and tearing the link down for one would HALT the machine and drop the
+  operator's motion command for a late packet; the controller's comms watchdog still
+  zeroes its outputs if the writes really stop.  The next one in a row is a lost link:
+* the link is lost (``LinkDown``: the connection drops, or too many answers missed) ->
+  the transport is closed, ``output_path_ok`` is False and health FAULT with the time of
+  the next attempt; reconnects back off from ``reconnect_min_ms`` doubling to
+  ``reconnect_max_ms``.
 
 After every one of these, and after every (re)connection, one safe cycle is written
 before the command is driven again ("re-arming"), so a controller that latches its
@@ -42,6 +49,10 @@ from drivers.base import Backoff, DriverConfig, DriverContext, HealthState, Stri
 
 class LinkDown(Exception):
     """The controller cannot be reached: not connected, no answer in time, connection lost."""
+
+
+class NoAnswer(LinkDown):
+    """A request got no answer in time (or the answer to an earlier, timed-out one)."""
 
 
 class Rejected(Exception):
@@ -87,6 +98,10 @@ class ValveLinkConfig(DriverConfig):
     request_timeout_ms: float = Field(default=50.0, gt=0, le=10000)
     reconnect_min_ms: float = Field(default=100.0, gt=0, le=60000)
     reconnect_max_ms: float = Field(default=5000.0, gt=0, le=600000)
+    # Unanswered requests in a row tolerated while connected before the link counts as lost.
+    # A single late answer costs two (its own, and the next request's, which receives it);
+    # worst case before a reconnect: (missed_answers_allowed + 1) * request_timeout_ms.
+    missed_answers_allowed: int = Field(default=3, ge=0, le=100)
 
 
 def _status_text(words: list[int]) -> str:
@@ -109,6 +124,7 @@ class CyclicValveSink(ValveSink):
         self._heartbeat = 0
         self._cycle_no = 0
         self._enable_misses = 0
+        self._missed_answers = 0  # in a row, while connected
         self._backoff = Backoff(self.config.reconnect_min_ms / 1000.0, self.config.reconnect_max_ms / 1000.0)
         self._next_connect = 0.0
         self._last_written_safe = True  # the last write the controller accepted was zero/disabled
@@ -119,6 +135,7 @@ class CyclicValveSink(ValveSink):
             "safe_writes": 0,
             "rejected": 0,
             "link_errors": 0,
+            "missed_answers": 0,
             "connects": 0,
             "status_faults": 0,
             "watchdog_trips_seen": 0,
@@ -236,12 +253,12 @@ class CyclicValveSink(ValveSink):
             async with asyncio.timeout(bound):
                 return await coro
         except TimeoutError:
-            raise LinkDown(no_answer) from None
+            raise NoAnswer(no_answer) from None
         except Exception as exc:
             # Some client libraries turn the cancellation of a timed-out request into an
             # error of their own (pymodbus 3.13: "Request cancelled outside library").
             if loop.time() - start >= bound and not isinstance(exc, (Rejected, MapMismatch)):
-                raise LinkDown(no_answer) from None
+                raise NoAnswer(no_answer) from None
             raise
 
     def _timeout_s(self) -> float:
@@ -308,6 +325,7 @@ class CyclicValveSink(ValveSink):
 
     async def _link_down(self, reason: str) -> None:
         self._connected = False
+        self._missed_answers = 0
         self.output_path_ok = False
         self.outputs_safe = self._last_written_safe
         self._rearm = True
@@ -329,6 +347,16 @@ class CyclicValveSink(ValveSink):
             await self._link_down(str(exc))
         else:
             await self._link_down(f"{type(exc).__name__}: {exc}")
+
+    def _missed_answer(self, exc: NoAnswer) -> None:
+        self._missed_answers += 1
+        self.counters["missed_answers"] += 1
+        self._health.errors += 1
+        allowed = self.config.missed_answers_allowed
+        if self._missed_answers <= allowed:
+            self.set_health(
+                HealthState.DEGRADED, f"{exc} ({self._missed_answers} in a row of {allowed} tolerated); link kept"
+            )
 
     def _rejected(self, detail: str) -> None:
         self.counters["rejected"] += 1
@@ -353,6 +381,11 @@ class CyclicValveSink(ValveSink):
                             await self._cycle()
             except asyncio.CancelledError:
                 raise
+            except NoAnswer as exc:
+                self._missed_answer(exc)
+                if self._missed_answers > self.config.missed_answers_allowed:
+                    allowed = self.config.missed_answers_allowed
+                    await self._link_down(f"{exc} ({self._missed_answers} in a row, {allowed} tolerated)")
             except Exception as exc:  # a fault becomes a health state, never an escape
                 try:
                     await self._link_problem(exc)
@@ -396,6 +429,7 @@ class CyclicValveSink(ValveSink):
         try:
             await self._write_cycle(counts, drive)
         except Rejected as exc:
+            self._missed_answers = 0  # an answer, if an unwelcome one
             self.outputs_safe = False
             if drive:
                 try:
@@ -415,6 +449,7 @@ class CyclicValveSink(ValveSink):
                     pass
             self._rejected(detail)
             return
+        self._missed_answers = 0
         self.outputs_safe = not drive
         if why == "re-arming":
             self._rearm = False

@@ -18,7 +18,8 @@ driver reaches with ``ip_address: "127.0.0.1:<port>"`` (AdsLib's router on Linux
 
 Fault injection, as far as the test server allows: ``drop_connection`` (client sockets
 closed and the listener shut until the fault clears), ``stop_answering`` (requests read
-and left without a response, so the client's ADS timeout elapses), ``reject_writes``
+and left without a response, so the client's ADS timeout elapses), ``answer_late`` (each
+request served ``late_answer_ms`` after it arrives), ``reject_writes``
 (every write answered with ADS error ``reject_error_code``, default 0x704 "reading/writing
 not permitted"), ``controller_fault`` (status fault bit set, outputs zero).  An unknown
 symbol is answered with ADS error 0x710 "symbol not found", as a PLC does (the stock test
@@ -70,6 +71,8 @@ def _make_handler(device: AdsValveDevice) -> Any:
             data = request.ams_header.data
             group = struct.unpack("<I", data[:4])[0] if len(data) >= 4 else 0
             is_write = command in writes and group not in lookups
+            if device._faults["answer_late"]:
+                time.sleep(device.cfg.late_answer_ms / 1000.0)  # the test server's own thread
             with device._lock:
                 if device._faults["stop_answering"]:
                     device._dropped += 1

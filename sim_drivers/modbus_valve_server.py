@@ -24,6 +24,8 @@ Fault injection (``set_fault(name, on)``):
 * ``drop_connection`` -- every client connection is closed and nothing listens until the
   fault clears (connection refused);
 * ``stop_answering`` -- requests are read and dropped: no response, nothing applied;
+* ``answer_late`` -- every request is served ``late_answer_ms`` (default 80) after it
+  arrives: applied, and answered, late (a device or network hiccup);
 * ``reject_writes`` -- every write is answered with Modbus exception
   ``reject_exception_code`` (default 4, server device failure) and not applied; reads
   still answer;
@@ -272,6 +274,8 @@ class ModbusValveDevice(ValveController):
                 self._dropped += 1
             # With ignore_missing_devices the server sends nothing back (the client times out).
             raise NoSuchIdException("stop_answering (injected fault)")
+        if self._faults["answer_late"]:
+            await asyncio.sleep(self.cfg.late_answer_ms / 1000.0)
         now = time.monotonic_ns()
         if set_values is not None:
             if self._faults["reject_writes"]:

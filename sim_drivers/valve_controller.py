@@ -42,7 +42,7 @@ from pydantic import Field
 
 from drivers.base import StrictModel
 
-FAULTS = ("drop_connection", "stop_answering", "reject_writes", "controller_fault")
+FAULTS = ("drop_connection", "stop_answering", "answer_late", "reject_writes", "controller_fault")
 STATUS_ENABLED, STATUS_WATCHDOG, STATUS_FAULT = 0x0001, 0x0002, 0x0004
 STATUS_FIXED_WORDS = 3  # status word, watchdog trips, last heartbeat; then one output per channel
 
@@ -55,6 +55,7 @@ class ValveControllerConfig(StrictModel):
     watchdog_timeout_ms: float = Field(default=100.0, gt=0, le=60000)
     apply_rate_hz: float = Field(default=500.0, gt=0, le=5000)
     latch_after_watchdog: bool = True
+    late_answer_ms: float = Field(default=80.0, gt=0, le=10000)  # fault answer_late: each answer this late
 
 
 @dataclass(frozen=True)

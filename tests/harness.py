@@ -299,3 +299,34 @@ def wait_mode(probe: Probe, modes: set[str], timeout: float) -> dict:
         return h if h and h["mode"] in modes else None
 
     return probe.wait_for(check, timeout, f"health.mode in {modes} (last: {probe.latest('health')})")
+
+
+def goto_until_driving(probe: Probe, joints: list[float], timeout: float = 20.0) -> None:
+    """Command a joint goto and wait until the simulated valve controller's outputs are enabled.
+
+    A HALT drops any motion command (the operator commands again), and on a loaded machine a
+    source can drop out for a moment between the command and the first tick: while the
+    controller shows idle again, the goto is sent again.  A failure names the modes, HALT
+    reasons and valve-driver health seen meanwhile."""
+    t0 = time.monotonic()
+    deadline = t0 + timeout
+    sent = 0
+    while time.monotonic() < deadline:
+        ok, reply = probe.query("cmd/positioning/goto", {"joints": joints})
+        assert ok, reply
+        sent += 1
+        t_sent = time.monotonic()
+        while time.monotonic() < deadline:
+            if (probe.latest("sim/truth/joints") or {}).get("valves_enabled"):
+                return
+            if time.monotonic() - t_sent > 0.5 and (probe.latest("health") or {}).get("controller") == "idle":
+                break  # the goto was dropped (by a HALT): command again
+            time.sleep(0.02)
+    seen = sorted({(h["mode"], tuple(h["halt_reasons"]), h["controller"]) for h in probe.since("health", t0)}, key=str)
+    valves = sorted(
+        {f"{d.get('state')}: {d.get('detail')}" for h in probe.since("health", t0) if (d := h["drivers"].get("valves"))}
+    )
+    raise AssertionError(
+        f"the valves were not enabled within {timeout} s of a goto (sent {sent} times); "
+        f"health (mode, halt reasons, controller) meanwhile: {seen}; valve driver: {valves[-5:]}"
+    )

@@ -17,7 +17,7 @@ import time
 import numpy as np
 import pytest
 from pydantic import ValidationError
-from valve_rig import DeviceProcess, FakeCore, run_async, wait_until, zero_and_disabled
+from valve_rig import DeviceProcess, FakeCore, late_answer_then_recovery, run_async, wait_until, zero_and_disabled
 
 from drivers.ads_valves import AdsValves, AdsValvesConfig, classify_ads_error
 from drivers.base import HealthState
@@ -213,7 +213,7 @@ def test_fault_gives_documented_health_output_path_down_and_recovers(device, fau
         await driving(core, device, drv)
         await device.aset_fault(fault, True)
         await wait_until(
-            lambda: FAULT_HEALTH[fault] in drv.health().detail,
+            lambda: FAULT_HEALTH[fault] in drv.health().detail and drv.health().state == HealthState.FAULT,
             3.0,
             f"health for {fault} (last: {drv.health().detail!r})",
         )
@@ -227,6 +227,19 @@ def test_fault_gives_documented_health_output_path_down_and_recovers(device, fau
             lambda: drv.health().detail == "driving", 3.0, f"recovery after {fault} (last: {drv.health().detail!r})"
         )
         assert drv.output_path_ok
+        out = await device.aoutputs()
+        assert out.enabled and np.allclose(out.valves, COMMAND, atol=1e-3)
+
+    run_async(scenario(body)(device))
+
+
+@needs_pyads
+def test_a_late_answer_is_tolerated_without_dropping_the_link(device):
+    async def body(core, device, drv):
+        await driving(core, device, drv)
+        seen = await late_answer_then_recovery(device, drv)
+        assert seen and all(seen), "the output path stayed ok through a tolerated late answer"
+        assert drv.counters["connects"] == 1 and drv.counters["link_errors"] == 0, drv.counters
         out = await device.aoutputs()
         assert out.enabled and np.allclose(out.valves, COMMAND, atol=1e-3)
 

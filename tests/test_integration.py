@@ -8,7 +8,7 @@ import time
 
 import numpy as np
 import pytest
-from harness import STARTUP_S, GatewayProcess, Probe, make_config, pid_alive, shm_entries
+from harness import STARTUP_S, GatewayProcess, Probe, goto_until_driving, make_config, pid_alive, shm_entries
 from harness import endpoint_of as _endpoint
 from harness import root_of as _root
 from harness import wait_mode as _wait_mode
@@ -216,20 +216,13 @@ def test_halt_path_zeroes_the_valves(running):
     """Drive the crane, then lose every visual source and the encoders: HALT and zero valves."""
     _, probe, data, _, _ = running
     _wait_mode(probe, {"FUSED"}, 15)
-    target = [0.3, 0.5, -0.6, 0.2, 0.4, 0.1]
-    ok, reply = probe.query("cmd/positioning/goto", {"joints": target})
-    assert ok, reply
+    goto_until_driving(probe, [0.3, 0.5, -0.6, 0.2, 0.4, 0.1])
 
     def driving():
         j = probe.latest("joints")
         return j if j["valves_enabled"] and any(abs(v) > 0.05 for v in j["valves"]) else None
 
     probe.wait_for(driving, 5, "valves driving towards the goto target")
-    probe.wait_for(
-        lambda: (probe.latest("sim/truth/joints") or {}).get("valves_enabled"),
-        5,
-        "the simulated valve controller enabled",
-    )
 
     ok, reply = probe.query("sim/fault", {"stop_encoders": True, "stop_marker": True, "stop_camera": True})
     assert ok, reply

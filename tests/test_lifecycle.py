@@ -11,7 +11,17 @@ import socket
 import time
 
 import pytest
-from harness import STARTUP_S, UP, GatewayProcess, Probe, children_of, make_config, pid_alive, shm_entries
+from harness import (
+    STARTUP_S,
+    UP,
+    GatewayProcess,
+    Probe,
+    children_of,
+    goto_until_driving,
+    make_config,
+    pid_alive,
+    shm_entries,
+)
 from harness import endpoint_of as _endpoint
 from harness import root_of as _root
 from harness import wait_mode as _wait_mode
@@ -53,9 +63,7 @@ def test_core_death_zeroes_valves_and_exits_nonzero(tmp_path):
     try:
         probe = Probe(_endpoint(data), _root(data))
         _wait_mode(probe, UP, STARTUP_S)
-        ok, _ = probe.query("cmd/positioning/goto", {"joints": [0.3, 0.5, -0.6, 0.2, 0.4, 0.1]})
-        assert ok
-        probe.wait_for(lambda: (probe.latest("sim/truth/joints") or {}).get("valves_enabled"), 20, "valves enabled")
+        goto_until_driving(probe, [0.3, 0.5, -0.6, 0.2, 0.4, 0.1])
         core_pid = probe.query("cmd/status")[1]["processes"]["core"]["pid"]
         sim_pid = probe.query("cmd/status")[1]["processes"]["sim"]["pid"]
         os.kill(core_pid, signal.SIGKILL)

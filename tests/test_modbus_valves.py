@@ -15,7 +15,15 @@ import time
 import numpy as np
 import pytest
 from pydantic import ValidationError
-from valve_rig import DeviceProcess, FakeCore, free_port, run_async, wait_until, zero_and_disabled
+from valve_rig import (
+    DeviceProcess,
+    FakeCore,
+    free_port,
+    late_answer_then_recovery,
+    run_async,
+    wait_until,
+    zero_and_disabled,
+)
 
 from drivers.base import HealthState
 from drivers.modbus_valves import ModbusValves, ModbusValvesConfig, register_runs
@@ -312,7 +320,7 @@ def test_fault_gives_documented_health_output_path_down_and_recovers(device, fau
         await driving(core, device, drv)
         await device.aset_fault(fault, True)
         await wait_until(
-            lambda: FAULT_HEALTH[fault] in drv.health().detail,
+            lambda: FAULT_HEALTH[fault] in drv.health().detail and drv.health().state == HealthState.FAULT,
             3.0,
             f"health for {fault} (last: {drv.health().detail!r})",
         )
@@ -333,6 +341,32 @@ def test_fault_gives_documented_health_output_path_down_and_recovers(device, fau
         assert out.enabled and np.allclose(out.valves, COMMAND, atol=1e-3)
 
     run_async(scenario(body)(device))
+
+
+def test_a_late_answer_is_tolerated_without_dropping_the_link(device):
+    async def body(core, device, drv):
+        await driving(core, device, drv)
+        seen = await late_answer_then_recovery(device, drv)
+        assert seen and all(seen), "the output path stayed ok through a tolerated late answer"
+        assert drv.counters["connects"] == 1 and drv.counters["link_errors"] == 0, drv.counters
+        out = await device.aoutputs()
+        assert out.enabled and np.allclose(out.valves, COMMAND, atol=1e-3)
+
+    run_async(scenario(body)(device))
+
+
+def test_with_no_missed_answer_allowed_a_late_answer_drops_the_link(device):
+    async def body(core, device, drv):
+        await driving(core, device, drv)
+        await device.aset_fault("answer_late", True)
+        await wait_until(lambda: drv.counters["link_errors"] >= 1, 3.0, "the link dropped")
+        assert "no answer within 50 ms (1 in a row, 0 tolerated)" in drv.health().detail, drv.health().detail
+        assert not drv.output_path_ok
+        await device.aset_fault("answer_late", False)
+        await wait_until(lambda: drv.health().detail == "driving", 3.0, "reconnected and driving")
+        assert drv.counters["connects"] >= 2
+
+    run_async(scenario(body, missed_answers_allowed=0)(device))
 
 
 def test_unreachable_controller_is_a_fault_with_backoff_then_connects():

@@ -220,3 +220,26 @@ def run_async(coro_fn: Callable[[], Any], timeout_s: float = 60.0) -> Any:
 
 def zero_and_disabled(out: Any) -> bool:
     return (not out.enabled) and bool(np.all(out.valves == 0.0)) and not out.status_word & 0x0001
+
+
+async def late_answer_then_recovery(device: DeviceProcess, drv: Any) -> list[bool]:
+    """The controller answers late (``answer_late``) until the sink has missed one answer;
+    returns ``output_path_ok`` as sampled every millisecond from the fault until driving again."""
+    seen: list[bool] = []
+    done = asyncio.Event()
+
+    async def sample() -> None:
+        while not done.is_set():
+            seen.append(bool(drv.output_path_ok))
+            await asyncio.sleep(0.001)
+
+    sampler = asyncio.create_task(sample())
+    try:
+        await device.aset_fault("answer_late", True)
+        await wait_until(lambda: drv.counters["missed_answers"] >= 1, 3.0, "a missed answer")
+        await device.aset_fault("answer_late", False)
+        await wait_until(lambda: drv.health().detail == "driving", 3.0, "driving again after the late answer")
+    finally:
+        done.set()
+        await sampler
+    return seen

@@ -390,6 +390,12 @@ def _valve_path_ms(cfg: Any) -> float:
     )
 
 
+def _missed_answers_ms(cfg: Any) -> float:
+    """The unanswered requests the valve link tolerates in a row before it counts as lost."""
+    drv = cfg.valves.driver
+    return float(drv.get("missed_answers_allowed", 3)) * float(drv.get("request_timeout_ms", 50))
+
+
 def _watchdog_ms(cfg: Any) -> float:
     """Where the core cannot see it (io dead or stopped): nobody writes, the controller's own
     comms watchdog zeroes its outputs."""
@@ -510,7 +516,7 @@ def faults() -> list[Fault]:
             "controller comms watchdog tripped",
             "HALT",
             *_flag("valve_watchdog"),
-            bound_ms=lambda cfg: _valve_path_ms(cfg) + 2 * _period_ms(cfg) + 100.0,
+            bound_ms=lambda cfg: _valve_path_ms(cfg) + _missed_answers_ms(cfg) + 2 * _period_ms(cfg) + 100.0,
             valves_bound_ms=_watchdog_ms,
         ),
         Fault("SIGKILL camera", "MARKER_ONLY", _kill("camera"), bound_ms=_source_bound("slam"), gone="slam"),
