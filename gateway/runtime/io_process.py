@@ -53,6 +53,7 @@ from gateway.recording.channels import compressed_image
 from gateway.recording.recorder import Recorder, RecordingPathError
 from gateway.runtime.driver_host import DriverHost, make_driver, read_health_table
 from gateway.runtime.lifeline import ParentWatch, die_with_parent
+from gateway.runtime.mode_log import ModeLog
 from gateway.runtime.positioning_service import PositioningService
 from gateway.wiring import pipeline_params, restart_only_changes
 
@@ -165,6 +166,7 @@ class IoService:
         )
         # The recorder (gateway/recording): a thread of its own behind a bounded queue.
         self.recorder = Recorder(cfg, config_path, self.config_generation)
+        self.mode_log = ModeLog(log)
         self._truth_sub: Any = None
         self.positioning = PositioningService(cfg)
 
@@ -212,6 +214,7 @@ class IoService:
         self.last_rec = recs[-1:].copy()
         self.calibration.on_telemetry(recs)
         self.recorder.on_telemetry(recs)
+        self.mode_log.on_telemetry(recs)
 
     def publish_target(self) -> None:
         """The camera process's marker view (``target``), each new record once, at its rate."""
