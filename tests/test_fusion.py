@@ -316,6 +316,30 @@ def test_window_length_after_the_first_window_follows_eq7(mode):
     assert np.all(N[1:] == 200), N
 
 
+def test_a_step_leaving_the_variance_window_is_smoothed_in_paper_mode():
+    """paper: one source steps by 15 cm at 3 s; when the step leaves its eq. 5–6 window (N_max
+    = 1 s later) its variance collapses and the weights move by tenths in one tick.  That
+    reweighting, not a measurement, would jump the output by a share of the step: it is a
+    transition, and no tick's step exceeds ε (1 cm per variable); without smoothing it does."""
+    a = source(200, 8.0, 0.002, 0.05, seed=1, speed=0.0)
+    b = source(200, 8.0, 0.004, 0.1, seed=2, speed=0.0)
+    stepped = b.position.copy()
+    stepped[b.t_ns >= 3.0 * S] += (0.15, 0.0, 0.0)
+    b = Trajectory(b.t_ns, stepped, b.quaternion)
+    steps = {}
+    for smoothing in (True, False):
+        r = run(
+            {"a": a, "b": b},
+            params(orientation="paper", N_min=200, N_max=1000, smoothing=smoothing),
+            epsilon_calib={"a": 0.01, "b": 0.01},
+        )
+        keep = (r.t_ns > 3.2 * S) & r.valid  # after the step's own arrival
+        per_axis = np.abs(np.diff(r.position[keep], axis=0)).max(axis=1)
+        steps[smoothing] = (per_axis.max(), r.t_ns[keep][np.argmax(per_axis) + 1] / S)
+    assert steps[True][0] < 0.01, steps
+    assert steps[False][0] > 0.02 and 3.9 < steps[False][1] < 4.1, steps  # the window's end: the test can fail
+
+
 @pytest.mark.parametrize("mode", ["so3", "paper"])
 def test_output_never_jumps_more_than_epsilon_on_a_source_loss_and_return_with_smoothing(mode):
     """Sources 8 cm / 3° apart; at 3 s the better one is lost, at 4.5 s it returns.  With

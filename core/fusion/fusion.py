@@ -160,6 +160,7 @@ class PoseFusion:
         self._mask = 0
         self._passthrough: int | None = None
         self._transition = False  # continue_from: the next output is a transition
+        self._window_means: list[list[float]] = []  # eq. 7's means at the last window end
         # Transition smoothing (eq. 8–11): the offset of the output from the fused value at
         # the transition, decaying linearly to zero over t2 − t1 (``_left``: 1 → 0).
         self._left = 0.0
@@ -264,8 +265,13 @@ class PoseFusion:
                     tr.book_pair(first)
                 elif first.changed or tr.changed:
                     tr.book_pair(first)
-        if tick >= self._next_window_end:
-            dirty = self._update_windows(contributing, tick, t_ns) or dirty
+        # A window length changed (eq. 7): every variance is now taken over another span, and
+        # after a disagreement between the sources the weights move by tenths in one tick, the
+        # fused value by that share of the disagreement: a transition where that jump is ≥ ε.
+        reweighted = False
+        if tick >= self._next_window_end and self._update_windows(contributing, tick, t_ns):
+            dirty = True
+            reweighted = self._has_output
         out = self.out
         if not contributing and first is None:
             return self._invalid(out)
@@ -287,6 +293,11 @@ class PoseFusion:
                     # joins, or a window length changed), never on a tick it is merely held
                     if tr.changed or tr.stats_due:
                         tr.paper_stats(t_ns, spans, self._floors)
+            # paper: every new sample moves its window's variance, and a step leaving the
+            # window collapses it in one tick (P-IV case 3: 0.34 → 0.5 at once); so3: only a
+            # window length change moves the weights at once
+            check = (reweighted or paper) and len(contributing) > 1 and not transition and prm.smoothing
+            before = [list(out.weights[tr.index]) for tr in contributing] if check else None
             if contributing:
                 self._target = self._weighted(contributing, out)
                 out.state = STATE_FUSED if len(contributing) > 1 else STATE_SINGLE
@@ -306,6 +317,9 @@ class PoseFusion:
                 if tr.value_t > t_src:
                     t_src = tr.value_t
             out.t_ns = t_src
+            if before is not None:
+                means = [tr.mean for tr in contributing] if paper else self._window_means
+                transition = self._reweighting_jumps(contributing, before, means)
             self._emit(out, self._target, dt, transition)
         elif self._left > 0.0:
             self._emit(out, self._target, dt, False)
@@ -445,6 +459,7 @@ class PoseFusion:
             elif tr.pair_ref is not None:  # (the reference's own difference is zero)
                 tr.pair.mean_var_into(now_ns, spans, PAIR_GROUPS, mins, mu)
             means.append(mu)
+        self._window_means = means
         m1 = means[0]
         for v in range(self.V):
             if tick < self._window_end[v]:
@@ -538,6 +553,35 @@ class PoseFusion:
         out.position = p  # a new list each time (never changed in place)
         out.quaternion = q
         self._T12[:] = (r[0], r[1], r[2], p[0], r[3], r[4], r[5], p[1], r[6], r[7], r[8], p[2])
+
+    def _reweighting_jumps(
+        self, contributing: list[Track], before: list[list[float]], means: Sequence[Sequence[float]]
+    ) -> bool:
+        """Whether the change of the weights alone moves the fused value by ε or more: eq. 8's
+        test on Σᵢ Δwᵢ·(μᵢ − μ₁), with the window means μ (paper: eq. 5's of each variable;
+        so3: eq. 7's of each source's difference from the reference) -- the disagreement the
+        new weights shift the output by, not this tick's noise (Σᵢ Δwᵢ = 0)."""
+        eps = self.epsilon
+        if len(means) != len(contributing):
+            return False
+        m1 = means[0]
+        w = self.out.weights
+        if self.paper:
+            for v in range(6):
+                jump = 0.0
+                for tr, w0, mu in zip(contributing, before, means):
+                    jump += (w[tr.index][v] - w0[v]) * (mu[v] - m1[v])
+                if abs(jump) >= eps[v]:
+                    return True
+            return False
+        j = [0.0] * 6
+        for tr, w0, mu in zip(contributing, before, means):
+            wi = w[tr.index]
+            for k in range(6):
+                j[k] += (wi[k if k < 3 else 3] - w0[k if k < 3 else 3]) * (mu[k] - m1[k])
+        if j[0] * j[0] + j[1] * j[1] + j[2] * j[2] >= self._eps_p2:
+            return True
+        return math.sqrt(j[3] * j[3] + j[4] * j[4] + j[5] * j[5]) >= eps[3]
 
     def _start_transition(self, target: _Target) -> None:
         """eq. 8 at a transition: smooth each variable (so3: the position vector and the
