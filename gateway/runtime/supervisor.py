@@ -244,14 +244,17 @@ class Gateway:
                 except ProcessLookupError:
                     pass
             child.process.kill()
+        if child.name != "core":
+            # the HALT (or the camera's source loss) first: the core reads this flag within
+            # SLOW_INPUT_EVERY ticks, while the join and the log below take milliseconds more
+            self._halt_children.add(child.name)
+            self._write_supervisor()
         child.process.join(timeout=2.0)
         code = child.process.exitcode
         self._event(f"{child.name} process {how} (exit code {code})")
         if child.name == "core":
             self._core_died()
             return
-        self._halt_children.add(child.name)
-        self._write_supervisor()
         if child.name == "sim":
             assert self.cfg.sim is not None
             unlink_segment(self.cfg.sim.shm_name, registered_here=True)

@@ -668,9 +668,13 @@ def _after_gone(row: Row, fault: Fault, history: list, t0: float, cfg: Any) -> N
         gone = invalid[0][0] if invalid else last[6] + cfg.encoders.timeout_ms / 1e3
     else:
         s_cfg = cfg.sources[fault.gone]
-        seen = [s[8][fault.gone] for s in before if fault.gone in s[8]]
-        last_valid = max((t for t, ok in seen if ok), default=0.0)
-        first_invalid = min((t for t, ok in seen if not ok and t > last_valid), default=math.inf)
+        # (observed at, sample time, valid): staleness counts from a sample's acquisition time,
+        # as the core's does, but an invalid sample is gone for the core only when it arrives
+        # -- its acquisition time is earlier by the source's latency (tens of ms for the
+        # camera's VO, a few for NatNet)
+        seen = [(s[0], *s[8][fault.gone]) for s in before if fault.gone in s[8]]
+        last_valid = max((t for _, t, ok in seen if ok), default=0.0)
+        first_invalid = min((at for at, t, ok in seen if not ok and t > last_valid), default=math.inf)
         # gone: stale timeout_ms after the last valid sample, or the first invalid one; then held
         gone = min(last_valid + s_cfg.timeout_ms / 1e3, first_invalid) + s_cfg.hold_ms / 1e3
     row.after_gone_ms = (t_mode - gone) * 1e3
