@@ -55,9 +55,17 @@ def test_record_sigkill_replay_export_report(tmp_path):
         other.write_text(yaml.safe_dump(changed))
         ok, reloaded = probe.query("cmd/config/reload", {"path": str(other)})
         assert ok and reloaded["generation"] == 1, reloaded
+        # 10 s more after the reload, and at least 15000 ticks on disk (a loaded machine's core
+        # skips periods it overran, so the count, not the time, is waited for)
         time.sleep(10)
-        ok, status = probe.query("cmd/recording/status")
-        assert ok and status["flushed_tick"] > 15000, status
+
+        def flushed():
+            ok, status = probe.query("cmd/recording/status")
+            assert ok and status["state"] == "recording", status
+            time.sleep(0.2)  # queries are rate-limited
+            return status["flushed_tick"] > 15000
+
+        probe.wait_for(flushed, 30, "15000 ticks flushed to the recording")
     finally:
         gw.kill_all()  # SIGKILL: supervisor, core, io, camera, sim at once
         if probe is not None:
