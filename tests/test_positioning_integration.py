@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 from harness import GatewayProcess, Probe, make_config
 
-# Not in the default run (pyproject: -m 'not hil'): on a 2-core machine the rendered camera,
-# its VO and the simulator leave the Modbus valve link and the encoder frames late enough
-# that a HALT drops the goto (a HALT cancels any motion request), and the sequence aborts.
+# Not in the default run (pyproject: -m 'not hil'): this one gateway needs about 1.7 cores
+# with the crane still (sim 0.6, io 0.5, camera 0.4, core 0.2), more than a shared 2-core
+# machine leaves it; the encoder frames then come late enough now and then that a HALT drops
+# the motion (a HALT cancels any motion request) and the sequence aborts.
 # `pytest -m hil tests/test_positioning_integration.py` runs it; issue 12 stays open on it.
 pytestmark = [pytest.mark.integration, pytest.mark.hil, pytest.mark.timeout(600)]
 
@@ -33,6 +34,16 @@ def _config(tmp_path):
         d["markers"]["sizes_m"] = {0: 0.04, 10: 0.04, 11: 0.04, 12: 0.04}
         d["markers"]["every_n_frames"] = 1
         data["sources"]["slam"]["timeout_ms"] = 500
+        # On the shared 2-core machine the rendered camera and its VO take a core: the encoder
+        # frames then come up to ~50 ms apart now and then (the gateway's journal showed
+        # "HALT (joint encoders invalid or stale)" several times a second with the defaults,
+        # 30 ms per PDO and 50 ms per sample), and every HALT drops the motion
+        data["encoders"]["timeout_ms"] = 150
+        data["encoders"]["driver"]["pdo_timeout_ms"] = 120
+        # The simulator stands for the machine's own controllers, which have CPUs of their own:
+        # a high CPU share keeps the camera process from starving its CAN nodes (at real-time
+        # priority it starves the camera instead: no VO for a minute)
+        data["sim"]["nice"] = -15
         data["positioning"] = {
             "oois": {"board1": {"marker_ids": [10, 11, 12]}},
             "tool_point_tcp": [0.0, 0.0, 0.25],  # sim.plant.T_tcp_tool: the marker is on the tip

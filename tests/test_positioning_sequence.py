@@ -156,7 +156,6 @@ def test_max_iterations_reached_fails_with_the_error():
         ("halt", ABORTED, "HALT: no visual source available"),
         ("operator", ABORTED, "operator abort"),
         ("controller", ABORTED, "controller changed to hold"),
-        ("lost", ABORTED, "target lost"),
         ("encoders", ABORTED, "joint encoders invalid"),
     ],
 )
@@ -176,8 +175,6 @@ def test_abort_paths(event, phase, reason):
             s.abort()
         elif event == "controller":
             w.controller = "hold"  # someone sent cmd/mode hold
-        elif event == "lost":
-            w.target_visible = False
         elif event == "encoders":
 
             def no_joints():
@@ -195,6 +192,46 @@ def test_abort_paths(event, phase, reason):
     world.halt = False
     world.target_visible = True
     assert seq.step(world.inputs()).kind == "none" and seq.phase == phase
+
+
+def test_a_calibration_waypoint_without_a_view_of_the_ooi_is_skipped_and_the_rest_suffice():
+    world = IdealWorld()
+    seq = PositioningSequence(params(calibration="trajectory", target_timeout_s=0.5), "board")
+
+    def hide_at_waypoint_2(k, w, s):
+        w.target_visible = not (s.phase == CALIBRATING and s._wp_index == 2)
+
+    phases, _ = run(seq, world, on_step=hide_at_waypoint_2)
+    assert seq.skipped_waypoints == [2]
+    assert phases[-1] == DONE, seq.reason
+    msg = seq.to_message()
+    assert msg["calibration_skipped"] == [2] and msg["calibration_waypoints"] == 5
+    assert msg["calibration"]["correction_deg"] < 0.01
+    assert np.linalg.norm(world.tip() - world.goal) <= 0.003
+
+
+def test_the_ooi_lost_for_good_during_calibration_fails_it_after_the_path():
+    world = IdealWorld()
+    seq = PositioningSequence(params(calibration="trajectory", target_timeout_s=0.5), "board")
+
+    def lose_after_waypoint_1(k, w, s):
+        if s.phase == CALIBRATING and s._wp_index >= 2:
+            w.target_visible = False
+
+    phases, commands = run(seq, world, on_step=lose_after_waypoint_1)
+    assert seq.skipped_waypoints == [2, 3, 4, 5]
+    assert phases[-1] == FAILED and seq.reason.startswith("local calibration: "), seq.reason
+    assert "(4 waypoints without a view of the OOI)" in seq.reason
+    assert commands[-1] == "stop"
+
+
+def test_the_ooi_never_seen_during_calibration_fails_it():
+    world = IdealWorld()
+    world.target_visible = False
+    seq = PositioningSequence(params(calibration="trajectory", target_timeout_s=0.2), "board")
+    phases, _ = run(seq, world)
+    assert phases[-1] == FAILED and seq.skipped_waypoints == [0, 1, 2, 3, 4, 5]
+    assert seq.reason == "local calibration: the OOI was seen at none of the waypoints (6 waypoints without a view of the OOI)"
 
 
 def test_target_lost_is_timed_on_the_clock():

@@ -26,7 +26,8 @@ clock; the time is ``inputs.t_ns``.  Phases:
 
 Aborts (valves to zero, ``stop``): HALT, the core's controller changed by someone else,
 a joint at a limit, the target lost for longer than ``target_timeout_s`` while looking,
-and the operator's :meth:`abort`.  Fails (also ``stop``): an unreachable goal, a
+and the operator's :meth:`abort`.  At a calibration waypoint, the target lost for that long
+leaves the waypoint out (``skipped_waypoints``) and the path goes on.  Fails (also ``stop``): an unreachable goal, a
 degenerate calibration, a move that does not arrive, ``max_iterations`` visual control
 inputs without reaching the tolerance, ``timeout_s``.  Nothing resumes by itself.
 """
@@ -193,6 +194,7 @@ class PositioningSequence:
         self._cal_kin: list[Array] = []
         self._cal_cam: list[Array] = []
         self._R_model0: Array | None = None
+        self.skipped_waypoints: list[int] = []  # calibration waypoints where the OOI stayed hidden
         self._stop_sent = False
 
     # ------------------------------------------------------------------ outside events
@@ -264,6 +266,14 @@ class PositioningSequence:
         if self.phase in (LOOKING, CALIBRATING) and not self._wp_moving:
             lost = self._elapsed(self._last_valid_t_ns)
             if not inp.target_valid and lost > p.target_timeout_s:
+                if self.phase == CALIBRATING and self._waypoints:
+                    # a waypoint where the OOI cannot be seen whole (a marker out of the image,
+                    # behind the tool) is left out of the fit; its degeneracy check decides
+                    # whether the others suffice
+                    self.skipped_waypoints.append(self._wp_index)
+                    self._frames.clear()
+                    self._wp_index += 1
+                    return self._next_waypoint_or_fit()
                 return self._stop(ABORTED, f"target lost for {lost:.2f} s (timeout {p.target_timeout_s:g} s)")
         return None
 
@@ -301,15 +311,20 @@ class PositioningSequence:
         self._cal_kin.append(inp.T_base_tcp[:3, :3] @ self.p.T_tcp_cam[:3, 3] + inp.T_base_tcp[:3, 3])
         self._frames.clear()
         self._wp_index += 1
+        return self._next_waypoint_or_fit()
+
+    def _next_waypoint_or_fit(self) -> SequenceCommand:
         if self._wp_index < len(self._waypoints):
             return self._goto(self._waypoints[self._wp_index], waypoint=True)
+        skipped = f" ({len(self.skipped_waypoints)} waypoints without a view of the OOI)" if self.skipped_waypoints else ""
+        if self._R_model0 is None:
+            return self._stop(FAILED, f"local calibration: the OOI was seen at none of the waypoints{skipped}")
         try:
             fit = trajectory_matching_calibration if self.p.calibration == "trajectory" else line_equation_calibration
             cal = fit(np.array(self._cal_kin), np.array(self._cal_cam))
-            assert self._R_model0 is not None  # set at the first waypoint
             self.calibration = dataclasses.replace(cal, R_base_cam_model=self._R_model0)
         except DegenerateCalibration as exc:
-            return self._stop(FAILED, f"local calibration: {exc}")
+            return self._stop(FAILED, f"local calibration: {exc}{skipped}")
         self._enter(LOOKING)
         return _NONE
 
@@ -464,6 +479,7 @@ class PositioningSequence:
             "error_cam": None if last is None else last["error_cam"],
             "calibration": None if self.calibration is None else self.calibration.to_message(),
             "calibration_waypoints": len(self._cal_kin),
+            "calibration_skipped": list(self.skipped_waypoints),
             "elapsed_s": 0.0 if self.t0_ns is None else self._elapsed(self.t0_ns),
             "reason": self.reason or None,
         }
