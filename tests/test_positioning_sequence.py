@@ -231,7 +231,9 @@ def test_the_ooi_never_seen_during_calibration_fails_it():
     seq = PositioningSequence(params(calibration="trajectory", target_timeout_s=0.2), "board")
     phases, _ = run(seq, world)
     assert phases[-1] == FAILED and seq.skipped_waypoints == [0, 1, 2, 3, 4, 5]
-    assert seq.reason == "local calibration: the OOI was seen at none of the waypoints (6 waypoints without a view of the OOI)"
+    assert seq.reason == (
+        "local calibration: the OOI was seen at none of the waypoints (6 waypoints without a view of the OOI)"
+    )
 
 
 def test_target_lost_is_timed_on_the_clock():

@@ -316,7 +316,8 @@ class PositioningSequence:
     def _next_waypoint_or_fit(self) -> SequenceCommand:
         if self._wp_index < len(self._waypoints):
             return self._goto(self._waypoints[self._wp_index], waypoint=True)
-        skipped = f" ({len(self.skipped_waypoints)} waypoints without a view of the OOI)" if self.skipped_waypoints else ""
+        n_skipped = len(self.skipped_waypoints)
+        skipped = f" ({n_skipped} waypoints without a view of the OOI)" if n_skipped else ""
         if self._R_model0 is None:
             return self._stop(FAILED, f"local calibration: the OOI was seen at none of the waypoints{skipped}")
         try:
