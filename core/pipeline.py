@@ -41,6 +41,7 @@ HALT_NO_VISUAL = 1 << 0
 HALT_ENCODERS = 1 << 1
 HALT_OUTPUT_PATH = 1 << 2
 HALT_SUPERVISOR = 1 << 3
+HALT_STALL = 1 << 4  # a joint does not follow its valve command (latched until the next request)
 
 IDLE, HOLD, JOINT_GOTO = "idle", "hold", "joint_goto"
 
@@ -78,6 +79,12 @@ class ControllerParams:
     rate_limit_per_s: float = 10.0
     max_speed: tuple[float, ...] | float = 0.2  # per joint, rad/s or m/s (trajectory limits)
     max_accel: tuple[float, ...] | float = 0.3  # per joint, rad/s² or m/s²
+    # "Commanded but not moving": a joint whose valve has been driven at ≥ stall_min_command
+    # for stall_timeout_s while its encoder moved less than stall_min_motion (rad or m) --
+    # a frozen encoder whose PDOs go on, or a blocked joint -- HALTs (None: no check)
+    stall_min_command: float = 0.3
+    stall_timeout_s: float | None = 0.5
+    stall_min_motion: float = 0.002
 
     def pt1(self) -> Pt1Params:
         return Pt1Params(
@@ -164,6 +171,7 @@ class PipelineOutputs:
     controller: str = IDLE
     valves: np.ndarray = field(default_factory=lambda: np.zeros(0))
     valves_enabled: bool = False
+    stall: str = ""  # which joint does not follow its valve command, and how long ("" none)
 
 
 class ControlRequestError(ValueError):
@@ -238,6 +246,12 @@ class Pipeline:
         self._u_db = np.broadcast_to(u_db, (self.n,)).copy()
         self._trajectory: JointTrajectory | None = None
         self._trajectory_pending = False
+        st = c.stall_timeout_s
+        if st is not None and not (st > 0 and c.stall_min_command > 0 and c.stall_min_motion > 0):
+            raise ValueError("stall_timeout_s, stall_min_command and stall_min_motion must be positive")
+        self._stall_timeout_ns = None if st is None else int(st * 1e9)
+        self._stall_anchor = [0.0] * self.n  # where each joint was when its check last restarted
+        self._stall_since = [0] * self.n
 
     def continue_from(self, previous: Pipeline) -> None:
         """This pipeline replaces ``previous`` (a configuration reload): the fused output goes
@@ -261,6 +275,7 @@ class Pipeline:
                 raise ControlRequestError(f"joint_goto target {target.tolist()} is outside the joint limits")
             self._target[:] = target
         self._controller = controller
+        self.outputs.stall = ""  # a new request ends a stall HALT; a joint still stuck trips it again
         self._hold_pending = controller == HOLD
         # pt1: a new trajectory from wherever the joints are on the next tick
         self._trajectory_pending = controller == JOINT_GOTO
@@ -292,6 +307,8 @@ class Pipeline:
             kin.why = "stale" if not fresh else "joint invalid"
             halt |= HALT_ENCODERS
             kp = self._kin_p
+        if self._stall_timeout_ns is not None and self._stalled(ql, kin.available, t_ns):
+            halt |= HALT_STALL
 
         # Visual sources into base (T_base_tcp = T_base_world · T_world_sensor · T_sensor_tcp),
         # availability.  Written out on floats for speed: two 3x4 products and two quaternion
@@ -478,6 +495,31 @@ class Pipeline:
                 self._lose(s.name)
                 return
         self._available(s, est, kin, sample_t_ns, t_ns)
+
+    def _stalled(self, q: list[float], valid: bool, t_ns: int) -> bool:
+        """ "Commanded but not moving" on last tick's valve command; latched in ``outputs.stall``
+        until the next controller request."""
+        out = self.outputs
+        if out.stall:
+            return True
+        u = out.valves.tolist()
+        c = self.params.controller
+        anchor, since = self._stall_anchor, self._stall_since
+        timeout = self._stall_timeout_ns
+        assert timeout is not None  # step() checks before calling
+        # written out on floats: six joints, every tick
+        for j in range(self.n):
+            if not valid or not out.valves_enabled or abs(u[j]) < c.stall_min_command:
+                anchor[j], since[j] = q[j], t_ns
+            elif abs(q[j] - anchor[j]) > c.stall_min_motion:
+                anchor[j], since[j] = q[j], t_ns
+            elif t_ns - since[j] >= timeout:
+                out.stall = (
+                    f"{self.params.chain.names[j]} moved {abs(q[j] - anchor[j]):.4f} in "
+                    f"{(t_ns - since[j]) / 1e9:.2f} s at a valve command of {u[j]:+.2f}"
+                )
+                return True
+        return False
 
     def _control(self, out: PipelineOutputs, q: np.ndarray, t_ns: int) -> None:
         valves = out.valves

@@ -262,6 +262,10 @@ class ControllerConfig(StrictModel):
     rate_limit_per_s: FiniteFloat = Field(default=10.0, gt=0)
     max_speed: FiniteFloat | list[FiniteFloat] = 0.2
     max_accel: FiniteFloat | list[FiniteFloat] = 0.3
+    # "commanded but not moving" (a frozen encoder whose PDOs go on, a blocked joint): HALT
+    stall_min_command: FiniteFloat = Field(default=0.3, gt=0, le=1.0)
+    stall_timeout_ms: FiniteFloat | None = Field(default=500.0, gt=0, le=60000)
+    stall_min_motion: FiniteFloat = Field(default=0.002, gt=0)
 
     @field_validator("deadband_compensation")
     @classmethod

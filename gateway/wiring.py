@@ -56,6 +56,9 @@ def pipeline_params(cfg: GatewayConfig) -> PipelineParams:
             rate_limit_per_s=c.rate_limit_per_s,
             max_speed=tuple(c.max_speed) if isinstance(c.max_speed, list) else c.max_speed,
             max_accel=tuple(c.max_accel) if isinstance(c.max_accel, list) else c.max_accel,
+            stall_min_command=c.stall_min_command,
+            stall_timeout_s=None if c.stall_timeout_ms is None else c.stall_timeout_ms / 1000.0,
+            stall_min_motion=c.stall_min_motion,
         ),
         fusion=fusion_params(cfg.pipeline.fusion, cfg.loop.rate_hz),
     )

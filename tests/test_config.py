@@ -750,3 +750,17 @@ def _both(*changes: Callable[[dict], None]) -> Callable[[dict], None]:
 )
 def test_restart_only_changes(tmp_path, change, expected):
     assert _changed(tmp_path, change) == expected
+
+
+def test_the_stall_check_keys_reach_the_pipeline_and_null_turns_it_off():
+    data = default_data()
+    data["pipeline"].setdefault("controller", {}).update(
+        {"stall_min_command": 0.4, "stall_timeout_ms": 250, "stall_min_motion": 0.005}
+    )
+    c = pipeline_params(parse_config(data, "<test>")).controller
+    assert (c.stall_min_command, c.stall_timeout_s, c.stall_min_motion) == (0.4, 0.25, 0.005)
+    data["pipeline"]["controller"]["stall_timeout_ms"] = None
+    assert pipeline_params(parse_config(data, "<test>")).controller.stall_timeout_s is None
+    data["pipeline"]["controller"]["stall_min_command"] = 1.5
+    with pytest.raises(ConfigError, match="stall_min_command"):
+        parse_config(data, "<test>")

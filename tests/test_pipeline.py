@@ -23,6 +23,7 @@ from core.pipeline import (
     HALT_ENCODERS,
     HALT_NO_VISUAL,
     HALT_OUTPUT_PATH,
+    HALT_STALL,
     HALT_SUPERVISOR,
     HOLD,
     IDLE,
@@ -527,6 +528,61 @@ def test_joint_goto_closed_loop_reaches_the_target():
     assert np.all(np.abs(target - q) < err0)
     assert np.array_equal(out.valves, np.zeros(N)) and out.valves_enabled
     assert out.controller == JOINT_GOTO
+
+
+def _drive(pipe, q, t, ticks, frozen=None, dt=10 * MS):
+    """Step an integrating plant (speed ∝ valve); joint ``frozen`` reads the same value
+    whatever its valve does (an encoder frozen while its PDOs go on)."""
+    outs = []
+    for _ in range(ticks):
+        out = pipe.step(good_inputs(q, now=t, age_ns=0), t)
+        outs.append((t, out.mode, out.halt_mask, out.stall, out.valves.copy()))
+        moved = q + 0.5 * out.valves * dt / 1e9
+        if frozen is not None:
+            moved[frozen] = q[frozen]
+        q, t = moved, t + dt
+    return q, t, outs
+
+
+def test_a_joint_commanded_but_not_moving_halts_until_the_next_request():
+    pipe = Pipeline(make_params())
+    target = Q0 + np.array([0.0, 0.4, 0.0, 0.0, 0.0, 0.0])  # lift: kp·0.4 + 0.05 → 0.6 (max_command)
+    pipe.request_controller(JOINT_GOTO, target)
+    q, t, outs = _drive(pipe, Q0.copy(), NOW, 100, frozen=1)  # 1 s
+    halted = [k for k, o in enumerate(outs) if o[2] & HALT_STALL]
+    assert halted, "no stall HALT"
+    # driven at 0.6 from the first tick, the lift never moves: HALT once 0.5 s have passed
+    assert halted[0] == 50 and outs[halted[0]][1] == HALT, [o[1:4] for o in outs[48:53]]
+    assert all(o[1] != HALT for o in outs[: halted[0]])
+    assert outs[halted[0]][3] == f"{CHAIN.names[1]} moved 0.0000 in 0.50 s at a valve command of +0.60"
+    assert not np.any(outs[-1][4]) and halted == list(range(halted[0], 100))  # latched, valves zero
+    assert pipe.outputs.controller == IDLE
+    # a new request clears it; the lift still stuck trips it again 0.5 s later
+    pipe.request_controller(JOINT_GOTO, target)
+    q, t, outs = _drive(pipe, q, t, 60, frozen=1)
+    assert outs[0][1] == MARKER_ONLY and not outs[0][2] & HALT_STALL
+    assert outs[-1][2] & HALT_STALL
+
+
+def test_moving_joints_small_commands_and_no_check_never_stall():
+    # every joint driven, and moving: 3 s without a stall HALT
+    pipe = Pipeline(make_params())
+    pipe.request_controller(JOINT_GOTO, Q0 + np.array([0.3, 0.3, -0.3, 0.4, -0.3, 0.5]))
+    _, _, outs = _drive(pipe, Q0.copy(), NOW, 300)
+    assert not any(o[2] & HALT_STALL for o in outs)
+    # a frozen joint under a command below stall_min_command (kp·0.05 + 0.05 = 0.15): no HALT
+    pipe = Pipeline(make_params())
+    pipe.request_controller(JOINT_GOTO, Q0 + np.array([0.0, 0.05, 0.0, 0.0, 0.0, 0.0]))
+    _, _, outs = _drive(pipe, Q0.copy(), NOW, 200, frozen=1)
+    assert not any(o[2] & HALT_STALL for o in outs) and abs(outs[-1][4][1] - 0.15) < 1e-9
+    # stall_timeout_s None: the check is off
+    ctrl = ControllerParams(kp=2.0, max_command=0.6, deadband_compensation=0.05, stall_timeout_s=None)
+    pipe = Pipeline(make_params(controller=ctrl))
+    pipe.request_controller(JOINT_GOTO, Q0 + np.array([0.0, 0.4, 0.0, 0.0, 0.0, 0.0]))
+    _, _, outs = _drive(pipe, Q0.copy(), NOW, 100, frozen=1)
+    assert not any(o[2] & HALT_STALL for o in outs)
+    with pytest.raises(ValueError, match="stall_timeout_s, stall_min_command and stall_min_motion must be positive"):
+        Pipeline(make_params(controller=ControllerParams(stall_min_motion=0.0)))
 
 
 def test_hold_latches_the_joints_on_the_first_tick_after_the_request(pipe):

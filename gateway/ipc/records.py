@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from core.pipeline import HALT_ENCODERS, HALT_NO_VISUAL, HALT_OUTPUT_PATH, HALT_SUPERVISOR
+from core.pipeline import HALT_ENCODERS, HALT_NO_VISUAL, HALT_OUTPUT_PATH, HALT_STALL, HALT_SUPERVISOR
 from gateway.ipc.mailbox import SegmentLayout
 
 MAX_DRIVERS_PER_PROCESS = 16
@@ -22,6 +22,7 @@ HALT_REASONS = {
     HALT_ENCODERS: "joint encoders invalid or stale",
     HALT_OUTPUT_PATH: "valve output path down",
     HALT_SUPERVISOR: "a gateway process is down",
+    HALT_STALL: "a joint does not follow its valve command (frozen encoder or blocked joint)",
 }
 
 MODES = ("HALT", "SLAM_ONLY", "MARKER_ONLY", "FUSED")

@@ -487,7 +487,10 @@ def faults() -> list[Fault]:
             # seen through plausibility: the visual sources leave the frozen kinematic TCP
             bound_ms=lambda cfg: 3000.0,
             valves_bound_ms=lambda cfg: 3000.0 + _valve_path_ms(cfg),
-            note="caught by plausibility (max_deviation_m) once the boom has moved away from the frozen pose",
+            note=(
+                "caught by plausibility (max_deviation_m) once the boom has moved away from the frozen pose, "
+                "or by the stall check if the frozen joint is being driven"
+            ),
         ),
         Fault("CAN garbage frames", "FUSED", *_flag("can_garbage"), bound_ms=lambda cfg: 0.0),
         Fault(
