@@ -15,8 +15,9 @@ over Zenoh, injects each fault, and measures from the outside:
 Each fault row says what mode it expects and by when (the bound is computed from the
 configuration: the detecting timeout + 2 loop periods + the valve write path where the
 core can see the fault; ``valves.command_timeout_ms`` / the controller's watchdog where it
-cannot) and passes when the mode, the valves and the recovery all meet it and nothing
-crashed.  Writes ``faults.md`` and ``faults.csv`` into ``--out``.
+cannot; plus the observer's own sampling gap at the moment it saw the change, about 1 ms)
+and passes when the mode, the valves and the recovery all meet it and nothing crashed.
+Writes ``faults.md`` and ``faults.csv`` into ``--out``.
 """
 
 from __future__ import annotations
@@ -643,6 +644,16 @@ def _first(samples: list, t0: float, pred: Callable[[tuple], bool]) -> float | N
     return None
 
 
+def _observer_gap_ms(samples: list, t0: float, at_ms: float | None) -> float:
+    """The observer's own sampling gap where it first saw ``at_ms``: what it saw then may have
+    happened that much earlier, so a bound is judged with it added (as for "after gone")."""
+    if at_ms is None:
+        return 0.0
+    t = t0 + at_ms / 1e3
+    before = [s[0] for s in samples if s[0] < t]
+    return (t - before[-1]) * 1e3 if before else 0.0
+
+
 def sim_segment_name(cfg: Any) -> str:
     """The embedded simulator's segment (the fault table runs only on a simulated gateway)."""
     if cfg.sim is None:
@@ -717,6 +728,8 @@ def measure(run: Run, fault: Fault, recover_timeout_s: float) -> Row:
     window = run.watch.since(t0)
     expect_code = MODES.index(fault.expect)
     row.mode_ms = _first(window, t0, lambda s: s[1] == expect_code)
+    if fault.expect != "FUSED":
+        row.mode_bound_ms += _observer_gap_ms(window, t0, row.mode_ms)
     if fault.expect == "FUSED":
         modes = {MODES[s[1]] for s in window if s[1] >= 0}
         row.mode_ms = 0.0 if modes == {"FUSED"} else None
@@ -736,6 +749,8 @@ def measure(run: Run, fault: Fault, recover_timeout_s: float) -> Row:
         if not driving:
             row.why.append("the valves were not driving when the fault hit")
         row.valves_ms = _first(window, t0, lambda s: s[2])
+        if row.valves_bound_ms is not None:
+            row.valves_bound_ms += _observer_gap_ms(window, t0, row.valves_ms)
         row.judge_valves()
     t1 = time.monotonic()
     if fault.clear is not None:
