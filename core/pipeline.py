@@ -172,6 +172,7 @@ class PipelineOutputs:
     valves: np.ndarray = field(default_factory=lambda: np.zeros(0))
     valves_enabled: bool = False
     stall: str = ""  # which joint does not follow its valve command, and how long ("" none)
+    stalled_joint: int = -1  # its index (-1 none)
 
 
 class ControlRequestError(ValueError):
@@ -276,6 +277,7 @@ class Pipeline:
             self._target[:] = target
         self._controller = controller
         self.outputs.stall = ""  # a new request ends a stall HALT; a joint still stuck trips it again
+        self.outputs.stalled_joint = -1
         self._hold_pending = controller == HOLD
         # pt1: a new trajectory from wherever the joints are on the next tick
         self._trajectory_pending = controller == JOINT_GOTO
@@ -518,6 +520,7 @@ class Pipeline:
                     f"{self.params.chain.names[j]} moved {abs(q[j] - anchor[j]):.4f} in "
                     f"{(t_ns - since[j]) / 1e9:.2f} s at a valve command of {u[j]:+.2f}"
                 )
+                out.stalled_joint = j
                 return True
         return False
 

@@ -81,6 +81,7 @@ def test_publishes_every_state_key_with_the_documented_fields(running):
         "every driver OK",
     )
     assert health["mode"] == "FUSED" and health["halt_reasons"] == [] and health["selected_source"] == "fused"
+    assert health["stalled_joint"] is None
     assert set(health["drivers"]) == {"encoders", "slam", "marker", "valves"}
     for d in health["drivers"].values():
         assert set(d) >= {"state", "detail", "last_sample_age_ms"} and d["state"] == "OK"

@@ -556,9 +556,10 @@ def test_a_joint_commanded_but_not_moving_halts_until_the_next_request():
     assert all(o[1] != HALT for o in outs[: halted[0]])
     assert outs[halted[0]][3] == f"{CHAIN.names[1]} moved 0.0000 in 0.50 s at a valve command of +0.60"
     assert not np.any(outs[-1][4]) and halted == list(range(halted[0], 100))  # latched, valves zero
-    assert pipe.outputs.controller == IDLE
+    assert pipe.outputs.controller == IDLE and pipe.outputs.stalled_joint == 1
     # a new request clears it; the lift still stuck trips it again 0.5 s later
     pipe.request_controller(JOINT_GOTO, target)
+    assert pipe.outputs.stalled_joint == -1 and pipe.outputs.stall == ""
     q, t, outs = _drive(pipe, q, t, 60, frozen=1)
     assert outs[0][1] == MARKER_ONLY and not outs[0][2] & HALT_STALL
     assert outs[-1][2] & HALT_STALL

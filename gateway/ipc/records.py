@@ -140,6 +140,7 @@ CORE_STATUS = np.dtype(
         ("memory_locked", "?"),
         ("config_generation", "u8"),
         ("pid", "i8"),
+        ("stalled_joint", "i4"),  # index + 1 of the joint behind a stall HALT; 0 none
     ]
 )
 CORE_HIST = np.dtype(

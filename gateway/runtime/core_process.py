@@ -285,6 +285,7 @@ class CoreLoop:
         st["ticks"][0] = self.ticks
         st["overruns"][0] = self.overruns
         st["config_generation"][0] = self.config_generation
+        st["stalled_joint"][0] = self.pipeline.outputs.stalled_joint + 1
         self.status_slot.write_local(self.status)
 
     def write_safe_command(self) -> None:

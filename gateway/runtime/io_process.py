@@ -281,6 +281,8 @@ class IoService:
             mode_code, halt_mask, controller, selected = 0, int(core["halt_mask"]), "idle", None
         msg = health_message(now, mode_code, halt_mask, drivers, stats, processes, controller)
         msg["selected_source"] = selected
+        stalled = int(core["stalled_joint"]) - 1
+        msg["stalled_joint"] = self.cfg.joint_names[stalled] if 0 <= stalled < len(self.cfg.joint_names) else None
         msg["config_generation"] = self.config_generation
         rec_status = self.recorder.status()
         msg["recording"] = {k: rec_status[k] for k in ("state", "detail", "path", "bytes", "dropped_ticks")}
