@@ -17,7 +17,14 @@ import time
 import numpy as np
 import pytest
 from pydantic import ValidationError
-from valve_rig import DeviceProcess, FakeCore, late_answer_then_recovery, run_async, wait_until, zero_and_disabled
+from valve_rig import (
+    DeviceProcess,
+    FakeCore,
+    assert_a_late_answer_keeps_the_link,
+    run_async,
+    wait_until,
+    zero_and_disabled,
+)
 
 from drivers.ads_valves import AdsValves, AdsValvesConfig, classify_ads_error
 from drivers.base import HealthState
@@ -237,11 +244,7 @@ def test_fault_gives_documented_health_output_path_down_and_recovers(device, fau
 def test_a_late_answer_is_tolerated_without_dropping_the_link(device):
     async def body(core, device, drv):
         await driving(core, device, drv)
-        seen = await late_answer_then_recovery(device, drv)
-        assert seen and all(seen), "the output path stayed ok through a tolerated late answer"
-        assert drv.counters["connects"] == 1 and drv.counters["link_errors"] == 0, drv.counters
-        out = await device.aoutputs()
-        assert out.enabled and np.allclose(out.valves, COMMAND, atol=1e-3)
+        await assert_a_late_answer_keeps_the_link(device, drv, COMMAND)
 
     run_async(scenario(body)(device))
 

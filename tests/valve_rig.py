@@ -222,9 +222,10 @@ def zero_and_disabled(out: Any) -> bool:
     return (not out.enabled) and bool(np.all(out.valves == 0.0)) and not out.status_word & 0x0001
 
 
-async def late_answer_then_recovery(device: DeviceProcess, drv: Any) -> list[bool]:
-    """The controller answers late (``answer_late``) until the sink has missed one answer;
-    returns ``output_path_ok`` as sampled every millisecond from the fault until driving again."""
+async def assert_a_late_answer_keeps_the_link(device: DeviceProcess, drv: Any, command: np.ndarray) -> None:
+    """The controller answers late (``answer_late``) until the sink has missed one answer: the
+    output path stays ok on every 1 ms sample until driving again, the link is never dropped,
+    and the controller's outputs follow ``command`` afterwards."""
     seen: list[bool] = []
     done = asyncio.Event()
 
@@ -242,4 +243,7 @@ async def late_answer_then_recovery(device: DeviceProcess, drv: Any) -> list[boo
     finally:
         done.set()
         await sampler
-    return seen
+    assert seen and all(seen), "the output path stayed ok through a tolerated late answer"
+    assert drv.counters["connects"] == 1 and drv.counters["link_errors"] == 0, drv.counters
+    out = await device.aoutputs()
+    assert out.enabled and np.allclose(out.valves, command, atol=1e-3)
