@@ -671,8 +671,7 @@ def _after_gone(row: Row, fault: Fault, history: list, t0: float, cfg: Any) -> N
     before = [s for s in history if s[0] < t_mode]
     if not before:
         return
-    k = len(before)
-    gap = history[k][0] - history[k - 1][0] if k < len(history) else 0.0
+    gap_ms = _observer_gap_ms(history, t0, row.mode_ms)
     last = before[-1]
     if fault.gone == "joints":
         # the first invalid joints sample after the last valid one (the history reaches 2 s
@@ -692,7 +691,7 @@ def _after_gone(row: Row, fault: Fault, history: list, t0: float, cfg: Any) -> N
         # gone: stale timeout_ms after the last valid sample, or the first invalid one; then held
         gone = min(last_valid + s_cfg.timeout_ms / 1e3, first_invalid) + s_cfg.hold_ms / 1e3
     row.after_gone_ms = (t_mode - gone) * 1e3
-    row.after_gone_bound_ms = 2 * _period_ms(cfg) + gap * 1e3
+    row.after_gone_bound_ms = 2 * _period_ms(cfg) + gap_ms
     if row.after_gone_ms > row.after_gone_bound_ms:
         row.late.append(
             f"{fault.expect} {row.after_gone_ms:.1f} ms after the estimate was gone > {row.after_gone_bound_ms:.1f} ms"
