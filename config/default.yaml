@@ -52,7 +52,12 @@ encoders:                     # CiA 406 encoders over CANopen (python-can socket
 
 sources:
   slam:                       # eye-in-hand stereo VO: camera pose in the VO start frame
-    timeout_ms: 200
+    # The rendered camera with VO and markers gets ~10 of its 20 fps on a busy 2-core host,
+    # each pose 60-175 ms old on arrival (p50-p90; 350 ms at most): at 200 ms every second
+    # pose went stale before the next one and the source dropped out of FUSED every few
+    # seconds.  config/hiab033.yaml (a ZED at 30 fps on its own core) keeps 200 ms.
+    timeout_ms: 350
+    hold_ms: 500              # its gaps reach 0.5 s: it stands in (moved by the encoders) for that long
     max_deviation_m: 0.25
     driver:                   # the stereo VO on the synthetic stereo camera (sim_drivers/sim_stereo_vo.py)
       type: stereo_vo
@@ -69,7 +74,7 @@ sources:
         features: 500
       markers:                # the tool tip's marker and the OOI markers on the wall (P-V)
         dictionary: DICT_4X4_50
-        refinement: apriltag
+        refinement: edge      # the rendered images are linear: 5x more accurate than apriltag, 40 % cheaper (README)
         tool_id: 0
         ooi_ids: [1, 2, 3]    # the simulated wall's markers (camera ooi_markers)
         size_m: 0.25

@@ -352,6 +352,12 @@ class SimConfig(StrictModel):
     # (CFS weight 3x at -5): the rendered camera's VO next to it no longer delays its
     # encoder frames past their timeout, yet nothing waits for it.  null: inherit.
     nice: int | None = Field(default=-5, ge=-20, le=19)
+    # The simulated CAN bus runs in a process of its own (gateway/runtime/sim_can_process.py)
+    # at this niceness: encoders are hardware that never waits for a CPU, and at -5 that
+    # process still waited 30-35 ms for one now and then on a busy 2-core machine -- past
+    # the encoders' 30 ms PDO timeout.  It needs a fifth of a core, so it takes little from
+    # the others.  null: the simulation's `nice`.
+    can_nice: int | None = Field(default=-10, ge=-20, le=19)
     shm_name: str = Field(default="hdlr-sim", pattern=r"^[A-Za-z0-9_.-]{1,64}$")
     rate_hz: float = Field(default=500.0, gt=0, le=2000)
     truth_rate_hz: float = Field(default=50.0, gt=0, le=1000)

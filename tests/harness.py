@@ -237,7 +237,7 @@ class GatewayProcess:
             ) from None
 
     def kill_all(self) -> None:
-        for pid in children_of(self.proc.pid):
+        for pid in descendants_of(self.proc.pid):
             try:
                 os.kill(pid, signal.SIGKILL)
             except ProcessLookupError:
@@ -267,6 +267,16 @@ def children_of(pid: int) -> list[int]:
                 out.append(int(entry))
         except (OSError, IndexError, ValueError):
             continue
+    return out
+
+
+def descendants_of(pid: int) -> list[int]:
+    """Children, their children, ... (the simulation's CAN process is a grandchild)."""
+    out, todo = [], [pid]
+    while todo:
+        kids = children_of(todo.pop())
+        out += kids
+        todo += kids
     return out
 
 

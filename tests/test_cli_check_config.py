@@ -186,10 +186,15 @@ def test_hiab033_is_the_default_crane_with_real_drivers():
     assert set(hiab) == set(default) - {"sim"}
     for section in ("kinematics", "loop", "processes", "pipeline"):
         assert hiab[section] == default[section], section
+    # a source's freshness keys follow its device's rate and latency (the rendered camera of
+    # the simulation is slower than a ZED on its own core); everything else is the crane's
+    device_timing = {"driver", "timeout_ms", "hold_ms", "recover_ms"}
     for name in ("slam", "marker"):
         ours, theirs = hiab["sources"][name], default["sources"][name]
-        assert set(ours) == set(theirs)
-        assert {k: v for k, v in ours.items() if k != "driver"} == {k: v for k, v in theirs.items() if k != "driver"}
+        assert set(ours) - device_timing == set(theirs) - device_timing
+        assert {k: v for k, v in ours.items() if k not in device_timing} == {
+            k: v for k, v in theirs.items() if k not in device_timing
+        }
     assert {k: v for k, v in hiab["encoders"].items() if k != "driver"} == {
         k: v for k, v in default["encoders"].items() if k != "driver"
     }

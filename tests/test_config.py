@@ -125,7 +125,7 @@ def test_default_config_loads_with_the_values_of_the_file():
     assert set(cfg.sources) == {"slam", "marker"}
     marker, slam = cfg.sources["marker"], cfg.sources["slam"]
     assert (marker.timeout_ms, marker.max_quality, marker.extrinsics.epsilon_calib) == (100, 0.005, 0.01)
-    assert (slam.timeout_ms, slam.max_quality, slam.extrinsics.epsilon_calib) == (200, None, 0.03)
+    assert (slam.timeout_ms, slam.hold_ms, slam.max_quality, slam.extrinsics.epsilon_calib) == (350, 500, None, 0.03)
     assert marker.extrinsics.T_base_world.position == (6.0, -3.0, 0.0)
     assert marker.extrinsics.T_base_world.quaternion == pytest.approx((0.70710678, 0.70710678, 0.0, 0.0), abs=1e-8)
     assert slam.extrinsics.T_tcp_sensor.position == (0.0, 0.05, 0.02)

@@ -10,7 +10,7 @@ from multiprocessing import shared_memory
 
 import numpy as np
 import pytest
-from harness import GatewayProcess, Probe, children_of, make_config, pid_alive
+from harness import GatewayProcess, Probe, children_of, descendants_of, make_config, pid_alive
 
 from gateway.ipc.mailbox import SegmentLayout, SharedSegment, unlink_segment
 from gateway.runtime.lifeline import AlreadyRunning, InstanceLock
@@ -127,8 +127,9 @@ def test_one_gateway_per_root_children_die_with_the_supervisor_and_stale_segment
         assert probe.latest("health")["processes"]["io"]["restarts"] == 0
 
         # SIGKILL of the supervisor: every child goes with it and takes its segment along.
-        children = [p for p in children_of(first.pid)]
-        assert len(children) >= 4
+        children = descendants_of(first.pid)
+        assert len(children) >= 5, "core, io, camera, sim and the sim's CAN process"
+        assert len(children) > len(children_of(first.pid)), "the sim's CAN process is a grandchild"
         os.kill(first.pid, signal.SIGKILL)
         first.proc.wait(timeout=10)
         left = _wait_gone(children, 10.0)

@@ -26,7 +26,7 @@ from gateway.bus.session import zenoh_config
 from gateway.config import GatewayConfig, ZenohConfig, parse_config
 from gateway.ipc.mailbox import SharedSegment, Slot, unlink_segment
 from gateway.ipc.records import SIM_FAULT_FLAGS, sim_layout
-from sim_drivers.can_devices import CanEncoderDevices
+from gateway.runtime.sim_can_process import CAN_FAULT_FLAGS, CanDeviceProcess, CanProcessArgs
 from sim_drivers.modbus_valve_server import ModbusValveDevice
 from sim_drivers.natnet_server import NatNetServer
 from sim_drivers.plant import Plant, default_hiab033_params, plant_params_from_dict
@@ -82,9 +82,10 @@ class Simulation:
         self._fault_lock = threading.Lock()
         self.steps = 0
         self.natnet: NatNetServer | None = None
-        self.can: CanEncoderDevices | None = None
+        self.can: CanDeviceProcess | None = None
         self.valve_device: ModbusValveDevice | None = None
         self._device_faults: dict[str, bool] = {}
+        self._can_faults: dict[str, bool] = {}
 
     # -- devices that speak real protocols ------------------------------------------------
     def uses_natnet(self) -> bool:
@@ -145,29 +146,43 @@ class Simulation:
         )
 
     def _start_can(self) -> None:
-        """The CAN hub and CiA 406 encoder nodes when the encoders speak CANopen."""
+        """The CAN hub and CiA 406 encoder nodes, in a child process of their own
+        (``gateway/runtime/sim_can_process.py`` says why), when the encoders speak CANopen."""
         if self.cfg.encoders.driver.get("type") != "canopen_encoders" or self.can is not None:
             return
         if self.sim.can is None:
             log.error("encoders use canopen_encoders but the config has no sim.can section: no simulated bus")
             return
-        truth = Slot(self.segment.buf, self.segment.layout.entries["truth"])
-        truth_out = np.zeros(1, truth.dtype)
-
-        def q_link():
-            if not truth.try_read(truth_out) or truth_out[0]["t_ns"] == 0:
-                return None
-            return truth_out[0]["q_link"].copy()
-
+        args = CanProcessArgs(
+            can=self.sim.can.model_dump(mode="json"),
+            joint_names=tuple(self.cfg.joint_names),
+            segment_name=self.segment.name,
+            nice=self.sim.can_nice if self.sim.can_nice is not None else self.sim.nice,
+            sched_fifo_priority=self.sim.sched_fifo_priority,
+            log_level=self.cfg.log_level,
+        )
         try:
-            self.can = CanEncoderDevices(self.sim.can, self.cfg.joint_names, q_link).start()
-        except (OSError, RuntimeError, ValueError) as exc:
+            self.can = CanDeviceProcess(args).start()
+            if any(self._can_faults.values()):
+                self.can.set_faults(self._can_faults)  # a restarted bus keeps the faults set meanwhile
+        except RuntimeError as exc:
             log.error("simulated CAN bus not started: %s (sim.can.port taken?)", exc)
             self.can = None
             return
         log.info(
-            "simulated CAN: socketcand hub on 127.0.0.1:%s, %d CiA 406 nodes", self.can.port, len(self.sim.can.nodes)
+            "simulated CAN: socketcand hub on 127.0.0.1:%s, %d CiA 406 nodes (process of its own)",
+            self.can.port,
+            len(self.sim.can.nodes),
         )
+
+    def _watch_can(self) -> None:
+        """A CAN process that died is started again (its bus was down meanwhile, as with the
+        ``can_hub_down`` fault: the gateway's driver reconnects)."""
+        if self.can is not None and not self.can.alive():
+            log.error("the simulated CAN process died (exit code %s): starting it again", self.can.exitcode)
+            self.can.stop()
+            self.can = None
+            self._start_can()
 
     def _start_valve_controller(self) -> None:
         """The Modbus TCP valve controller when the valves speak Modbus; it feeds the plant."""
@@ -188,8 +203,13 @@ class Simulation:
         self.valve_device = device
 
     def apply_device_faults(self) -> None:
-        """Map the sim/fault flags onto the protocol devices (called from the plant loop)."""
+        """Map the sim/fault flags onto the protocol devices (called from the plant loop); those
+        of the CAN bus go to its process when they change."""
         faults = self.faults.read()[0]
+        can_state = {name: bool(faults[name]) for name in CAN_FAULT_FLAGS}
+        if can_state != self._can_faults and self.can is not None:
+            self.can.set_faults(can_state)
+        self._can_faults = can_state
         state = {name: bool(faults[name]) for name in DEVICE_FAULTS}
         if state == self._device_faults:
             return
@@ -198,16 +218,6 @@ class Simulation:
         def changed(name: str) -> bool:
             return state[name] != previous.get(name, False)
 
-        if changed("can_hub_down"):
-            if state["can_hub_down"] and self.can is not None:
-                self.can.stop()
-                self.can = None
-            elif not state["can_hub_down"]:
-                self._start_can()
-                previous = {
-                    k: (v if not k.startswith(("stop_enc", "freeze", "encoder_", "can_g")) else False)
-                    for k, v in previous.items()
-                }  # a fresh bus: its faults are applied again
         if changed("modbus_gone"):
             if state["modbus_gone"] and self.valve_device is not None:
                 self.valve_device.stop()
@@ -217,18 +227,6 @@ class Simulation:
                 previous = {
                     k: (v if k not in ("reject_valves", "valve_watchdog") else False) for k, v in previous.items()
                 }
-        first = self.cfg.joint_names[0]
-        if self.can is not None:
-            if state["stop_encoders"] != previous.get("stop_encoders", False):
-                for joint in self.cfg.joint_names:
-                    self.can.set_fault(joint, "stop_pdo", state["stop_encoders"])
-            for flag, node_fault in (
-                ("freeze_encoder", "freeze"),
-                ("encoder_heartbeat_lost", "stop_heartbeat"),
-                ("can_garbage", "garbage"),
-            ):
-                if state[flag] != previous.get(flag, False):
-                    self.can.set_fault(first, node_fault, state[flag])
         if self.valve_device is not None:
             if state["reject_valves"] != previous.get("reject_valves", False):
                 self.valve_device.set_fault("reject_writes", state["reject_valves"])
@@ -391,6 +389,8 @@ class Simulation:
             if self.steps % truth_every == 0:
                 self.publish_truth(now)
             self.apply_device_faults()  # every step: a fault takes effect within one plant period
+            if self.steps % 256 == 0:
+                self._watch_can()
             deadline += period_ns
             remaining = deadline - time.monotonic_ns()
             if remaining > 0:
@@ -418,16 +418,7 @@ class Simulation:
         self.segment.unlink()
 
 
-DEVICE_FAULTS = (
-    "stop_encoders",
-    "reject_valves",
-    "freeze_encoder",
-    "encoder_heartbeat_lost",
-    "can_garbage",
-    "can_hub_down",
-    "modbus_gone",
-    "valve_watchdog",
-)
+DEVICE_FAULTS = ("reject_valves", "modbus_gone", "valve_watchdog")  # and CAN_FAULT_FLAGS, for the CAN process
 
 
 SIM_CLIENT_SETTINGS = frozenset(
