@@ -124,6 +124,11 @@ class ProcessesConfig(StrictModel):
     # priority, below the core's (null: do not ask; without the privilege it runs on as is
     # and says so once).
     io_sched_fifo_priority: int | None = Field(default=50, ge=1, le=99)
+    # The supervisor sees a child die through its sentinel and raises the HALT flag for the
+    # core; as an ordinary process on a busy host it woke 20-50 ms late for that.  Its main
+    # thread runs SCHED_FIFO at this priority (it sleeps in wait() all but microseconds), with
+    # SCHED_RESET_ON_FORK so that the children it spawns start as ordinary processes.
+    supervisor_sched_fifo_priority: int | None = Field(default=60, ge=1, le=99)
     # How long a freshly spawned child may take to its first heartbeat (imports take seconds;
     # tens of them on a host shared by several simulated machines).
     startup_grace_ms: float = Field(default=15000.0, gt=0, le=600_000)

@@ -19,6 +19,8 @@ from typing import Any
 import yaml
 import zenoh
 
+from gateway.tools.soak import children_of  # the lifecycle tests import it from here
+
 REPO = Path(__file__).resolve().parent.parent
 DEFAULT_YAML = REPO / "config" / "default.yaml"
 
@@ -253,21 +255,6 @@ class GatewayProcess:
             except AssertionError:
                 pass
         self._log.close()
-
-
-def children_of(pid: int) -> list[int]:
-    out = []
-    for entry in os.listdir("/proc"):
-        if not entry.isdigit():
-            continue
-        try:
-            with open(f"/proc/{entry}/stat") as f:
-                fields = f.read().rsplit(")", 1)[1].split()
-            if int(fields[1]) == pid:
-                out.append(int(entry))
-        except (OSError, IndexError, ValueError):
-            continue
-    return out
 
 
 def descendants_of(pid: int) -> list[int]:

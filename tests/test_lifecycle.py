@@ -16,7 +16,7 @@ from harness import (
     UP,
     GatewayProcess,
     Probe,
-    children_of,
+    descendants_of,
     goto_until_driving,
     make_config,
     pid_alive,
@@ -37,8 +37,8 @@ def test_sigterm_stops_everything_and_leaves_no_shared_memory(tmp_path):
     try:
         probe = Probe(_endpoint(data), _root(data))
         _wait_mode(probe, UP, STARTUP_S)
-        children = children_of(gw.pid)
-        assert len(children) >= 4, children  # core, io, camera, sim (+ the resource tracker)
+        children = descendants_of(gw.pid)
+        assert len(children) >= 5, children  # core, io, camera, sim, its CAN bus (+ the resource tracker)
         assert {f for f in shm_entries() if f.startswith(f"hdlr-{gw.pid}-")}, "the gateway's segment exists"
         assert data["sim"]["shm_name"] in shm_entries()
         code = gw.stop(signal.SIGTERM)

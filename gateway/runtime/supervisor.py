@@ -178,6 +178,7 @@ class Gateway:
     def run(self, duration_s: float | None = None) -> int:
         """Run until a signal, ``duration_s``, or the core's death; return the exit code."""
         self._install_signals()
+        self._raise_priority()
         start = time.monotonic()
         try:
             while not self.stop_requested:
@@ -187,6 +188,20 @@ class Gateway:
         finally:
             self.shutdown()
         return self.exit_code
+
+    def _raise_priority(self) -> None:
+        """SCHED_FIFO for this thread only, never for what it spawns (see the config key)."""
+        prio = self.cfg.processes.supervisor_sched_fifo_priority
+        if prio is None:
+            return
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(prio))
+        except (OSError, ValueError) as exc:
+            self._event(
+                f"supervisor: SCHED_FIFO priority {prio} refused ({exc}): a child's death is seen when the "
+                "scheduler gets to it; grant LimitRTPRIO or CAP_SYS_NICE",
+                logging.WARNING,
+            )
 
     def poll(self, timeout_s: float = 0.02) -> None:
         sentinels: dict[Any, Child] = {c.process.sentinel: c for c in self.children.values() if c.process is not None}

@@ -398,9 +398,13 @@ def _missed_answers_ms(cfg: Any) -> float:
 
 
 def _watchdog_ms(cfg: Any) -> float:
-    """Where the core cannot see it (io dead or stopped): nobody writes, the controller's own
-    comms watchdog zeroes its outputs."""
-    return float(cfg.sim.valve_controller.watchdog_timeout_ms) + 1000.0 / float(cfg.sim.valve_controller.apply_rate_hz)
+    """Where no zero command can reach the controller (io dead or stopped, writes rejected,
+    the controller deaf): its own comms watchdog zeroes its outputs.  The bound is the
+    issue's, ``valves.command_timeout_ms`` + the watchdog (+ its apply period): the last
+    command written may be that old when the writes end.  (Until 2026-12-20 the table
+    left the command timeout out, and the rows were late by 2-31 ms against 102 ms.)"""
+    vc = cfg.sim.valve_controller
+    return float(cfg.valves.command_timeout_ms) + float(vc.watchdog_timeout_ms) + 1000.0 / float(vc.apply_rate_hz)
 
 
 def _source_bound(name: str) -> Callable[[Any], float]:

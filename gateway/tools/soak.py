@@ -35,6 +35,20 @@ def proc_figures(pid: int) -> dict[str, int] | None:
     }
 
 
+def children_of(pid: int) -> list[int]:
+    """The processes whose parent is ``pid`` (the sim's CAN bus is a child of the sim)."""
+    out = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as f:
+                    if int(f.read().rsplit(")", 1)[1].split()[1]) == pid:
+                        out.append(int(entry))
+            except (OSError, IndexError, ValueError):
+                continue
+    return out
+
+
 def shm_entries(names: tuple[str, ...]) -> tuple[int, int]:
     """(this gateway's /dev/shm entries: its segments by name, and *.zenoh files on the host)."""
     try:
@@ -71,6 +85,8 @@ def soak(base: dict[str, Any], out: Path, minutes: float, every_s: float, warmup
             pids = {"supervisor": run.gw.proc.pid} | {
                 n: int(sup["pids"][i]) for i, n in enumerate(PROCESS_NAMES) if int(sup["pids"][i])
             }
+            if "sim" in pids:
+                pids |= {f"sim_can{'' if i == 0 else i}": p for i, p in enumerate(children_of(pids["sim"]))}
             for name, pid in pids.items():
                 fig = proc_figures(pid) or {"rss_kb": 0, "fds": 0, "threads": 0}
                 for k, v in fig.items():
@@ -106,7 +122,7 @@ def soak(base: dict[str, Any], out: Path, minutes: float, every_s: float, warmup
         "|---|---|---|---|---|---|",
     ]
     flat = True
-    for name in ("supervisor", *PROCESS_NAMES):
+    for name in ("supervisor", *PROCESS_NAMES, "sim_can"):
         rss: list[float] = [r[f"{name}_rss_kb"] for r in after if r.get(f"{name}_rss_kb")]
         if not rss:
             continue
