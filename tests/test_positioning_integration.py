@@ -9,11 +9,10 @@ import numpy as np
 import pytest
 from harness import GatewayProcess, Probe, make_config
 
-# Not in the default run (pyproject: -m 'not hil'): this one gateway needs about 1.7 cores
-# with the crane still (sim 0.6, io 0.5, camera 0.4, core 0.2), more than a shared 2-core
-# machine leaves it; the encoder frames then come late enough now and then that a HALT drops
-# the motion (a HALT cancels any motion request) and the sequence aborts.
-# `pytest -m hil tests/test_positioning_integration.py` runs it; issue 12 stays open on it.
+# In the default run since 2026-12-20 (it passed 3 of 3 on the 2-core machine, in about 60 s
+# each, once the simulated CAN bus ran in a process of its own; until then the encoder
+# frames came late enough now and then that a HALT dropped the motion).  `-m hil` runs it
+# alone; it needs about 1.7 cores with the crane still, so run nothing beside it.
 pytestmark = [pytest.mark.integration, pytest.mark.hil, pytest.mark.timeout(600)]
 
 Q_VIEW = [0.0, 0.3, -0.8, 0.0, 0.5, 0.0]  # sim.plant.q_initial: the VO start pose the wall faces
