@@ -179,3 +179,30 @@ def test_fusion_cases_write_the_figures_and_the_table(tmp_path, capsys):
     for mode in ("paper", "so3"):
         assert float(by[("3 loss", "smoothing", mode)]["max_step_mm"]) <= 30.0 + 1e-6
         assert float(by[("3 loss", "no smoothing", mode)]["max_step_mm"]) > 60.0
+
+
+def test_latency_delays_a_sources_samples_to_their_arrival_and_is_validated(tmp_path, capsys):
+    t0 = write_source(tmp_path / "slam.tum", 50, 0.0, 1, t_end=2.0)
+    src = read_tum(tmp_path / "slam.tum")
+    out = tmp_path / "fused.tum"
+    args = ["--source", "slam=" + str(tmp_path / "slam.tum"), "--out", str(out), "--timeout", "0.2"]
+    assert fuse_cli.main([*args, "--latency", "slam=0.05"]) == 0, capsys.readouterr().err
+    fused = read_tum(out)
+    # the first sample (acquired at t0) reaches the loop 50 ms later: nothing before that
+    assert fused.t_ns[0] == int(round(t0 * 1e9)) + 50_000_000
+    # each tick holds the newest sample acquired at least 50 ms before it
+    k = 500  # 0.5 s after the first output
+    t_tick = fused.t_ns[k]
+    newest = src.t_ns[src.t_ns <= t_tick - 50_000_000][-1]
+    assert np.allclose(fused.position[k], src.position[src.t_ns == newest][0], atol=1e-6)
+    assert fuse_cli.main(args) == 0
+    assert read_tum(out).t_ns[0] == int(round(t0 * 1e9))  # without it: from the first sample on
+    for spec, message in (
+        ("marker=0.03", "no --source named 'marker'"),
+        ("slam=-0.01", "within 0..10"),
+        ("slam=nan", "within 0..10"),
+        ("slam=fast", "not a number"),
+        ("slam", "NAME=SECONDS"),
+    ):
+        with pytest.raises(SystemExit, match=message):
+            fuse_cli.main([*args, "--latency", spec])

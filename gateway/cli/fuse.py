@@ -1,14 +1,18 @@
 """``hdlr-gateway fuse``: offline fusion of recorded trajectories, with the gateway's own code.
 
     hdlr-gateway fuse --source slam=A.tum --source marker=B.tum [--rate 1000]
-                      [--orientation paper|so3] --out fused.tum [--telemetry fusion.csv]
+                      [--orientation paper|so3] [--latency slam=0.03] --out fused.tum
+                      [--telemetry fusion.csv]
 
 Inputs are TUM trajectories (``timestamp tx ty tz qx qy qz qw``, seconds and metres, one
 pose per line, ``#`` comments), each with its own timestamps and already in one common frame
 (the base frame, after the extrinsic calibration).  Each source is sampled onto the loop clock
 (``--rate``) with its latest sample held, as in the real loop; a source whose latest sample is
 older than ``--timeout`` is lost (transition smoothing applies).  The first ``--source`` is the
-preferred one (passed through during the initialisation phase).  The output is the fused TUM
+preferred one (passed through during the initialisation phase).  ``--latency NAME=SECONDS``
+replays a source as it reaches the loop: each sample keeps its acquisition time but is
+available only that much later (as a camera's VO delivers), the way the fusion-rates
+sweep measures it.  The output is the fused TUM
 trajectory, one pose per tick where the fusion has an output; ``--telemetry`` writes the
 weights, variances, window lengths, state and gate rejections of every tick as CSV.
 ``--config`` takes ``pipeline.fusion`` and each source's ``epsilon_calib`` from a gateway config.
@@ -139,6 +143,28 @@ def _sources(specs: list[str]) -> dict[str, str]:
     return out
 
 
+def _latencies(specs: list[str], sources: dict[str, str]) -> dict[str, float]:
+    out: dict[str, float] = {}
+    for spec in specs:
+        name, sep, value = spec.partition("=")
+        if not sep or not name or not value:
+            raise SystemExit(f"hdlr-gateway fuse: --latency {spec!r}: expected NAME=SECONDS, e.g. slam=0.03")
+        if name not in sources:
+            raise SystemExit(
+                f"hdlr-gateway fuse: --latency {spec!r}: no --source named {name!r} (sources: {', '.join(sources)})"
+            )
+        if name in out:
+            raise SystemExit(f"hdlr-gateway fuse: --latency {name!r} given twice")
+        try:
+            seconds = float(value)
+        except ValueError:
+            raise SystemExit(f"hdlr-gateway fuse: --latency {spec!r}: {value!r} is not a number of seconds") from None
+        if not (math.isfinite(seconds) and 0.0 <= seconds <= 10.0):
+            raise SystemExit(f"hdlr-gateway fuse: --latency {spec!r}: seconds must be within 0..10")
+        out[name] = seconds
+    return out
+
+
 def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--source",
@@ -162,10 +188,18 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
         help="a source is lost when its latest sample is older than this, in s (default 0.1)",
     )
     p.add_argument("--config", help="gateway config: pipeline.fusion and each source's epsilon_calib")
+    p.add_argument(
+        "--latency",
+        action="append",
+        default=[],
+        metavar="NAME=SECONDS",
+        help="a source's delay from acquisition to arrival in the loop (repeat per source; default 0)",
+    )
 
 
 def cmd_fuse(args: argparse.Namespace) -> int:
     specs = _sources(args.source)
+    latency = _latencies(args.latency, specs)
     if not (args.rate > 0 and math.isfinite(args.rate)) or not args.timeout > 0:
         print("hdlr-gateway fuse: --rate and --timeout must be positive", file=sys.stderr)
         return 2
@@ -198,7 +232,13 @@ def cmd_fuse(args: argparse.Namespace) -> int:
         print(f"hdlr-gateway fuse: {exc}", file=sys.stderr)
         return 2
     run = fuse_trajectories(
-        trajectories, params, args.rate, timeout_s=args.timeout, epsilon_calib=eps, prefilter=prefilter
+        trajectories,
+        params,
+        args.rate,
+        timeout_s=args.timeout,
+        epsilon_calib=eps,
+        prefilter=prefilter,
+        latency_s=latency,
     )
     n = write_tum(args.out, run.t_ns[run.valid], run.position[run.valid], run.quaternion[run.valid])
     if args.telemetry:
