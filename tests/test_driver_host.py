@@ -100,3 +100,39 @@ def test_kinematic_camera_prediction_follows_the_joints_and_a_reloaded_calibrati
     finally:
         seg.close()
         seg.unlink()
+
+
+class _NotUpYet(Driver):
+    async def start(self) -> None:
+        raise ConnectionRefusedError("simulation not running (no truth published yet)")
+
+    async def stop(self) -> None:
+        pass
+
+
+def test_a_failed_start_is_info_during_the_start_up_race_then_warning_then_one_error(caplog, monkeypatch):
+    import asyncio
+    import logging
+
+    from drivers.base import DriverConfig, DriverContext
+    from gateway.runtime import driver_host
+
+    clock = [1000.0]
+    monkeypatch.setattr(driver_host.time, "monotonic", lambda: clock[0])
+    drv = _NotUpYet(DriverConfig(type="x"), DriverContext(name="slam"))
+    seg, host = _host(f"hdlr-test-health-{time.monotonic_ns()}", {"slam": drv})
+    caplog.set_level(logging.INFO, logger="hdlr.drivers")
+    levels = []
+    try:
+        for at in (0.0, 2.0, 6.0, 12.0, 20.0, 31.0, 45.0):
+            clock[0] = 1000.0 + at
+            caplog.clear()
+            asyncio.run(host._start("slam"))
+            (record,) = [r for r in caplog.records if "failed to start" in r.getMessage()]
+            levels.append(record.levelname)
+        assert "simulation not running" in record.getMessage()
+    finally:
+        seg.close()
+        seg.unlink()
+    assert levels == ["INFO", "INFO", "INFO", "WARNING", "WARNING", "ERROR", "WARNING"]
+    assert drv.health().state == HealthState.FAULT

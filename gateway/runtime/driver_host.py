@@ -24,6 +24,10 @@ from gateway.ipc.records import MAX_COUNTERS, MAX_DRIVERS_PER_PROCESS
 
 log = logging.getLogger("hdlr.drivers")
 STARTUP_PATIENCE_S = 30.0  # a driver not up this long after start is an ERROR, not a start-up race
+# Within this long of the start a failed start is the start-up race (the simulator's first
+# truth, a camera warming up): INFO.  The stereo camera needed 2-3 tries on every start of
+# the embedded simulation, and its second try was a WARNING an operator learnt to ignore.
+STARTUP_RACE_S = 10.0
 
 # Which mailbox each configured driver writes (sources) or reads (sinks).
 MAILBOX_OF = {"encoders": "joints", "slam": "slam", "marker": "marker", "valves": "command"}
@@ -99,12 +103,12 @@ class DriverHost:
             drv.set_health(HealthState.FAULT, f"start failed: {type(exc).__name__}: {exc}; retry in {delay:.1f} s")
             drv._health.errors += 1
             # Levels mean what they say: a device that is not up yet at start-up (the
-            # simulator still starting, a camera warming up) is retried, and said at INFO;
-            # one still failing after its first retries is a WARNING; only a driver down
-            # for STARTUP_PATIENCE_S is an ERROR, said once.
+            # simulator still starting, a camera warming up) is retried, and said at INFO
+            # for STARTUP_RACE_S; one still failing after that is a WARNING; only a driver
+            # down for STARTUP_PATIENCE_S is an ERROR, said once.
             failures = self._failures[name] = self._failures.get(name, 0) + 1
             waited = time.monotonic() - self._created
-            if failures == 1 and waited < STARTUP_PATIENCE_S:
+            if waited < STARTUP_RACE_S or (failures == 1 and waited < STARTUP_PATIENCE_S):
                 level = logging.INFO
             elif waited < STARTUP_PATIENCE_S or name in self._error_said:
                 level = logging.WARNING
