@@ -9,10 +9,12 @@ import numpy as np
 import pytest
 from harness import GatewayProcess, Probe, make_config
 
-# In the default run since 2026-12-20 (it passed 3 of 3 on the 2-core machine, in about 60 s
-# each, once the simulated CAN bus ran in a process of its own; until then the encoder
-# frames came late enough now and then that a HALT dropped the motion).  `-m hil` runs it
-# alone; it needs about 1.7 cores with the crane still, so run nothing beside it.
+# Not in the default run (pyproject: -m 'not hil'): this one gateway needs about 1.7 cores
+# with the crane still.  On the 2-core machine of 2026-12-20, with the simulated CAN bus in a
+# process of its own, it passed 3 of 3 runs on its own (about 60 s each) but failed once
+# inside the full suite (the board's markers not seen within 60 s of reaching the viewing
+# pose; the message now says what was seen).  `pytest -m hil tests/test_positioning_integration.py`
+# runs it; issue 12 stays open on it.
 pytestmark = [pytest.mark.integration, pytest.mark.hil, pytest.mark.timeout(600)]
 
 Q_VIEW = [0.0, 0.3, -0.8, 0.0, 0.5, 0.0]  # sim.plant.q_initial: the VO start pose the wall faces
@@ -82,11 +84,21 @@ def test_goto_ooi_ends_within_10_mm_of_the_goal_by_the_truth(tmp_path):
             return j and max(abs(a - b) for a, b in zip(j["positions"], Q_VIEW)) < 0.003
 
         probe.wait_for(at_view, 60, "the crane at the viewing pose")
-        probe.wait_for(
-            lambda: (t := probe.latest("target")) and all(m["valid"] for m in t["ooi"]) and t["tool"]["valid"],
-            60,
-            "the tool and the board's markers seen",
-        )
+
+        def board_seen():
+            t = probe.latest("target")
+            return t and all(m["valid"] for m in t["ooi"]) and t["tool"]["valid"]
+
+        try:
+            probe.wait_for(board_seen, 60, "the tool and the board's markers seen")
+        except AssertionError as exc:
+            t, h = probe.latest("target") or {}, probe.latest("health") or {}
+            seen = {m.get("id"): (m.get("valid"), m.get("age_ms")) for m in [t.get("tool") or {}, *t.get("ooi", [])]}
+            slam = h.get("drivers", {}).get("slam", {})
+            raise AssertionError(
+                f"{exc}; markers (valid, age ms): {seen}; mode {h.get('mode')} {h.get('halt_reasons')}; "
+                f"slam {slam.get('state')} {slam.get('detail')!r}, sample age {slam.get('last_sample_age_ms')} ms"
+            ) from None
         # refused before anything moves: an unknown OOI, a bad tolerance
         ok, reply = probe.query("cmd/positioning/goto", {"ooi": "nowhere"})
         assert not ok and "ooi: unknown OOI 'nowhere'" in reply["error"]

@@ -86,7 +86,7 @@ def _parent_of_a_bus(segment_name: str, conn) -> None:
     time.sleep(60)  # until the test kills this process
 
 
-def test_the_bus_goes_with_the_simulation_process(segment):
+def test_the_bus_goes_with_the_simulation_process_and_stops_cleanly(segment, capfd):
     ctx = mp.get_context("spawn")
     here, there = ctx.Pipe()
     parent = ctx.Process(target=_parent_of_a_bus, args=(segment.name, there))
@@ -95,10 +95,16 @@ def test_the_bus_goes_with_the_simulation_process(segment):
         assert here.poll(30), "the simulated CAN process did not start"
         can_pid, port = here.recv()
         assert pid_alive(can_pid) and _greeting(port) == b"< hi >"
-        os.kill(parent.pid, signal.SIGKILL)
-        parent.join(10)
-        _wait(lambda: not pid_alive(can_pid), 5.0, "the CAN process to exit after its parent's SIGKILL")
+        with socket.create_connection(("127.0.0.1", port), timeout=2.0) as client:  # as io is, while it dies
+            assert client.recv(64) == b"< hi >"
+            os.kill(parent.pid, signal.SIGKILL)
+            parent.join(10)
+            _wait(lambda: not pid_alive(can_pid), 5.0, "the CAN process to exit after its parent's SIGKILL")
         assert _greeting(port, 0.2) is None
+        # its stop ran to the end: a second SIGTERM during it once left the segment to
+        # SharedMemory.__del__ ("Exception ignored ... BufferError") in the gateway's journal
+        err = capfd.readouterr().err
+        assert "Traceback" not in err and "Exception ignored" not in err, err
     finally:
         if parent.is_alive():
             parent.kill()

@@ -46,7 +46,6 @@ class CanProcessArgs:
     segment_name: str
     nice: int | None = None
     sched_fifo_priority: int | None = None
-    log_level: int | str = logging.INFO
 
 
 class CanDeviceProcess:
@@ -151,12 +150,16 @@ def can_main(args: CanProcessArgs, conn: Connection) -> None:
 
     def on_term(*_: object) -> None:
         # at once, out of any wait: the bus goes with the simulation (the finally stops it),
-        # as it did when it was threads of the simulation process
+        # as it did when it was threads of the simulation process.  Once: a second SIGTERM
+        # came during the stop (seen after the simulation's SIGKILL) and cut the cleanup short.
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
         raise SystemExit(0)
 
     signal.signal(signal.SIGTERM, on_term)
     die_with_parent(signal.SIGTERM)
-    logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
+    # WARNING and above, as the simulation process says them (canopen's INFO chatter about
+    # every node's NMT state is not the journal's business)
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
     segment = SharedSegment(sim_layout(len(args.joint_names)), args.segment_name, create=False)
     truth = Slot(segment.buf, segment.layout.entries["truth"])
     truth_out = np.zeros(1, truth.dtype)
@@ -202,10 +205,12 @@ def can_main(args: CanProcessArgs, conn: Connection) -> None:
             if kind == "faults":
                 state = dict(value)
     finally:
-        if devices is not None:
-            devices.stop()
-        segment.close()
-        conn.close()
+        try:
+            if devices is not None:
+                devices.stop()
+        finally:
+            segment.close()
+            conn.close()
 
 
 def _set_priority(args: CanProcessArgs) -> None:

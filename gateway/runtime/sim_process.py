@@ -159,7 +159,6 @@ class Simulation:
             segment_name=self.segment.name,
             nice=self.sim.can_nice if self.sim.can_nice is not None else self.sim.nice,
             sched_fifo_priority=self.sim.sched_fifo_priority,
-            log_level=self.cfg.log_level,
         )
         try:
             self.can = CanDeviceProcess(args).start()
