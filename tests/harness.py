@@ -75,6 +75,10 @@ def make_config(
     data = yaml.safe_load(DEFAULT_YAML.read_text())
     if camera == "mock":
         data["sources"]["slam"]["driver"] = dict(MOCK_CAMERA)
+        # default.yaml's eye-in-hand freshness (350 ms, held 500 ms) is the rendered camera's
+        # under load; the mock has none of its latency: a real camera's, as config/hiab033.yaml
+        data["sources"]["slam"]["timeout_ms"] = 200
+        data["sources"]["slam"].pop("hold_ms", None)
     elif camera != "rendered":
         raise ValueError(f"camera must be 'mock' or 'rendered', got {camera!r}")
     # distinct: the zenoh listener, the CAN hub and the Modbus controller (drawn apart, two
