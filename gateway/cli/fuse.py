@@ -131,30 +131,31 @@ def write_telemetry(path: str | Path, run: FusedRun) -> None:
             w.writerow(row)
 
 
-def _sources(specs: list[str]) -> dict[str, str]:
+def _named(specs: list[str], option: str, form: str, example: str) -> dict[str, str]:
+    """``NAME=VALUE`` options (``--source``, ``--latency``) by name, in the order given."""
     out: dict[str, str] = {}
     for spec in specs:
-        name, sep, path = spec.partition("=")
-        if not sep or not name or not path:
-            raise SystemExit(f"hdlr-gateway fuse: --source {spec!r}: expected NAME=FILE.tum, e.g. slam=slam.tum")
+        name, sep, value = spec.partition("=")
+        if not sep or not name or not value:
+            raise SystemExit(f"hdlr-gateway fuse: {option} {spec!r}: expected {form}, e.g. {example}")
         if name in out:
-            raise SystemExit(f"hdlr-gateway fuse: --source {name!r} given twice")
-        out[name] = path
+            raise SystemExit(f"hdlr-gateway fuse: {option} {name!r} given twice")
+        out[name] = value
     return out
+
+
+def _sources(specs: list[str]) -> dict[str, str]:
+    return _named(specs, "--source", "NAME=FILE.tum", "slam=slam.tum")
 
 
 def _latencies(specs: list[str], sources: dict[str, str]) -> dict[str, float]:
     out: dict[str, float] = {}
-    for spec in specs:
-        name, sep, value = spec.partition("=")
-        if not sep or not name or not value:
-            raise SystemExit(f"hdlr-gateway fuse: --latency {spec!r}: expected NAME=SECONDS, e.g. slam=0.03")
+    for name, value in _named(specs, "--latency", "NAME=SECONDS", "slam=0.03").items():
+        spec = f"{name}={value}"
         if name not in sources:
             raise SystemExit(
                 f"hdlr-gateway fuse: --latency {spec!r}: no --source named {name!r} (sources: {', '.join(sources)})"
             )
-        if name in out:
-            raise SystemExit(f"hdlr-gateway fuse: --latency {name!r} given twice")
         try:
             seconds = float(value)
         except ValueError:
