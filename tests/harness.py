@@ -19,7 +19,7 @@ from typing import Any
 import yaml
 import zenoh
 
-from gateway.tools.soak import children_of  # the lifecycle tests import it from here
+from gateway.runtime.lifeline import children_of  # the lifecycle tests import it from here
 
 REPO = Path(__file__).resolve().parent.parent
 DEFAULT_YAML = REPO / "config" / "default.yaml"

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from gateway.ipc.records import MODES, PROCESS_NAMES
+from gateway.runtime.lifeline import children_of
 
 
 def proc_figures(pid: int) -> dict[str, int] | None:
@@ -33,20 +34,6 @@ def proc_figures(pid: int) -> dict[str, int] | None:
         "fds": fds,
         "threads": int(status.get("Threads", "0").strip() or 0),
     }
-
-
-def children_of(pid: int) -> list[int]:
-    """The processes whose parent is ``pid`` (the sim's CAN bus is a child of the sim)."""
-    out = []
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            try:
-                with open(f"/proc/{entry}/stat") as f:
-                    if int(f.read().rsplit(")", 1)[1].split()[1]) == pid:
-                        out.append(int(entry))
-            except (OSError, IndexError, ValueError):
-                continue
-    return out
 
 
 def shm_entries(names: tuple[str, ...]) -> tuple[int, int]:
