@@ -38,7 +38,9 @@ def _wait_tracking(probe: Probe, timeout: float, what: str) -> dict:
         ) from None
 
 
-def _camera_config(tmp_path, timeout_ms: float | None = None, backend: dict | None = None):
+def _camera_config(
+    tmp_path, timeout_ms: float | None = None, backend: dict | None = None, hold_ms: float | None = None
+):
     def mutate(data):
         d = data["sources"]["slam"]["driver"]
         d["camera"]["fps"] = 10
@@ -46,6 +48,8 @@ def _camera_config(tmp_path, timeout_ms: float | None = None, backend: dict | No
             d["backend"] = backend
         if timeout_ms is not None:
             data["sources"]["slam"]["timeout_ms"] = timeout_ms
+        if hold_ms is not None:
+            data["sources"]["slam"]["hold_ms"] = hold_ms
 
     return make_config(tmp_path, mutate, camera="rendered")
 
@@ -140,8 +144,13 @@ def _worker_pid(camera_pid: int) -> int | None:
 def test_killed_orbslam3_worker_makes_slam_unavailable_and_is_restarted(tmp_path, vocabulary):
     # ORB-SLAM3 with its mapping threads shares these 2 cores with the whole gateway: a pose
     # arrives up to ~0.5 s after its frame here, so the source's freshness bound is relaxed
+    # and its own hold: the default's (250 ms), not default.yaml's 500 ms for the opencv VO --
+    # once, inside the whole suite, no invalid tcp/slam came within 20 s of the kill with 500
     path, data = _camera_config(
-        tmp_path, timeout_ms=1500, backend={"type": "orbslam3", "vocabulary": str(vocabulary), "features": 1000}
+        tmp_path,
+        timeout_ms=1500,
+        backend={"type": "orbslam3", "vocabulary": str(vocabulary), "features": 1000},
+        hold_ms=250,
     )
     gw = GatewayProcess(path)
     probe = None
